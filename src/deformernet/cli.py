@@ -1,0 +1,58 @@
+"""The `deformernet` command: one subcommand per stage, each generated from its config dataclass.
+
+Subcommands are imported lazily so that `deformernet --help` is instant and a stage's heavy
+dependencies load only when it runs.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+# name -> (module, function, one-line help)
+COMMANDS: dict[str, tuple[str, str, str]] = {
+    "show-object": (
+        "deformernet.evaluation.show_object",
+        "main",
+        "render an object: RGB view, depth image and extracted cloud (PNG)",
+    ),
+}
+
+
+def usage() -> str:
+    lines = ["usage: deformernet COMMAND [options]   (deformernet COMMAND --help for options)", ""]
+    lines.append("commands:")
+    width = max(len(k) for k in COMMANDS)
+    for name, (_, _, help_) in COMMANDS.items():
+        lines.append(f"  {name.ljust(width)}  {help_}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(usage())
+        return 0
+    name, rest = argv[0], argv[1:]
+    # Two-word commands ("data show", "evaluate generalization") join into one key.
+    if rest and f"{name} {rest[0]}" in COMMANDS:
+        name, rest = f"{name} {rest[0]}", rest[1:]
+    if name not in COMMANDS:
+        print(f"deformernet: unknown command {name!r}\n\n{usage()}", file=sys.stderr)
+        return 2
+    module, func, _ = COMMANDS[name]
+    try:
+        getattr(importlib.import_module(module), func)(rest)
+    except (ValueError, FileNotFoundError, RuntimeError) as exc:
+        print(f"deformernet {name}: error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+
+
+def entry() -> None:
+    """Console-script entry point: exit with `main`'s status."""
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Experiments, aggregation, plots and videos."""

@@ -1,0 +1,445 @@
+"""SimWorld: one object, the PSM and the camera behind a small, simulator-free interface."""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from deformernet.geometry import resample_cloud
+from deformernet.geometry.validation import check_vector
+from deformernet.sim.camera import DepthCamera
+from deformernet.sim.objects import ObjectParams
+from deformernet.sim.robot import PSM, PSMConfig, ResolvedRateController
+from deformernet.sim.scene import BuiltScene, SceneConfig, build_scene
+
+_BAD_STATE_WARNINGS = (
+    mujoco.mjtWarning.mjWARN_BADQPOS,
+    mujoco.mjtWarning.mjWARN_BADQVEL,
+    mujoco.mjtWarning.mjWARN_BADQACC,
+)
+
+
+class SimulationDiverged(RuntimeError):
+    """The physics produced NaN or exploding velocities; the message says where and when."""
+
+
+@dataclass
+class WorldConfig:
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    robot: PSMConfig = field(default_factory=PSMConfig)
+    settle_time: float = 1.0
+    """Longest time the object is left to come to rest after reset."""
+    settle_speed: float = 0.002
+    """The object counts as at rest when no vertex moves faster than this (m/s)."""
+    move_tolerance: float = 0.003
+    """move_tool stops when every axis of the tool is within this of the target (m)."""
+    move_time_limit: float = 3.0
+    hold_time: float = 0.5
+    """Time the tool holds still after reaching a target, so the object settles."""
+    max_vertex_speed: float = 20.0
+    """Any vertex faster than this (m/s) is treated as a diverged simulation."""
+    cloud_points: int = 1024
+    max_grasp_distance: float = 0.012
+    """A manipulation point farther than this from the object surface is rejected (m)."""
+
+
+@dataclass
+class Observation:
+    cloud: np.ndarray
+    """Object-only partial-view cloud, FPS'd to `cloud_points` (float32, world frame)."""
+    organized: np.ndarray
+    """H x W x 3 world coordinates, zero off the object."""
+    mask: np.ndarray
+    tool_position: np.ndarray
+    joint_positions: np.ndarray
+    surface_vertices: np.ndarray
+    """True positions of every surface vertex of the object mesh."""
+    raw_cloud: np.ndarray
+    """Every object pixel's point before sampling."""
+
+
+@dataclass
+class MoveResult:
+    reached: bool
+    time: float
+    error: np.ndarray
+    checkpoints: list[dict]
+
+
+class SimWorld:
+    """Reset an object, grasp it, move the tool, observe; the env and data layers use only this."""
+
+    def __init__(self, config: WorldConfig | None = None) -> None:
+        self.config = config or WorldConfig()
+        self.psm = PSM(self.config.robot)
+        self.controller = ResolvedRateController(self.psm)
+        self.scene: BuiltScene | None = None
+        self.data: mujoco.MjData | None = None
+        self.camera: DepthCamera | None = None
+        self.q = np.array(self.config.robot.home, dtype=np.float64)
+        self.grasped: list[int] = []
+        self.grasp_point: np.ndarray | None = None
+        self.seed = 0
+
+    # -- lifecycle ------------------------------------------------------------------------------
+    def reset(self, params: ObjectParams, seed: int = 0) -> Observation:
+        """Build the scene for `params`, park the tool, and let the object settle under gravity."""
+        if not isinstance(params, ObjectParams):
+            raise TypeError(f"params: expected ObjectParams, got {type(params).__name__}")
+        params.validate()
+        self.close()
+        self.seed = int(seed)
+        self.scene = build_scene(params, self.config.scene)
+        self.data = mujoco.MjData(self.scene.model)
+        self.camera = DepthCamera(self.scene, self.config.scene.camera)
+        self.grasped = []
+        self.grasp_point = None
+        self.q = np.array(self.config.robot.home, dtype=np.float64)
+        self._park_tool()
+        self._place_tool()
+        mujoco.mj_forward(self.scene.model, self.data)
+        self.settle(self.config.settle_time)
+        return self.observe()
+
+    def _park_tool(self) -> None:
+        """Start the tool high above the free end, out of the object."""
+        top = self.scene.mesh.vertices[:, 2].max()
+        free_end = self.scene.mesh.vertices[:, 1].max()
+        self.q = self.controller.inverse_kinematics(np.array([0.0, free_end * 0.5, top + 0.08]))
+
+    def close(self) -> None:
+        if self.camera is not None:
+            self.camera.close()
+            self.camera = None
+
+    def __del__(self) -> None:  # renderer contexts are a finite resource
+        try:
+            self.close()
+        except Exception:
+            pass
+
+    def _require(self) -> tuple[mujoco.MjModel, mujoco.MjData]:
+        if self.scene is None or self.data is None:
+            raise RuntimeError("SimWorld: call reset(params) before using the world")
+        return self.scene.model, self.data
+
+    # -- state ----------------------------------------------------------------------------------
+    @property
+    def time(self) -> float:
+        return float(self._require()[1].time)
+
+    def tool_position(self) -> np.ndarray:
+        return self.psm.tip_position(self.q)
+
+    def surface_positions(self) -> np.ndarray:
+        m, d = self._require()
+        adr = m.flex_vertadr[self.scene.flex_id]
+        n = m.flex_vertnum[self.scene.flex_id]
+        return d.flexvert_xpos[adr : adr + n][self.scene.surface].copy()
+
+    def vertex_positions(self) -> np.ndarray:
+        m, d = self._require()
+        adr = m.flex_vertadr[self.scene.flex_id]
+        n = m.flex_vertnum[self.scene.flex_id]
+        return d.flexvert_xpos[adr : adr + n].copy()
+
+    def get_state(self) -> dict:
+        """Everything needed to restore this moment exactly (physics, robot, grasp)."""
+        m, d = self._require()
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        state = np.empty(mujoco.mj_stateSize(m, spec))
+        mujoco.mj_getState(m, d, state, spec)
+        eq = list(self.scene.grasp_eq.values())
+        return {
+            "physics": state,
+            "q": self.q.copy(),
+            "grasped": list(self.grasped),
+            "grasp_point": None if self.grasp_point is None else self.grasp_point.copy(),
+            "eq_data": m.eq_data[eq].copy(),
+        }
+
+    def set_state(self, state: dict) -> None:
+        m, d = self._require()
+        mujoco.mj_setState(m, d, state["physics"], mujoco.mjtState.mjSTATE_INTEGRATION)
+        self.q = np.array(state["q"], dtype=np.float64)
+        self.grasped = list(state["grasped"])
+        self.grasp_point = None if state["grasp_point"] is None else state["grasp_point"].copy()
+        m.eq_data[list(self.scene.grasp_eq.values())] = state["eq_data"]
+        self._place_tool()
+        mujoco.mj_forward(m, d)
+
+    # -- robot ----------------------------------------------------------------------------------
+    def _place_tool(self) -> None:
+        """Put the mocap tool at the PSM tip, its z-axis along the shaft (away from the RCM)."""
+        m, d = self._require()
+        tip = self.psm.forward(self.q)
+        mid = self.scene.tool_mocap
+        d.mocap_pos[mid] = tip[:3, 3]
+        axis = tip[:3, 3] - self.psm.rcm_position()
+        axis /= np.linalg.norm(axis) + 1e-12
+        # Body frame: z points from the tip back up the shaft, so the shaft capsule (along -z of
+        # the body, see scene.py) ... lies between the tip and the RCM.
+        z = -axis
+        x = np.cross([0.0, 1.0, 0.0], z)
+        if np.linalg.norm(x) < 1e-6:
+            x = np.cross([1.0, 0.0, 0.0], z)
+        x /= np.linalg.norm(x)
+        y = np.cross(z, x)
+        rot = np.stack([x, y, z], axis=1)
+        quat = np.empty(4)
+        mujoco.mju_mat2Quat(quat, rot.ravel())
+        d.mocap_quat[mid] = quat
+
+    def grasp(self, point: np.ndarray) -> list[int]:
+        """Move the tool to `point` and hold every surface vertex within the grasp radius."""
+        m, d = self._require()
+        point = check_vector(point, "grasp point")
+        surf = self.surface_positions()
+        dist = np.linalg.norm(surf - point, axis=1)
+        nearest = float(dist.min())
+        if nearest > self.config.max_grasp_distance:
+            raise ValueError(
+                f"grasp point {np.round(point, 4).tolist()}: {nearest * 1000:.1f} mm from the "
+                f"object surface (at most {self.config.max_grasp_distance * 1000:.0f} mm allowed)"
+            )
+        radius = self.config.scene.sim.grasp_radius
+        order = np.argsort(dist)
+        k = self.config.scene.sim.grasp_min_vertices
+        near = order[(dist[order] <= radius) | (np.arange(len(order)) < k)]
+        held = [int(i) for i in self.scene.surface[near] if int(i) in self.scene.grasp_eq]
+        if not held:
+            raise ValueError(
+                f"grasp point {np.round(point, 4).tolist()}: only fixed vertices nearby; "
+                "grasp the free part of the object"
+            )
+        self.release()
+        q = self.controller.inverse_kinematics(point, self.q)
+        reach_err = np.linalg.norm(self.psm.tip_position(q) - point)
+        if reach_err > 1e-3:
+            raise ValueError(
+                f"grasp point {np.round(point, 4).tolist()}: outside the PSM workspace "
+                f"(closest reachable tip is {reach_err * 1000:.1f} mm away)"
+            )
+        self.q = q
+        self._place_tool()
+        mujoco.mj_forward(m, d)
+        tip = d.mocap_pos[self.scene.tool_mocap].copy()
+        rot = np.empty(9)
+        mujoco.mju_quat2Mat(rot, d.mocap_quat[self.scene.tool_mocap])
+        rot = rot.reshape(3, 3)
+        verts = self.vertex_positions()
+        for i in held:
+            e = self.scene.grasp_eq[i]
+            m.eq_data[e, 0:3] = 0.0
+            m.eq_data[e, 3:6] = rot.T @ (verts[i] - tip)
+            d.eq_active[e] = 1
+        self.grasped = held
+        self.grasp_point = point.copy()
+        return held
+
+    def graspable_vertices(
+        self, min_normal_z: float = 0.3, fixed_margin: float = 0.25
+    ) -> np.ndarray:
+        """Surface vertex indices (into `surface_positions()`) a top-down tool can grasp.
+
+        Upward-facing (vertex normal z above `min_normal_z`), not pinned, and beyond
+        `fixed_margin` of the object's length from the fixed (-y) end.
+        """
+        m, d = self._require()
+        verts = self.vertex_positions()
+        faces = self.scene.mesh.boundary_faces()
+        n = np.cross(
+            verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]]
+        )
+        vn = np.zeros_like(verts)
+        for k in range(3):
+            np.add.at(vn, faces[:, k], n)
+        vn /= np.linalg.norm(vn, axis=1, keepdims=True) + 1e-12
+        surf = self.scene.surface
+        y = verts[surf, 1]
+        y0, y1 = verts[:, 1].min(), verts[:, 1].max()
+        ok = (vn[surf, 2] > min_normal_z) & (y > y0 + fixed_margin * (y1 - y0))
+        ok &= np.array([int(i) in self.scene.grasp_eq for i in surf])
+        return np.flatnonzero(ok)
+
+    def sample_manipulation_point(self, rng: np.random.Generator) -> np.ndarray:
+        """A random graspable surface point on the free part of the object, reachable by the PSM."""
+        candidates = self.graspable_vertices()
+        if len(candidates) == 0:
+            raise RuntimeError("no graspable surface vertex on the free part of the object")
+        surf = self.surface_positions()
+        for i in rng.permutation(candidates)[:50]:
+            p = surf[i]
+            q = self.controller.inverse_kinematics(p, self.q)
+            if np.linalg.norm(self.psm.tip_position(q) - p) < 1e-3:
+                return p.copy()
+        raise RuntimeError("no graspable point of the object is inside the PSM workspace")
+
+    def grasp_error(self) -> float:
+        """Largest distance (m) between a held vertex and its attachment point on the tool."""
+        m, d = self._require()
+        if not self.grasped:
+            return 0.0
+        rot = np.empty(9)
+        mujoco.mju_quat2Mat(rot, d.mocap_quat[self.scene.tool_mocap])
+        rot = rot.reshape(3, 3)
+        tip = d.mocap_pos[self.scene.tool_mocap]
+        verts = self.vertex_positions()[self.grasped]
+        anchors = np.array([m.eq_data[self.scene.grasp_eq[i], 3:6] for i in self.grasped])
+        return float(np.linalg.norm(verts - (tip + anchors @ rot.T), axis=1).max())
+
+    def release(self) -> None:
+        m, d = self._require()
+        for i in self.grasped:
+            d.eq_active[self.scene.grasp_eq[i]] = 0
+        self.grasped = []
+        self.grasp_point = None
+
+    # -- stepping -------------------------------------------------------------------------------
+    def step(self, target: np.ndarray | None = None) -> None:
+        """One physics step; with a target, the controller first moves the joints one period."""
+        m, d = self._require()
+        if target is not None:
+            self.q = self.controller.step(self.q, target, m.opt.timestep)
+            self._place_tool()
+        mujoco.mj_step(m, d)
+        self._check_divergence()
+
+    def _check_divergence(self) -> None:
+        m, d = self.scene.model, self.data
+        # MuJoCo resets the state itself on NaN and counts a warning; both count as divergence.
+        bad_counts = [int(d.warning[w].number) for w in _BAD_STATE_WARNINGS]
+        if sum(bad_counts) > 0:
+            raise SimulationDiverged(
+                f"NaN or huge value in the simulation state at t={d.time:.3f} s "
+                f"(MuJoCo reset it; bad qpos/qvel/qacc counts {bad_counts}); object "
+                f"{self.scene.params.shape} E={self.scene.params.young:.0f} Pa"
+            )
+        if not np.isfinite(d.qpos).all() or not np.isfinite(d.qvel).all():
+            bad = int(np.flatnonzero(~np.isfinite(d.qpos) | ~np.isfinite(d.qvel))[0])
+            raise SimulationDiverged(
+                f"NaN in the simulation at t={d.time:.3f} s (dof {bad}); object "
+                f"{self.scene.params.shape} E={self.scene.params.young:.0f} Pa"
+            )
+        vmax = float(np.abs(d.qvel).max()) if m.nv else 0.0
+        if vmax > self.config.max_vertex_speed:
+            raise SimulationDiverged(
+                f"exploding velocity {vmax:.1f} m/s (limit {self.config.max_vertex_speed}) at "
+                f"t={d.time:.3f} s; object {self.scene.params.shape} "
+                f"E={self.scene.params.young:.0f} Pa"
+            )
+
+    def settle(self, max_time: float | None = None) -> float:
+        """Step with the tool still until the object is at rest; returns the time taken."""
+        m, d = self._require()
+        max_time = self.config.settle_time if max_time is None else max_time
+        t0 = d.time
+        target = self.tool_position() if self.grasped else None
+        while d.time - t0 < max_time:
+            for _ in range(10):
+                self.step(target)
+            if np.abs(d.qvel).max() < self.config.settle_speed:
+                break
+        return float(d.time - t0)
+
+    def move_tool(
+        self,
+        delta: np.ndarray,
+        time_limit: float | None = None,
+        record_every: float | None = None,
+        hold: bool = True,
+    ) -> MoveResult:
+        """Drive the tool by `delta` (m) through the controller until within tolerance or timeout.
+
+        With `record_every` (s), a checkpoint (observation and robot state) is taken at that
+        period of motion, the first at the start; the data layer builds its trajectories from it.
+        """
+        m, d = self._require()
+        delta = check_vector(delta, "tool displacement")
+        if np.linalg.norm(delta) > 1.0:
+            raise ValueError(f"tool displacement: {np.linalg.norm(delta):.3f} m is beyond reach")
+        target = self.tool_position() + delta
+        return self.move_tool_to(target, time_limit, record_every, hold)
+
+    def move_tool_to(
+        self,
+        target: np.ndarray,
+        time_limit: float | None = None,
+        record_every: float | None = None,
+        hold: bool = True,
+    ) -> MoveResult:
+        m, d = self._require()
+        target = check_vector(target, "tool target")
+        limit = self.config.move_time_limit if time_limit is None else float(time_limit)
+        t0 = d.time
+        checkpoints: list[dict] = []
+        next_record = t0
+        tol = self.config.move_tolerance
+        reached = False
+        while True:
+            if record_every is not None and d.time >= next_record - 1e-9:
+                checkpoints.append(self.checkpoint())
+                next_record += record_every
+            err = target - self.tool_position()
+            if np.all(np.abs(err) <= tol):
+                reached = True
+                break
+            if d.time - t0 >= limit:
+                break
+            self.step(target)
+        if hold and self.config.hold_time > 0:
+            hold_target = self.tool_position()
+            t1 = d.time
+            while d.time - t1 < self.config.hold_time:
+                self.step(hold_target)
+        return MoveResult(reached, float(d.time - t0), target - self.tool_position(), checkpoints)
+
+    # -- sensing --------------------------------------------------------------------------------
+    def checkpoint(self) -> dict:
+        obs = self.observe()
+        return {
+            "cloud": obs.cloud,
+            "organized": obs.organized,
+            "tool_position": obs.tool_position,
+            "joint_positions": obs.joint_positions,
+            "time": self.time,
+        }
+
+    def observe(self) -> Observation:
+        """Render the camera view and extract the object's partial-view cloud."""
+        m, d = self._require()
+        self._update_positions()
+        frame = self.camera.capture(d)
+        raw = frame.cloud
+        if raw.shape[0] < 16:
+            raise RuntimeError(
+                f"camera sees only {raw.shape[0]} object points; check the camera pose"
+            )
+        cloud = resample_cloud(raw, self.config.cloud_points)
+        return Observation(
+            cloud=cloud,
+            organized=frame.points.astype(np.float32),
+            mask=frame.mask,
+            tool_position=self.tool_position(),
+            joint_positions=self.q.copy(),
+            surface_vertices=self.surface_positions(),
+            raw_cloud=raw.astype(np.float32),
+        )
+
+    def _update_positions(self) -> None:
+        """Body, mocap and flex-vertex positions for the current state (mj_step leaves them one
+        step stale); far cheaper than a full mj_forward."""
+        m, d = self._require()
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_flex(m, d)
+
+    def render_rgb(self) -> np.ndarray:
+        m, d = self._require()
+        self._update_positions()
+        return self.camera.render_rgb(d)
+
+    def clone_config(self) -> WorldConfig:
+        return copy.deepcopy(self.config)
