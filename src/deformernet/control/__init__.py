@@ -1,0 +1,1 @@
+"""Closed-loop control: shape servoing, manipulation-point selection, retraction goals."""

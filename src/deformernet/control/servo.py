@@ -1,0 +1,161 @@
+"""Shape servoing: observe -> predict a tool displacement -> move -> observe, until the goal.
+
+The loop talks to the world only through the `Robot` and `Camera` protocols, so the same code
+drives the simulator and a real arm.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from deformernet.geometry import chamfer_mm, chamfer_paper, check_cloud, resample_cloud
+from deformernet.robots.interface import Camera, Robot
+
+
+@dataclass
+class ServoConfig:
+    """Stop rules and execution limits (the original's values by default, DESIGN.md 6)."""
+
+    success_chamfer_paper: float = 0.2
+    """Stop with success once chamfer_paper(goal, current) falls below this."""
+    min_action: float = 0.005
+    """No progress: every axis of the predicted displacement is at most this (m)."""
+    patience: int = 3
+    """No progress: chamfer_paper has not improved for this many steps."""
+    max_steps: int = 20
+    time_limit_s: float = 120.0
+    """Wall-clock limit for one episode."""
+    move_time_limit_s: float = 1.5
+    """Each action is executed until within the controller tolerance or this long (sim time)."""
+    max_action: float = 0.1
+    """Each predicted displacement is clipped per axis to this (m), a safety bound."""
+    cloud_points: int = 1024
+
+
+@dataclass
+class EpisodeRecord:
+    """Everything one servo episode did, for metrics, plots and videos."""
+
+    clouds: list[np.ndarray] = field(default_factory=list)
+    actions: list[np.ndarray] = field(default_factory=list)
+    tool_path: list[np.ndarray] = field(default_factory=list)
+    chamfer_paper: list[float] = field(default_factory=list)
+    chamfer_mm: list[float] = field(default_factory=list)
+    stop_reason: str = ""
+    success: bool = False
+    seconds: float = 0.0
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def steps(self) -> int:
+        return len(self.actions)
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "initial_chamfer_paper": self.chamfer_paper[0],
+            "final_chamfer_paper": self.chamfer_paper[-1],
+            "initial_chamfer_mm": self.chamfer_mm[0],
+            "final_chamfer_mm": self.chamfer_mm[-1],
+            "steps": self.steps,
+            "seconds": self.seconds,
+            "stop_reason": self.stop_reason,
+            "success": self.success,
+        }
+
+
+PolicyFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+class ShapeServo:
+    """Run the closed loop with any policy: an object with `set_goal`/`predict` (the goal is
+    encoded once) or a plain callable `policy(current, goal) -> dx`."""
+
+    def __init__(
+        self, policy: Any, robot: Robot, camera: Camera, config: ServoConfig | None = None
+    ) -> None:
+        if not (callable(policy) or hasattr(policy, "predict")):
+            raise TypeError("policy: needs predict(current) with set_goal(goal), or a callable")
+        self.policy = policy
+        self.robot = robot
+        self.camera = camera
+        self.config = config or ServoConfig()
+
+    def _predict(self, current: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        if hasattr(self.policy, "predict") and hasattr(self.policy, "set_goal"):
+            dx = self.policy.predict(current)
+        else:
+            dx = self.policy(current, goal)
+        dx = np.asarray(dx, dtype=np.float64).reshape(-1)
+        if dx.shape != (3,):
+            raise ValueError(f"policy: returned {dx.size} values, expected a 3D displacement")
+        if not np.isfinite(dx).all():
+            raise ValueError(f"policy: returned a non-finite displacement {dx.tolist()}")
+        return dx
+
+    def _observe(self, timings: dict[str, float]) -> np.ndarray:
+        t = time.perf_counter()
+        raw = check_cloud(self.camera.object_cloud(), "camera cloud", min_points=16)
+        cloud = resample_cloud(raw, self.config.cloud_points)
+        timings["observe_s"] += time.perf_counter() - t
+        return cloud
+
+    def run(self, goal_cloud: np.ndarray) -> EpisodeRecord:
+        cfg = self.config
+        goal = resample_cloud(check_cloud(goal_cloud, "goal cloud", 64), cfg.cloud_points)
+        if hasattr(self.policy, "set_goal"):
+            self.policy.set_goal(goal)
+        rec = EpisodeRecord()
+        timings = {"observe_s": 0.0, "policy_s": 0.0, "move_s": 0.0}
+        t0 = time.perf_counter()
+        best, since_best = np.inf, 0
+
+        def record(cloud: np.ndarray) -> None:
+            rec.clouds.append(cloud)
+            rec.tool_path.append(np.asarray(self.robot.tool_position(), dtype=np.float64))
+            rec.chamfer_paper.append(chamfer_paper(goal, cloud))
+            rec.chamfer_mm.append(chamfer_mm(goal, cloud))
+
+        record(self._observe(timings))
+        while True:
+            cp = rec.chamfer_paper[-1]
+            if cp < cfg.success_chamfer_paper:
+                rec.stop_reason, rec.success = "success", True
+                break
+            if cp < best - 1e-6:
+                best, since_best = cp, 0
+            else:
+                since_best += 1
+            if since_best >= cfg.patience:
+                rec.stop_reason = "no_progress_chamfer"
+                break
+            if rec.steps >= cfg.max_steps:
+                rec.stop_reason = "step_limit"
+                break
+            if time.perf_counter() - t0 > cfg.time_limit_s:
+                rec.stop_reason = "time_limit"
+                break
+            t = time.perf_counter()
+            try:
+                dx = self._predict(rec.clouds[-1], goal)
+            except ValueError as exc:
+                rec.stop_reason = f"policy_error: {exc}"
+                break
+            finally:
+                timings["policy_s"] += time.perf_counter() - t
+            if np.all(np.abs(dx) <= cfg.min_action):
+                rec.stop_reason = "no_progress_small_action"
+                break
+            dx = np.clip(dx, -cfg.max_action, cfg.max_action)
+            t = time.perf_counter()
+            self.robot.move_tool(dx, cfg.move_time_limit_s)
+            timings["move_s"] += time.perf_counter() - t
+            rec.actions.append(dx)
+            record(self._observe(timings))
+        rec.seconds = time.perf_counter() - t0
+        rec.timings = timings
+        return rec
