@@ -16,6 +16,16 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
         "main",
         "render an object: RGB view, depth image and extracted cloud (PNG)",
     ),
+    "generate": (
+        "deformernet.data.generate",
+        "main_generate",
+        "record random manipulation trajectories as a training dataset (resumable, parallel)",
+    ),
+    "data show": (
+        "deformernet.data.show",
+        "main_data_show",
+        "picture of a few training pairs and a histogram of label magnitudes (PNG)",
+    ),
 }
 
 

@@ -10,7 +10,13 @@ import numpy as np
 from gymnasium import spaces
 
 from deformernet.geometry import chamfer_mm, chamfer_paper
-from deformernet.sim.objects import check_shape, check_stiffness_class, sample_object
+from deformernet.sim.objects import (
+    check_shape,
+    check_stiffness_class,
+    sample_object,
+    sample_target_offset,
+    target_offset_range,
+)
 from deformernet.sim.world import SimWorld, WorldConfig
 
 
@@ -20,22 +26,6 @@ class GoalConfig:
 
     scale: float | None = None
     """Half-range m of the target offsets (m); None uses the primitive's default (DESIGN.md 6)."""
-
-
-def target_range(shape: str, dims: dict[str, float]) -> float:
-    """The original's per-primitive target range m (DESIGN.md 6)."""
-    if shape == "box":
-        return 0.8 * 0.7 * min(dims["length"], 0.3)
-    if shape == "cylinder":
-        return 0.4 * dims["length"]
-    if shape == "hemisphere":
-        return 0.08 * dims["radius"] / 0.2
-    raise ValueError(f"shape: unknown object type {shape!r}")
-
-
-def sample_target_offset(rng: np.random.Generator, m: float) -> np.ndarray:
-    """dx ~ U(-m, m), dy ~ U(0, m), dz ~ U(0, m) in the world (= original robot) frame."""
-    return np.array([rng.uniform(-m, m), rng.uniform(0, m), rng.uniform(0, m)])
 
 
 @dataclass
@@ -107,8 +97,8 @@ class ShapeServoEnv(gym.Env):
         self.manipulation_point = self.world.sample_manipulation_point(rng)
         self.world.grasp(self.manipulation_point)
         start = self.world.get_state()
-        m = cfg.goal.scale or target_range(params.shape, params.dims)
-        self.world.move_tool(sample_target_offset(rng, m))
+        m = cfg.goal.scale or target_offset_range(params)
+        self.world.move_tool(sample_target_offset(m, rng))
         goal_obs = self.world.observe()
         self.goal_cloud = goal_obs.cloud
         self.goal_tool = goal_obs.tool_position

@@ -103,6 +103,25 @@ class ObjectParams:
         return self.dims["length"]
 
 
+def target_offset_range(params: ObjectParams) -> float:
+    """The original's half-range m of random target offsets for this object (DESIGN.md 6).
+
+    "box m = 0.8 x 0.7 x min(length, 0.3)" is read as the product 0.56 min(length, 0.3).
+    """
+    d = params.dims
+    if params.shape == "box":
+        return 0.8 * 0.7 * min(d["length"], 0.3)
+    if params.shape == "cylinder":
+        return 0.4 * d["length"]
+    return 0.08 * d["radius"] / 0.2
+
+
+def sample_target_offset(bound: np.ndarray | float, rng: np.random.Generator) -> np.ndarray:
+    """dx ~ U(-m, m), dy ~ U(0, m), dz ~ U(0, m): sideways, away from the fixed side, upwards."""
+    m = np.broadcast_to(np.asarray(bound, dtype=np.float64), (3,))
+    return np.array([rng.uniform(-m[0], m[0]), rng.uniform(0.0, m[1]), rng.uniform(0.0, m[2])])
+
+
 def cap_base_radius(sphere_radius: float) -> float:
     """Base radius of the spherical cap cut at half the sphere radius."""
     return sphere_radius * math.sqrt(0.75)
@@ -214,6 +233,18 @@ class TetMesh:
         key = np.sort(faces, axis=1)
         _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
         return faces[counts[inv.ravel()] == 1]
+
+    def vertex_normals(self, positions: np.ndarray | None = None) -> np.ndarray:
+        """Area-weighted outward normals of the surface vertices (zero inside), optionally for
+        deformed `positions` of the same mesh."""
+        v = self.vertices if positions is None else np.asarray(positions, dtype=np.float64)
+        f = self.boundary_faces()
+        n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+        normals = np.zeros_like(v)
+        for k in range(3):
+            np.add.at(normals, f[:, k], n)
+        norm = np.linalg.norm(normals, axis=1, keepdims=True)
+        return np.divide(normals, norm, out=np.zeros_like(normals), where=norm > 0)
 
     def surface_vertices(self) -> np.ndarray:
         return np.unique(self.boundary_faces())

@@ -243,36 +243,28 @@ class SimWorld:
     def graspable_vertices(
         self, min_normal_z: float = 0.3, fixed_margin: float = 0.25
     ) -> np.ndarray:
-        """Surface vertex indices (into `surface_positions()`) a top-down tool can grasp.
+        """Mesh indices of the surface vertices a top-down tool can grasp.
 
-        Upward-facing (vertex normal z above `min_normal_z`), not pinned, and beyond
+        Upward-facing (outward normal z above `min_normal_z`), not pinned, and beyond
         `fixed_margin` of the object's length from the fixed (-y) end.
         """
-        m, d = self._require()
+        self._require()
         verts = self.vertex_positions()
-        faces = self.scene.mesh.boundary_faces()
-        n = np.cross(
-            verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]]
-        )
-        vn = np.zeros_like(verts)
-        for k in range(3):
-            np.add.at(vn, faces[:, k], n)
-        vn /= np.linalg.norm(vn, axis=1, keepdims=True) + 1e-12
-        surf = self.scene.surface
-        y = verts[surf, 1]
+        normals = self.scene.mesh.vertex_normals(verts)
+        surf = np.asarray(self.scene.surface, dtype=np.int64)
         y0, y1 = verts[:, 1].min(), verts[:, 1].max()
-        ok = (vn[surf, 2] > min_normal_z) & (y > y0 + fixed_margin * (y1 - y0))
-        ok &= np.array([int(i) in self.scene.grasp_eq for i in surf])
-        return np.flatnonzero(ok)
+        ok = (normals[surf, 2] > min_normal_z) & (verts[surf, 1] > y0 + fixed_margin * (y1 - y0))
+        ok &= np.isin(surf, np.fromiter(self.scene.grasp_eq.keys(), dtype=np.int64))
+        return surf[ok]
 
     def sample_manipulation_point(self, rng: np.random.Generator) -> np.ndarray:
         """A random graspable surface point on the free part of the object, reachable by the PSM."""
         candidates = self.graspable_vertices()
         if len(candidates) == 0:
             raise RuntimeError("no graspable surface vertex on the free part of the object")
-        surf = self.surface_positions()
+        verts = self.vertex_positions()
         for i in rng.permutation(candidates)[:50]:
-            p = surf[i]
+            p = verts[i]
             q = self.controller.inverse_kinematics(p, self.q)
             if np.linalg.norm(self.psm.tip_position(q) - p) < 1e-3:
                 return p.copy()

@@ -1,0 +1,346 @@
+"""Pairs (cloud_t, cloud_goal, dx) as PyTorch Datasets, split by trajectory without leakage.
+
+A pair is one checkpoint of a trajectory with that trajectory's final (goal) checkpoint; its
+label dx = tool_goal - tool_t (metres, float32). The train/validation split shuffles whole
+trajectories with a seeded generator, so no trajectory contributes to both sides and the same
+seed always gives the same split. Reading needs h5py, numpy and torch only (no simulator).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from deformernet.config import load_json
+from deformernet.data.format import (
+    CHUNK_DIR,
+    FORMAT_VERSION,
+    META_FILE,
+    ChunkIndex,
+    CorruptChunkError,
+    list_chunks,
+    pair_labels,
+    read_chunk_index,
+)
+
+SPLIT_UNITS = ("trajectory", "pair")
+
+
+@dataclass
+class TrajectoryRecord:
+    """One trajectory as stored: its checkpoints' arrays, goal last."""
+
+    index: int
+    pair_index: int
+    cloud: np.ndarray
+    tool_position: np.ndarray
+    joint_positions: np.ndarray
+    time: np.ndarray
+    organized: np.ndarray | None
+    object: dict
+
+
+class TrajectoryStore:
+    """Read-only view of a dataset folder: validated chunk indices and row-level reads.
+
+    File handles are opened lazily and per process, so the store (and the Datasets holding it)
+    can be sent to DataLoader workers.
+    """
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.root = Path(path)
+        if not self.root.is_dir():
+            raise FileNotFoundError(f"{self.root}: no such dataset folder")
+        meta_path = self.root / META_FILE
+        if not meta_path.is_file():
+            raise FileNotFoundError(
+                f"{meta_path}: missing; {self.root} is not a dataset written by "
+                "`deformernet generate`"
+            )
+        self.meta: dict[str, Any] = load_json(meta_path)
+        version = self.meta.get("format_version")
+        if version != FORMAT_VERSION:
+            raise ValueError(
+                f"{meta_path}: format version {version}, this reader knows {FORMAT_VERSION}"
+            )
+        sizes = {c["file"]: c["size"] for c in self.meta.get("chunks", [])}
+        files = list_chunks(self.root)
+        if not files:
+            raise FileNotFoundError(f"{self.root / CHUNK_DIR}: no chunk files; nothing generated")
+        for rel in sizes:
+            if not (self.root / rel).is_file():
+                raise CorruptChunkError(f"{self.root / rel}: listed in {META_FILE} but missing")
+        self.chunks: list[ChunkIndex] = [
+            read_chunk_index(p, sizes.get(f"{CHUNK_DIR}/{p.name}")) for p in files.values()
+        ]
+        self._handles: dict[int, h5py.File] = {}
+        self._pid = os.getpid()
+        # trajectory index -> (chunk number, start row, count)
+        self.trajectories: dict[int, tuple[int, int, int]] = {}
+        for ci, c in enumerate(self.chunks):
+            for t, s, n in zip(c.traj_index, c.traj_start, c.traj_count, strict=True):
+                if int(t) in self.trajectories:
+                    raise CorruptChunkError(f"{c.path}: trajectory {int(t)} also in another chunk")
+                self.trajectories[int(t)] = (ci, int(s), int(n))
+
+    @property
+    def complete(self) -> bool:
+        return self.meta.get("status") == "complete"
+
+    @property
+    def organized_size(self) -> int:
+        return min((c.organized_size for c in self.chunks), default=0)
+
+    def trajectory_indices(self) -> np.ndarray:
+        return np.array(sorted(self.trajectories), dtype=np.int64)
+
+    def _file(self, chunk: int) -> h5py.File:
+        if os.getpid() != self._pid:  # forked into a DataLoader worker: never share handles
+            self._handles, self._pid = {}, os.getpid()
+        f = self._handles.get(chunk)
+        if f is None:
+            path = self.chunks[chunk].path
+            try:
+                f = h5py.File(path, "r")
+            except OSError as exc:
+                raise CorruptChunkError(f"{path}: cannot open ({exc})") from exc
+            self._handles[chunk] = f
+        return f
+
+    def read(self, chunk: int, name: str, rows: int | slice | np.ndarray) -> np.ndarray:
+        """Rows of checkpoints/<name>; a checksum or decompression error names the file."""
+        try:
+            return self._file(chunk)[f"checkpoints/{name}"][rows]
+        except CorruptChunkError:
+            raise
+        except (OSError, KeyError) as exc:
+            raise CorruptChunkError(
+                f"{self.chunks[chunk].path}: cannot read checkpoints/{name} rows {rows} ({exc}); "
+                "delete the file and re-run the same generate command"
+            ) from exc
+
+    def trajectory(self, index: int) -> TrajectoryRecord:
+        """Every checkpoint of one trajectory (the goal is the last row)."""
+        if index not in self.trajectories:
+            raise KeyError(f"trajectory {index}: not in {self.root}")
+        ci, s, n = self.trajectories[index]
+        sl = slice(s, s + n)
+        c = self.chunks[ci]
+        return TrajectoryRecord(
+            index=index,
+            pair_index=c.pair_index,
+            cloud=self.read(ci, "cloud", sl),
+            tool_position=c.tool_position[sl].copy(),
+            joint_positions=self.read(ci, "joint_positions", sl),
+            time=self.read(ci, "time", sl),
+            organized=self.read(ci, "organized", sl) if c.organized_size else None,
+            object=c.object,
+        )
+
+    def pair_table(self, include_goal: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """All pairs: rows (n, 5) = [chunk, row, goal_row, trajectory, pair_index], dx (n, 3)."""
+        tables, labels = [], []
+        for ci, c in enumerate(self.chunks):
+            rows, dx = pair_labels(c, include_goal)
+            extra = np.column_stack(
+                [np.full(len(rows), ci), rows, np.full(len(rows), c.pair_index)]
+            )
+            tables.append(extra)
+            labels.append(dx)
+        return np.concatenate(tables).astype(np.int64), np.concatenate(labels)
+
+    def close(self) -> None:
+        for f in self._handles.values():
+            try:
+                f.close()
+            except Exception:
+                pass
+        self._handles = {}
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_handles"] = {}
+        return state
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:
+            pass
+
+
+class PairDataset(Dataset):
+    """Items {"cloud": (P, 3), "goal": (P, 3), "dx": (3,)} float32 tensors, dx in metres."""
+
+    def __init__(self, store: TrajectoryStore, rows: np.ndarray, dx: np.ndarray) -> None:
+        self.store = store
+        self.rows = np.asarray(rows, dtype=np.int64).reshape(-1, 5)
+        self.dx = np.asarray(dx, dtype=np.float32).reshape(-1, 3)
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def trajectories(self) -> np.ndarray:
+        """The distinct trajectory indices this split holds."""
+        return np.unique(self.rows[:, 3])
+
+    def _row(self, i: int) -> tuple[int, int, int]:
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"pair {i}: dataset has {len(self)}")
+        ci, row, goal = self.rows[i, :3]
+        return int(ci), int(row), int(goal)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        ci, row, goal = self._row(i)
+        return {
+            "cloud": torch.from_numpy(
+                np.ascontiguousarray(self.store.read(ci, "cloud", row), dtype=np.float32)
+            ),
+            "goal": torch.from_numpy(
+                np.ascontiguousarray(self.store.read(ci, "cloud", goal), dtype=np.float32)
+            ),
+            "dx": torch.from_numpy(self.dx[i].copy()),
+        }
+
+
+class OrganizedPairDataset(PairDataset):
+    """The same pairs with their organized clouds, for keypoint (Transporter) training.
+
+    Items add "organized" and "goal_organized": (R, R, 3) float32, world coordinates, zero where
+    the pooled pixel is not on the object.
+    """
+
+    def __init__(self, store: TrajectoryStore, rows: np.ndarray, dx: np.ndarray) -> None:
+        if store.organized_size == 0:
+            raise ValueError(
+                f"{store.root}: generated with organized_size 0, no organized clouds stored"
+            )
+        super().__init__(store, rows, dx)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        item = super().__getitem__(i)
+        ci, row, goal = self._row(i)
+        item["organized"] = torch.from_numpy(
+            np.ascontiguousarray(self.store.read(ci, "organized", row), dtype=np.float32)
+        )
+        item["goal_organized"] = torch.from_numpy(
+            np.ascontiguousarray(self.store.read(ci, "organized", goal), dtype=np.float32)
+        )
+        return item
+
+
+def split_trajectories(
+    trajectories: np.ndarray, val_fraction: float, seed: int, groups: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Shuffle the units (trajectories, or their `groups`) with `seed` and hold out a fraction.
+
+    Returns sorted (train, val) trajectory indices. With val_fraction > 0 and at least two
+    units, validation gets at least one unit and training keeps at least one.
+    """
+    if not (isinstance(val_fraction, (int, float)) and 0.0 <= val_fraction < 1.0):
+        raise ValueError(f"val_fraction: must be in [0, 1), got {val_fraction!r}")
+    trajectories = np.asarray(trajectories, dtype=np.int64)
+    units = np.unique(trajectories if groups is None else groups)
+    order = np.random.default_rng(np.random.SeedSequence(int(seed))).permutation(units)
+    n_val = int(round(val_fraction * len(units)))
+    if val_fraction > 0 and len(units) >= 2:
+        n_val = min(max(n_val, 1), len(units) - 1)
+    val_units = order[:n_val]
+    key = trajectories if groups is None else np.asarray(groups)
+    in_val = np.isin(key, val_units)
+    return np.sort(trajectories[~in_val]), np.sort(trajectories[in_val])
+
+
+def _label_stats(dx: np.ndarray) -> dict[str, Any]:
+    if len(dx) == 0:
+        return {"pairs": 0}
+    mag = np.linalg.norm(dx, axis=1)
+    return {
+        "pairs": int(len(dx)),
+        "units": "m",
+        "mean": dx.mean(0).tolist(),
+        "std": dx.std(0).tolist(),
+        "abs_max": np.abs(dx).max(0).tolist(),
+        "magnitude_mean": float(mag.mean()),
+        "magnitude_max": float(mag.max()),
+    }
+
+
+def _open_split(
+    path: str | os.PathLike[str],
+    val_fraction: float,
+    seed: int,
+    split_by: str,
+    include_goal: bool,
+    cls: type[PairDataset],
+) -> tuple[PairDataset, PairDataset, dict[str, Any]]:
+    if split_by not in SPLIT_UNITS:
+        raise ValueError(f"split_by: {split_by!r}; choose one of {SPLIT_UNITS}")
+    store = TrajectoryStore(path)
+    rows, dx = store.pair_table(include_goal)
+    trajs = store.trajectory_indices()
+    groups = None
+    if split_by == "pair":
+        pair_of = {t: store.chunks[store.trajectories[int(t)][0]].pair_index for t in trajs}
+        groups = np.array([pair_of[int(t)] for t in trajs], dtype=np.int64)
+    train_t, val_t = split_trajectories(trajs, val_fraction, seed, groups)
+    in_val = np.isin(rows[:, 3], val_t)
+    train = cls(store, rows[~in_val], dx[~in_val])
+    val = cls(store, rows[in_val], dx[in_val])
+    gen = store.meta.get("config", {})
+    summary = {
+        "path": str(store.root),
+        "format_version": FORMAT_VERSION,
+        "status": store.meta.get("status"),
+        "shape": gen.get("shape"),
+        "stiffness_kpa": gen.get("stiffness"),
+        "val_fraction": float(val_fraction),
+        "seed": int(seed),
+        "split_by": split_by,
+        "include_goal": bool(include_goal),
+        "cloud_points": int(store.chunks[0].n_points),
+        "label_units": "m",
+        "trajectories": {"train": int(len(train_t)), "val": int(len(val_t))},
+        "pairs": {"train": len(train), "val": len(val)},
+        "val_trajectories": val_t.tolist(),
+        "label_stats": {"train": _label_stats(train.dx), "val": _label_stats(val.dx)},
+        "generate_config": gen,
+    }
+    return train, val, summary
+
+
+def open_pair_datasets(
+    path: str | os.PathLike[str],
+    val_fraction: float = 0.1,
+    seed: int = 0,
+    *,
+    split_by: str = "trajectory",
+    include_goal: bool = False,
+) -> tuple[Dataset, Dataset, dict]:
+    """(train, val, summary) over a generated dataset folder; the trainer's entry point.
+
+    Items are {"cloud": (1024, 3), "goal": (1024, 3), "dx": (3,)} float32 tensors (dx in m).
+    The split is by trajectory (or by pair with split_by="pair", which also keeps each object in
+    one split), shuffled with `seed`. `summary` is JSON-ready: counts, label statistics of each
+    split, the validation trajectories and the generating config.
+    """
+    return _open_split(path, val_fraction, seed, split_by, include_goal, PairDataset)
+
+
+def open_organized_datasets(
+    path: str | os.PathLike[str],
+    val_fraction: float = 0.1,
+    seed: int = 0,
+    *,
+    split_by: str = "trajectory",
+    include_goal: bool = False,
+) -> tuple[Dataset, Dataset, dict]:
+    """Like open_pair_datasets (same split for the same arguments) with organized clouds."""
+    return _open_split(path, val_fraction, seed, split_by, include_goal, OrganizedPairDataset)

@@ -1,0 +1,336 @@
+"""The on-disk dataset format: one HDF5 chunk per (object, manipulation point) pair + meta.json.
+
+Kept free of simulator and torch imports so that training machines can read datasets without
+MuJoCo, and so that the reader and the writer share one definition of the layout.
+
+Layout of a dataset folder::
+
+    meta.json                 format version, generating config, counts, objects, label stats
+    resolved_config.json      the exact GenerateConfig of the last invocation
+    chunks/pair_00000.h5      one file per pair: its object, grasp and G trajectories
+
+Inside a chunk (K checkpoints over all its trajectories, G trajectories):
+
+    attrs: format_version, pair_index, attempt, seed_entropy, spawn_key, object (JSON),
+           failures (JSON list), compute_seconds, complete
+    checkpoints/cloud           (K, P, 3) float32   FPS'd object cloud, world frame, metres
+    checkpoints/organized       (K, R, R, 3) float32 pooled organized cloud (absent if R = 0)
+    checkpoints/tool_position   (K, 3) float64
+    checkpoints/joint_positions (K, 6) float64
+    checkpoints/time            (K,) float64        simulation time of the checkpoint
+    checkpoints/trajectory      (K,) int64          global trajectory index
+    checkpoints/is_goal         (K,) bool           the trajectory's final (goal) state
+    trajectories/index          (G,) int64          global index = pair_index * G + g
+    trajectories/start, count   (G,) int64          row range in checkpoints/*; last row = goal
+    trajectories/offset         (G, 3) float64      target - initial grasp position
+    trajectories/target         (G, 3) float64
+    trajectories/reached        (G,) bool           the controller reached the target
+    trajectories/final_error    (G, 3) float64      target - tool position at the end
+    trajectories/attempt        (G,) int64          sub-seed used (> 0 after a divergence)
+    grasp/manipulation_point    (3,)  grasp/tool_position (3,)  grasp/vertices (n,) int64
+
+Every dataset is chunked per row, gzip-compressed and carries a Fletcher-32 checksum, so a
+flipped byte is reported on read instead of silently returning wrong numbers.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+FORMAT_VERSION = 1
+CHUNK_DIR = "chunks"
+META_FILE = "meta.json"
+CHUNK_RE = re.compile(r"^pair_(\d{5,})\.h5$")
+TMP_SUFFIX = ".tmp"
+
+_CKPT_KEYS = ("cloud", "tool_position", "joint_positions", "time", "trajectory", "is_goal")
+_TRAJ_KEYS = ("index", "start", "count", "offset", "target", "reached", "final_error", "attempt")
+
+
+class CorruptChunkError(RuntimeError):
+    """A chunk file cannot be read or is inconsistent; the message names the file."""
+
+
+def chunk_name(pair_index: int) -> str:
+    return f"pair_{pair_index:05d}.h5"
+
+
+def chunk_path(root: str | os.PathLike[str], pair_index: int) -> Path:
+    return Path(root) / CHUNK_DIR / chunk_name(pair_index)
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _dataset(group: h5py.Group, name: str, data: np.ndarray) -> None:
+    data = np.asarray(data)
+    if data.ndim == 0 or data.size == 0:
+        group.create_dataset(name, data=data)
+        return
+    chunks = (1, *data.shape[1:]) if data.ndim > 1 else (min(len(data), 4096),)
+    group.create_dataset(
+        name,
+        data=data,
+        chunks=chunks,
+        compression="gzip",
+        compression_opts=4,
+        shuffle=True,
+        fletcher32=True,
+    )
+
+
+def write_chunk(root: str | os.PathLike[str], result: dict[str, Any]) -> Path:
+    """Write one pair's result atomically: temp file, fsync, os.replace, fsync the folder.
+
+    A process killed at any moment leaves either no chunk or a complete one (plus at most a
+    stray temp file, which the next run deletes).
+    """
+    final = chunk_path(root, int(result["pair_index"]))
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = final.with_name(f".{final.name}.{os.getpid()}{TMP_SUFFIX}")
+    try:
+        with h5py.File(tmp, "w") as f:
+            f.attrs["format_version"] = FORMAT_VERSION
+            f.attrs["pair_index"] = int(result["pair_index"])
+            f.attrs["attempt"] = int(result["attempt"])
+            f.attrs["seed_entropy"] = int(result["seed_entropy"])
+            f.attrs["spawn_key"] = json.dumps(list(result["spawn_key"]))
+            f.attrs["object"] = json.dumps(result["object"])
+            f.attrs["failures"] = json.dumps(result["failures"])
+            f.attrs["compute_seconds"] = float(result["compute_seconds"])
+            f.attrs["world_seed"] = int(result["world_seed"])
+            ck = f.create_group("checkpoints")
+            for k, v in result["checkpoints"].items():
+                _dataset(ck, k, v)
+            tr = f.create_group("trajectories")
+            for k, v in result["trajectories"].items():
+                _dataset(tr, k, v)
+            gr = f.create_group("grasp")
+            for k, v in result["grasp"].items():
+                _dataset(gr, k, np.asarray(v))
+            # Written last: a file with this flag went through every step above.
+            f.attrs["complete"] = True
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, final)
+        _fsync_dir(final.parent)
+    except BaseException:
+        if tmp.exists():
+            tmp.unlink()
+        raise
+    return final
+
+
+def remove_stale_tmp(root: str | os.PathLike[str]) -> list[Path]:
+    """Delete temp files a killed run left behind; they never hold committed data."""
+    removed = []
+    for folder in (Path(root), Path(root) / CHUNK_DIR):
+        if not folder.is_dir():
+            continue
+        for p in folder.iterdir():
+            if p.name.startswith(".") and p.name.endswith(TMP_SUFFIX) and p.is_file():
+                p.unlink()
+                removed.append(p)
+    return removed
+
+
+@dataclass
+class ChunkIndex:
+    """What a reader needs from one chunk without loading its clouds."""
+
+    path: Path
+    pair_index: int
+    object: dict
+    failures: list[dict]
+    compute_seconds: float
+    traj_index: np.ndarray
+    traj_start: np.ndarray
+    traj_count: np.ndarray
+    traj_reached: np.ndarray
+    tool_position: np.ndarray
+    """(K, 3) tool positions of every checkpoint (labels are formed from these)."""
+    n_points: int
+    organized_size: int
+    """Side of the stored organized cloud; 0 when none was stored."""
+
+    @property
+    def n_checkpoints(self) -> int:
+        return int(self.tool_position.shape[0])
+
+
+def _corrupt(path: Path, why: str) -> CorruptChunkError:
+    return CorruptChunkError(
+        f"{path}: corrupt or truncated dataset chunk ({why}); delete this file and run the same "
+        "`deformernet generate` command again to regenerate it"
+    )
+
+
+def read_chunk_index(path: str | os.PathLike[str], expected_size: int | None = None) -> ChunkIndex:
+    """Open a chunk, check its structure and consistency, and return its small index arrays.
+
+    Any problem raises CorruptChunkError naming the file: truncation, a missing dataset, a
+    mismatched shape, a checksum error in the arrays read here, or a size that differs from the
+    one recorded in meta.json.
+    """
+    path = Path(path)
+    m = CHUNK_RE.match(path.name)
+    if m is None:
+        raise _corrupt(path, "unexpected file name")
+    if expected_size is not None:
+        size = path.stat().st_size
+        if size != expected_size:
+            raise _corrupt(path, f"{size} bytes, meta.json recorded {expected_size}")
+    try:
+        with h5py.File(path, "r") as f:
+            if not bool(f.attrs.get("complete", False)):
+                raise _corrupt(path, "not marked complete")
+            version = int(f.attrs.get("format_version", -1))
+            if version != FORMAT_VERSION:
+                raise _corrupt(
+                    path, f"format version {version}, this reader knows {FORMAT_VERSION}"
+                )
+            pair = int(f.attrs["pair_index"])
+            if pair != int(m.group(1)):
+                raise _corrupt(path, f"holds pair {pair}, its name says {int(m.group(1))}")
+            ck, tr = f["checkpoints"], f["trajectories"]
+            for k in _CKPT_KEYS:
+                if k not in ck:
+                    raise _corrupt(path, f"missing checkpoints/{k}")
+            for k in _TRAJ_KEYS:
+                if k not in tr:
+                    raise _corrupt(path, f"missing trajectories/{k}")
+            cloud_shape = ck["cloud"].shape
+            k_rows = cloud_shape[0]
+            if len(cloud_shape) != 3 or cloud_shape[2] != 3:
+                raise _corrupt(path, f"cloud shape {cloud_shape}")
+            for k in _CKPT_KEYS:
+                if ck[k].shape[0] != k_rows:
+                    raise _corrupt(path, f"checkpoints/{k} has {ck[k].shape[0]} rows, not {k_rows}")
+            org = 0
+            if "organized" in ck:
+                shp = ck["organized"].shape
+                if shp[0] != k_rows or len(shp) != 4 or shp[3] != 3:
+                    raise _corrupt(path, f"organized shape {shp}")
+                org = int(shp[1])
+            tool = ck["tool_position"][()]
+            traj_of_row = ck["trajectory"][()]
+            is_goal = ck["is_goal"][()]
+            idx = tr["index"][()]
+            start = tr["start"][()]
+            count = tr["count"][()]
+            reached = tr["reached"][()]
+            obj = json.loads(f.attrs["object"])
+            failures = json.loads(f.attrs["failures"])
+            seconds = float(f.attrs["compute_seconds"])
+    except CorruptChunkError:
+        raise
+    except (OSError, KeyError, ValueError, TypeError) as exc:
+        raise _corrupt(path, f"{type(exc).__name__}: {exc}") from exc
+    g = len(idx)
+    if not (len(start) == len(count) == len(reached) == g) or g == 0:
+        raise _corrupt(path, "trajectory arrays of different lengths")
+    if (count < 2).any() or (start < 0).any() or (start + count > k_rows).any():
+        raise _corrupt(path, "trajectory row ranges out of bounds")
+    if int(count.sum()) != k_rows:
+        raise _corrupt(path, "trajectory row ranges do not cover the checkpoints")
+    for t, s, c in zip(idx, start, count, strict=True):
+        if (
+            not (traj_of_row[s : s + c] == t).all()
+            or not is_goal[s + c - 1]
+            or is_goal[s : s + c - 1].any()
+        ):
+            raise _corrupt(path, f"trajectory {int(t)}: rows do not match its range")
+    if not np.isfinite(tool).all():
+        raise _corrupt(path, "non-finite tool positions")
+    return ChunkIndex(
+        path=path,
+        pair_index=pair,
+        object=obj,
+        failures=failures,
+        compute_seconds=seconds,
+        traj_index=idx.astype(np.int64),
+        traj_start=start.astype(np.int64),
+        traj_count=count.astype(np.int64),
+        traj_reached=reached.astype(bool),
+        tool_position=tool.astype(np.float64),
+        n_points=int(cloud_shape[1]),
+        organized_size=org,
+    )
+
+
+def list_chunks(root: str | os.PathLike[str]) -> dict[int, Path]:
+    """Pair index -> chunk path, for every committed chunk file in the folder."""
+    folder = Path(root) / CHUNK_DIR
+    out: dict[int, Path] = {}
+    if not folder.is_dir():
+        return out
+    for p in sorted(folder.iterdir()):
+        m = CHUNK_RE.match(p.name)
+        if m:
+            out[int(m.group(1))] = p
+    return out
+
+
+def file_sha256(path: str | os.PathLike[str]) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def label_statistics(chunks: list[ChunkIndex], include_goal: bool = False) -> dict[str, Any]:
+    """Per-axis and magnitude statistics (metres) of the labels dx = tool_goal - tool_t."""
+    dxs = [pair_labels(c, include_goal)[1] for c in chunks]
+    dx = np.concatenate(dxs) if dxs else np.zeros((0, 3))
+    if len(dx) == 0:
+        return {"pairs": 0}
+    mag = np.linalg.norm(dx, axis=1)
+    return {
+        "pairs": int(len(dx)),
+        "units": "m",
+        "mean": dx.mean(0).tolist(),
+        "std": dx.std(0).tolist(),
+        "min": dx.min(0).tolist(),
+        "max": dx.max(0).tolist(),
+        "magnitude_mean": float(mag.mean()),
+        "magnitude_median": float(np.median(mag)),
+        "magnitude_max": float(mag.max()),
+    }
+
+
+def pair_labels(chunk: ChunkIndex, include_goal: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(rows (n, 3) = [row, goal_row, trajectory], dx (n, 3)) of every pair in a chunk.
+
+    Each checkpoint pairs with its trajectory's final (goal) checkpoint; the goal itself pairs
+    with itself (dx = 0) only when `include_goal`.
+    """
+    rows, dxs = [], []
+    for t, s, c in zip(chunk.traj_index, chunk.traj_start, chunk.traj_count, strict=True):
+        goal = s + c - 1
+        r = np.arange(s, goal + 1 if include_goal else goal)
+        rows.append(np.stack([r, np.full_like(r, goal), np.full_like(r, t)], axis=1))
+        dxs.append(chunk.tool_position[goal] - chunk.tool_position[r])
+    return np.concatenate(rows), np.concatenate(dxs)

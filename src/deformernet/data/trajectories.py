@@ -1,0 +1,292 @@
+"""One unit of work: an (object, manipulation point) pair and its G chained random trajectories.
+
+`generate_pair(cfg, i)` is a pure function of the config and the pair index (its seeds come
+from SeedSequence(cfg.seed, spawn_key=(i, attempt, ...))), so any process or Ray worker can
+(re)do it and get the same arrays. It returns plain numpy arrays and JSON-ready dicts; the
+driver writes them to HDF5.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from deformernet.data.config import GenerateConfig, displacement_bound
+from deformernet.sim.objects import ObjectParams, sample_object, sample_target_offset
+from deformernet.sim.world import SimulationDiverged, SimWorld
+
+# Sub-streams of a pair attempt's SeedSequence spawn key.
+_STREAM_OBJECT = 0
+_STREAM_TARGET = 1
+
+
+class PairFailedError(RuntimeError):
+    """Every allowed attempt of one pair failed; carries the per-attempt failure records."""
+
+    def __init__(self, pair_index: int, failures: list[dict]) -> None:
+        self.pair_index = pair_index
+        self.failures = failures
+        last = failures[-1]["reason"] if failures else "unknown"
+        super().__init__(
+            f"pair {pair_index}: all {len({f['pair_attempt'] for f in failures})} attempts failed "
+            f"(last: {last}); raise --max-pair-attempts or check the simulator settings"
+        )
+
+    def __reduce__(self):  # keep the fields across process boundaries
+        return (PairFailedError, (self.pair_index, self.failures))
+
+
+def worker_init(parent_pid: int, poll_seconds: float = 1.0) -> None:
+    """Pool-worker initializer: exit when the driver is gone (e.g. SIGKILLed), not linger.
+
+    A killed driver cannot tell its pool to stop; without this its workers would finish their
+    pair and then wait forever on the dead driver's queue.
+    """
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+    def watch() -> None:
+        while True:
+            if os.getppid() != parent_pid:
+                os._exit(1)
+            time.sleep(poll_seconds)
+
+    threading.Thread(target=watch, name="parent-watchdog", daemon=True).start()
+
+
+def seed_sequence(base: int, *key: int) -> np.random.SeedSequence:
+    """The SeedSequence of a (pair, attempt, stream, ...) key: reproducible by index alone."""
+    return np.random.SeedSequence(entropy=int(base), spawn_key=tuple(int(k) for k in key))
+
+
+def manipulation_candidates(world: SimWorld, cfg: GenerateConfig) -> np.ndarray:
+    """Mesh indices of grasp candidates: free, upward-facing surface vertices away from the
+    fixed side (y beyond the fixed end + `grasp_free_fraction` of the object's length)."""
+    return world.graspable_vertices(cfg.grasp_min_normal_z, cfg.grasp_free_fraction)
+
+
+def pool_organized(organized: np.ndarray, size: int) -> np.ndarray:
+    """Area-pool an H x W x 3 organized cloud (zeros off the object) to size x size x 3.
+
+    A pooled pixel is on the object when at least half of its block is; its point is the mean of
+    the block's object points (never mixed with the zeros), else it stays zero.
+    """
+    h, w, _ = organized.shape
+    fh, fw = h // size, w // size
+    if fh * size != h or fw * size != w:
+        raise ValueError(f"organized_size {size} does not divide the {w}x{h} image")
+    pts = organized.reshape(size, fh, size, fw, 3).astype(np.float64)
+    mask = np.any(organized != 0, axis=-1).reshape(size, fh, size, fw)
+    count = mask.sum(axis=(1, 3))
+    total = (pts * mask[..., None]).sum(axis=(1, 3))
+    on = count * 2 >= fh * fw
+    out = np.where(on[..., None], total / np.maximum(count, 1)[..., None], 0.0)
+    return out.astype(np.float32)
+
+
+def select_checkpoints(n: int, keep: int) -> np.ndarray:
+    """Indices of at most `keep` of `n` motion checkpoints, evenly spread, the first included."""
+    if n <= keep:
+        return np.arange(n)
+    return np.unique(np.round(np.linspace(0, n - 1, keep)).astype(np.int64))
+
+
+def _pick_grasp(
+    world: SimWorld, cfg: GenerateConfig, rng: np.random.Generator
+) -> tuple[np.ndarray, list[int], str]:
+    """Try shuffled candidates until `grasp` succeeds (reachable, on the free surface)."""
+    cand = manipulation_candidates(world, cfg)
+    if len(cand) == 0:
+        return np.zeros(3), [], "no upward-facing free surface vertex beyond the fixed side"
+    verts = world.vertex_positions()
+    last = ""
+    for idx in rng.permutation(cand)[: cfg.grasp_tries]:
+        point = verts[idx].copy()
+        try:
+            held = world.grasp(point)
+            return point, held, ""
+        except ValueError as exc:
+            last = str(exc)
+    return np.zeros(3), [], f"no reachable manipulation point in {cfg.grasp_tries} tries ({last})"
+
+
+def _run_attempt(
+    cfg: GenerateConfig, pair_index: int, attempt: int, failures: list[dict]
+) -> dict[str, Any] | None:
+    """One attempt at a pair; None (with a failure record appended) when it must be redrawn."""
+    g_count = int(cfg.targets)
+    obj_ss = seed_sequence(cfg.seed, pair_index, attempt, _STREAM_OBJECT)
+    rng = np.random.default_rng(obj_ss)
+    params: ObjectParams = sample_object(
+        cfg.shape, cfg.stiffness, cfg.inside, rng, cfg.target_vertices, cfg.density
+    )
+    world_seed = int(obj_ss.generate_state(1)[0])
+    base = {"pair": pair_index, "pair_attempt": attempt, "trajectory": None, "attempt": None}
+    world = SimWorld(cfg.world)
+    try:
+        try:
+            world.reset(params, world_seed)
+        except RuntimeError as exc:
+            # SimulationDiverged while settling, a mesher error on this object's dimensions,
+            # or a camera that sees too little of it: all specific to the drawn object.
+            failures.append({**base, "stage": "reset", "reason": f"{type(exc).__name__}: {exc}"})
+            return None
+        point, held, why = _pick_grasp(world, cfg, rng)
+        if not held:
+            failures.append({**base, "stage": "grasp", "reason": why})
+            return None
+        grasp_tool = world.tool_position().copy()
+        bound = displacement_bound(params, cfg)
+
+        rows: dict[str, list] = {
+            k: []
+            for k in (
+                "cloud",
+                "organized",
+                "tool_position",
+                "joint_positions",
+                "time",
+                "trajectory",
+                "is_goal",
+            )
+        }
+        traj: dict[str, list] = {
+            k: []
+            for k in (
+                "index",
+                "start",
+                "count",
+                "offset",
+                "target",
+                "reached",
+                "final_error",
+                "attempt",
+                "move_time",
+            )
+        }
+
+        def add(ck: dict, t_index: int, goal: bool) -> None:
+            rows["cloud"].append(np.asarray(ck["cloud"], dtype=np.float32))
+            if cfg.organized_size:
+                rows["organized"].append(pool_organized(ck["organized"], cfg.organized_size))
+            rows["tool_position"].append(np.asarray(ck["tool_position"], dtype=np.float64))
+            rows["joint_positions"].append(np.asarray(ck["joint_positions"], dtype=np.float64))
+            rows["time"].append(float(ck["time"]))
+            rows["trajectory"].append(t_index)
+            rows["is_goal"].append(goal)
+
+        for g in range(g_count):
+            t_index = pair_index * g_count + g
+            before = world.get_state()
+            done = None
+            for k in range(cfg.max_trajectory_attempts):
+                t_rng = np.random.default_rng(
+                    seed_sequence(cfg.seed, pair_index, attempt, _STREAM_TARGET, g, k)
+                )
+                offset = sample_target_offset(bound, t_rng)
+                target = grasp_tool + offset
+                try:
+                    res = world.move_tool_to(target, record_every=cfg.record_every)
+                    final = world.checkpoint()
+                    done = (k, offset, target, res, final)
+                    break
+                except SimulationDiverged as exc:
+                    failures.append(
+                        {
+                            **base,
+                            "stage": "move",
+                            "trajectory": t_index,
+                            "attempt": k,
+                            "reason": str(exc),
+                        }
+                    )
+                    world.set_state(before)
+            if done is None:
+                failures.append(
+                    {
+                        **base,
+                        "stage": "pair",
+                        "trajectory": t_index,
+                        "reason": f"trajectory {t_index} diverged "
+                        f"{cfg.max_trajectory_attempts} times",
+                    }
+                )
+                return None
+            k, offset, target, res, final = done
+            start = len(rows["cloud"])
+            for i in select_checkpoints(len(res.checkpoints), cfg.max_checkpoints - 1):
+                add(res.checkpoints[i], t_index, False)
+            add(final, t_index, True)
+            traj["index"].append(t_index)
+            traj["start"].append(start)
+            traj["count"].append(len(rows["cloud"]) - start)
+            traj["offset"].append(offset)
+            traj["target"].append(target)
+            traj["reached"].append(bool(res.reached))
+            traj["final_error"].append(target - np.asarray(final["tool_position"]))
+            traj["attempt"].append(k)
+            traj["move_time"].append(float(res.time))
+    finally:
+        world.close()
+
+    checkpoints = {
+        "cloud": np.stack(rows["cloud"]).astype(np.float32),
+        "tool_position": np.stack(rows["tool_position"]),
+        "joint_positions": np.stack(rows["joint_positions"]),
+        "time": np.asarray(rows["time"], dtype=np.float64),
+        "trajectory": np.asarray(rows["trajectory"], dtype=np.int64),
+        "is_goal": np.asarray(rows["is_goal"], dtype=bool),
+    }
+    if cfg.organized_size:
+        checkpoints["organized"] = np.stack(rows["organized"]).astype(np.float32)
+    trajectories = {
+        "index": np.asarray(traj["index"], dtype=np.int64),
+        "start": np.asarray(traj["start"], dtype=np.int64),
+        "count": np.asarray(traj["count"], dtype=np.int64),
+        "offset": np.stack(traj["offset"]),
+        "target": np.stack(traj["target"]),
+        "reached": np.asarray(traj["reached"], dtype=bool),
+        "final_error": np.stack(traj["final_error"]),
+        "attempt": np.asarray(traj["attempt"], dtype=np.int64),
+        "move_time": np.asarray(traj["move_time"], dtype=np.float64),
+    }
+    return {
+        "pair_index": pair_index,
+        "attempt": attempt,
+        "seed_entropy": int(cfg.seed),
+        "spawn_key": [pair_index, attempt],
+        "world_seed": world_seed,
+        "object": params.to_dict(),
+        "grasp": {
+            "manipulation_point": point,
+            "tool_position": grasp_tool,
+            "vertices": np.asarray(held, dtype=np.int64),
+            "bound": bound,
+        },
+        "checkpoints": checkpoints,
+        "trajectories": trajectories,
+    }
+
+
+def generate_pair(cfg: GenerateConfig, pair_index: int) -> dict[str, Any]:
+    """Simulate pair `pair_index`: sample object and grasp, chain G targets, record checkpoints.
+
+    Divergences are recorded in `failures` and replaced: a trajectory by the next sub-seed of
+    its target, a pair (after `max_trajectory_attempts`, or on a failed reset/grasp) by the
+    next attempt's object. Raises PairFailedError when `max_pair_attempts` are used up.
+    """
+    cfg = cfg.resolved()
+    if not (0 <= pair_index < int(cfg.pairs)):
+        raise ValueError(f"pair_index: {pair_index} outside 0..{cfg.pairs - 1}")
+    t0 = time.process_time()
+    failures: list[dict] = []
+    for attempt in range(cfg.max_pair_attempts):
+        result = _run_attempt(cfg, pair_index, attempt, failures)
+        if result is not None:
+            result["failures"] = failures
+            result["compute_seconds"] = time.process_time() - t0
+            return result
+    raise PairFailedError(pair_index, failures)
