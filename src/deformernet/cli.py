@@ -26,6 +26,16 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
         "main_data_show",
         "picture of a few training pairs and a histogram of label magnitudes (PNG)",
     ),
+    "evaluate generalization": (
+        "deformernet.evaluation.generalization",
+        "main",
+        "servo to unseen goals inside/outside the training range; results, box plot, curve",
+    ),
+    "servo-video": (
+        "deformernet.evaluation.video",
+        "main",
+        "GIF/MP4 of one servo episode with the goal cloud in red over the camera view",
+    ),
 }
 
 

@@ -104,7 +104,12 @@ class ShapeServo:
         timings["observe_s"] += time.perf_counter() - t
         return cloud
 
-    def run(self, goal_cloud: np.ndarray) -> EpisodeRecord:
+    def run(
+        self,
+        goal_cloud: np.ndarray,
+        on_observation: Callable[[EpisodeRecord], None] | None = None,
+    ) -> EpisodeRecord:
+        """Servo to `goal_cloud`; `on_observation(record)` runs after every observation (videos)."""
         cfg = self.config
         goal = resample_cloud(check_cloud(goal_cloud, "goal cloud", 64), cfg.cloud_points)
         if hasattr(self.policy, "set_goal"):
@@ -119,6 +124,8 @@ class ShapeServo:
             rec.tool_path.append(np.asarray(self.robot.tool_position(), dtype=np.float64))
             rec.chamfer_paper.append(chamfer_paper(goal, cloud))
             rec.chamfer_mm.append(chamfer_mm(goal, cloud))
+            if on_observation is not None:
+                on_observation(rec)
 
         record(self._observe(timings))
         while True:
@@ -142,7 +149,7 @@ class ShapeServo:
             t = time.perf_counter()
             try:
                 dx = self._predict(rec.clouds[-1], goal)
-            except ValueError as exc:
+            except (ValueError, FloatingPointError) as exc:
                 rec.stop_reason = f"policy_error: {exc}"
                 break
             finally:

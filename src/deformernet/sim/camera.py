@@ -46,6 +46,21 @@ class DepthCamera:
         self.renderer.update_scene(data, self.scene.camera_id)
         return self.renderer.render().copy()
 
+    def project(self, data: mujoco.MjData, points: np.ndarray) -> np.ndarray:
+        """Pixel coordinates (u = column, v = row) of world points; NaN behind the camera."""
+        cam = self.scene.camera_id
+        rot = data.cam_xmat[cam].reshape(3, 3)
+        local = (np.asarray(points, dtype=np.float64) - data.cam_xpos[cam]) @ rot
+        h, w = self.config.height, self.config.width
+        f = 0.5 * h / np.tan(np.deg2rad(self.scene.model.cam_fovy[cam]) / 2)
+        depth = -local[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = f * local[:, 0] / depth + w / 2
+            v = -f * local[:, 1] / depth + h / 2
+        uv = np.stack([u, v], axis=1)
+        uv[depth <= 0] = np.nan
+        return uv
+
     def capture(self, data: mujoco.MjData) -> CameraFrame:
         r = self.renderer
         r.update_scene(data, self.scene.camera_id)

@@ -421,6 +421,11 @@ class SimWorld:
             raw_cloud=raw.astype(np.float32),
         )
 
+    def project_to_image(self, points: np.ndarray) -> np.ndarray:
+        """Pixel coordinates of world points in the camera image (for overlays)."""
+        self._update_positions()
+        return self.camera.project(self.data, points)
+
     def _update_positions(self) -> None:
         """Body, mocap and flex-vertex positions for the current state (mj_step leaves them one
         step stale); far cheaper than a full mj_forward."""

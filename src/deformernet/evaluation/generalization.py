@@ -1,0 +1,234 @@
+"""`deformernet evaluate generalization`: servo to unseen goals, inside and outside the training
+distribution, with the paper's protocol (DESIGN.md 5-6); writes results, a box plot and a
+success-rate curve."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from tqdm import tqdm
+
+from deformernet.config import atomic_write_text, save_resolved_config
+from deformernet.control.servo import ServoConfig, ShapeServo
+from deformernet.evaluation.episodes import goal_episodes
+from deformernet.evaluation.plots import box_plot, success_curve
+from deformernet.robots.sim import SimCamera, SimRobot
+from deformernet.sim.objects import check_shape, check_stiffness_class
+from deformernet.sim.world import SimWorld, WorldConfig
+
+SCALES = {"default": (2, 2, 2), "paper": (10, 10, 10)}
+"""(inside objects, outside objects, goals per object)."""
+
+MP_NOTE = "oracle: the manipulation point that generated the goal"
+
+EPISODE_FIELDS = (
+    "object_type",
+    "shape",
+    "stiffness_kpa",
+    "inside",
+    "object_index",
+    "goal_index",
+    "initial_chamfer_paper",
+    "final_chamfer_paper",
+    "initial_chamfer_mm",
+    "final_chamfer_mm",
+    "steps",
+    "seconds",
+    "stop_reason",
+    "success",
+)
+
+
+@dataclass
+class GeneralizationConfig:
+    """Evaluate a checkpoint on goals it has never seen, inside and outside its training range."""
+
+    shape: tuple[str, ...] = ("box",)
+    """One or more of box, cylinder, hemisphere (each evaluated with its own model)."""
+    stiffness: int = 5
+    checkpoint: tuple[Path, ...] = ()
+    """Model folder per shape (in the same order); empty uses the shipped models."""
+    out: Path = Path("eval_generalization")
+    scale: Literal["default", "paper"] = "default"
+    """default: 2 inside + 2 outside objects x 2 goals; paper: 10 + 10 x 10."""
+    objects_inside: int | None = None
+    objects_outside: int | None = None
+    goals_per_object: int | None = None
+    seed: int = 424242
+    """Goal seed; the training data used other seeds (0 and 1 in the documented runs)."""
+    target_vertices: int = 500
+    servo: ServoConfig = field(default_factory=ServoConfig)
+    world: WorldConfig = field(default_factory=WorldConfig)
+    progress: bool = True
+
+
+def _counts(cfg: GeneralizationConfig) -> tuple[int, int, int]:
+    i, o, g = SCALES[cfg.scale]
+    i = i if cfg.objects_inside is None else cfg.objects_inside
+    o = o if cfg.objects_outside is None else cfg.objects_outside
+    g = g if cfg.goals_per_object is None else cfg.goals_per_object
+    if min(i, o, g) < 0 or i + o == 0 or g == 0:
+        raise ValueError(
+            f"need at least one object and one goal, got inside={i} outside={o} goals={g}"
+        )
+    return i, o, g
+
+
+def run_generalization(
+    cfg: GeneralizationConfig, policies: dict[str, object] | None = None
+) -> dict:
+    """Run the evaluation; `policies` (shape -> policy) overrides the checkpoints (tests use it)."""
+    for s in cfg.shape:
+        check_shape(s)
+    check_stiffness_class(cfg.stiffness)
+    n_in, n_out, n_goals = _counts(cfg)
+    if policies is None:
+        from deformernet.models.policy import load_policy
+        from deformernet.models.zoo import resolve_checkpoint
+
+        if cfg.checkpoint and len(cfg.checkpoint) != len(cfg.shape):
+            raise ValueError(
+                f"checkpoint: give one per shape ({len(cfg.shape)}), got {len(cfg.checkpoint)}"
+            )
+        paths = {
+            s: resolve_checkpoint(cfg.checkpoint[k] if cfg.checkpoint else None, s, cfg.stiffness)
+            for k, s in enumerate(cfg.shape)
+        }
+        policies = {s: load_policy(p) for s, p in paths.items()}
+        sources = {s: str(p) for s, p in paths.items()}
+    else:
+        sources = {s: "injected" for s in policies}
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    save_resolved_config(cfg.out, cfg)
+    world = SimWorld(cfg.world)
+    episodes: list[dict] = []
+    total = len(cfg.shape) * (n_in + n_out) * n_goals
+    bar = tqdm(total=total, desc="episodes", disable=not cfg.progress, unit="ep")
+    t_all = time.perf_counter()
+    for shape in cfg.shape:
+        servo = ShapeServo(policies[shape], SimRobot(world), SimCamera(world), cfg.servo)
+        for inside, n_obj in ((True, n_in), (False, n_out)):
+            for ep in goal_episodes(
+                world, shape, cfg.stiffness, inside, n_obj, n_goals, cfg.seed, cfg.target_vertices
+            ):
+                rec = servo.run(ep.goal_cloud)
+                row = {
+                    "object_type": f"{shape}_{cfg.stiffness}kpa",
+                    "shape": shape,
+                    "stiffness_kpa": cfg.stiffness,
+                    "inside": inside,
+                    "object_index": ep.object_index,
+                    "goal_index": ep.goal_index,
+                    **rec.summary(),
+                    "young_pa": ep.params.young,
+                    "dims": ep.params.dims,
+                    "manipulation_point": ep.manipulation_point.tolist(),
+                    "timings_s": rec.timings,
+                }
+                episodes.append(row)
+                bar.update(1)
+                bar.set_postfix(final_mm=f"{row['final_chamfer_mm']:.1f}")
+    bar.close()
+    world.close()
+    results = {
+        "metric_note": "chamfer_paper: goal->current norm on 1024 FPS points (m); chamfer_mm: "
+        "symmetric mean, mm",
+        "manipulation_point": MP_NOTE,
+        "checkpoints": sources,
+        "seed": cfg.seed,
+        "success_chamfer_paper": cfg.servo.success_chamfer_paper,
+        "summary": summarize(episodes),
+        "episodes": episodes,
+        "wall_seconds": time.perf_counter() - t_all,
+    }
+    write_results(cfg.out, results)
+    return results
+
+
+def summarize(episodes: list[dict]) -> dict:
+    out: dict[str, dict] = {}
+    for ot in sorted({e["object_type"] for e in episodes}):
+        for inside in (True, False):
+            sel = [e for e in episodes if e["object_type"] == ot and e["inside"] == inside]
+            if not sel:
+                continue
+            key = f"{ot}/{'inside' if inside else 'outside'}"
+
+            def med(k: str, sel: list[dict] = sel) -> float:
+                return float(np.median([e[k] for e in sel]))
+
+            out[key] = {
+                "episodes": len(sel),
+                "median_initial_chamfer_paper": med("initial_chamfer_paper"),
+                "median_final_chamfer_paper": med("final_chamfer_paper"),
+                "median_initial_chamfer_mm": med("initial_chamfer_mm"),
+                "median_final_chamfer_mm": med("final_chamfer_mm"),
+                "success_rate_chamfer_paper_0.2": float(np.mean([e["success"] for e in sel])),
+                "mean_steps": float(np.mean([e["steps"] for e in sel])),
+                "mean_seconds": float(np.mean([e["seconds"] for e in sel])),
+            }
+    return out
+
+
+def write_results(out: Path, results: dict) -> None:
+    episodes = results["episodes"]
+    atomic_write_text(out / "results.json", json.dumps(results, indent=2) + "\n")
+    s = io.StringIO()
+    w = csv.DictWriter(s, fieldnames=list(EPISODE_FIELDS), extrasaction="ignore")
+    w.writeheader()
+    for e in episodes:
+        w.writerow(e)
+    atomic_write_text(out / "results.csv", s.getvalue())
+    groups = {}
+    for e in episodes:
+        name = f"{e['object_type']}\n{'inside' if e['inside'] else 'outside'}"
+        groups.setdefault(name, []).append(e["final_chamfer_mm"])
+    box_plot(
+        groups,
+        "final chamfer_mm (symmetric, 1024 pts)",
+        "Final Chamfer after servoing",
+        out / "final_chamfer_boxplot.png",
+    )
+    curves = {}
+    for e in episodes:
+        name = f"{e['object_type']} {'inside' if e['inside'] else 'outside'}"
+        curves.setdefault(name, []).append(e["final_chamfer_mm"])
+    success_curve(
+        curves,
+        np.linspace(0, 20, 41),
+        "tolerance on final chamfer_mm (mm, 1024 pts)",
+        "Success rate vs tolerance",
+        out / "success_vs_tolerance.png",
+    )
+
+
+def format_summary_line(key: str, v: dict) -> str:
+    return (
+        f"{key:28s} n={v['episodes']:3d}  "
+        f"chamfer_mm {v['median_initial_chamfer_mm']:6.2f} -> {v['median_final_chamfer_mm']:6.2f}  "
+        f"chamfer_paper {v['median_initial_chamfer_paper']:.3f} -> "
+        f"{v['median_final_chamfer_paper']:.3f}  "
+        f"success@0.2 {v['success_rate_chamfer_paper_0.2']:.0%}  "
+        f"steps {v['mean_steps']:.1f}  {v['mean_seconds']:.1f} s"
+    )
+
+
+def main(argv: list[str] | None = None) -> None:
+    import tyro
+
+    cfg = tyro.cli(GeneralizationConfig, args=argv, description=GeneralizationConfig.__doc__)
+    res = run_generalization(cfg)
+    print(f"manipulation point: {MP_NOTE}")
+    for k, v in res["summary"].items():
+        print(format_summary_line(k, v))
+    print(
+        f"wrote {cfg.out}/results.json, results.csv, final_chamfer_boxplot.png, "
+        "success_vs_tolerance.png"
+    )

@@ -1,0 +1,61 @@
+"""Figures shared by the evaluation commands; every one names its metric and point count."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def box_plot(groups: dict[str, Sequence[float]], ylabel: str, title: str, path: Path) -> Path:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(max(4.0, 1.3 * len(groups) + 2), 4))
+    names = list(groups)
+    ax.boxplot([list(groups[n]) for n in names], tick_labels=names, showmeans=True)
+    for k, n in enumerate(names, start=1):
+        ys = np.asarray(groups[n], dtype=float)
+        xs = np.full(len(ys), k) + np.linspace(-0.08, 0.08, max(len(ys), 1))[: len(ys)]
+        ax.scatter(xs, ys, s=10, alpha=0.6, color="k")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def success_curve(
+    curves: dict[str, Sequence[float]],
+    tolerances: np.ndarray,
+    xlabel: str,
+    title: str,
+    path: Path,
+) -> Path:
+    """Success rate (fraction of episodes whose final error is below each tolerance)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    for name, finals in curves.items():
+        f = np.asarray(finals, dtype=float)
+        rate = [(f <= t).mean() if len(f) else np.nan for t in tolerances]
+        ax.plot(tolerances, rate, marker=".", label=f"{name} (n={len(f)})")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("success rate")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

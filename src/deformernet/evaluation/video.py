@@ -1,0 +1,123 @@
+"""`deformernet servo-video`: a GIF/MP4 of one servo episode, the goal cloud drawn in red over the
+camera view, like the paper's figures."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from deformernet.config import save_json, save_resolved_config
+from deformernet.control.servo import EpisodeRecord, ServoConfig, ShapeServo
+from deformernet.evaluation.episodes import goal_episodes
+from deformernet.robots.sim import SimCamera, SimRobot
+from deformernet.sim.objects import check_shape, check_stiffness_class
+from deformernet.sim.world import SimWorld, WorldConfig
+
+
+@dataclass
+class ServoVideoConfig:
+    """Record one closed-loop episode on an unseen goal as an animation."""
+
+    shape: str = "box"
+    stiffness: int = 5
+    checkpoint: Path | None = None
+    """Model folder; default: the shipped model for the object type."""
+    out: Path = Path("servo.gif")
+    """.gif or .mp4"""
+    inside: bool = True
+    seed: int = 7
+    target_vertices: int = 500
+    fps: float = 2.0
+    servo: ServoConfig = field(default_factory=ServoConfig)
+    world: WorldConfig = field(default_factory=WorldConfig)
+
+
+def overlay_frame(rgb: np.ndarray, goal_uv: np.ndarray, text: str) -> np.ndarray:
+    """The camera image with goal points in red and a caption, as an RGB array."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    h, w = rgb.shape[:2]
+    fig = plt.figure(figsize=(w / 50, h / 50 + 0.5), dpi=100)
+    ax = fig.add_axes((0, 0, 1, h / (h + 25)))
+    ax.imshow(rgb)
+    ok = np.isfinite(goal_uv).all(axis=1)
+    ax.scatter(goal_uv[ok, 0], goal_uv[ok, 1], s=1.5, c="red", alpha=0.7, linewidths=0)
+    ax.set_xlim(0, w)
+    ax.set_ylim(h, 0)
+    ax.axis("off")
+    fig.text(0.02, 0.985, text, va="top", fontsize=9)
+    fig.canvas.draw()
+    frame = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    plt.close(fig)
+    return frame
+
+
+def record_episode(
+    world: SimWorld, servo: ShapeServo, goal_cloud: np.ndarray
+) -> tuple[EpisodeRecord, list[np.ndarray]]:
+    frames: list[np.ndarray] = []
+
+    def grab(rec: EpisodeRecord) -> None:
+        text = (
+            f"step {len(rec.chamfer_mm) - 1}: chamfer {rec.chamfer_mm[-1]:.1f} mm "
+            f"(paper {rec.chamfer_paper[-1]:.3f})  red: goal"
+        )
+        frames.append(overlay_frame(world.render_rgb(), world.project_to_image(goal_cloud), text))
+
+    rec = servo.run(goal_cloud, on_observation=grab)
+    return rec, frames
+
+
+def write_animation(frames: list[np.ndarray], path: Path, fps: float) -> Path:
+    import imageio.v3 as iio
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix.lower() == ".gif":
+        iio.imwrite(path, np.stack(frames), duration=1000.0 / fps, loop=0)
+    elif path.suffix.lower() == ".mp4":
+        iio.imwrite(path, np.stack(frames), fps=fps, codec="libx264")
+    else:
+        raise ValueError(f"out: {path} must end in .gif or .mp4")
+    return path
+
+
+def servo_video(cfg: ServoVideoConfig, policy: object | None = None) -> dict:
+    check_shape(cfg.shape)
+    check_stiffness_class(cfg.stiffness)
+    if cfg.out.suffix.lower() not in (".gif", ".mp4"):
+        raise ValueError(f"out: {cfg.out} must end in .gif or .mp4")
+    if policy is None:
+        from deformernet.models.policy import load_policy
+        from deformernet.models.zoo import resolve_checkpoint
+
+        policy = load_policy(resolve_checkpoint(cfg.checkpoint, cfg.shape, cfg.stiffness))
+    world = SimWorld(cfg.world)
+    ep = next(
+        goal_episodes(
+            world, cfg.shape, cfg.stiffness, cfg.inside, 1, 1, cfg.seed, cfg.target_vertices
+        )
+    )
+    servo = ShapeServo(policy, SimRobot(world), SimCamera(world), cfg.servo)
+    rec, frames = record_episode(world, servo, ep.goal_cloud)
+    world.close()
+    write_animation(frames + frames[-1:] * 2, cfg.out, cfg.fps)
+    summary = rec.summary()
+    save_json(cfg.out.with_suffix(".json"), summary)
+    save_resolved_config(cfg.out.parent, cfg)
+    return summary
+
+
+def main(argv: list[str] | None = None) -> None:
+    import tyro
+
+    cfg = tyro.cli(ServoVideoConfig, args=argv, description=ServoVideoConfig.__doc__)
+    s = servo_video(cfg)
+    print(
+        f"wrote {cfg.out}: chamfer_mm {s['initial_chamfer_mm']:.2f} -> {s['final_chamfer_mm']:.2f} "
+        f"in {s['steps']} steps ({s['stop_reason']})"
+    )
