@@ -11,6 +11,11 @@ import sys
 
 # name -> (module, function, one-line help)
 COMMANDS: dict[str, tuple[str, str, str]] = {
+    "demo": (
+        "deformernet.evaluation.demo",
+        "main",
+        "the main job: servo an object to unseen goal shapes with a shipped model",
+    ),
     "show-object": (
         "deformernet.evaluation.show_object",
         "main",
@@ -25,6 +30,11 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
         "deformernet.data.show",
         "main_data_show",
         "picture of a few training pairs and a histogram of label magnitudes (PNG)",
+    ),
+    "train": (
+        "deformernet.training.train",
+        "main_train",
+        "train DeformerNet on a generated dataset (CPU, GPU, torchrun); safetensors checkpoints",
     ),
     "evaluate generalization": (
         "deformernet.evaluation.generalization",

@@ -1,0 +1,125 @@
+"""DeformerNet speed on this machine; prints ONE JSON object.
+
+    OMP_WAIT_POLICY=PASSIVE python benchmarks/model.py [--threads N] [--train-steps 4]
+
+* forward_b1_ms: one (current, goal) pair as the policy runs it: both clouds' geometry (FPS,
+  kNN, densities) computed on the fly, both encoded, head. Median over repeats.
+* forward_b1_cached_goal_ms: the servo-loop step: goal encoded once beforehand; the current
+  cloud's geometry + encoding + head.
+* forward_b32_ms: 32 pairs, geometry precomputed (the validation / batch-inference case).
+* train_samples_per_s: training steps of batch 32 with precomputed geometry, fp32, Adam,
+  the trainer's CPU defaults (micro-batches of 8, glibc malloc tuning).
+* *_1thread: the same with torch.set_num_threads(1) (on this 2-core machine one thread
+  was as fast or faster for batch 1: each op is too small to split well).
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch starts OpenMP
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import resource  # noqa: E402
+import statistics  # noqa: E402
+import time  # noqa: E402
+
+import torch  # noqa: E402
+
+from deformernet.models.deformernet import DeformerNet  # noqa: E402
+from deformernet.models.policy import DeformerNetPolicy  # noqa: E402
+from deformernet.training.config import TrainConfig  # noqa: E402
+from deformernet.training.precompute import GeometryCache, collate_pairs  # noqa: E402
+from deformernet.training.synthetic import SyntheticPairDataset  # noqa: E402
+from deformernet.training.train import train_step, tune_malloc  # noqa: E402
+
+
+def _median_ms(fn, repeats: int, warmup: int = 3) -> float:  # type: ignore[no-untyped-def]
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--repeats", type=int, default=30)
+    parser.add_argument("--train-steps", type=int, default=4)
+    parser.add_argument("--micro-batch", type=int, default=8)
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    model = DeformerNet().eval()
+    policy = DeformerNetPolicy(model)
+    data = SyntheticPairDataset(64, seed=0)
+    cur, goal = data[0]["cloud"].numpy(), data[0]["goal"].numpy()
+    load_before = os.getloadavg()[0]
+
+    result: dict[str, object] = {}
+    result["forward_b1_ms"] = round(_median_ms(lambda: policy(cur, goal), args.repeats), 2)
+    result["forward_b1_includes_geometry"] = True
+    policy.set_goal(goal)
+    result["forward_b1_cached_goal_ms"] = round(
+        _median_ms(lambda: policy.predict(cur), args.repeats), 2
+    )
+    x = data[0]["cloud"][None]
+    result["geometry_b1_ms"] = round(_median_ms(lambda: model.compute_geometry(x), args.repeats), 2)
+    threads = torch.get_num_threads()
+    if threads > 1:
+        torch.set_num_threads(1)
+        policy.clear_goal()
+        result["forward_b1_ms_1thread"] = round(
+            _median_ms(lambda: policy(cur, goal), args.repeats), 2
+        )
+        policy.set_goal(goal)
+        result["forward_b1_cached_goal_ms_1thread"] = round(
+            _median_ms(lambda: policy.predict(cur), args.repeats), 2
+        )
+        torch.set_num_threads(threads)
+
+    cache = GeometryCache(data, model.cfg.encoder)
+    batch = collate_pairs([cache[i] for i in range(32)])
+    with torch.no_grad():
+        fwd = lambda: model(  # noqa: E731
+            batch["cloud"], batch["goal"], batch["cloud_geometry"], batch["goal_geometry"]
+        )
+        result["forward_b32_ms"] = round(_median_ms(fwd, max(3, args.repeats // 6), 1), 1)
+    result["forward_b32_includes_geometry"] = False
+
+    # Training, as `deformernet train` runs on the CPU.
+    tune_malloc()
+    model.train()
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    cfg = TrainConfig(data="synthetic:64", out="unused")  # type: ignore[arg-type]
+    cpu = torch.device("cpu")
+    batches = [collate_pairs([cache[i] for i in range(a, a + 32)]) for a in (0, 32)]
+    train_step(model, batches[1], opt, cfg, args.micro_batch, cpu)  # warm-up
+    t0 = time.perf_counter()
+    for i in range(args.train_steps):
+        train_step(model, batches[i % 2], opt, cfg, args.micro_batch, cpu)
+    elapsed = time.perf_counter() - t0
+    result["train_samples_per_s"] = round(32 * args.train_steps / elapsed, 2)
+    result["train_batch"] = 32
+    result["train_micro_batch"] = args.micro_batch
+    result["train_dtype"] = "float32"
+
+    result["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
+    result["threads"] = torch.get_num_threads()
+    result["params"] = model.num_parameters
+    result["cpu_count"] = os.cpu_count()
+    result["loadavg_1min_before"] = round(load_before, 2)
+    result["machine"] = platform.processor() or platform.machine()
+    result["torch"] = torch.__version__
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""Learned models: the PointConv encoder, DeformerNet, and the inference policy."""

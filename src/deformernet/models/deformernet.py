@@ -1,0 +1,88 @@
+"""DeformerNet: shared PointConv encoder on current and goal clouds, MLP on the difference.
+
+The goal's encoding does not change during a servo run, so the public API separates the two
+halves: `encode(cloud)` once for the goal, then `forward_from_features(encode(current), goal)`
+per step. Plain `nn.Module`, no global state, no simulator imports.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from deformernet.models.pointconv import (
+    CloudGeometry,
+    EncoderConfig,
+    PointConvEncoder,
+    count_parameters,
+    xavier_init_,
+)
+
+
+@dataclass(frozen=True)
+class DeformerNetConfig:
+    """Architecture; saved in every checkpoint's config.json and rebuilt from it."""
+
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    head: tuple[int, ...] = (128, 64, 32)
+    """hidden widths of the MLP on (goal - current); each Linear + GroupNorm(1, C) + ReLU"""
+    out_dim: int = 3
+    """output: the tool displacement (in the label units, millimetres by default)"""
+
+
+class DeformerNet(nn.Module):
+    """(current cloud, goal cloud) [B, N, 3] in metres -> displacement [B, 3] in label units."""
+
+    def __init__(self, cfg: DeformerNetConfig | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg or DeformerNetConfig()
+        self.encoder = PointConvEncoder(self.cfg.encoder)
+        widths = (self.cfg.encoder.out_dim, *self.cfg.head)
+        self.head = nn.ModuleList(
+            nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:], strict=True)
+        )
+        self.head_norms = nn.ModuleList(nn.GroupNorm(1, b) for b in self.cfg.head)
+        self.out = nn.Linear(widths[-1], self.cfg.out_dim)
+        xavier_init_(self)
+
+    @property
+    def num_parameters(self) -> int:
+        return count_parameters(self)
+
+    def compute_geometry(self, cloud: Tensor) -> CloudGeometry:
+        """Coordinate-only geometry of a cloud batch (what the training cache precomputes)."""
+        return self.encoder.compute_geometry(cloud)
+
+    def encode(self, cloud: Tensor, geometry: CloudGeometry | None = None) -> Tensor:
+        """Global feature [B, C] of a cloud batch; geometry is computed on the fly if not given."""
+        return self.encoder(cloud, geometry)
+
+    def forward_from_features(self, current_feat: Tensor, goal_feat: Tensor) -> Tensor:
+        """Displacement from two encodings; reuse one goal encoding across servo steps."""
+        if goal_feat.shape[0] == 1 and current_feat.shape[0] > 1:
+            goal_feat = goal_feat.expand_as(current_feat)
+        x = goal_feat - current_feat
+        for lin, norm in zip(self.head, self.head_norms, strict=True):
+            x = F.relu(F.group_norm(lin(x), 1, norm.weight, norm.bias, norm.eps))
+        return self.out(x)
+
+    def forward(
+        self,
+        current: Tensor,
+        goal: Tensor,
+        current_geometry: CloudGeometry | None = None,
+        goal_geometry: CloudGeometry | None = None,
+    ) -> Tensor:
+        """Both clouds through the shared encoder, then the head on (goal - current).
+
+        Two encoder passes, not one batch of 2B: measured only ~2 % slower on the CPU, and it
+        keeps `forward` bit-identical to `forward_from_features(encode(c), encode(g))`.
+        """
+        return self.forward_from_features(
+            self.encode(current, current_geometry), self.encode(goal, goal_geometry)
+        )
+
+
+__all__ = ["DeformerNet", "DeformerNetConfig"]

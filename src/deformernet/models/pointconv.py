@@ -1,0 +1,533 @@
+"""PointConv set abstraction with density weighting (Wu et al. 2019), as DeformerNet uses it.
+
+Layout and maths follow the original ICRA 2022 code (`PointConvDensitySetAbstraction` with
+GroupNorm; `tests/test_pointconv.py` checks our layer against a port of it to 1e-10 in float64),
+with three deliberate changes:
+
+* Geometry (FPS centres, kNN neighbours, kernel densities) depends only on coordinates, so it is
+  computed once per cloud by :func:`compute_geometry` (in the data pipeline for training, see
+  `deformernet.training.precompute`) instead of inside every forward pass. The original ran a
+  Python-loop FPS and an O(N^2) density over all points in every layer of every step.
+* Density: the same Gaussian kernel density estimate as the original (mean over all points of
+  the layer's input cloud of exp(-d^2 / 2h^2) / 2.5h), but all three layers' densities and both
+  kNN searches come from ONE bounded distance matrix per cloud (1024 x 1024, computed once; the
+  later layers use its sub-blocks). A kNN-truncated estimate was measured and rejected: the
+  bandwidths (0.1-0.4 m) are as large as the objects while 32 neighbours lie within ~14 mm, so
+  on a synthetic box view the kNN-only estimate varied by 1.4 % over the cloud against 48 % for
+  the full one: the density weighting would carry almost no information.
+* The DensityNet applies its final sigmoid. The original's loop tested `i == len(convs)`, which is
+  never true, so it ended in a ReLU instead (unbounded density weights).
+
+Layouts: the per-(centre, neighbour) features are channels-last ([B, S, K, C]); the narrow
+WeightNet and DensityNet run channels-first ([B, C, S*K]). A 1x1 Conv2d is an `nn.Linear` (same
+parameters, same Xavier fan-in/fan-out). Loops run over layers or over the clouds of a batch,
+never over points.
+
+Precision: in float32 the network amplifies rounding by ~1e3 (the DensityNet's last
+GroupNorm(1, 1) normalises a map of nearly equal density ratios), so float32 outputs agree with
+float64 to ~1e-4 and depend at that level on batch composition. Permutation invariance is
+nevertheless exact, because `compute_geometry` puts every set in a canonical order.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from deformernet.geometry import farthest_point_sample
+
+
+@dataclass(frozen=True)
+class EncoderConfig:
+    """Architecture of the shared PointConv encoder; defaults are the original ICRA code's.
+
+    The paper's text gives the shapes as (64, 512), (128, 256), 256, i.e. `npoints=(512, 256)`;
+    we default to the released code (`npoints=(512, 128)`), the one whose results were reported
+    and whose parameter count (1,466,836) we reproduce exactly.
+    """
+
+    num_points: int = 1024
+    """points per input cloud (clouds are FPS-resampled to this size)"""
+    npoints: tuple[int, ...] = (512, 128)
+    """FPS centres of each sampled layer; one group-all layer follows them"""
+    nsamples: tuple[int, ...] = (32, 64)
+    """kNN neighbourhood size of each sampled layer"""
+    mlps: tuple[tuple[int, ...], ...] = ((64,), (128,), (256,))
+    """per-point MLP widths of every layer (sampled layers, then the group-all layer)"""
+    bandwidths: tuple[float, ...] = (0.1, 0.2, 0.4)
+    """Gaussian KDE bandwidth (metres) of every layer"""
+    weightnet_hidden: tuple[int, ...] = (8, 8)
+    weightnet_out: int = 16
+    densitynet_hidden: tuple[int, ...] = (16, 8)
+    xyz_as_features: bool = True
+    """first layer sees absolute xyz as point features (the original: in_channel 6)"""
+
+    def __post_init__(self) -> None:
+        n_sampled = len(self.npoints)
+        if len(self.nsamples) != n_sampled:
+            raise ValueError("EncoderConfig: npoints and nsamples must have the same length")
+        if len(self.mlps) != n_sampled + 1 or len(self.bandwidths) != n_sampled + 1:
+            raise ValueError(
+                "EncoderConfig: mlps and bandwidths need one entry per sampled layer plus one "
+                f"for the group-all layer ({n_sampled + 1}), got {len(self.mlps)} and "
+                f"{len(self.bandwidths)}"
+            )
+        prev = self.num_points
+        for s, k in zip(self.npoints, self.nsamples, strict=True):
+            if not 0 < s <= prev:
+                raise ValueError(f"EncoderConfig: npoint {s} must be in 1..{prev}")
+            if not 0 < k <= prev:
+                raise ValueError(f"EncoderConfig: nsample {k} must be in 1..{prev} (layer input)")
+            prev = s
+        if any(len(m) == 0 or min(m) <= 0 for m in self.mlps):
+            raise ValueError("EncoderConfig: every mlp needs at least one positive width")
+        if any(not b > 0 for b in self.bandwidths):
+            raise ValueError("EncoderConfig: bandwidths must be positive")
+
+    @property
+    def out_dim(self) -> int:
+        """Width of the global feature the encoder returns."""
+        return self.mlps[-1][-1]
+
+
+class CloudGeometry(NamedTuple):
+    """Coordinate-only quantities of a (batch of) cloud(s), one entry per layer.
+
+    For sampled layer l: `centers[l]` [B, S_l] and `neighbors[l]` [B, S_l, K_l] index that
+    layer's input points (the cloud for l=0, the previous layer's centres after). `densities[l]`
+    [B, N_l] is the KDE of layer l's input points, for every layer including the group-all one.
+    Without the batch axis it is one cloud's geometry (what the cache stores).
+    """
+
+    centers: tuple[Tensor, ...]
+    neighbors: tuple[Tensor, ...]
+    densities: tuple[Tensor, ...]
+
+    def to(
+        self, device: torch.device | str | None = None, dtype: torch.dtype | None = None
+    ) -> CloudGeometry:
+        """Move to `device`; indices become int64, densities `dtype` (if given)."""
+        return CloudGeometry(
+            tuple(c.to(device=device, dtype=torch.long) for c in self.centers),
+            tuple(n.to(device=device, dtype=torch.long) for n in self.neighbors),
+            tuple(d.to(device=device, dtype=dtype) for d in self.densities),
+        )
+
+
+def stack_geometry(items: Sequence[CloudGeometry]) -> CloudGeometry:
+    """Batch per-cloud geometries (the collate step); indices become int64."""
+    return CloudGeometry(
+        tuple(
+            torch.stack([g.centers[i] for g in items]).long() for i in range(len(items[0].centers))
+        ),
+        tuple(
+            torch.stack([g.neighbors[i] for g in items]).long()
+            for i in range(len(items[0].neighbors))
+        ),
+        tuple(
+            torch.stack([g.densities[i] for g in items]).float()
+            for i in range(len(items[0].densities))
+        ),
+    )
+
+
+def cat_geometry(items: Sequence[CloudGeometry]) -> CloudGeometry:
+    """Concatenate batched geometries along the batch axis (e.g. current and goal clouds)."""
+    return CloudGeometry(
+        *(tuple(torch.cat(ts) for ts in zip(*f, strict=True)) for f in zip(*items, strict=True))
+    )
+
+
+def unbatch_geometry(geom: CloudGeometry, index: int) -> CloudGeometry:
+    """One cloud's geometry out of a batch."""
+    return CloudGeometry(
+        tuple(c[index] for c in geom.centers),
+        tuple(n[index] for n in geom.neighbors),
+        tuple(d[index] for d in geom.densities),
+    )
+
+
+def _fps_indices(points: np.ndarray, n: int) -> np.ndarray:
+    """FPS that does not depend on the order of the points.
+
+    It starts from the point farthest from the centroid (computed in float64); after that FPS is
+    greedy and deterministic. Exact ties only occur between duplicate points, whose choice does
+    not change any coordinate. open3d returns the chosen set (in ascending index order), which
+    is all the network needs: nothing downstream depends on the order of the centres.
+    """
+    centroid = points.mean(axis=0)
+    start = int(np.argmax(((points - centroid) ** 2).sum(axis=1)))
+    return farthest_point_sample(points, n, start_index=start)
+
+
+def _kde_(sq_dist: Tensor, bandwidth: float) -> Tensor:
+    """Gaussian KDE from squared distances [B, N, M] -> [B, N] (the original's formula).
+
+    Overwrites `sq_dist` (one 4 MB buffer fewer per call for a 1024-point cloud).
+    """
+    k = sq_dist.mul_(-0.5 / (bandwidth * bandwidth)).exp_()
+    return k.mean(-1).div_(2.5 * bandwidth)
+
+
+def _take_rows(x: Tensor, idx: Tensor) -> Tensor:
+    """x [B, N, ...], idx [B, S] -> x[b, idx[b]] [B, S, ...]."""
+    if x.shape[0] == 1:
+        return x[0].index_select(0, idx[0]).unsqueeze(0)
+    b = torch.arange(x.shape[0], device=x.device).unsqueeze(1)
+    return x[b, idx]
+
+
+def _knn(sq_rows: Tensor, k: int) -> Tensor:
+    """Indices of the k smallest entries of each row [B, S, N] -> [B, S, k], ascending index.
+
+    On the CPU numpy's introselect is ~3x faster than torch.topk for these shapes. Which of
+    several exactly equal distances is kept is arbitrary, but equal distances only arise from
+    duplicate points, whose features are identical. Sorting each row makes the order of a
+    neighbourhood canonical (see `compute_geometry`).
+    """
+    if k == sq_rows.shape[-1]:
+        return torch.arange(k, device=sq_rows.device).expand(*sq_rows.shape[:-1], k)
+    if sq_rows.device.type == "cpu":
+        part = np.sort(np.argpartition(sq_rows.numpy(), k - 1, axis=-1)[..., :k], axis=-1)
+        return torch.from_numpy(part).long()
+    return sq_rows.topk(k, dim=-1, largest=False, sorted=False).indices.sort(-1).values
+
+
+@torch.no_grad()
+def compute_geometry(xyz: Tensor, cfg: EncoderConfig) -> CloudGeometry:
+    """FPS centres, kNN neighbours and KDE densities of every layer, from coordinates only.
+
+    xyz: [B, N, 3] (or [N, 3] for one cloud, then the result has no batch axis).
+
+    * One exact (`donot_use_mm`) distance matrix per cloud serves every layer: its sub-blocks
+      give the later layers' distances, so no layer recomputes an all-pairs matrix.
+    * Canonical order: the work is done on the cloud sorted by (x, y, z), centres and
+      neighbourhoods come out in ascending order of that sort, and the first layer's indices
+      are mapped back to the caller's order. Every sum in the network then runs over the
+      same sequence of values whatever the input order, so permuting the input points gives
+      bit-identical output. (Without this, float32 rounding differences of ~1e-7 were
+      amplified to ~1e-4 by the DensityNet's final GroupNorm(1, 1), whose input has a tiny
+      spread: neighbouring points have nearly equal densities.)
+    """
+    single = xyz.dim() == 2
+    if single:
+        xyz = xyz.unsqueeze(0)
+    if xyz.dim() != 3 or xyz.shape[-1] != 3:
+        raise ValueError(f"xyz: expected [B, N, 3], got {tuple(xyz.shape)}")
+    if xyz.shape[1] != cfg.num_points:
+        raise ValueError(f"xyz: expected {cfg.num_points} points per cloud, got {xyz.shape[1]}")
+    xyz = xyz.detach()
+    b, n = xyz.shape[:2]
+    host = xyz.to("cpu", torch.float64).numpy()
+    order_np = np.stack([np.lexsort(host[i].T[::-1]) for i in range(b)])  # by x, then y, z
+    order = torch.from_numpy(order_np).to(xyz.device)
+    pts = _take_rows(xyz if xyz.dtype in (torch.float32, torch.float64) else xyz.float(), order)
+    sq = torch.cdist(pts, pts, compute_mode="donot_use_mm_for_euclid_dist").square_()
+    local = [h[o] for h, o in zip(host, order_np, strict=True)]  # each layer's input, per cloud
+    centers, neighbors, densities = [], [], []
+    for s, k, h in zip(cfg.npoints, cfg.nsamples, cfg.bandwidths, strict=False):
+        idx_np = np.stack([_fps_indices(pts_l, s) for pts_l in local])  # ascending
+        idx = torch.from_numpy(idx_np).to(xyz.device)
+        rows = _take_rows(sq, idx)  # [B, S, N_l]: squared distances centre -> layer input
+        neighbors.append(_knn(rows, k))
+        centers.append(idx)
+        densities.append(_kde_(sq, h))  # sq is not needed after this: overwritten
+        sq = _take_rows(rows.transpose(1, 2), idx).transpose(1, 2)  # [B, S, S] among centres
+        local = [pts_l[i] for pts_l, i in zip(local, idx_np, strict=True)]
+    densities.append(_kde_(sq, cfg.bandwidths[-1]))  # the group-all layer's input
+    # Back to the caller's point order for what indexes the input cloud.
+    bi = torch.arange(b, device=xyz.device).view(b, 1)
+    centers[0] = order[bi, centers[0]]
+    neighbors[0] = order[bi.unsqueeze(-1), neighbors[0]]
+    dens0 = torch.empty_like(densities[0])
+    dens0[bi, order] = densities[0]
+    densities[0] = dens0
+    geom = CloudGeometry(tuple(centers), tuple(neighbors), tuple(densities))
+    return unbatch_geometry(geom, 0) if single else geom
+
+
+def _gather(x: Tensor, idx: Tensor) -> Tensor:
+    """Gather rows: x [B, N, C], idx [B, S, K] -> [B * S * K, C] (one contiguous row copy each).
+
+    Returned flat (not as a view) so it can be accumulated into in place under autograd.
+    """
+    b, n, c = x.shape
+    offset = (torch.arange(b, device=x.device) * n).view(b, 1, 1)
+    return x.reshape(b * n, c).index_select(0, (idx + offset).reshape(-1))
+
+
+def _norm_act(x: Tensor, norm: nn.GroupNorm, act: str = "relu") -> Tensor:
+    """GroupNorm(1, C) over every non-batch element of a channels-last tensor, then activation.
+
+    Viewed as [B, C, M, 1], a contiguous [..., C] tensor is channels-last-contiguous, which
+    torch's native group_norm handles without a copy and returns in the same layout. The
+    activation runs in place on group_norm's own output (its backward needs its input, not
+    its output), never on a view of it, which autograd would have to copy back.
+    """
+    shape = x.shape
+    if x.dim() > 2:
+        x = x.reshape(shape[0], -1, 1, shape[-1]).permute(0, 3, 1, 2)
+    y = F.group_norm(x, 1, norm.weight, norm.bias, norm.eps)
+    if act == "relu":
+        y.relu_()
+    elif act == "sigmoid":
+        y.sigmoid_()
+    if len(shape) > 2:
+        y = y.permute(0, 2, 3, 1).reshape(shape)
+    return y
+
+
+class _PointMLP(nn.Module):
+    """Shared per-point MLP: 1x1 conv + GroupNorm(1, C) + activation per layer.
+
+    Works channels-first ([B, C, M]): these nets are narrow (1-16 channels) over many points,
+    where batched GEMMs along M and the contiguous group_norm kernel were ~1.3x faster,
+    forward and backward, than channels-last. `baddbmm` rather than conv1d: oneDNN's 1x1
+    conv was up to 5x slower whenever other processes loaded the CPU. Parameters are
+    `nn.Linear`s, used as 1x1 convolutions.
+    """
+
+    def __init__(self, widths: Sequence[int], last_act: str = "relu") -> None:
+        super().__init__()
+        self.linears = nn.ModuleList(
+            nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:], strict=True)
+        )
+        self.norms = nn.ModuleList(nn.GroupNorm(1, b) for b in widths[1:])
+        self.last_act = last_act
+
+    def forward(self, x: Tensor) -> Tensor:
+        """x [B, C_in, M] -> [B, C_out, M]."""
+        last = len(self.linears) - 1
+        for i, (lin, norm) in enumerate(zip(self.linears, self.norms, strict=True)):
+            b, _, m = x.shape
+            bias = lin.bias.view(1, -1, 1).expand(b, -1, m)
+            x = torch.baddbmm(bias, lin.weight.expand(b, -1, -1), x)
+            x = F.group_norm(x, 1, norm.weight, norm.bias, norm.eps)
+            if i == last and self.last_act == "sigmoid":
+                x.sigmoid_()
+            else:
+                x.relu_()
+        return x
+
+
+class WeightNet(_PointMLP):
+    """Continuous convolution weights from local offsets: 3 -> 8 -> 8 -> 16, ReLU throughout."""
+
+    def __init__(self, in_dim: int = 3, out_dim: int = 16, hidden: Sequence[int] = (8, 8)) -> None:
+        super().__init__((in_dim, *hidden, out_dim), last_act="relu")
+
+
+class DensityNet(_PointMLP):
+    """Inverse-density scale -> weight in (0, 1): 1 -> 16 -> 8 -> 1.
+
+    Ends in a sigmoid, as PointConv intends; the original code never applied it (its test
+    `i == len(self.mlp_convs)` is never true), so its density weights ended in a ReLU.
+    """
+
+    def __init__(self, hidden: Sequence[int] = (16, 8)) -> None:
+        super().__init__((1, *hidden, 1), last_act="sigmoid")
+
+
+_NARROW = 8  # input features up to this width are gathered raw (see forward)
+
+
+class PointConvSetAbstraction(nn.Module):
+    """One PointConv density set-abstraction layer (sampled, or group-all when `group_all`)."""
+
+    def __init__(
+        self,
+        in_features: int,
+        mlp: Sequence[int],
+        group_all: bool,
+        weightnet_hidden: Sequence[int] = (8, 8),
+        weightnet_out: int = 16,
+        densitynet_hidden: Sequence[int] = (16, 8),
+    ) -> None:
+        super().__init__()
+        self.in_features = in_features
+        self.group_all = group_all
+        widths = (3 + in_features, *mlp)
+        self.mlp = nn.ModuleList(
+            nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:], strict=True)
+        )
+        self.mlp_norms = nn.ModuleList(nn.GroupNorm(1, b) for b in mlp)
+        self.weightnet = WeightNet(3, weightnet_out, weightnet_hidden)
+        self.densitynet = DensityNet(densitynet_hidden)
+        self.linear = nn.Linear(weightnet_out * mlp[-1], mlp[-1])
+        self.norm_linear = nn.GroupNorm(1, mlp[-1])
+
+    def _first_conv(
+        self,
+        offsets: Tensor,
+        features: Tensor | None,
+        neighbors: Tensor | None,
+        grouped_features: Tensor | None,
+    ) -> Tensor:
+        """The first 1x1 conv on concat(offset, feature) of every (centre, neighbour), flat.
+
+        Narrow features (the first layer's xyz) are gathered and concatenated as in the
+        original: one GEMM whose backward needs no scatter. For wide features the conv is
+        split (it is linear): the feature half runs on the N input points once and is then
+        gathered, instead of on the S * K gathered copies, and the offset half is accumulated
+        into it in place. `neighbors` None means group-all (features already aligned).
+        """
+        first = self.mlp[0]
+        flat_off = offsets.reshape(-1, 3)
+        if features is None:
+            return torch.addmm(first.bias, flat_off, first.weight.t())
+        if self.in_features <= _NARROW:
+            if neighbors is None:
+                raw = features.reshape(-1, features.shape[-1])
+            else:
+                raw = (
+                    grouped_features
+                    if grouped_features is not None
+                    else _gather(features, neighbors)
+                )
+            return torch.addmm(
+                first.bias,
+                torch.cat([flat_off, raw.reshape(flat_off.shape[0], -1)], 1),
+                first.weight.t(),
+            )
+        w_xyz, w_feat = first.weight[:, :3], first.weight[:, 3:]
+        if neighbors is None:
+            grouped = F.linear(features.reshape(-1, features.shape[-1]), w_feat, first.bias)
+        else:
+            grouped = _gather(F.linear(features, w_feat, first.bias), neighbors)
+        dt = grouped.dtype  # differs from the weights' under autocast
+        return grouped.addmm_(flat_off.to(dt), w_xyz.t().to(dt))
+
+    def forward(
+        self,
+        xyz: Tensor,
+        features: Tensor | None,
+        density: Tensor,
+        centers: Tensor | None = None,
+        neighbors: Tensor | None = None,
+    ) -> tuple[Tensor, Tensor]:
+        """xyz [B, N, 3], features [B, N, C] -> (new_xyz [B, S, 3], new_features [B, S, C'])."""
+        b = xyz.shape[0]
+        inv_density = (1.0 / density.to(xyz.dtype)).unsqueeze(-1)  # [B, N, 1]
+        if self.group_all:
+            new_xyz = xyz.mean(dim=1, keepdim=True)  # the original centres group-all on the mean
+            offsets = (xyz - new_xyz).unsqueeze(1)  # [B, 1, N, 3]
+            grouped_inv = inv_density.unsqueeze(1)  # [B, 1, N, 1]
+            h = self._first_conv(offsets, features, None, None)
+        else:
+            if centers is None or neighbors is None:
+                raise ValueError("a sampled layer needs centers and neighbors")
+            new_xyz = _take_rows(xyz, centers)
+            grouped_xyz = _gather(xyz, neighbors).view(*neighbors.shape, 3)
+            offsets = grouped_xyz - new_xyz.unsqueeze(2)  # [B, S, K, 3]
+            grouped_inv = _gather(inv_density, neighbors).view(*neighbors.shape, 1)
+            h = self._first_conv(
+                offsets, features, neighbors, grouped_xyz if features is xyz else None
+            )
+        s, k = offsets.shape[1], offsets.shape[2]
+        h = _norm_act(h.view(b, s, k, -1), self.mlp_norms[0])
+        for lin, norm in zip(self.mlp[1:], self.mlp_norms[1:], strict=True):
+            h = _norm_act(lin(h), norm)
+        # Density scale: inverse density relative to the neighbourhood's maximum (constants of
+        # the KDE cancel here), through the DensityNet.
+        scale = grouped_inv / grouped_inv.amax(dim=2, keepdim=True)
+        d_weight = self.densitynet(scale.reshape(b, 1, s * k))  # [B, 1, S*K]
+        off_cf = offsets.reshape(b, s * k, 3).transpose(1, 2).contiguous()
+        # (h * d)^T W == h^T (d * W): scale the 16 weight channels, not the C features.
+        weights = self.weightnet(off_cf) * d_weight  # [B, 16, S*K]
+        weights = weights.view(b, -1, s, k).transpose(1, 2).contiguous()  # [B, S, 16, K]
+        # W^T h ([B, S, 16, C]) rather than the original's h^T W ([B, S, C, 16]): both matmul
+        # gradients then come out in h's own layout (a transposed gradient made the ReLU
+        # backward 8x slower). So `self.linear` reads its 16*C inputs weight-major (w * C + c)
+        # where the original read them channel-major (c * 16 + w): a fixed permutation of the
+        # same parameters (see `original_linear_weight`).
+        conv = torch.matmul(weights, h).reshape(b, s, -1)
+        out = self.linear(conv)
+        return new_xyz, _norm_act(out, self.norm_linear)
+
+
+def original_linear_weight(layer: PointConvSetAbstraction) -> Tensor:
+    """The layer's Linear weight in the original code's column order (c * 16 + w)."""
+    w = layer.linear.weight
+    c = layer.norm_linear.num_channels
+    return w.view(w.shape[0], -1, c).transpose(1, 2).reshape(w.shape[0], -1)
+
+
+class PointConvEncoder(nn.Module):
+    """The shared DeformerNet encoder: a cloud [B, N, 3] (metres) -> global feature [B, C]."""
+
+    def __init__(self, cfg: EncoderConfig | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg or EncoderConfig()
+        layers = []
+        in_features = 3 if self.cfg.xyz_as_features else 0
+        n_sampled = len(self.cfg.npoints)
+        for i, mlp in enumerate(self.cfg.mlps):
+            layers.append(
+                PointConvSetAbstraction(
+                    in_features,
+                    mlp,
+                    group_all=i == n_sampled,
+                    weightnet_hidden=self.cfg.weightnet_hidden,
+                    weightnet_out=self.cfg.weightnet_out,
+                    densitynet_hidden=self.cfg.densitynet_hidden,
+                )
+            )
+            in_features = mlp[-1]
+        self.layers = nn.ModuleList(layers)
+
+    def compute_geometry(self, xyz: Tensor) -> CloudGeometry:
+        """On-the-fly geometry for new clouds (inference); training precomputes it."""
+        return compute_geometry(xyz, self.cfg)
+
+    def forward(self, xyz: Tensor, geometry: CloudGeometry | None = None) -> Tensor:
+        if xyz.dim() != 3 or xyz.shape[-1] != 3:
+            raise ValueError(f"xyz: expected [B, N, 3], got {tuple(xyz.shape)}")
+        if geometry is None:
+            geometry = self.compute_geometry(xyz)
+        features = xyz if self.cfg.xyz_as_features else None
+        n_sampled = len(self.cfg.npoints)
+        for i, layer in enumerate(self.layers):
+            if i < n_sampled:
+                xyz, features = layer(
+                    xyz, features, geometry.densities[i], geometry.centers[i], geometry.neighbors[i]
+                )
+            else:
+                xyz, features = layer(xyz, features, geometry.densities[i])
+        return features.reshape(features.shape[0], -1)
+
+
+def xavier_init_(module: nn.Module) -> None:
+    """Xavier-normal weights and zero biases for every Linear (the original's `weights_init`)."""
+    for m in module.modules():
+        if isinstance(m, nn.Linear):
+            nn.init.xavier_normal_(m.weight)
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+
+
+def count_parameters(module: nn.Module) -> int:
+    """Number of trainable parameters."""
+    return sum(p.numel() for p in module.parameters() if p.requires_grad)
+
+
+__all__ = [
+    "CloudGeometry",
+    "DensityNet",
+    "EncoderConfig",
+    "PointConvEncoder",
+    "PointConvSetAbstraction",
+    "WeightNet",
+    "cat_geometry",
+    "compute_geometry",
+    "original_linear_weight",
+    "count_parameters",
+    "stack_geometry",
+    "unbatch_geometry",
+    "xavier_init_",
+]

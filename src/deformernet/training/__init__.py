@@ -1,0 +1,1 @@
+"""Training DeformerNet: config, geometry precomputation, trainer (single process and DDP)."""

@@ -1,0 +1,279 @@
+"""Checkpoint folders: `model.safetensors` + `config.json`, written atomically, never pickled.
+
+A checkpoint folder holds:
+
+* `model.safetensors` - the weights (float32, or float16 for a shipped copy);
+* `config.json` - format tag and version, architecture, label scaling, training-data summary,
+  validation metrics, epoch;
+* in a run's `last/` folder also `optimizer.safetensors` (Adam moments) and
+  `training_state.json` (optimizer hyper-parameters, LR scheduler, epoch, best metric), which
+  `--resume` reads.
+
+Folders are written to a temporary sibling and swapped in with renames, so a reader (or a crash)
+sees the old folder or the new one, never a mix. If a crash falls between the two renames, the
+previous folder survives as `.<name>.old` and `resolve_checkpoint_dir` finds it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import save_file
+
+from deformernet.config import atomic_write_text, from_dict, load_json, to_dict
+from deformernet.models.deformernet import DeformerNet, DeformerNetConfig
+
+FORMAT = "deformernet-checkpoint"
+FORMAT_VERSION = 1
+MODEL_FILE = "model.safetensors"
+CONFIG_FILE = "config.json"
+OPTIMIZER_FILE = "optimizer.safetensors"
+STATE_FILE = "training_state.json"
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _save_tensors(path: Path, tensors: Mapping[str, torch.Tensor], meta: dict[str, str]) -> None:
+    save_file(
+        {k: v.detach().cpu().contiguous() for k, v in tensors.items()}, str(path), metadata=meta
+    )
+    with open(path, "rb+") as f:
+        os.fsync(f.fileno())
+
+
+def _load_tensors(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    """Read a safetensors file; any damage becomes a ValueError that names the file."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+            tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118
+    except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
+        raise ValueError(
+            f"{path}: not a readable safetensors file (truncated or foreign?): {exc}"
+        ) from exc
+    return tensors, meta
+
+
+def _replace_dir(tmp: Path, target: Path) -> None:
+    """Swap `tmp` in as `target` with renames (the old folder is kept until the swap is done)."""
+    old = target.parent / f".{target.name}.old"
+    if old.exists():
+        shutil.rmtree(old)
+    if target.exists():
+        os.replace(target, old)
+    os.replace(tmp, target)
+    _fsync_dir(target.parent)
+    if old.exists():
+        shutil.rmtree(old)
+
+
+def resolve_checkpoint_dir(path: str | os.PathLike[str]) -> Path:
+    """A checkpoint folder from a folder, its model.safetensors or its config.json path."""
+    p = Path(path)
+    if p.is_file() and p.name in (MODEL_FILE, CONFIG_FILE):
+        p = p.parent
+    if p.is_dir():
+        return p
+    old = p.parent / f".{p.name}.old"
+    if old.is_dir():  # a crash between the two renames of _replace_dir
+        return old
+    if p.exists():
+        raise ValueError(f"{p}: expected a checkpoint folder or its {MODEL_FILE} / {CONFIG_FILE}")
+    raise FileNotFoundError(f"{p}: no such checkpoint folder")
+
+
+def save_checkpoint(
+    directory: str | os.PathLike[str],
+    model: DeformerNet,
+    info: Mapping[str, Any] | None = None,
+    dtype: torch.dtype = torch.float32,
+    optimizer: torch.optim.Optimizer | None = None,
+    training_state: Mapping[str, Any] | None = None,
+) -> Path:
+    """Write a checkpoint folder atomically; `info` goes into config.json (JSON-ready values).
+
+    `dtype=torch.float16` writes a half-size copy for shipping; loading casts back to float32.
+    With `optimizer` (and `training_state`) the folder can be resumed from.
+    """
+    target = Path(directory)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.parent / f".{target.name}.tmp-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    try:
+        state = {
+            k: (v.to(dtype) if v.is_floating_point() else v) for k, v in model.state_dict().items()
+        }
+        _save_tensors(
+            tmp / MODEL_FILE, state, {"format": FORMAT, "format_version": str(FORMAT_VERSION)}
+        )
+        config = {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "model": "DeformerNet",
+            "architecture": to_dict(model.cfg),
+            "parameters": model.num_parameters,
+            "dtype": str(dtype).removeprefix("torch."),
+            **dict(info or {}),
+        }
+        atomic_write_text(tmp / CONFIG_FILE, json.dumps(to_dict(config), indent=2) + "\n")
+        if optimizer is not None:
+            tensors, opt_meta = _optimizer_to_safetensors(optimizer)
+            _save_tensors(tmp / OPTIMIZER_FILE, tensors, {"format": FORMAT + "-optimizer"})
+            payload = {"optimizer": opt_meta, **dict(training_state or {})}
+            atomic_write_text(tmp / STATE_FILE, json.dumps(to_dict(payload), indent=2) + "\n")
+        for f in tmp.iterdir():  # temp-file writers leave 0600; checkpoints are shared files
+            f.chmod(0o644)
+        tmp.chmod(0o755)
+        _fsync_dir(tmp)
+        _replace_dir(tmp, target)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return target
+
+
+def read_checkpoint_config(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """config.json of a checkpoint, checked to be ours (a clear error names the file if not)."""
+    directory = resolve_checkpoint_dir(path)
+    cfg_path = directory / CONFIG_FILE
+    config = load_json(cfg_path)
+    if not isinstance(config, dict) or config.get("format") != FORMAT:
+        raise ValueError(f"{cfg_path}: not a DeformerNet checkpoint config (no format '{FORMAT}')")
+    if int(config.get("format_version", -1)) > FORMAT_VERSION:
+        raise ValueError(
+            f"{cfg_path}: checkpoint format version {config['format_version']} is newer than "
+            f"this code reads ({FORMAT_VERSION})"
+        )
+    return config
+
+
+def load_checkpoint(
+    path: str | os.PathLike[str], device: str | torch.device = "cpu"
+) -> tuple[DeformerNet, dict[str, Any]]:
+    """Rebuild the model from config.json and load its weights (cast to float32).
+
+    Truncated, foreign or mismatched files raise ValueError naming the file.
+    """
+    directory = resolve_checkpoint_dir(path)
+    config = read_checkpoint_config(directory)
+    try:
+        arch = from_dict(DeformerNetConfig, config["architecture"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{directory / CONFIG_FILE}: bad architecture entry ({exc})") from exc
+    model = DeformerNet(arch)
+    weights_path = directory / MODEL_FILE
+    tensors, meta = _load_tensors(weights_path)
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"{weights_path}: safetensors file is not a DeformerNet checkpoint")
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(tensors))
+    unexpected = sorted(set(tensors) - set(expected))
+    if missing or unexpected:
+        raise ValueError(
+            f"{weights_path}: weights do not match the architecture in {CONFIG_FILE} "
+            f"(missing {missing[:5]}, unexpected {unexpected[:5]})"
+        )
+    for key, ref in expected.items():
+        if tensors[key].shape != ref.shape:
+            raise ValueError(
+                f"{weights_path}: {key} has shape {tuple(tensors[key].shape)}, "
+                f"expected {tuple(ref.shape)}"
+            )
+        if not torch.isfinite(tensors[key].float()).all():
+            raise ValueError(f"{weights_path}: {key} contains NaN or infinity")
+    model.load_state_dict({k: v.to(expected[k].dtype) for k, v in tensors.items()})
+    return model.to(device), config
+
+
+def export_checkpoint(
+    src: str | os.PathLike[str], dst: str | os.PathLike[str], dtype: torch.dtype = torch.float16
+) -> Path:
+    """Copy a checkpoint's model and config (no optimizer) with weights stored as `dtype`.
+
+    For shipping: float16 halves the file; `load_checkpoint` casts it back to float32.
+    """
+    model, config = load_checkpoint(src)
+    skip = {"format", "format_version", "model", "architecture", "parameters", "dtype"}
+    info = {k: v for k, v in config.items() if k not in skip}
+    info["exported_from"] = str(resolve_checkpoint_dir(src))
+    return save_checkpoint(dst, model, info, dtype=dtype)
+
+
+def _optimizer_to_safetensors(
+    optimizer: torch.optim.Optimizer,
+) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """Split an optimizer state_dict into tensors (for safetensors) and JSON-ready values."""
+    sd = optimizer.state_dict()
+    tensors: dict[str, torch.Tensor] = {}
+    scalars: dict[str, dict[str, Any]] = {}
+    for pid, pstate in sd["state"].items():
+        for key, value in pstate.items():
+            if isinstance(value, torch.Tensor):
+                tensors[f"state.{pid}.{key}"] = value
+            else:
+                scalars.setdefault(str(pid), {})[key] = value
+    return tensors, {"param_groups": sd["param_groups"], "scalars": scalars}
+
+
+def load_training_state(
+    path: str | os.PathLike[str], optimizer: torch.optim.Optimizer
+) -> dict[str, Any]:
+    """Restore `optimizer` from a resumable checkpoint folder; return training_state.json."""
+    directory = resolve_checkpoint_dir(path)
+    state_path = directory / STATE_FILE
+    state = load_json(state_path)
+    if not isinstance(state, dict) or "optimizer" not in state:
+        raise ValueError(f"{state_path}: not a training state (no 'optimizer' entry)")
+    tensors, _ = _load_tensors(directory / OPTIMIZER_FILE)
+    opt_meta = state["optimizer"]
+    per_param: dict[int, dict[str, Any]] = {}
+    for name, value in tensors.items():
+        _, pid, key = name.split(".", 2)
+        per_param.setdefault(int(pid), {})[key] = value
+    for pid, values in opt_meta.get("scalars", {}).items():
+        per_param.setdefault(int(pid), {}).update(values)
+    groups = opt_meta["param_groups"]
+    for g in groups:
+        if "betas" in g:
+            g["betas"] = tuple(g["betas"])
+    try:
+        optimizer.load_state_dict({"state": per_param, "param_groups": groups})
+    except (ValueError, KeyError, RuntimeError) as exc:
+        raise ValueError(f"{directory}: optimizer state does not fit this model ({exc})") from exc
+    return state
+
+
+__all__ = [
+    "CONFIG_FILE",
+    "export_checkpoint",
+    "FORMAT",
+    "FORMAT_VERSION",
+    "MODEL_FILE",
+    "load_checkpoint",
+    "load_training_state",
+    "read_checkpoint_config",
+    "resolve_checkpoint_dir",
+    "save_checkpoint",
+]
