@@ -48,6 +48,8 @@ CSV_FIELDS = (
     "val_mae_mm",
     "val_mean_error_mm",
     "val_zero_mse_mm2",
+    "val_mean_baseline_rmse_mm",
+    "val_rmse_over_mean_baseline",
     "epoch_time_s",
     "train_samples_per_s",
 )
@@ -214,10 +216,16 @@ def evaluate(
     loader: DataLoader,
     cfg: TrainConfig,
     ctx: _Dist,
+    label_mean_mm: torch.Tensor | None = None,
 ) -> dict[str, float]:
-    """Validation metrics in millimetres, summed over every process's shard."""
+    """Validation metrics in millimetres, summed over every process's shard.
+
+    With `label_mean_mm` (the training labels' mean) the predict-the-mean baseline is measured
+    on the same pairs: the yardstick for "the network learned something".
+    """
     model.eval()
-    sums = torch.zeros(5, dtype=torch.float64)
+    sums = torch.zeros(6, dtype=torch.float64)
+    mean = None if label_mean_mm is None else label_mean_mm.double().reshape(1, 3)
     for batch in loader:
         batch = _to_device(batch, ctx.device)
         with _autocast(cfg, ctx.device):
@@ -234,22 +242,40 @@ def evaluate(
                 err.norm(dim=-1).sum(),
                 torch.tensor(float(err.shape[0]), dtype=torch.float64),
                 t.square().sum(),
+                (t - mean).square().sum() if mean is not None else torch.tensor(0.0).double(),
             ]
         )
     model.train()
     if ctx.world > 1:
         dist.all_reduce(sums)
-    sse, sae, snorm, count, szero = sums.tolist()
+    sse, sae, snorm, count, szero, smean = sums.tolist()
     if count == 0:
         return {}
     dims = 3.0 * count
-    return {
+    out = {
         "val_mse_mm2": sse / dims,
         "val_rmse_mm": math.sqrt(sse / dims),
         "val_mae_mm": sae / dims,
         "val_mean_error_mm": snorm / count,
         "val_zero_mse_mm2": szero / dims,
     }
+    if mean is not None:
+        out["val_mean_baseline_rmse_mm"] = math.sqrt(smean / dims)
+        out["val_rmse_over_mean_baseline"] = out["val_rmse_mm"] / max(
+            out["val_mean_baseline_rmse_mm"], 1e-12
+        )
+    return out
+
+
+def _train_label_mean(summary: dict[str, Any], train_set: Dataset) -> torch.Tensor:
+    """Mean training label (m): from the dataset's statistics when it has them, else computed."""
+    stats = summary.get("label_stats", {}).get("train", {}) if isinstance(summary, dict) else {}
+    if "mean" in stats:
+        return torch.tensor(stats["mean"], dtype=torch.float64)
+    total = torch.zeros(3, dtype=torch.float64)
+    for i in range(len(train_set)):
+        total += train_set[i]["dx"].double()
+    return total / max(len(train_set), 1)
 
 
 def run_training(cfg: TrainConfig) -> Path:
@@ -314,6 +340,7 @@ def _run(cfg: TrainConfig, ctx: _Dist) -> Path:
     train_set, val_set, data_summary = _open_data(cfg)
     if len(train_set) == 0:
         raise ValueError(f"--data {cfg.data}: the training split is empty")
+    label_mean_mm = _train_label_mean(data_summary, train_set) * cfg.label_scale
     enc = cfg.model.encoder
     train_cache = GeometryCache(train_set, enc)
     val_shard = Subset(val_set, list(range(ctx.rank, len(val_set), ctx.world)))
@@ -402,7 +429,7 @@ def _run(cfg: TrainConfig, ctx: _Dist) -> Path:
         if ctx.world > 1:
             dist.all_reduce(stats)
         train_mse = float(stats[0] / max(stats[1], 1.0))
-        metrics = evaluate(model, val_loader, cfg, ctx)
+        metrics = evaluate(model, val_loader, cfg, ctx, label_mean_mm)
         epoch_time = time.perf_counter() - t0
         row = {
             "epoch": epoch + 1,
