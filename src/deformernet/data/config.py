@@ -71,6 +71,9 @@ class GenerateConfig:
     """Mesh resolution (vertices); DESIGN.md 3 measured ~500 as the speed/accuracy default."""
     density: float = 100.0
     """kg/m^3 (the original's 100; tissue-like is 1000)."""
+    dims: dict[str, float] | None = None
+    """Fixed object dimensions (m) instead of sampled ones, e.g. the retraction tissue's
+    `--dims width 0.15 length 0.20 thickness 0.015`; None samples them (inside/outside)."""
     displacement_scale: float = 1.0
     """Multiplies the per-primitive bound m (tests use small moves)."""
     max_displacement: tuple[float, float, float] | None = None
@@ -168,7 +171,7 @@ class GenerateConfig:
         # ObjectParams validates density and the mesh resolution with its own messages.
         ObjectParams(
             shape=self.shape,
-            dims=_example_dims(self.shape),
+            dims=dict(self.dims) if self.dims is not None else _example_dims(self.shape),
             density=self.density,
             target_vertices=self.target_vertices,
         )
@@ -196,10 +199,16 @@ def data_fields(cfg: GenerateConfig) -> dict[str, Any]:
 
 
 def config_differences(old: dict[str, Any], new: dict[str, Any], prefix: str = "") -> list[str]:
-    """Human-readable 'field: old -> new' lines between two (nested) config dicts."""
+    """Human-readable 'field: old -> new' lines between two (nested) config dicts.
+
+    A field the old config did not have yet and the new one leaves at None (how new options
+    arrive: off, i.e. the old behaviour) is not a difference, so datasets outlive new options.
+    """
     out = []
     for k in sorted(set(old) | set(new)):
         a, b = old.get(k, "<absent>"), new.get(k, "<absent>")
+        if a == "<absent>" and b is None:
+            continue
         if isinstance(a, dict) and isinstance(b, dict):
             out += config_differences(a, b, f"{prefix}{k}.")
         elif a != b:
