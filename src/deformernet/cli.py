@@ -41,6 +41,21 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
         "main",
         "servo to unseen goals inside/outside the training range; results, box plot, curve",
     ),
+    "servo": (
+        "deformernet.evaluation.realworld",
+        "main_servo",
+        "servo to a goal cloud file: simulator (--robot sim) or your arm (--robot module:Class)",
+    ),
+    "predict": (
+        "deformernet.evaluation.realworld",
+        "main_predict",
+        "one tool displacement from a current and a goal cloud file, printed as JSON",
+    ),
+    "evaluate robustness": (
+        "deformernet.evaluation.robustness",
+        "main",
+        "success and final Chamfer vs simulated depth-sensor noise (noisy vs clean goals)",
+    ),
     "servo-video": (
         "deformernet.evaluation.video",
         "main",

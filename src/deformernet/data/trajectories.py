@@ -8,6 +8,7 @@ driver writes them to HDF5.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import threading
 import time
@@ -123,6 +124,8 @@ def _run_attempt(
     params: ObjectParams = sample_object(
         cfg.shape, cfg.stiffness, cfg.inside, rng, cfg.target_vertices, cfg.density
     )
+    if cfg.dims is not None:  # fixed dimensions (e.g. the tissue layer); stiffness still sampled
+        params = dataclasses.replace(params, dims=dict(cfg.dims), inside=None)
     world_seed = int(obj_ss.generate_state(1)[0])
     base = {"pair": pair_index, "pair_attempt": attempt, "trajectory": None, "attempt": None}
     world = SimWorld(cfg.world)

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from deformernet.sim.noise import DepthNoise
 from deformernet.sim.scene import BuiltScene, CameraConfig
 
 
@@ -27,9 +28,10 @@ class CameraFrame:
 class DepthCamera:
     """Renders the scene headless on the CPU (MUJOCO_GL=egl or osmesa) and unprojects depth."""
 
-    def __init__(self, scene: BuiltScene, config: CameraConfig) -> None:
+    def __init__(self, scene: BuiltScene, config: CameraConfig, seed: int = 0) -> None:
         self.scene = scene
         self.config = config
+        self.noise = None if config.noise is None else DepthNoise(config.noise, seed)
         self.renderer = mujoco.Renderer(scene.model, config.height, config.width)
         h, w = config.height, config.width
         f = 0.5 * h / np.tan(np.deg2rad(scene.model.cam_fovy[scene.camera_id]) / 2)
@@ -76,6 +78,8 @@ class DepthCamera:
         cam = self.scene.camera_id
         rot = data.cam_xmat[cam].reshape(3, 3)
         pos = data.cam_xpos[cam]
+        if self.noise is not None:  # sensor noise model (sim/noise.py), off by default
+            depth, is_flex, rot, pos = self.noise(depth, is_flex, rot, pos)
         mask = is_flex & (depth > 0)
         obj = (self._rays[mask] * depth[mask][:, None]) @ rot.T + pos
         keep = obj[:, 2] > self.config.table_margin

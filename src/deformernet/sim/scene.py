@@ -5,11 +5,13 @@ This and the other `sim` modules are the only places that import mujoco.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
 
+from deformernet.sim.noise import DepthNoiseConfig
 from deformernet.sim.objects import ObjectParams, TetMesh, build_mesh
 
 OBJECT_NAME = "object"
@@ -50,6 +52,8 @@ class CameraConfig:
     height: int = 256
     table_margin: float = 0.005
     """Points closer than this to the table top are dropped (the original's 5 mm)."""
+    noise: DepthNoiseConfig | None = None
+    """Sensor noise on the depth image before unprojection (sim/noise.py); None = clean."""
 
 
 @dataclass
@@ -102,11 +106,21 @@ def _flexcomp_xml(mesh: TetMesh, params: ObjectParams, sim: SimConfig) -> str:
     </flexcomp>"""
 
 
-def build_scene(params: ObjectParams, config: SceneConfig | None = None) -> BuiltScene:
-    """Compile the world for one object; the PSM itself is kinematic (a mocap tool)."""
+def build_scene(
+    params: ObjectParams,
+    config: SceneConfig | None = None,
+    mesh: TetMesh | None = None,
+    edit_spec: Callable[[mujoco.MjSpec], None] | None = None,
+) -> BuiltScene:
+    """Compile the world for one object; the PSM itself is kinematic (a mocap tool).
+
+    Custom scenes (e.g. `sim.retraction_scene`) pass their own object `mesh` (default: the
+    primitive's `build_mesh(params)`) and `edit_spec`, called on the spec before it is compiled
+    to add extra bodies such as rigid meshes.
+    """
     cfg = config or SceneConfig()
     sim, cam = cfg.sim, cfg.camera
-    mesh = build_mesh(params)
+    mesh = build_mesh(params) if mesh is None else mesh
     xy = look_at_xyaxes(np.array(cam.position), np.array(cam.target))
     g = " ".join(str(v) for v in sim.gravity)
     xml = f"""
@@ -165,6 +179,8 @@ def build_scene(params: ObjectParams, config: SceneConfig | None = None) -> Buil
         eq.solref = list(sim.grasp_solref)
         eq.solimp = [*sim.grasp_solimp, 0.5, 2.0]
         grasp_names.append((int(i), eq.name))
+    if edit_spec is not None:
+        edit_spec(spec)
     model = spec.compile()
     grasp_eq = {
         i: mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_EQUALITY, name) for i, name in grasp_names

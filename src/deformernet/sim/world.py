@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import copy
+import importlib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import mujoco
@@ -44,6 +46,9 @@ class WorldConfig:
     cloud_points: int = 1024
     max_grasp_distance: float = 0.012
     """A manipulation point farther than this from the object surface is rejected (m)."""
+    scene_builder: str | None = None
+    """'module:function' building a custom scene as `function(params, SceneConfig) -> BuiltScene`
+    (e.g. 'deformernet.sim.retraction_scene:build_retraction_scene'); None = `build_scene`."""
 
 
 @dataclass
@@ -69,6 +74,19 @@ class MoveResult:
     checkpoints: list[dict]
 
 
+def resolve_scene_builder(name: str | None) -> Callable[[ObjectParams, SceneConfig], BuiltScene]:
+    """The scene-building function named by `WorldConfig.scene_builder` ('module:function')."""
+    if name is None:
+        return build_scene
+    module, _, func = str(name).partition(":")
+    if not module or not func:
+        raise ValueError(f"scene_builder: expected 'module:function', got {name!r}")
+    try:
+        return getattr(importlib.import_module(module), func)
+    except (ImportError, AttributeError) as exc:
+        raise ValueError(f"scene_builder: cannot load {name!r} ({exc})") from exc
+
+
 class SimWorld:
     """Reset an object, grasp it, move the tool, observe; the env and data layers use only this."""
 
@@ -92,9 +110,9 @@ class SimWorld:
         params.validate()
         self.close()
         self.seed = int(seed)
-        self.scene = build_scene(params, self.config.scene)
+        self.scene = resolve_scene_builder(self.config.scene_builder)(params, self.config.scene)
         self.data = mujoco.MjData(self.scene.model)
-        self.camera = DepthCamera(self.scene, self.config.scene.camera)
+        self.camera = DepthCamera(self.scene, self.config.scene.camera, seed=self.seed)
         self.grasped = []
         self.grasp_point = None
         self.q = np.array(self.config.robot.home, dtype=np.float64)
@@ -246,14 +264,18 @@ class SimWorld:
         """Mesh indices of the surface vertices a top-down tool can grasp.
 
         Upward-facing (outward normal z above `min_normal_z`), not pinned, and beyond
-        `fixed_margin` of the object's length from the fixed (-y) end.
+        `fixed_margin` of the object's length from the fixed end (the -y end for the primitives;
+        the +y end when the pinned vertices lie there, as in custom scenes).
         """
         self._require()
         verts = self.vertex_positions()
         normals = self.scene.mesh.vertex_normals(verts)
         surf = np.asarray(self.scene.surface, dtype=np.int64)
         y0, y1 = verts[:, 1].min(), verts[:, 1].max()
-        ok = (normals[surf, 2] > min_normal_z) & (verts[surf, 1] > y0 + fixed_margin * (y1 - y0))
+        fixed = np.asarray(self.scene.mesh.fixed, dtype=np.int64)
+        fixed_at_max = len(fixed) > 0 and verts[fixed, 1].mean() > 0.5 * (y0 + y1)
+        from_fixed = y1 - verts[surf, 1] if fixed_at_max else verts[surf, 1] - y0
+        ok = (normals[surf, 2] > min_normal_z) & (from_fixed > fixed_margin * (y1 - y0))
         ok &= np.isin(surf, np.fromiter(self.scene.grasp_eq.keys(), dtype=np.int64))
         return surf[ok]
 

@@ -1,0 +1,397 @@
+"""`deformernet evaluate robustness`: success and final Chamfer against depth-sensor noise.
+
+For every episode (object, manipulation point, goal target as in the env) and every noise level
+(`sim/noise.py`: axial sigma(z) = sigma0 (z/z0)^2, dropout, flying pixels, a per-episode
+extrinsic error), the policy servos with noisy observations towards a goal that is either
+
+* `noisy`: recorded by the same noisy camera (the paper's "real goals": a goal shape captured by
+  the sensor), or
+* `clean`: rendered without noise (the paper's "simulated goals": a goal from a model).
+
+Reported per level and goal mode: success rate and final Chamfer as the loop measured them (with
+the noisy camera), and the same against the clean render of the final shape ("true"), which
+separates "the shape is wrong" from "the sensor makes a right shape look wrong".
+Episodes, objects and targets are shared by every level, so levels compare on identical goals.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from tqdm import tqdm
+
+from deformernet.config import atomic_write_text, save_resolved_config
+from deformernet.control.servo import ServoConfig, ShapeServo
+from deformernet.geometry import chamfer_mm, chamfer_paper
+from deformernet.robots.sim import SimCamera, SimRobot
+from deformernet.sim.noise import DepthNoise, DepthNoiseConfig
+from deformernet.sim.objects import (
+    check_shape,
+    check_stiffness_class,
+    sample_object,
+    sample_target_offset,
+    target_offset_range,
+)
+from deformernet.sim.world import SimWorld, WorldConfig
+
+GOAL_MODES = ("noisy", "clean")
+
+# Levels: (sigma0 mm at z0, dropout, flying-pixel probability, extrinsic deg, extrinsic mm)
+SCALES: dict[str, dict[str, Any]] = {
+    "default": {
+        "episodes": 2,
+        "levels": (
+            (0.0, 0.0, 0.0, 0.0, 0.0),
+            (1.0, 0.1, 0.2, 0.25, 1.0),
+            (3.0, 0.3, 0.5, 0.5, 2.0),
+        ),
+    },
+    "paper": {
+        "episodes": 20,
+        "levels": (
+            (0.0, 0.0, 0.0, 0.0, 0.0),
+            (0.5, 0.05, 0.1, 0.1, 0.5),
+            (1.0, 0.1, 0.2, 0.25, 1.0),
+            (2.0, 0.2, 0.3, 0.5, 2.0),
+            (3.0, 0.3, 0.4, 0.75, 3.0),
+            (5.0, 0.4, 0.5, 1.0, 4.0),
+        ),
+    },
+}
+
+
+@dataclass
+class RobustnessConfig:
+    """Evaluate a checkpoint's success and final Chamfer against simulated sensor noise."""
+
+    checkpoint: Path | None = None
+    """Model folder; default: the shipped model for --shape/--stiffness."""
+    oracle: bool = False
+    """Use the oracle policy (moves the tool straight to the goal's tool position) instead of a
+    model: the noise floor of the metric itself, and a check of the pipeline."""
+    out: Path = Path("eval_robustness")
+    scale: Literal["default", "paper"] = "default"
+    """default: 2 episodes x 3 levels x 2 goal modes (minutes on one CPU); paper: 20 x 6 x 2."""
+    shape: str = "box"
+    stiffness: int = 5
+    episodes: int | None = None
+    """Episodes (one object, manipulation point and goal each); default from --scale."""
+    sigmas_mm: tuple[float, ...] | None = None
+    """Axial noise sigma0 (mm at z0) per level; the other knobs below are per level too (one
+    value = the same for every level). None: the --scale preset."""
+    dropouts: tuple[float, ...] | None = None
+    flying_pixel_probs: tuple[float, ...] | None = None
+    extrinsic_rotation_deg: tuple[float, ...] | None = None
+    extrinsic_translation_mm: tuple[float, ...] | None = None
+    z0_m: float = 0.5
+    goal_modes: tuple[str, ...] = GOAL_MODES
+    seed: int = 515151
+    target_vertices: int = 300
+    oracle_max_step: float = 0.03
+    """Per-axis step (m) of the oracle policy."""
+    servo: ServoConfig = field(default_factory=lambda: ServoConfig(max_steps=10))
+    world: WorldConfig = field(default_factory=WorldConfig)
+    progress: bool = True
+
+
+def noise_levels(cfg: RobustnessConfig) -> list[DepthNoiseConfig]:
+    """The DepthNoiseConfig of every level, from the preset and the per-level overrides."""
+    preset = np.array(SCALES[cfg.scale]["levels"], dtype=float)
+    columns = [
+        ("sigmas_mm", cfg.sigmas_mm),
+        ("dropouts", cfg.dropouts),
+        ("flying_pixel_probs", cfg.flying_pixel_probs),
+        ("extrinsic_rotation_deg", cfg.extrinsic_rotation_deg),
+        ("extrinsic_translation_mm", cfg.extrinsic_translation_mm),
+    ]
+    given = [len(v) for _, v in columns if v is not None and len(v) > 1]
+    n = max(given) if given else preset.shape[0]
+    table = []
+    for k, (name, values) in enumerate(columns):
+        if values is None:
+            col = preset[:, k] if n == preset.shape[0] else np.full(n, preset[-1, k])
+        elif len(values) in (1, n):
+            col = np.broadcast_to(np.asarray(values, dtype=float), (n,))
+        else:
+            raise ValueError(f"{name}: give 1 or {n} values (one per level), got {len(values)}")
+        table.append(col)
+    levels = []
+    for s, d, f, r, t in zip(*table, strict=True):
+        levels.append(
+            DepthNoiseConfig(
+                sigma0_mm=float(s),
+                z0_m=cfg.z0_m,
+                dropout=float(d),
+                flying_pixel_prob=float(f),
+                extrinsic_rotation_deg=float(r),
+                extrinsic_translation_mm=float(t),
+            ).validate()
+        )
+    return levels
+
+
+class OraclePolicy:
+    """Moves the tool towards the goal's tool position (known in simulation only)."""
+
+    def __init__(self, robot: SimRobot, max_step: float) -> None:
+        self.robot = robot
+        self.max_step = float(max_step)
+        self.goal_tool: np.ndarray | None = None
+
+    def __call__(self, current: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        if self.goal_tool is None:
+            raise RuntimeError("OraclePolicy: goal_tool is not set")
+        return np.clip(self.goal_tool - self.robot.tool_position(), -self.max_step, self.max_step)
+
+
+def _observe(world: SimWorld, noise: DepthNoise | None) -> np.ndarray:
+    world.camera.noise = noise
+    return world.observe().cloud
+
+
+def run_robustness(cfg: RobustnessConfig, policy: Any | None = None) -> dict[str, Any]:
+    """Run the sweep and write results.json, results.csv and robustness.png into cfg.out.
+
+    `policy` overrides the checkpoint (tests); `cfg.oracle` uses `OraclePolicy`.
+    """
+    check_shape(cfg.shape)
+    check_stiffness_class(cfg.stiffness)
+    for m in cfg.goal_modes:
+        if m not in GOAL_MODES:
+            raise ValueError(f"goal_modes: {m!r} is not one of {GOAL_MODES}")
+    n_episodes = SCALES[cfg.scale]["episodes"] if cfg.episodes is None else cfg.episodes
+    if n_episodes < 1:
+        raise ValueError(f"episodes: need at least 1, got {n_episodes}")
+    levels = noise_levels(cfg)
+    world = SimWorld(cfg.world)
+    robot = SimRobot(world)
+    oracle = None
+    if cfg.oracle:
+        oracle = policy = OraclePolicy(robot, cfg.oracle_max_step)
+        source = "oracle"
+    elif policy is None:
+        from deformernet.models.policy import load_policy
+        from deformernet.models.zoo import resolve_checkpoint
+
+        path = resolve_checkpoint(cfg.checkpoint, cfg.shape, cfg.stiffness)
+        policy, source = load_policy(path), str(path)
+    else:
+        source = "injected"
+        oracle = policy if isinstance(policy, OraclePolicy) else None
+        if oracle is not None:
+            oracle.robot = robot
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    save_resolved_config(cfg.out, cfg)
+    servo = ShapeServo(policy, robot, SimCamera(world), cfg.servo)
+    rows: list[dict[str, Any]] = []
+    bar = tqdm(
+        total=n_episodes * len(levels) * len(cfg.goal_modes),
+        desc="episodes",
+        disable=not cfg.progress,
+        unit="ep",
+    )
+    t_all = time.perf_counter()
+    try:
+        for e in range(n_episodes):
+            rng = np.random.default_rng(np.random.SeedSequence(cfg.seed, spawn_key=(e,)))
+            params = sample_object(cfg.shape, cfg.stiffness, True, rng, cfg.target_vertices)
+            world.reset(params, seed=int(rng.integers(2**31)))
+            mp = world.sample_manipulation_point(rng)
+            world.grasp(mp)
+            start = world.get_state()
+            world.move_tool(sample_target_offset(target_offset_range(params), rng))
+            goal_state, goal_tool = world.get_state(), world.tool_position()
+            clean_goal = _observe(world, None)
+            if oracle is not None:
+                oracle.goal_tool = goal_tool
+            for li, level in enumerate(levels):
+                noise_seed = (cfg.seed * 1_000_003 + e * 1009 + li) % 2**31
+                noise = None if level.is_clean else DepthNoise(level, noise_seed)
+                for mode in cfg.goal_modes:
+                    if mode == "noisy" and noise is not None:
+                        world.set_state(goal_state)
+                        noise.reset(noise_seed)
+                        goal = _observe(world, noise)
+                    else:
+                        goal = clean_goal
+                    world.set_state(start)
+                    if noise is not None:
+                        noise.reset(noise_seed)  # the same extrinsic error as the noisy goal
+                    world.camera.noise = noise
+                    rec = servo.run(goal)
+                    final_true = _observe(world, None)
+                    rows.append(
+                        {
+                            "episode": e,
+                            "level": li,
+                            "goal_mode": mode,
+                            "depth_sigma_mm": level.sigma0_mm,
+                            "dropout": level.dropout,
+                            **rec.summary(),
+                            "final_chamfer_true_mm": chamfer_mm(clean_goal, final_true),
+                            "final_chamfer_true_paper": chamfer_paper(clean_goal, final_true),
+                            "goal_noise_chamfer_mm": chamfer_mm(clean_goal, goal),
+                            "final_tool_error_mm": float(
+                                1000 * np.linalg.norm(world.tool_position() - goal_tool)
+                            ),
+                            "young_pa": params.young,
+                            "dims": params.dims,
+                        }
+                    )
+                    bar.update(1)
+                    bar.set_postfix(level=li, final_mm=f"{rows[-1]['final_chamfer_mm']:.1f}")
+    finally:
+        bar.close()
+        world.close()
+    results = {
+        "metric_note": "chamfer_paper: goal->current norm on 1024 FPS points (m); chamfer_mm: "
+        "symmetric mean, mm. 'true' = clean render of the final shape vs clean render of the "
+        "goal; the others are what the loop measured with its noisy camera.",
+        "goal_modes_note": "noisy: goal recorded by the noisy camera (paper: real goals); "
+        "clean: goal rendered without noise (paper: simulated goals)",
+        "policy": source,
+        "shape": cfg.shape,
+        "stiffness_kpa": cfg.stiffness,
+        "episodes_per_level": n_episodes,
+        "seed": cfg.seed,
+        "success_chamfer_paper": cfg.servo.success_chamfer_paper,
+        "levels": summarize(rows, levels, cfg.goal_modes, cfg.servo.success_chamfer_paper),
+        "episodes": rows,
+        "wall_seconds": time.perf_counter() - t_all,
+    }
+    write_results(cfg.out, results)
+    return results
+
+
+def summarize(
+    rows: list[dict], levels: list[DepthNoiseConfig], modes: tuple[str, ...], threshold: float
+) -> list[dict[str, Any]]:
+    """One entry per (noise level, goal mode): the level's knobs, success rates, medians."""
+    out = []
+    for li, level in enumerate(levels):
+        for mode in modes:
+            sel = [r for r in rows if r["level"] == li and r["goal_mode"] == mode]
+            if not sel:
+                continue
+
+            def med(k: str, sel: list[dict] = sel) -> float:
+                return float(np.median([r[k] for r in sel]))
+
+            out.append(
+                {
+                    "level": li,
+                    "goal_mode": mode,
+                    **{
+                        k: v
+                        for k, v in dataclasses.asdict(level).items()
+                        if k not in ("sigma0_mm", "edge_threshold_m", "quantization_mm")
+                    },
+                    "depth_sigma_mm": level.sigma0_mm,
+                    "episodes": len(sel),
+                    "success_rate": float(np.mean([r["success"] for r in sel])),
+                    "median_final_chamfer_mm": med("final_chamfer_mm"),
+                    "median_final_chamfer_paper": med("final_chamfer_paper"),
+                    "median_initial_chamfer_mm": med("initial_chamfer_mm"),
+                    "success_rate_true": float(
+                        np.mean([r["final_chamfer_true_paper"] < threshold for r in sel])
+                    ),
+                    "median_final_chamfer_true_mm": med("final_chamfer_true_mm"),
+                    "median_goal_noise_chamfer_mm": med("goal_noise_chamfer_mm"),
+                    "mean_steps": float(np.mean([r["steps"] for r in sel])),
+                }
+            )
+    return out
+
+
+CSV_FIELDS = (
+    "episode",
+    "level",
+    "goal_mode",
+    "depth_sigma_mm",
+    "dropout",
+    "initial_chamfer_mm",
+    "final_chamfer_mm",
+    "final_chamfer_paper",
+    "final_chamfer_true_mm",
+    "final_chamfer_true_paper",
+    "goal_noise_chamfer_mm",
+    "final_tool_error_mm",
+    "steps",
+    "stop_reason",
+    "success",
+)
+
+
+def write_results(out: Path, results: dict) -> None:
+    import csv
+    import io
+
+    atomic_write_text(out / "results.json", json.dumps(results, indent=2) + "\n")
+    s = io.StringIO()
+    w = csv.DictWriter(s, fieldnames=list(CSV_FIELDS), extrasaction="ignore")
+    w.writeheader()
+    for r in results["episodes"]:
+        w.writerow(r)
+    atomic_write_text(out / "results.csv", s.getvalue())
+    plot_robustness(results["levels"], out / "robustness.png")
+
+
+def plot_robustness(levels: list[dict], path: Path) -> Path:
+    """Success rate and median final Chamfer against sigma0, one line per goal mode."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for mode, color in (("noisy", "tab:red"), ("clean", "tab:blue")):
+        sel = sorted((lv for lv in levels if lv["goal_mode"] == mode), key=lambda v: v["level"])
+        if not sel:
+            continue
+        x = [lv["depth_sigma_mm"] for lv in sel]
+        n = sel[0]["episodes"]
+        axes[0].plot(x, [lv["success_rate"] for lv in sel], "o-", color=color,
+                     label=f"{mode} goals, as measured (n={n})")  # fmt: skip
+        axes[0].plot(x, [lv["success_rate_true"] for lv in sel], "s--", color=color,
+                     alpha=0.6, label=f"{mode} goals, true shape")  # fmt: skip
+        axes[1].plot(x, [lv["median_final_chamfer_mm"] for lv in sel], "o-", color=color,
+                     label=f"{mode} goals, as measured")  # fmt: skip
+        axes[1].plot(x, [lv["median_final_chamfer_true_mm"] for lv in sel], "s--", color=color,
+                     alpha=0.6, label=f"{mode} goals, true shape")  # fmt: skip
+    axes[0].set_ylabel("success rate (chamfer_paper < 0.2)")
+    axes[0].set_ylim(-0.02, 1.02)
+    axes[1].set_ylabel("median final chamfer_mm (1024 pts)")
+    for ax in axes:
+        ax.set_xlabel("depth noise sigma0 (mm at z0)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(
+        "Robustness to simulated depth-sensor noise (dropout, flying pixels and extrinsic error "
+        "grow with sigma0)",
+        fontsize=10,
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def main(argv: list[str] | None = None) -> None:
+    import tyro
+
+    cfg = tyro.cli(RobustnessConfig, args=argv, description=RobustnessConfig.__doc__)
+    res = run_robustness(cfg)
+    for lv in res["levels"]:
+        print(
+            f"level {lv['level']} sigma0 {lv['depth_sigma_mm']:.1f} mm dropout "
+            f"{lv['dropout']:.2f} goals {lv['goal_mode']:5s}: success {lv['success_rate']:.0%} "
+            f"(true {lv['success_rate_true']:.0%}), final chamfer_mm "
+            f"{lv['median_final_chamfer_mm']:.2f} (true {lv['median_final_chamfer_true_mm']:.2f})"
+        )
+    print(f"wrote {cfg.out}/results.json, results.csv, robustness.png")
