@@ -124,3 +124,20 @@ def test_divergence_is_reported(world):
     world.data.qpos[3] = np.nan
     with pytest.raises(SimulationDiverged, match="NaN"):
         world.step()
+
+
+def test_instrument_shaft_runs_from_the_tip_to_the_rcm(world):
+    import mujoco
+
+    world.reset(ObjectParams(dims=BOX, target_vertices=150))
+    grasp_free_end(world)
+    world._update_positions()
+    m, d = world.scene.model, world.data
+    gid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "tool_shaft")
+    centre = d.geom_xpos[gid]
+    tip, rcm = world.tool_position(), world.psm.rcm_position()
+    axis = (rcm - tip) / np.linalg.norm(rcm - tip)
+    along = (centre - tip) @ axis
+    assert along > 0.1  # above the tip, toward the remote centre of motion
+    assert np.linalg.norm((centre - tip) - along * axis) < 1e-6
+    assert centre[2] > tip[2]

@@ -56,6 +56,21 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
         "main",
         "success and final Chamfer vs simulated depth-sensor noise (noisy vs clean goals)",
     ),
+    "export-model": (
+        "deformernet.evaluation.export_model",
+        "main",
+        "ship a trained run (float16) as a package asset with its model card",
+    ),
+    "retract": (
+        "deformernet.evaluation.retraction",
+        "main_retract",
+        "retract the tissue past a plane over the kidney; GIF/MP4 with the plane drawn",
+    ),
+    "evaluate retraction": (
+        "deformernet.evaluation.retraction",
+        "main_evaluate",
+        "surgical retraction on random planes: success, tissue beyond, kidney exposure",
+    ),
     "servo-video": (
         "deformernet.evaluation.video",
         "main",

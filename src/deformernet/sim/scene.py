@@ -141,11 +141,11 @@ def build_scene(
     <camera name="{CAMERA_NAME}" pos="{" ".join(map(str, cam.position))}"
             xyaxes="{" ".join(f"{v:.6f}" for v in xy)}" fovy="{cam.fovy}"/>
     <body name="{TOOL_BODY}" mocap="true" pos="0 0 0.3">
-      <geom name="tool_shaft" type="capsule" fromto="0 0 -0.012 0 0 -0.35" size="0.0042"
+      <geom name="tool_shaft" type="capsule" fromto="0 0 0.012 0 0 0.35" size="0.0042"
             rgba="0.25 0.25 0.28 1" contype="0" conaffinity="0"/>
-      <geom name="tool_jaw_a" type="box" pos="0.0025 0 -0.006" size="0.0012 0.0025 0.006"
+      <geom name="tool_jaw_a" type="box" pos="0.0025 0 0.006" size="0.0012 0.0025 0.006"
             rgba="0.55 0.55 0.6 1" contype="0" conaffinity="0"/>
-      <geom name="tool_jaw_b" type="box" pos="-0.0025 0 -0.006" size="0.0012 0.0025 0.006"
+      <geom name="tool_jaw_b" type="box" pos="-0.0025 0 0.006" size="0.0012 0.0025 0.006"
             rgba="0.55 0.55 0.6 1" contype="0" conaffinity="0"/>
     </body>
     {_flexcomp_xml(mesh, params, sim)}

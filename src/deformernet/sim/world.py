@@ -198,8 +198,8 @@ class SimWorld:
         d.mocap_pos[mid] = tip[:3, 3]
         axis = tip[:3, 3] - self.psm.rcm_position()
         axis /= np.linalg.norm(axis) + 1e-12
-        # Body frame: z points from the tip back up the shaft, so the shaft capsule (along -z of
-        # the body, see scene.py) ... lies between the tip and the RCM.
+        # Body frame: z points from the tip back up the shaft toward the RCM; the shaft and jaw
+        # geoms (scene.py) lie along +z, so the instrument enters from the RCM like the real one.
         z = -axis
         x = np.cross([0.0, 1.0, 0.0], z)
         if np.linalg.norm(x) < 1e-6:

@@ -1,0 +1,158 @@
+"""`deformernet/Retraction-v0`: move a grasped tissue layer past a plane, exposing the kidney.
+
+Observation: the tissue's partial-view cloud (1024 x 3), the plane [nx, ny, nz, d] (unit normal;
+goal side n.x + d > 0) and the tool position. Action: a tool displacement (m), clipped per axis to
+`max_action`. Reward: minus the share of cloud points still on the wrong side. Terminated when
+none is; truncated after `max_steps`. Each reset restores the settled tissue, draws a plane from
+the evaluation families (`control.retraction.PLANE_FAMILIES`) and grasps the tissue where it is
+farthest behind the plane.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from deformernet.control.retraction import (
+    PLANE_FAMILIES,
+    Plane,
+    check_plane,
+    fraction_beyond,
+    sample_plane,
+)
+from deformernet.sim.retraction_scene import (
+    kidney_exposure,
+    pinned_positions,
+    plane_overlay,
+    retraction_grasp_point,
+    retraction_world_config,
+    tissue_center,
+    tissue_params,
+)
+from deformernet.sim.world import SimWorld, WorldConfig
+
+
+@dataclass
+class RetractionEnvConfig:
+    young: float = 5000.0
+    """Tissue Young's modulus (Pa)."""
+    target_vertices: int = 500
+    max_steps: int = 20
+    max_action: float = 0.05
+    """Per-axis clip of the tool displacement action (m)."""
+    move_time_limit: float = 1.5
+    """Sim seconds each action may take (the servo loop's value)."""
+    family: str | None = None
+    """Plane family for every reset (see PLANE_FAMILIES); None draws one at random."""
+    world: WorldConfig = field(default_factory=retraction_world_config)
+
+
+class RetractionEnv(gym.Env):
+    """Gymnasium wrapper of the retraction scene; the plane comes with every observation."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
+
+    def __init__(
+        self,
+        config: RetractionEnvConfig | None = None,
+        render_mode: str | None = None,
+        **overrides: Any,
+    ) -> None:
+        cfg = config or RetractionEnvConfig()
+        for k, v in overrides.items():
+            if not hasattr(cfg, k):
+                raise ValueError(f"RetractionEnv: unknown option {k!r}")
+            setattr(cfg, k, v)
+        if cfg.family is not None and cfg.family not in PLANE_FAMILIES:
+            raise ValueError(
+                f"family: unknown plane family {cfg.family!r}; choose one of "
+                f"{', '.join(PLANE_FAMILIES)} or None"
+            )
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode: {render_mode!r} not supported; use 'rgb_array'")
+        if cfg.world.scene_builder is None:
+            raise ValueError("world.scene_builder: the retraction env needs the retraction scene")
+        self.config = cfg
+        self.render_mode = render_mode
+        n = cfg.world.cloud_points
+        self.observation_space = spaces.Dict(
+            {
+                "cloud": spaces.Box(-2.0, 2.0, shape=(n, 3), dtype=np.float32),
+                "plane": spaces.Box(-2.0, 2.0, shape=(4,), dtype=np.float32),
+                "tool_position": spaces.Box(-2.0, 2.0, shape=(3,), dtype=np.float32),
+            }
+        )
+        a = cfg.max_action
+        self.action_space = spaces.Box(-a, a, shape=(3,), dtype=np.float32)
+        self.world = SimWorld(cfg.world)
+        self._rest: dict | None = None
+        self.plane: Plane | None = None
+        self.manipulation_point: np.ndarray | None = None
+        self._steps = 0
+        self._obs: dict[str, np.ndarray] | None = None
+
+    def _obs_of(self, cloud: np.ndarray) -> dict[str, np.ndarray]:
+        return {
+            "cloud": cloud.astype(np.float32),
+            "plane": np.asarray(self.plane.coefficients(), dtype=np.float32),
+            "tool_position": self.world.tool_position().astype(np.float32),
+        }
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        rng = self.np_random
+        if self._rest is None:  # the settled tissue is built once and restored on every reset
+            params = tissue_params(self.config.young, self.config.target_vertices)
+            self.world.reset(params, seed=0)
+            self._rest = self.world.get_state()
+        else:
+            self.world.set_state(self._rest)
+        family = self.config.family or str(rng.choice(list(PLANE_FAMILIES)))
+        plane = sample_plane(family, rng, tissue_center(self.world))
+        self.plane = check_plane(plane, fixed_points=pinned_positions(self.world))
+        self.manipulation_point = retraction_grasp_point(self.world, self.plane.n, self.plane.d)
+        self.world.grasp(self.manipulation_point)
+        self._steps = 0
+        cloud = self.world.observe().cloud
+        self._obs = self._obs_of(cloud)
+        return self._obs, self._info(cloud, family)
+
+    def _info(self, cloud: np.ndarray, family: str | None = None) -> dict[str, Any]:
+        info = {
+            "fraction_beyond": fraction_beyond(cloud, self.plane),
+            "kidney_exposure": kidney_exposure(self.world),
+            "manipulation_point": self.manipulation_point.copy(),
+        }
+        if family is not None:
+            info["family"] = family
+        return info
+
+    def step(self, action):
+        if self._obs is None:
+            raise RuntimeError("RetractionEnv: call reset() before step()")
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.shape != (3,):
+            raise ValueError(f"action: expected 3 numbers (tool displacement, m), got {a.size}")
+        if not np.isfinite(a).all():
+            raise ValueError(f"action: contains NaN or infinity: {a.tolist()}")
+        a = np.clip(a, -self.config.max_action, self.config.max_action)
+        self.world.move_tool(a, time_limit=self.config.move_time_limit)
+        cloud = self.world.observe().cloud
+        self._steps += 1
+        info = self._info(cloud)
+        terminated = info["fraction_beyond"] >= 1.0
+        truncated = (not terminated) and self._steps >= self.config.max_steps
+        self._obs = self._obs_of(cloud)
+        return self._obs, -(1.0 - info["fraction_beyond"]), bool(terminated), bool(truncated), info
+
+    def render(self):
+        if self.render_mode == "rgb_array" and self.plane is not None:
+            return plane_overlay(self.world, self.plane.n, self.plane.d)
+        return None
+
+    def close(self) -> None:
+        self.world.close()
