@@ -63,7 +63,8 @@ class DepthCamera:
         uv[depth <= 0] = np.nan
         return uv
 
-    def capture(self, data: mujoco.MjData) -> CameraFrame:
+    def render_depth_and_segmentation(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
+        """The two GPU-free renders one observation needs: depth (m) and (id, type) labels."""
         r = self.renderer
         r.update_scene(data, self.scene.camera_id)
         r.enable_depth_rendering()
@@ -72,6 +73,10 @@ class DepthCamera:
         r.enable_segmentation_rendering()
         seg = r.render()
         r.disable_segmentation_rendering()
+        return depth, seg
+
+    def capture(self, data: mujoco.MjData) -> CameraFrame:
+        depth, seg = self.render_depth_and_segmentation(data)
         is_flex = (seg[..., 1] == int(mujoco.mjtObj.mjOBJ_FLEX)) & (
             seg[..., 0] == self.scene.flex_id
         )

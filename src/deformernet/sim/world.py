@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import importlib
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -101,6 +102,8 @@ class SimWorld:
         self.grasped: list[int] = []
         self.grasp_point: np.ndarray | None = None
         self.seed = 0
+        self.timing = {"controller_s": 0.0, "physics_s": 0.0}
+        """Accumulated wall time of the controller and of physics steps (for benchmarks)."""
 
     # -- lifecycle ------------------------------------------------------------------------------
     def reset(self, params: ObjectParams, seed: int = 0) -> Observation:
@@ -316,11 +319,15 @@ class SimWorld:
     def step(self, target: np.ndarray | None = None) -> None:
         """One physics step; with a target, the controller first moves the joints one period."""
         m, d = self._require()
+        t0 = time.perf_counter()
         if target is not None:
             self.q = self.controller.step(self.q, target, m.opt.timestep)
             self._place_tool()
+        t1 = time.perf_counter()
         mujoco.mj_step(m, d)
         self._check_divergence()
+        self.timing["controller_s"] += t1 - t0
+        self.timing["physics_s"] += time.perf_counter() - t1
 
     def _check_divergence(self) -> None:
         m, d = self.scene.model, self.data
