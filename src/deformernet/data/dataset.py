@@ -25,6 +25,7 @@ from deformernet.data.format import (
     META_FILE,
     ChunkIndex,
     CorruptChunkError,
+    label_stats_of,
     list_chunks,
     pair_labels,
     read_chunk_index,
@@ -258,21 +259,6 @@ def split_trajectories(
     return np.sort(trajectories[~in_val]), np.sort(trajectories[in_val])
 
 
-def _label_stats(dx: np.ndarray) -> dict[str, Any]:
-    if len(dx) == 0:
-        return {"pairs": 0}
-    mag = np.linalg.norm(dx, axis=1)
-    return {
-        "pairs": int(len(dx)),
-        "units": "m",
-        "mean": dx.mean(0).tolist(),
-        "std": dx.std(0).tolist(),
-        "abs_max": np.abs(dx).max(0).tolist(),
-        "magnitude_mean": float(mag.mean()),
-        "magnitude_max": float(mag.max()),
-    }
-
-
 def _open_split(
     path: str | os.PathLike[str],
     val_fraction: float,
@@ -310,7 +296,7 @@ def _open_split(
         "trajectories": {"train": int(len(train_t)), "val": int(len(val_t))},
         "pairs": {"train": len(train), "val": len(val)},
         "val_trajectories": val_t.tolist(),
-        "label_stats": {"train": _label_stats(train.dx), "val": _label_stats(val.dx)},
+        "label_stats": {"train": label_stats_of(train.dx), "val": label_stats_of(val.dx)},
         "generate_config": gen,
     }
     return train, val, summary

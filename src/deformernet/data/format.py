@@ -46,6 +46,8 @@ from typing import Any
 import h5py
 import numpy as np
 
+from deformernet.config import fsync_dir
+
 FORMAT_VERSION = 1
 CHUNK_DIR = "chunks"
 META_FILE = "meta.json"
@@ -66,19 +68,6 @@ def chunk_name(pair_index: int) -> str:
 
 def chunk_path(root: str | os.PathLike[str], pair_index: int) -> Path:
     return Path(root) / CHUNK_DIR / chunk_name(pair_index)
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def _dataset(group: h5py.Group, name: str, data: np.ndarray) -> None:
@@ -135,7 +124,7 @@ def write_chunk(root: str | os.PathLike[str], result: dict[str, Any]) -> Path:
         finally:
             os.close(fd)
         os.replace(tmp, final)
-        _fsync_dir(final.parent)
+        fsync_dir(final.parent)
     except BaseException:
         if tmp.exists():
             tmp.unlink()
@@ -304,7 +293,11 @@ def file_sha256(path: str | os.PathLike[str]) -> str:
 def label_statistics(chunks: list[ChunkIndex], include_goal: bool = False) -> dict[str, Any]:
     """Per-axis and magnitude statistics (metres) of the labels dx = tool_goal - tool_t."""
     dxs = [pair_labels(c, include_goal)[1] for c in chunks]
-    dx = np.concatenate(dxs) if dxs else np.zeros((0, 3))
+    return label_stats_of(np.concatenate(dxs) if dxs else np.zeros((0, 3)))
+
+
+def label_stats_of(dx: np.ndarray) -> dict[str, Any]:
+    """Statistics (metres) of an (N, 3) array of labels."""
     if len(dx) == 0:
         return {"pairs": 0}
     mag = np.linalg.norm(dx, axis=1)
@@ -315,6 +308,7 @@ def label_statistics(chunks: list[ChunkIndex], include_goal: bool = False) -> di
         "std": dx.std(0).tolist(),
         "min": dx.min(0).tolist(),
         "max": dx.max(0).tolist(),
+        "abs_max": np.abs(dx).max(0).tolist(),
         "magnitude_mean": float(mag.mean()),
         "magnitude_median": float(np.median(mag)),
         "magnitude_max": float(mag.max()),

@@ -27,7 +27,7 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
-from deformernet.config import atomic_write_text, from_dict, load_json, to_dict
+from deformernet.config import atomic_write_text, from_dict, fsync_dir, load_json, to_dict
 from deformernet.models.deformernet import DeformerNet, DeformerNetConfig
 
 FORMAT = "deformernet-checkpoint"
@@ -36,19 +36,6 @@ MODEL_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
 OPTIMIZER_FILE = "optimizer.safetensors"
 STATE_FILE = "training_state.json"
-
-
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 def _save_tensors(path: Path, tensors: Mapping[str, torch.Tensor], meta: dict[str, str]) -> None:
@@ -82,7 +69,7 @@ def _replace_dir(tmp: Path, target: Path) -> None:
     if target.exists():
         os.replace(target, old)
     os.replace(tmp, target)
-    _fsync_dir(target.parent)
+    fsync_dir(target.parent)
     if old.exists():
         shutil.rmtree(old)
 
@@ -146,7 +133,7 @@ def save_checkpoint(
         for f in tmp.iterdir():  # temp-file writers leave 0600; checkpoints are shared files
             f.chmod(0o644)
         tmp.chmod(0o755)
-        _fsync_dir(tmp)
+        fsync_dir(tmp)
         _replace_dir(tmp, target)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
