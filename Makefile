@@ -30,11 +30,9 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -q -e ".[dev]"
 	@touch $(STAMP)
 
-# Until the servo demo lands, the demo renders the scene for each primitive into demo_out/.
+# The main job: servo a sampled box to unseen goal shapes with the shipped model -> demo_out/.
 demo: setup
-	@for s in box cylinder hemisphere; do \
-	  $(BIN)/deformernet show-object --shape $$s --stiffness 5 --out demo_out/$$s || exit 1; \
-	done
+	$(BIN)/deformernet demo --out demo_out
 
 test: setup
 	$(BIN)/python -m pytest -q

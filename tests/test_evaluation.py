@@ -38,6 +38,7 @@ def test_generalization_protocol_with_a_scripted_policy(tmp_path, monkeypatch):
         goals_per_object=1,
         target_vertices=150,
         servo=ServoConfig(max_steps=6),
+        mp_method="oracle",
         progress=False,
     )
     res = run_generalization(cfg, policies={"box": oracle})

@@ -36,6 +36,26 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
         "main_train",
         "train DeformerNet on a generated dataset (CPU, GPU, torchrun); safetensors checkpoints",
     ),
+    "train-keypoints": (
+        "deformernet.training.keypoints",
+        "main",
+        "train the Transporter keypoint network (manipulation-point selection)",
+    ),
+    "train-mp-regressor": (
+        "deformernet.training.mp_regressor",
+        "main",
+        "train the (initial, goal) -> manipulation point regressor baseline",
+    ),
+    "select-mp": (
+        "deformernet.evaluation.manipulation_point",
+        "main_select",
+        "where to grasp, from an initial and a goal cloud file (JSON + PNG)",
+    ),
+    "evaluate mp": (
+        "deformernet.evaluation.manipulation_point",
+        "main_evaluate",
+        "oracle vs keypoint vs regression vs random grasp selection on the same goals",
+    ),
     "evaluate generalization": (
         "deformernet.evaluation.generalization",
         "main",

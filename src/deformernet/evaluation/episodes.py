@@ -1,13 +1,16 @@
 """Test episodes as the paper builds them: an object, a manipulation point and a goal shape made
 by moving the grasped point to a random target (exactly as in training), then the start restored.
 
-Shared by every evaluation command so that methods compare on identical goals.
+Shared by every evaluation command so that methods compare on identical goals. With an
+`mp_selector` the grasp is chosen from the initial and goal clouds instead (see
+`deformernet.control.manipulation_point`) and the episode starts grasped at that point.
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -17,7 +20,10 @@ from deformernet.sim.objects import (
     sample_target_offset,
     target_offset_range,
 )
-from deformernet.sim.world import SimWorld
+from deformernet.sim.world import Observation, SimWorld
+
+if TYPE_CHECKING:  # the selectors pull in torch; plain goal episodes do not need it
+    from deformernet.control.manipulation_point import MPInputs, MPSelection, Selector
 
 
 @dataclass
@@ -31,6 +37,59 @@ class GoalEpisode:
     goal_cloud: np.ndarray
     goal_tool_position: np.ndarray
     start_state: dict
+    """Grasped at `grasp_point`, un-deformed: where servoing starts."""
+    rest_state: dict | None = None
+    """The settled object before any grasp (re-grasp another point from here)."""
+    initial: Observation | None = None
+    """The camera's view of the rest state (what a selector sees besides the goal)."""
+    goal_organized: np.ndarray | None = None
+    """H x W x 3 organized cloud of the goal view."""
+    candidates: np.ndarray | None = None
+    """Graspable surface points at rest (free, upward-facing): the snapping targets."""
+    grasp_point: np.ndarray | None = None
+    """The point actually grasped in `start_state` (the oracle's unless a selector chose)."""
+    mp_method: str = "oracle"
+    selection: MPSelection | None = None
+    """What the selector chose and why (None: the oracle point)."""
+
+    def mp_inputs(self) -> MPInputs:
+        """The selector's inputs: clouds and organized images only, plus the candidates."""
+        from deformernet.control.manipulation_point import MPInputs
+
+        if self.initial is None or self.candidates is None:
+            raise RuntimeError("episode: made without its initial view and candidates")
+        return MPInputs(
+            initial_cloud=self.initial.cloud,
+            goal_cloud=self.goal_cloud,
+            candidates=self.candidates,
+            initial_organized=self.initial.organized,
+            goal_organized=self.goal_organized,
+        )
+
+
+def graspable_points(world: SimWorld) -> np.ndarray:
+    """Positions of the world's graspable vertices (free, upward-facing surface)."""
+    return world.vertex_positions()[world.graspable_vertices()]
+
+
+def grasp_from_rest(
+    world: SimWorld, ep: GoalEpisode, point: np.ndarray, tries: int = 10
+) -> tuple[np.ndarray, dict]:
+    """Restore the rest state and grasp `point`, or the nearest of the candidates that the PSM
+    reaches (a snapped point can lie outside its workspace); returns (point, start state)."""
+    if ep.rest_state is None or ep.candidates is None:
+        raise RuntimeError("episode: made without its rest state and candidates")
+    order = np.argsort(((ep.candidates - np.asarray(point)) ** 2).sum(axis=1), kind="stable")
+    last = ""
+    for p in [np.asarray(point, dtype=np.float64), *ep.candidates[order[:tries]]]:
+        world.set_state(ep.rest_state)
+        try:
+            world.grasp(p)
+        except ValueError as exc:
+            last = str(exc)
+            continue
+        return np.asarray(p, dtype=np.float64).copy(), world.get_state()
+    raise RuntimeError(f"no candidate near the selected point can be grasped ({last})")
 
 
 def goal_episodes(
@@ -42,17 +101,21 @@ def goal_episodes(
     goals_per_object: int,
     seed: int,
     target_vertices: int = 500,
+    mp_selector: Selector | None = None,
 ) -> Iterator[GoalEpisode]:
     """Yield episodes object by object; each goal has its own manipulation point and target.
 
-    Seeds come from (seed, inside, object, goal) so every method sees the same goals.
+    Seeds come from (seed, inside, object, goal) so every method sees the same goals. The goal
+    is made by grasping the oracle point; with `mp_selector`, the episode then re-grasps the
+    point the selector picks from the initial and goal clouds (starting from the rest state).
     """
     for i in range(n_objects):
         ss = np.random.SeedSequence(seed, spawn_key=(int(inside), i))
         rng = np.random.default_rng(ss)
         params = sample_object(shape, stiffness_kpa, inside, rng, target_vertices)
-        world.reset(params, seed=int(rng.integers(2**31)))
+        initial = world.reset(params, seed=int(rng.integers(2**31)))
         rest = world.get_state()
+        candidates = graspable_points(world)
         m = target_offset_range(params)
         for g in range(goals_per_object):
             grng = np.random.default_rng(
@@ -65,4 +128,22 @@ def goal_episodes(
             world.move_tool(sample_target_offset(m, grng))
             goal = world.observe()
             world.set_state(start)
-            yield GoalEpisode(i, g, params, mp, goal.cloud, goal.tool_position, start)
+            ep = GoalEpisode(
+                i,
+                g,
+                params,
+                mp,
+                goal.cloud,
+                goal.tool_position,
+                start,
+                rest_state=rest,
+                initial=initial,
+                goal_organized=goal.organized,
+                candidates=candidates,
+                grasp_point=mp.copy(),
+            )
+            if mp_selector is not None:
+                ep.selection = mp_selector.select(ep.mp_inputs())
+                ep.mp_method = ep.selection.method
+                ep.grasp_point, ep.start_state = grasp_from_rest(world, ep, ep.selection.point)
+            yield ep

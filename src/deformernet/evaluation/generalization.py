@@ -16,6 +16,7 @@ import numpy as np
 from tqdm import tqdm
 
 from deformernet.config import atomic_write_text, save_resolved_config
+from deformernet.control.manipulation_point import resolve_selector
 from deformernet.control.servo import ServoConfig, ShapeServo
 from deformernet.evaluation.episodes import goal_episodes
 from deformernet.evaluation.plots import box_plot, success_curve
@@ -64,6 +65,16 @@ class GeneralizationConfig:
     seed: int = 424242
     """Goal seed; the training data used other seeds (0 and 1 in the documented runs)."""
     target_vertices: int = 500
+    mp_method: Literal["auto", "oracle", "keypoint", "regression", "random"] = "auto"
+    """How the grasp is chosen. auto: the keypoint heuristic when a keypoint model is available
+    (--keypoint-checkpoint, or shipped under assets/keypoints/<shape>_<k>kpa), else the oracle
+    (the point that generated the goal); results.json's `manipulation_point` says which."""
+    keypoint_checkpoint: Path | None = None
+    """Keypoint model (`deformernet train-keypoints` run) for mp_method auto/keypoint."""
+    mp_regressor: Path | None = None
+    """Regressor (`deformernet train-mp-regressor` run) for mp_method regression."""
+    mp_top_m: int | None = None
+    """Keypoints averaged by the heuristic (default 5 % of K, at least 3)."""
     servo: ServoConfig = field(default_factory=ServoConfig)
     world: WorldConfig = field(default_factory=WorldConfig)
     progress: bool = True
@@ -107,6 +118,17 @@ def run_generalization(
         sources = {s: "injected" for s in policies}
     cfg.out.mkdir(parents=True, exist_ok=True)
     save_resolved_config(cfg.out, cfg)
+    selectors, mp_notes = {}, {}
+    for s in cfg.shape:
+        selectors[s], _, mp_notes[s] = resolve_selector(
+            cfg.mp_method,
+            s,
+            cfg.stiffness,
+            cfg.keypoint_checkpoint,
+            cfg.mp_regressor,
+            cfg.mp_top_m,
+            cfg.seed,
+        )
     world = SimWorld(cfg.world)
     episodes: list[dict] = []
     total = len(cfg.shape) * (n_in + n_out) * n_goals
@@ -116,7 +138,15 @@ def run_generalization(
         servo = ShapeServo(policies[shape], SimRobot(world), SimCamera(world), cfg.servo)
         for inside, n_obj in ((True, n_in), (False, n_out)):
             for ep in goal_episodes(
-                world, shape, cfg.stiffness, inside, n_obj, n_goals, cfg.seed, cfg.target_vertices
+                world,
+                shape,
+                cfg.stiffness,
+                inside,
+                n_obj,
+                n_goals,
+                cfg.seed,
+                cfg.target_vertices,
+                mp_selector=selectors[shape],
             ):
                 rec = servo.run(ep.goal_cloud)
                 row = {
@@ -130,6 +160,11 @@ def run_generalization(
                     "young_pa": ep.params.young,
                     "dims": ep.params.dims,
                     "manipulation_point": ep.manipulation_point.tolist(),
+                    "mp_method": ep.mp_method,
+                    "grasp_point": ep.grasp_point.tolist(),
+                    "mp_error_mm": float(
+                        np.linalg.norm(ep.grasp_point - ep.manipulation_point) * 1000
+                    ),
                     "timings_s": rec.timings,
                 }
                 episodes.append(row)
@@ -140,7 +175,9 @@ def run_generalization(
     results = {
         "metric_note": "chamfer_paper: goal->current norm on 1024 FPS points (m); chamfer_mm: "
         "symmetric mean, mm",
-        "manipulation_point": MP_NOTE,
+        "manipulation_point": "; ".join(
+            mp_notes[s] if len(cfg.shape) == 1 else f"{s}: {mp_notes[s]}" for s in cfg.shape
+        ),
         "checkpoints": sources,
         "seed": cfg.seed,
         "success_chamfer_paper": cfg.servo.success_chamfer_paper,
@@ -225,7 +262,7 @@ def main(argv: list[str] | None = None) -> None:
 
     cfg = tyro.cli(GeneralizationConfig, args=argv, description=GeneralizationConfig.__doc__)
     res = run_generalization(cfg)
-    print(f"manipulation point: {MP_NOTE}")
+    print(f"manipulation point: {res['manipulation_point']}")
     for k, v in res["summary"].items():
         print(format_summary_line(k, v))
     print(

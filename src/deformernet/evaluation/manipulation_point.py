@@ -1,0 +1,504 @@
+"""`deformernet select-mp` and `deformernet evaluate mp`: choosing where to grasp.
+
+    # where to grasp, from two cloud files (JSON on stdout, a PNG of the keypoints)
+    deformernet select-mp --initial A.ply --goal B.ply --checkpoint KP_RUN --fixed-side ymin:25%
+    # oracle vs keypoint vs regression vs random, servoing to the same goals
+    deformernet evaluate mp --keypoint-checkpoint KP_RUN --mp-regressor REG_RUN --out eval_mp
+
+`evaluate mp` builds goals exactly like `evaluate generalization` (an oracle grasp moved to a
+random target), then for every goal and method: the method picks a point from the initial and
+goal views only, the object is re-grasped there from its rest state, and the policy servos to
+the goal. It reports, per method, the success rate (the loop's chamfer_paper < 0.2 rule), the
+median final chamfer_mm and the median distance of the grasped point to the oracle's (mm).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from deformernet.config import atomic_write_text, save_resolved_config
+from deformernet.control.manipulation_point import (
+    METHODS,
+    MPInputs,
+    MPSelection,
+    candidates_from_cloud,
+    load_keypoint_selector,
+    load_regression_selector,
+    resolve_selector,
+    shipped_keypoint_checkpoint,
+)
+from deformernet.control.servo import ServoConfig
+from deformernet.models.keypoints import PinholeView
+from deformernet.sim.world import WorldConfig
+
+SCALES = {"default": (2, 2), "paper": (10, 10)}
+"""(objects, goals per object)."""
+
+EPISODE_FIELDS = (
+    "method",
+    "object_index",
+    "goal_index",
+    "mp_error_mm",
+    "raw_mp_error_mm",
+    "initial_chamfer_mm",
+    "final_chamfer_mm",
+    "final_chamfer_paper",
+    "success",
+    "steps",
+    "stop_reason",
+    "select_seconds",
+)
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+# -- evaluate mp ---------------------------------------------------------------------------------
+
+
+@dataclass
+class MPEvalConfig:
+    """Compare grasp selection methods: servo from each method's grasp to the same goals."""
+
+    shape: str = "box"
+    stiffness: int = 5
+    checkpoint: Path | None = None
+    """DeformerNet policy (`deformernet train` run); default: the shipped model."""
+    oracle_policy: bool = False
+    """Instead of DeformerNet, a scripted policy that moves the tool by the goal's own tool
+    displacement from wherever it grasped (ignores the clouds): isolates the grasp's effect."""
+    oracle_max_step: float = 0.03
+    """Per-axis step (m) of the scripted policy."""
+    keypoint_checkpoint: Path | None = None
+    """Keypoint model (`deformernet train-keypoints` run); default: the shipped one."""
+    mp_regressor: Path | None = None
+    """Regressor (`deformernet train-mp-regressor` run); needed for the regression method."""
+    methods: tuple[Literal["oracle", "keypoint", "regression", "random"], ...] = METHODS
+    """Methods to compare (oracle keypoint regression random)."""
+    top_m: int | None = None
+    """Keypoints the heuristic averages (default 5 % of K, at least 3)."""
+    out: Path = Path("eval_mp")
+    scale: Literal["default", "paper"] = "default"
+    """default: 2 objects x 2 goals; paper: 10 x 10."""
+    objects: int | None = None
+    goals_per_object: int | None = None
+    inside: bool = True
+    """Objects from the training distribution (False: outside it)."""
+    seed: int = 424242
+    target_vertices: int = 500
+    servo: ServoConfig = field(default_factory=ServoConfig)
+    world: WorldConfig = field(default_factory=WorldConfig)
+    progress: bool = True
+
+
+class DisplacementOracle:
+    """Scripted policy: drive the tool to (grasp point + the goal's tool displacement)."""
+
+    def __init__(self, robot: Any, max_step: float) -> None:
+        self.robot = robot
+        self.max_step = float(max_step)
+        self.target: np.ndarray | None = None
+
+    def __call__(self, current: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        if self.target is None:
+            raise RuntimeError("DisplacementOracle: target is not set")
+        return np.clip(self.target - self.robot.tool_position(), -self.max_step, self.max_step)
+
+
+def _median(values: list[float]) -> float | None:
+    vals = [v for v in values if v is not None and np.isfinite(v)]
+    return float(np.median(vals)) if vals else None
+
+
+def summarize_methods(rows: list[dict[str, Any]], methods: tuple[str, ...]) -> dict[str, Any]:
+    """Per method: success rate, median final chamfer_mm, median grasp distance to the oracle."""
+    out: dict[str, Any] = {}
+    for m in methods:
+        sel = [r for r in rows if r["method"] == m]
+        out[m] = {
+            "episodes": len(sel),
+            "success_rate": float(np.mean([r["success"] for r in sel])) if sel else None,
+            "median_final_chamfer_mm": _median([r["final_chamfer_mm"] for r in sel]),
+            "median_initial_chamfer_mm": _median([r["initial_chamfer_mm"] for r in sel]),
+            "median_mp_error_mm": _median([r["mp_error_mm"] for r in sel]),
+            "mean_mp_error_mm": float(np.mean([r["mp_error_mm"] for r in sel])) if sel else None,
+            "grasp_failures": sum(r["stop_reason"] == "grasp_failed" for r in sel),
+            "median_select_ms": _median([1000 * r["select_seconds"] for r in sel]),
+        }
+    return out
+
+
+def run_mp_evaluation(
+    cfg: MPEvalConfig,
+    policy: Any | None = None,
+    selectors: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Run the comparison; write results.json, results.csv and two box plots into cfg.out.
+
+    `policy` overrides the checkpoint and `selectors` (method -> selector) the model options
+    (tests use both).
+    """
+    from deformernet.control.servo import ShapeServo
+    from deformernet.evaluation.episodes import goal_episodes, grasp_from_rest
+    from deformernet.evaluation.plots import box_plot
+    from deformernet.geometry import chamfer_mm, chamfer_paper, resample_cloud
+    from deformernet.robots.sim import SimCamera, SimRobot
+    from deformernet.sim.objects import check_shape, check_stiffness_class
+    from deformernet.sim.world import SimWorld
+
+    check_shape(cfg.shape)
+    check_stiffness_class(cfg.stiffness)
+    methods = tuple(cfg.methods)
+    bad = [m for m in methods if m not in METHODS]
+    if bad or not methods or len(set(methods)) != len(methods):
+        raise ValueError(f"methods: {list(methods)}; choose distinct ones of {METHODS}")
+    n_obj, n_goals = SCALES[cfg.scale]
+    n_obj = n_obj if cfg.objects is None else cfg.objects
+    n_goals = n_goals if cfg.goals_per_object is None else cfg.goals_per_object
+    if n_obj < 1 or n_goals < 1:
+        raise ValueError(f"need at least one object and one goal, got {n_obj} x {n_goals}")
+    selectors = dict(selectors or {})
+    notes: dict[str, str] = {}
+    for m in methods:
+        if m == "oracle":
+            notes[m] = "oracle: the manipulation point that generated the goal"
+        elif m in selectors:
+            notes[m] = f"{m}: injected selector"
+        else:
+            sel, _, notes[m] = resolve_selector(
+                m,
+                cfg.shape,
+                cfg.stiffness,
+                cfg.keypoint_checkpoint,
+                cfg.mp_regressor,
+                cfg.top_m,
+                cfg.seed,
+            )
+            selectors[m] = sel
+    world = SimWorld(cfg.world)
+    robot, camera = SimRobot(world), SimCamera(world)
+    oracle = None
+    if policy is not None:
+        source = "injected"
+    elif cfg.oracle_policy:
+        policy = oracle = DisplacementOracle(robot, cfg.oracle_max_step)
+        source = "oracle policy: the goal's tool displacement from the chosen grasp"
+    else:
+        from deformernet.models.policy import load_policy
+        from deformernet.models.zoo import resolve_checkpoint
+
+        path = resolve_checkpoint(cfg.checkpoint, cfg.shape, cfg.stiffness)
+        policy, source = load_policy(path), str(path)
+    if isinstance(policy, DisplacementOracle):
+        oracle, policy.robot = policy, robot
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    save_resolved_config(cfg.out, cfg)
+    servo = ShapeServo(policy, robot, camera, cfg.servo)
+    from tqdm import tqdm
+
+    rows: list[dict[str, Any]] = []
+    bar = tqdm(total=n_obj * n_goals * len(methods), disable=not cfg.progress, unit="ep")
+    t_all = time.perf_counter()
+    for ep in goal_episodes(
+        world, cfg.shape, cfg.stiffness, cfg.inside, n_obj, n_goals, cfg.seed, cfg.target_vertices
+    ):
+        goal = resample_cloud(ep.goal_cloud, cfg.servo.cloud_points)
+        for m in methods:
+            t = time.perf_counter()
+            raw = ep.manipulation_point
+            row: dict[str, Any] = {"method": m, "object_index": ep.object_index}
+            row["goal_index"] = ep.goal_index
+            try:
+                if m == "oracle":
+                    grasp, start = ep.manipulation_point.copy(), ep.start_state
+                    select_s = 0.0
+                else:
+                    selection: MPSelection = selectors[m].select(ep.mp_inputs())
+                    select_s = time.perf_counter() - t
+                    raw = selection.raw_point
+                    grasp, start = grasp_from_rest(world, ep, selection.point)
+            except RuntimeError as exc:  # no reachable candidate near the chosen point
+                world.set_state(ep.rest_state)
+                rest = resample_cloud(ep.initial.cloud, cfg.servo.cloud_points)
+                cm = chamfer_mm(goal, rest)
+                row.update(
+                    mp_error_mm=float(np.linalg.norm(raw - ep.manipulation_point) * 1000),
+                    raw_mp_error_mm=float(np.linalg.norm(raw - ep.manipulation_point) * 1000),
+                    initial_chamfer_mm=cm,
+                    final_chamfer_mm=cm,
+                    final_chamfer_paper=chamfer_paper(goal, rest),
+                    success=False,
+                    steps=0,
+                    stop_reason="grasp_failed",
+                    error=str(exc),
+                    select_seconds=time.perf_counter() - t,
+                )
+                rows.append(row)
+                bar.update(1)
+                continue
+            world.set_state(start)
+            if oracle is not None:
+                oracle.target = grasp + (ep.goal_tool_position - ep.manipulation_point)
+            rec = servo.run(ep.goal_cloud)
+            summary = rec.summary()
+            row.update(
+                mp_error_mm=float(np.linalg.norm(grasp - ep.manipulation_point) * 1000),
+                raw_mp_error_mm=float(np.linalg.norm(raw - ep.manipulation_point) * 1000),
+                initial_chamfer_mm=summary["initial_chamfer_mm"],
+                final_chamfer_mm=summary["final_chamfer_mm"],
+                final_chamfer_paper=summary["final_chamfer_paper"],
+                success=bool(summary["success"]),
+                steps=summary["steps"],
+                stop_reason=summary["stop_reason"],
+                select_seconds=select_s,
+                oracle_point=ep.manipulation_point.tolist(),
+                grasp_point=grasp.tolist(),
+            )
+            rows.append(row)
+            bar.update(1)
+            bar.set_postfix(method=m, final_mm=f"{row['final_chamfer_mm']:.1f}")
+    bar.close()
+    world.close()
+    results = {
+        "methods": summarize_methods(rows, methods),
+        "method_notes": notes,
+        "policy": source,
+        "shape": cfg.shape,
+        "stiffness_kpa": cfg.stiffness,
+        "inside": cfg.inside,
+        "seed": cfg.seed,
+        "objects": n_obj,
+        "goals_per_object": n_goals,
+        "success": f"the servo loop's rule: chamfer_paper < {cfg.servo.success_chamfer_paper}",
+        "metric_note": "chamfer_mm: symmetric mean, mm, 1024 FPS points; mp_error_mm: distance "
+        "of the grasped point to the point that generated the goal",
+        "episodes": rows,
+        "wall_seconds": time.perf_counter() - t_all,
+    }
+    atomic_write_text(cfg.out / "results.json", json.dumps(results, indent=2) + "\n")
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(EPISODE_FIELDS), extrasaction="ignore")
+    w.writeheader()
+    w.writerows(rows)
+    atomic_write_text(cfg.out / "results.csv", buf.getvalue())
+    for key, label, name in (
+        ("final_chamfer_mm", "final chamfer_mm (symmetric, 1024 pts)", "final_chamfer_by_method"),
+        ("mp_error_mm", "grasp distance to the oracle point (mm)", "mp_error_by_method"),
+    ):
+        groups = {m: [r[key] for r in rows if r["method"] == m] for m in methods}
+        box_plot(groups, label, f"{cfg.shape} {cfg.stiffness} kPa", cfg.out / f"{name}.png")
+    return results
+
+
+def main_evaluate(argv: list[str] | None = None) -> dict[str, Any]:
+    """CLI entry (`deformernet evaluate mp ...`)."""
+    import tyro
+
+    cfg = tyro.cli(
+        MPEvalConfig, args=argv, prog="deformernet evaluate mp", description=MPEvalConfig.__doc__
+    )
+    res = run_mp_evaluation(cfg)
+
+    def fmt(x: float | None) -> str:
+        return "-" if x is None else f"{x:.2f}"
+
+    for m, v in res["methods"].items():
+        print(
+            f"{m:10s} n={v['episodes']:3d}  success {fmt(v['success_rate'])}  "
+            f"final chamfer_mm {fmt(v['median_final_chamfer_mm'])}  "
+            f"grasp error {fmt(v['median_mp_error_mm'])} mm"
+        )
+    print(
+        f"wrote {cfg.out}/results.json, results.csv, final_chamfer_by_method.png, "
+        "mp_error_by_method.png"
+    )
+    return res
+
+
+# -- select-mp -----------------------------------------------------------------------------------
+
+
+@dataclass
+class SelectMPConfig:
+    """Choose where to grasp from an initial and a goal cloud file; print JSON, draw a PNG."""
+
+    initial: Path
+    """Initial (un-deformed) object cloud file (.ply .pcd .npz .bag ...), world frame."""
+    goal: Path
+    """Goal cloud file, same frame."""
+    checkpoint: Path | None = None
+    """Keypoint model (train-keypoints run), or with --method regression a train-mp-regressor
+    run; default: the keypoint model shipped for --shape/--stiffness."""
+    method: Literal["keypoint", "regression"] = "keypoint"
+    fixed_side: str | None = None
+    """Region of the initial cloud that must not be grasped: 'y<-0.05', 'x>0.1' (metres) or
+    'ymin:25%' (that share of the extent at the low end of y); comma-separated for several."""
+    shape: str = "box"
+    stiffness: int = 5
+    top_m: int | None = None
+    picture: Path | None = Path("select_mp.png")
+    """PNG of both clouds, the keypoints, their displacements and the chosen point (None: none)."""
+    camera_position: tuple[float, float, float] | None = None
+    """Camera used to organize the clouds for the keypoint model (default: the training camera
+    recorded in the checkpoint)."""
+    camera_target: tuple[float, float, float] | None = None
+    camera_fovy: float | None = None
+    topic: str | None = None
+    """PointCloud2 topic when a file is a ROS bag."""
+    index: int = 0
+
+
+def _read(path: Path, name: str, cfg: SelectMPConfig) -> np.ndarray:
+    from deformernet.geometry.io import read_cloud
+
+    try:
+        return read_cloud(path, topic=cfg.topic, index=cfg.index).points
+    except FileNotFoundError as exc:
+        raise FileNotFoundError(f"{name}: {exc}") from exc
+
+
+def select_from_files(cfg: SelectMPConfig) -> tuple[MPSelection, MPInputs]:
+    """Read the files, build the candidates, run the chosen selector."""
+    initial = _read(cfg.initial, "initial", cfg)
+    goal = _read(cfg.goal, "goal", cfg)
+    candidates = candidates_from_cloud(initial, cfg.fixed_side)
+    inputs = MPInputs(initial_cloud=initial, goal_cloud=goal, candidates=candidates)
+    if cfg.method == "regression":
+        if cfg.checkpoint is None:
+            raise FileNotFoundError("--method regression: pass --checkpoint REGRESSOR_RUN")
+        return load_regression_selector(cfg.checkpoint).select(inputs), inputs
+    ckpt = cfg.checkpoint or shipped_keypoint_checkpoint(cfg.shape, cfg.stiffness)
+    if ckpt is None:
+        raise FileNotFoundError(
+            f"no keypoint model ships for {cfg.shape} {cfg.stiffness} kPa; train one with "
+            "`deformernet train-keypoints` and pass --checkpoint RUN"
+        )
+    sel = load_keypoint_selector(ckpt, cfg.top_m)
+    if cfg.camera_position or cfg.camera_target or cfg.camera_fovy:
+        base = sel.view or PinholeView()
+        sel.view = PinholeView(
+            position=tuple(cfg.camera_position or base.position),
+            target=tuple(cfg.camera_target or base.target),
+            fovy=float(cfg.camera_fovy or base.fovy),
+            width=base.width,
+            height=base.height,
+        )
+    return sel.select(inputs), inputs
+
+
+def plot_selection(path: Path, inputs: MPInputs, selection: MPSelection) -> Path:
+    """Both clouds, the keypoints and their displacements (top M in black), the chosen point.
+
+    Three panels: an oblique 3D view, the top view (x, y) and the side view (y, z).
+    """
+    plt = _plt()
+    a = np.asarray(inputs.initial_cloud)
+    b = np.asarray(inputs.goal_cloud)
+    d = selection.details
+    has_kp = "keypoints_initial" in d
+    if has_kp:
+        ka, kb = np.asarray(d["keypoints_initial"]), np.asarray(d["keypoints_goal"])
+        top = np.asarray(d["selected_keypoints"], dtype=int)
+    p = selection.point
+    fig = plt.figure(figsize=(15, 5))
+    ax = fig.add_subplot(1, 3, 1, projection="3d")
+    ax.scatter(*a.T, s=2, c="0.5", alpha=0.5, label="initial cloud")
+    ax.scatter(*b.T, s=2, c="tab:red", alpha=0.4, label="goal cloud")
+    if has_kp:
+        ax.scatter(*ka.T, s=14, c="tab:blue", label="keypoints (initial)")
+        ax.scatter(*kb.T, s=14, c="tab:orange", label="keypoints (goal)")
+        disp = kb - ka
+        ax.quiver(*ka.T, *disp.T, color="tab:blue", alpha=0.4, linewidth=0.6)
+        ax.quiver(*ka[top].T, *disp[top].T, color="k", linewidth=1.5, label="top-M moves")
+    ax.scatter(*p, s=200, c="gold", edgecolors="k", marker="*", label="chosen point")
+    pts = np.concatenate([a, b])
+    mid, half = (pts.max(0) + pts.min(0)) / 2, (pts.max(0) - pts.min(0)).max() / 2
+    ax.set_xlim(mid[0] - half, mid[0] + half)
+    ax.set_ylim(mid[1] - half, mid[1] + half)
+    ax.set_zlim(mid[2] - half, mid[2] + half)
+    ax.view_init(elev=25, azim=-60)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+    ax.set_title("3D")
+    ax.legend(loc="upper left", fontsize=7)
+    for k, (i, j, name) in enumerate(((0, 1, "top view (x, y)"), (1, 2, "side view (y, z)")), 2):
+        ax2 = fig.add_subplot(1, 3, k)
+        ax2.scatter(a[:, i], a[:, j], s=2, c="0.5", alpha=0.5)
+        ax2.scatter(b[:, i], b[:, j], s=2, c="tab:red", alpha=0.4)
+        if has_kp:
+            ax2.scatter(ka[:, i], ka[:, j], s=14, c="tab:blue")
+            ax2.scatter(kb[:, i], kb[:, j], s=14, c="tab:orange")
+            for q in range(len(ka)):
+                bold = q in set(top.tolist())
+                ax2.annotate(
+                    "",
+                    xy=(kb[q, i], kb[q, j]),
+                    xytext=(ka[q, i], ka[q, j]),
+                    arrowprops={
+                        "arrowstyle": "->",
+                        "color": "k" if bold else "tab:blue",
+                        "alpha": 1.0 if bold else 0.35,
+                        "lw": 1.5 if bold else 0.6,
+                    },
+                )
+        ax2.scatter([p[i]], [p[j]], s=260, c="gold", edgecolors="k", marker="*", zorder=5)
+        ax2.set_aspect("equal", adjustable="datalim")
+        ax2.set_xlabel("xyz"[i] + " (m)")
+        ax2.set_ylabel("xyz"[j] + " (m)")
+        ax2.set_title(name)
+    fig.suptitle(
+        f"manipulation point ({selection.method}): "
+        f"[{p[0] * 1000:.1f}, {p[1] * 1000:.1f}, {p[2] * 1000:.1f}] mm"
+        + (f"; {len(ka)} keypoints, top {len(top)} (black) averaged" if has_kp else "")
+    )
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def main_select(argv: list[str] | None = None) -> dict[str, Any]:
+    """CLI entry (`deformernet select-mp ...`): the point as JSON on stdout."""
+    import tyro
+
+    cfg = tyro.cli(
+        SelectMPConfig, args=argv, prog="deformernet select-mp", description=SelectMPConfig.__doc__
+    )
+    selection, inputs = select_from_files(cfg)
+    out = selection.to_dict()
+    out["manipulation_point_mm"] = [1000 * float(x) for x in selection.point]
+    out["candidates"] = int(len(inputs.candidates))
+    out["fixed_side"] = cfg.fixed_side
+    if cfg.picture is not None:
+        out["picture"] = str(plot_selection(cfg.picture, inputs, selection))
+    print(json.dumps(out))
+    return out
+
+
+__all__ = [
+    "DisplacementOracle",
+    "MPEvalConfig",
+    "SelectMPConfig",
+    "main_evaluate",
+    "main_select",
+    "plot_selection",
+    "run_mp_evaluation",
+    "select_from_files",
+    "summarize_methods",
+]

@@ -1,0 +1,462 @@
+"""`deformernet train-keypoints`: the Transporter keypoint network on a generated dataset.
+
+    deformernet train-keypoints --data DATA --out RUN [--model.num-keypoints 200] [--epochs 30]
+
+Training pairs are the dataset's (checkpoint, goal) pairs of organized clouds (64 x 64 x 3, one
+trajectory's views of one object), source and target swapped with probability `swap` so that
+both directions of a motion are seen. The split is by (object, manipulation point) pair, so a
+validation object is never seen in training. The loss is the transport reconstruction MSE on
+the normalised 4-channel images; "copy-source" (predict the target by the source image) is
+logged next to it as the yardstick.
+
+A run folder holds `best/` and `last/` (each `model.safetensors` + `config.json`, written
+atomically, no pickle), `metrics.csv` and `resolved_config.json`. config.json also records the
+camera the data was rendered with, so `select-mp` can organize clouds read from files.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from deformernet.config import atomic_write_text, from_dict, save_resolved_config, to_dict
+from deformernet.models.keypoints import (
+    KeypointConfig,
+    KeypointNet,
+    PinholeView,
+    normalisation_from_images,
+)
+
+FORMAT = "deformernet-keypoints"
+FORMAT_VERSION = 1
+MODEL_FILE = "model.safetensors"
+CONFIG_FILE = "config.json"
+CSV_FIELDS = (
+    "epoch",
+    "lr",
+    "train_loss",
+    "val_loss",
+    "val_copy_source_loss",
+    "val_loss_over_copy_source",
+    "val_mp_error_mm",
+    "val_random_mp_error_mm",
+    "epoch_time_s",
+)
+
+
+@dataclass
+class KeypointTrainConfig:
+    """Train the unsupervised keypoint (Transporter) network on organized-cloud pairs."""
+
+    data: Path
+    """dataset folder written by `deformernet generate` (with organized clouds)"""
+    out: Path
+    """run folder: best/, last/, metrics.csv, resolved_config.json"""
+    model: KeypointConfig = field(default_factory=KeypointConfig)
+    """architecture; `center`/`scale` are replaced by statistics of the training images"""
+    epochs: int = 30
+    batch_size: int = 16
+    lr: float = 1e-3
+    lr_step_epochs: int = 20
+    lr_gamma: float = 0.1
+    val_fraction: float = 0.1
+    """share of the (object, manipulation point) pairs held out for validation"""
+    swap: float = 0.5
+    """probability of swapping source and target of a training pair"""
+    seed: int = 0
+    threads: int | None = None
+    """torch CPU threads; default: torch's choice"""
+    device: str = "cpu"
+    max_steps_per_epoch: int | None = None
+    """cap on optimizer steps per epoch (quick experiments)"""
+    max_val_pairs: int | None = 512
+    """validation uses at most this many pairs (evenly spaced; None = all)"""
+    normalisation_images: int = 256
+    """training images used for the xyz normalisation statistics"""
+    fixed_fraction: float = 0.25
+    """for the validation grasp error: the share of the initial cloud's y extent at the fixed
+    (-y) end that is not graspable (the data's `grasp_free_fraction`)"""
+    max_val_goals: int = 64
+    """validation (initial, goal) views on which the heuristic's grasp error is measured"""
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.epochs < 1 or self.batch_size < 1:
+            raise ValueError("epochs and batch_size must be >= 1")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction: must be in [0, 1), got {self.val_fraction}")
+        if not 0.0 <= self.swap <= 1.0:
+            raise ValueError(f"swap: must be in [0, 1], got {self.swap}")
+        if self.lr <= 0 or self.lr_gamma <= 0 or self.lr_step_epochs < 1:
+            raise ValueError("lr and lr_gamma must be positive and lr_step_epochs >= 1")
+
+
+# -- checkpoint folders ------------------------------------------------------------------------
+
+
+def save_keypoint_checkpoint(
+    directory: str | os.PathLike[str], model: KeypointNet, info: dict[str, Any] | None = None
+) -> Path:
+    """Write model.safetensors + config.json atomically (the DeformerNet checkpoint scheme)."""
+    from deformernet.training.checkpoint import _replace_dir, _save_tensors
+
+    target = Path(directory)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.parent / f".{target.name}.tmp-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    try:
+        _save_tensors(
+            tmp / MODEL_FILE,
+            model.state_dict(),
+            {"format": FORMAT, "format_version": str(FORMAT_VERSION)},
+        )
+        config = {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "model": "KeypointNet",
+            "architecture": to_dict(model.cfg),
+            "parameters": model.num_parameters,
+            **dict(info or {}),
+        }
+        atomic_write_text(tmp / CONFIG_FILE, json.dumps(to_dict(config), indent=2) + "\n")
+        for f in tmp.iterdir():
+            f.chmod(0o644)
+        tmp.chmod(0o755)
+        _replace_dir(tmp, target)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return target
+
+
+def resolve_run_dir(path: str | os.PathLike[str]) -> Path:
+    """A model folder from itself, its files, or a run folder (then its best/)."""
+    from deformernet.training.checkpoint import resolve_checkpoint_dir
+
+    p = Path(path)
+    if p.is_dir() and not (p / MODEL_FILE).is_file() and (p / "best").is_dir():
+        p = p / "best"
+    return resolve_checkpoint_dir(p)
+
+
+def load_keypoint_model(
+    path: str | os.PathLike[str], device: str | torch.device = "cpu"
+) -> tuple[KeypointNet, dict[str, Any]]:
+    """Rebuild a KeypointNet from a checkpoint folder; damaged or foreign files raise ValueError."""
+    from deformernet.config import load_json
+    from deformernet.training.checkpoint import _load_tensors
+
+    directory = resolve_run_dir(path)
+    cfg_path = directory / CONFIG_FILE
+    config = load_json(cfg_path)
+    if not isinstance(config, dict) or config.get("format") != FORMAT:
+        raise ValueError(f"{cfg_path}: not a keypoint-model config (no format '{FORMAT}')")
+    try:
+        arch = from_dict(KeypointConfig, config["architecture"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{cfg_path}: bad architecture entry ({exc})") from exc
+    model = KeypointNet(arch)
+    tensors, meta = _load_tensors(directory / MODEL_FILE)
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"{directory / MODEL_FILE}: not a keypoint-model weights file")
+    expected = model.state_dict()
+    if set(expected) != set(tensors) or any(
+        tensors[k].shape != v.shape for k, v in expected.items()
+    ):
+        raise ValueError(f"{directory / MODEL_FILE}: weights do not match the architecture")
+    for k, v in tensors.items():
+        if v.is_floating_point() and not torch.isfinite(v).all():
+            raise ValueError(f"{directory / MODEL_FILE}: {k} contains NaN or infinity")
+    model.load_state_dict({k: v.to(expected[k].dtype) for k, v in tensors.items()})
+    return model.to(device).eval(), config
+
+
+def camera_view(config: dict[str, Any]) -> PinholeView | None:
+    """The training camera recorded in a keypoint checkpoint's config.json (None if absent)."""
+    cam = config.get("camera")
+    if not isinstance(cam, dict):
+        return None
+    keys = ("position", "target", "fovy", "width", "height")
+    return PinholeView(**{k: (tuple(cam[k]) if k in keys[:2] else cam[k]) for k in keys})
+
+
+# -- data --------------------------------------------------------------------------------------
+
+
+class OrganizedPairs(Dataset):
+    """(source, target) organized images of a PairDataset's rows; nothing else is read."""
+
+    def __init__(self, pairs: Any) -> None:
+        self.store = pairs.store
+        self.rows = np.asarray(pairs.rows)[:, :3]
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        ci, row, goal = (int(x) for x in self.rows[i])
+        read = self.store.read
+        return {
+            "source": torch.from_numpy(np.ascontiguousarray(read(ci, "organized", row))).float(),
+            "target": torch.from_numpy(np.ascontiguousarray(read(ci, "organized", goal))).float(),
+        }
+
+
+def _camera_from_meta(meta: dict[str, Any]) -> dict[str, Any] | None:
+    try:
+        cam = meta["config"]["world"]["scene"]["camera"]
+    except (KeyError, TypeError):
+        return None
+    return {k: cam[k] for k in ("position", "target", "fovy", "width", "height") if k in cam}
+
+
+def _subset_evenly(n: int, limit: int | None) -> list[int]:
+    if limit is None or n <= limit:
+        return list(range(n))
+    return np.unique(np.linspace(0, n - 1, limit).round().astype(int)).tolist()
+
+
+@torch.no_grad()
+def _validate(model: KeypointNet, loader: DataLoader, device: torch.device) -> dict[str, float]:
+    model.eval()
+    total, copy, n = 0.0, 0.0, 0
+    for batch in loader:
+        s, t = batch["source"].to(device), batch["target"].to(device)
+        out = model(s, t)
+        b = s.shape[0]
+        total += float(out.loss) * b
+        copy += float(torch.nn.functional.mse_loss(model.preprocess(s), out.target_input)) * b
+        n += b
+    model.train()
+    if n == 0:
+        return {}
+    return {
+        "val_loss": total / n,
+        "val_copy_source_loss": copy / n,
+        "val_loss_over_copy_source": (total / n) / max(copy / n, 1e-12),
+    }
+
+
+@dataclass
+class _GraspCase:
+    initial_cloud: np.ndarray
+    goal_cloud: np.ndarray
+    initial_organized: np.ndarray
+    goal_organized: np.ndarray
+    candidates: np.ndarray
+    point: np.ndarray
+
+
+def grasp_cases(pairs: Any, fixed_fraction: float, limit: int) -> list[_GraspCase]:
+    """Validation cases for the heuristic: each held-out pair's initial view (first checkpoint
+    of its first trajectory) with each trajectory's final view, and the stored grasp point."""
+    from deformernet.control.manipulation_point import candidates_from_cloud
+    from deformernet.training.mp_regressor import read_manipulation_point
+
+    store = pairs.store
+    chunks = sorted({int(c) for c in np.asarray(pairs.rows)[:, 0]})
+    cases: list[_GraspCase] = []
+    for ci in chunks:
+        c = store.chunks[ci]
+        first = int(c.traj_start[int(np.argmin(c.traj_index))])
+        cloud = store.read(ci, "cloud", first)
+        cand = candidates_from_cloud(cloud, f"ymin:{100 * fixed_fraction:g}%")
+        init = store.read(ci, "organized", first)
+        mp = read_manipulation_point(c.path)
+        for end in (c.traj_start + c.traj_count - 1).tolist():
+            goal_cloud = store.read(ci, "cloud", int(end))
+            goal_org = store.read(ci, "organized", int(end))
+            cases.append(_GraspCase(cloud, goal_cloud, init, goal_org, cand, mp))
+    if len(cases) > limit:
+        keep = np.unique(np.linspace(0, len(cases) - 1, limit).round().astype(int))
+        cases = [cases[i] for i in keep]
+    return cases
+
+
+def grasp_errors(model: KeypointNet, cases: list[_GraspCase], seed: int = 0) -> dict[str, float]:
+    """Mean distance (mm) of the heuristic's snapped point, and of a random candidate, to the
+    stored grasp: whether the keypoints are useful for the task, not just for reconstruction."""
+    from deformernet.control.manipulation_point import KeypointSelector, MPInputs
+
+    if not cases:
+        return {}
+    was = model.training
+    sel = KeypointSelector(model)
+    rng = np.random.default_rng(seed)
+    err, rnd = [], []
+    for c in cases:
+        inputs = MPInputs(
+            c.initial_cloud, c.goal_cloud, c.candidates, c.initial_organized, c.goal_organized
+        )
+        err.append(np.linalg.norm(sel.select(inputs).point - c.point))
+        rnd.append(np.linalg.norm(c.candidates[rng.integers(len(c.candidates))] - c.point))
+    model.train(was)
+    return {
+        "val_mp_error_mm": float(np.mean(err) * 1000),
+        "val_random_mp_error_mm": float(np.mean(rnd) * 1000),
+    }
+
+
+def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=CSV_FIELDS)
+        w.writeheader()
+        w.writerows(rows)
+    os.replace(tmp, path)
+
+
+def train_keypoints(cfg: KeypointTrainConfig) -> Path:
+    """Train per `cfg`; returns the run folder (best/ and last/ inside)."""
+    from deformernet.data.dataset import open_organized_datasets
+
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
+    run = Path(cfg.out)
+    if (run / "last").exists():
+        raise FileExistsError(f"{run}: already holds a keypoint run; choose another --out")
+    train_pairs, val_pairs, summary = open_organized_datasets(
+        cfg.data, cfg.val_fraction, cfg.seed, split_by="pair"
+    )
+    train_set, val_set = OrganizedPairs(train_pairs), OrganizedPairs(val_pairs)
+    if len(train_set) == 0:
+        raise ValueError(f"--data {cfg.data}: the training split is empty")
+    rng = np.random.default_rng(cfg.seed)
+    picks = rng.choice(len(train_set), min(cfg.normalisation_images, len(train_set)), False)
+    center, scale = normalisation_from_images(
+        np.stack([train_set[int(i)]["source"].numpy() for i in picks])
+    )
+    arch = dataclasses.replace(cfg.model, center=center, scale=scale)
+    size = train_pairs.store.organized_size
+    if size != arch.image_size:
+        raise ValueError(
+            f"--data {cfg.data}: organized images are {size}x{size}, the model expects "
+            f"{arch.image_size} (set --model.image-size {size})"
+        )
+    run.mkdir(parents=True, exist_ok=True)
+    save_resolved_config(run, cfg)
+    torch.manual_seed(cfg.seed)
+    device = torch.device(cfg.device)
+    model = KeypointNet(arch).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.StepLR(opt, cfg.lr_step_epochs, gamma=cfg.lr_gamma)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    loader = DataLoader(train_set, batch_size=cfg.batch_size, shuffle=True, generator=gen)
+    val_loader = DataLoader(
+        torch.utils.data.Subset(val_set, _subset_evenly(len(val_set), cfg.max_val_pairs)),
+        batch_size=cfg.batch_size,
+    )
+    cases = grasp_cases(val_pairs, cfg.fixed_fraction, cfg.max_val_goals) if len(val_set) else []
+    info_base = {
+        "camera": _camera_from_meta(train_pairs.store.meta),
+        "inputs": {
+            "units": "m",
+            "organized": f"{arch.image_size}x{arch.image_size}x3, zero off the object",
+        },
+        "data": {k: v for k, v in summary.items() if k != "generate_config"},
+        "train_config": to_dict(cfg),
+    }
+    from tqdm import tqdm
+
+    rows: list[dict[str, Any]] = []
+    best = math.inf
+    swap_rng = np.random.default_rng([cfg.seed, 1])
+    for epoch in range(cfg.epochs):
+        t0 = time.perf_counter()
+        lr = opt.param_groups[0]["lr"]
+        n_steps = len(loader)
+        if cfg.max_steps_per_epoch is not None:
+            n_steps = min(n_steps, cfg.max_steps_per_epoch)
+        bar = tqdm(total=n_steps, desc=f"epoch {epoch + 1}", disable=not cfg.progress, leave=False)
+        loss_sum, seen = 0.0, 0
+        for step, batch in enumerate(loader):
+            if step >= n_steps:
+                break
+            s, t = batch["source"], batch["target"]
+            flip = torch.from_numpy(swap_rng.random(len(s)) < cfg.swap)
+            s, t = (
+                torch.where(flip[:, None, None, None], t, s),
+                torch.where(flip[:, None, None, None], s, t),
+            )
+            out = model(s.to(device), t.to(device))
+            opt.zero_grad(set_to_none=True)
+            out.loss.backward()
+            opt.step()
+            loss = float(out.loss.detach())
+            if not math.isfinite(loss):
+                raise FloatingPointError(f"epoch {epoch + 1} step {step}: loss is {loss}")
+            loss_sum += loss * len(s)
+            seen += len(s)
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss:.4g}")
+        bar.close()
+        sched.step()
+        train_loss = loss_sum / max(seen, 1)
+        metrics = _validate(model, val_loader, device)
+        metrics.update(grasp_errors(model, cases, cfg.seed))
+        row = {
+            "epoch": epoch + 1,
+            "lr": lr,
+            "train_loss": train_loss,
+            **{k: metrics.get(k, "") for k in CSV_FIELDS if k.startswith("val_")},
+            "epoch_time_s": round(time.perf_counter() - t0, 3),
+        }
+        info = {**info_base, "epoch": epoch + 1, "metrics": {"train_loss": train_loss, **metrics}}
+        score = metrics.get("val_loss", train_loss)
+        if score < best:
+            best = score
+            save_keypoint_checkpoint(run / "best", model, info)
+        save_keypoint_checkpoint(run / "last", model, info)
+        rows.append(row)
+        _write_csv(run / "metrics.csv", rows)
+        val_txt = (
+            f" val {metrics['val_loss']:.4g} (copy-source {metrics['val_copy_source_loss']:.4g}),"
+            f" grasp error {metrics.get('val_mp_error_mm', float('nan')):.1f} mm (random "
+            f"{metrics.get('val_random_mp_error_mm', float('nan')):.1f})"
+            if metrics
+            else ""
+        )
+        print(f"epoch {epoch + 1}/{cfg.epochs}: train {train_loss:.4g}{val_txt}", file=sys.stderr)
+    return run
+
+
+def main(argv: Sequence[str] | None = None) -> Path:
+    """CLI entry (`deformernet train-keypoints ...`)."""
+    import tyro
+
+    cfg = tyro.cli(
+        KeypointTrainConfig,
+        args=list(argv) if argv is not None else None,
+        prog="deformernet train-keypoints",
+        description=KeypointTrainConfig.__doc__,
+    )
+    run = train_keypoints(cfg)
+    print(f"wrote {run}/best, {run}/last, {run}/metrics.csv")
+    return run
+
+
+__all__ = [
+    "KeypointTrainConfig",
+    "camera_view",
+    "load_keypoint_model",
+    "main",
+    "resolve_run_dir",
+    "save_keypoint_checkpoint",
+    "train_keypoints",
+]

@@ -1,0 +1,342 @@
+"""`deformernet train-mp-regressor`: regress the manipulation point from (initial, goal) clouds.
+
+    deformernet train-mp-regressor --data DATA --out RUN [--epochs 60]
+
+The network is DeformerNet itself (shared PointConv encoder, head on goal - initial features)
+with its 3 outputs read as the manipulation point minus the initial cloud's centroid, in mm
+(the original's `DeformerNetManiPoint` idea; the centroid offset keeps the target translation
+invariant). MSE loss, Adam.
+
+Training examples, per (object, manipulation point) pair of the dataset: the *initial* cloud is
+the first checkpoint of the pair's first trajectory (the settled object just grasped, before
+any motion: the only un-deformed view a pair stores), and every later checkpoint of every one
+of the pair's trajectories is a *goal* (each is a shape that grasping this point produced;
+`--goals final` keeps only the trajectories' final shapes). The label is the pair's stored
+`grasp/manipulation_point`. The split is by pair, so validation objects are unseen.
+
+Output: `best/`, `last/` (DeformerNet checkpoint folders with `role:
+manipulation-point-regressor` in config.json), `metrics.csv`, `resolved_config.json`.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import h5py
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from deformernet.config import save_resolved_config, to_dict
+from deformernet.control.manipulation_point import REGRESSOR_ROLE
+from deformernet.models.deformernet import DeformerNet, DeformerNetConfig
+
+CSV_FIELDS = (
+    "epoch",
+    "lr",
+    "train_mse_mm2",
+    "val_mean_error_mm",
+    "val_snapped_error_mm",
+    "val_mean_offset_baseline_mm",
+    "epoch_time_s",
+)
+
+
+@dataclass
+class MPRegressorTrainConfig:
+    """Train the manipulation-point regressor on (initial cloud, goal cloud) -> point."""
+
+    data: Path
+    """dataset folder written by `deformernet generate`"""
+    out: Path
+    """run folder: best/, last/, metrics.csv, resolved_config.json"""
+    goals: Literal["all", "final"] = "all"
+    """goal clouds: every later checkpoint of the pair, or only trajectory-final shapes"""
+    model: DeformerNetConfig = field(default_factory=DeformerNetConfig)
+    epochs: int = 60
+    batch_size: int = 32
+    lr: float = 1e-3
+    lr_step_epochs: int = 25
+    lr_gamma: float = 0.1
+    val_fraction: float = 0.1
+    """share of the (object, manipulation point) pairs held out"""
+    seed: int = 0
+    label_scale: float = 1000.0
+    """metres -> loss units (1000: millimetres)"""
+    threads: int | None = None
+    device: str = "cpu"
+    max_steps_per_epoch: int | None = None
+    max_val_examples: int | None = 512
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.epochs < 1 or self.batch_size < 1:
+            raise ValueError("epochs and batch_size must be >= 1")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction: must be in [0, 1), got {self.val_fraction}")
+        if self.model.out_dim != 3:
+            raise ValueError("model.out_dim: the regressor outputs a 3D point (out_dim 3)")
+        if self.lr <= 0 or self.label_scale <= 0:
+            raise ValueError("lr and label_scale must be positive")
+
+
+def read_manipulation_point(path: str | os.PathLike[str]) -> np.ndarray:
+    """A chunk's stored `grasp/manipulation_point` (3,), checked; errors name the file."""
+    try:
+        with h5py.File(path, "r") as f:
+            mp = np.asarray(f["grasp/manipulation_point"][()], dtype=np.float64).reshape(-1)
+    except (OSError, KeyError) as exc:
+        raise ValueError(f"{path}: no readable grasp/manipulation_point ({exc})") from exc
+    if mp.shape != (3,) or not np.isfinite(mp).all():
+        raise ValueError(f"{path}: grasp/manipulation_point is {mp.tolist()}, not a 3D point")
+    return mp
+
+
+class ManipulationPointPairs(Dataset):
+    """Items {"cloud": initial (P, 3), "goal": (P, 3), "dx": point - centroid(initial) (3,)}.
+
+    The `dx` key lets the trainer's geometry cache and collate function serve it unchanged.
+    """
+
+    def __init__(self, store: Any, pairs: Sequence[int] | None = None, goals: str = "all") -> None:
+        if goals not in ("all", "final"):
+            raise ValueError(f"goals: 'all' or 'final', got {goals!r}")
+        self.store = store
+        wanted = None if pairs is None else {int(p) for p in pairs}
+        self.examples: list[tuple[int, int, int]] = []  # (chunk, initial row, goal row)
+        self.points: dict[int, np.ndarray] = {}
+        for ci, c in enumerate(store.chunks):
+            if wanted is not None and c.pair_index not in wanted:
+                continue
+            first = int(np.argmin(c.traj_index))
+            initial = int(c.traj_start[first])
+            ends = set((c.traj_start + c.traj_count - 1).tolist())
+            rows = sorted(ends) if goals == "final" else range(c.n_checkpoints)
+            self.points[ci] = read_manipulation_point(c.path)
+            self.examples += [(ci, initial, int(r)) for r in rows if int(r) != initial]
+        self._centroid: dict[int, np.ndarray] = {}
+
+    def __len__(self) -> int:
+        return len(self.examples)
+
+    def _initial(self, ci: int, row: int) -> np.ndarray:
+        return np.ascontiguousarray(self.store.read(ci, "cloud", row), dtype=np.float32)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        ci, row, goal = self.examples[i]
+        initial = self._initial(ci, row)
+        centroid = initial.astype(np.float64).mean(axis=0)
+        label = (self.points[ci] - centroid).astype(np.float32)
+        return {
+            "cloud": torch.from_numpy(initial),
+            "goal": torch.from_numpy(
+                np.ascontiguousarray(self.store.read(ci, "cloud", goal), dtype=np.float32)
+            ),
+            "dx": torch.from_numpy(label),
+        }
+
+
+def open_mp_datasets(
+    path: str | os.PathLike[str], val_fraction: float, seed: int, goals: str = "all"
+) -> tuple[ManipulationPointPairs, ManipulationPointPairs, dict[str, Any]]:
+    """(train, val, summary), split by pair with the dataset layer's seeded shuffle."""
+    from deformernet.data.dataset import TrajectoryStore, split_trajectories
+
+    store = TrajectoryStore(path)
+    pairs = np.array(sorted(c.pair_index for c in store.chunks), dtype=np.int64)
+    train_p, val_p = split_trajectories(pairs, val_fraction, seed)
+    train = ManipulationPointPairs(store, train_p.tolist(), goals)
+    val = ManipulationPointPairs(store, val_p.tolist(), goals)
+    summary = {
+        "path": str(store.root),
+        "goals": goals,
+        "initial": "first checkpoint of each pair's first trajectory (un-deformed, grasped)",
+        "label": "grasp/manipulation_point - centroid(initial cloud), metres",
+        "pairs": {"train": len(train_p), "val": len(val_p)},
+        "examples": {"train": len(train), "val": len(val)},
+        "val_pairs": val_p.tolist(),
+        "seed": int(seed),
+        "shape": store.meta.get("config", {}).get("shape"),
+        "stiffness_kpa": store.meta.get("config", {}).get("stiffness"),
+    }
+    return train, val, summary
+
+
+@torch.no_grad()
+def _validate(
+    model: DeformerNet,
+    loader: DataLoader,
+    scale: float,
+    mean_offset: torch.Tensor,
+    device: torch.device,
+) -> dict[str, float]:
+    """Mean 3D error (mm) raw, snapped to the initial cloud, and of the mean-offset baseline."""
+    model.eval()
+    err, snapped, base, n = 0.0, 0.0, 0.0, 0
+    for batch in loader:
+        b = {k: (v.to(device) if hasattr(v, "to") else v) for k, v in batch.items()}
+        pred = model(b["cloud"], b["goal"], b.get("cloud_geometry"), b.get("goal_geometry"))
+        target = b["dx"] * scale
+        err += float((pred - target).norm(dim=-1).sum())
+        base += float((mean_offset.to(device) - target).norm(dim=-1).sum())
+        centroid = b["cloud"].double().mean(dim=1, keepdim=True)
+        point = centroid[:, 0] + pred.double() / scale
+        nearest = (b["cloud"].double() - point[:, None]).norm(dim=-1).argmin(dim=1)
+        snap = b["cloud"].double()[torch.arange(len(point)), nearest]
+        truth = centroid[:, 0] + b["dx"].double()
+        snapped += float((snap - truth).norm(dim=-1).sum()) * 1000.0
+        n += len(target)
+    model.train()
+    if n == 0:
+        return {}
+    unit = 1000.0 / scale  # loss units -> mm
+    return {
+        "val_mean_error_mm": err / n * unit,
+        "val_snapped_error_mm": snapped / n,
+        "val_mean_offset_baseline_mm": base / n * unit,
+    }
+
+
+def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=CSV_FIELDS)
+        w.writeheader()
+        w.writerows(rows)
+    os.replace(tmp, path)
+
+
+def train_mp_regressor(cfg: MPRegressorTrainConfig) -> Path:
+    """Train per `cfg`; returns the run folder (best/ and last/ inside)."""
+    from torch.utils.data import Subset
+
+    from deformernet.training.checkpoint import save_checkpoint
+    from deformernet.training.precompute import GeometryCache, collate_pairs
+
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
+    run = Path(cfg.out)
+    if (run / "last").exists():
+        raise FileExistsError(f"{run}: already holds a regressor run; choose another --out")
+    train_set, val_set, summary = open_mp_datasets(cfg.data, cfg.val_fraction, cfg.seed, cfg.goals)
+    if len(train_set) == 0:
+        raise ValueError(f"--data {cfg.data}: the training split has no examples")
+    run.mkdir(parents=True, exist_ok=True)
+    save_resolved_config(run, cfg)
+    torch.manual_seed(cfg.seed)
+    device = torch.device(cfg.device)
+    model = DeformerNet(cfg.model).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.StepLR(opt, cfg.lr_step_epochs, gamma=cfg.lr_gamma)
+    enc = cfg.model.encoder
+    train_cache = GeometryCache(train_set, enc)
+    n_val = len(val_set)
+    val_idx = list(range(n_val))
+    if cfg.max_val_examples is not None and n_val > cfg.max_val_examples:
+        val_idx = np.unique(np.linspace(0, n_val - 1, cfg.max_val_examples).round()).tolist()
+    val_cache = GeometryCache(Subset(val_set, [int(i) for i in val_idx]), enc)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    loader = DataLoader(
+        train_cache,
+        batch_size=cfg.batch_size,
+        shuffle=True,
+        generator=gen,
+        collate_fn=collate_pairs,
+    )
+    val_loader = DataLoader(val_cache, batch_size=cfg.batch_size, collate_fn=collate_pairs)
+    picks = range(0, len(train_set), max(1, len(train_set) // 512))
+    mean_offset = torch.stack([train_set[i]["dx"].double() for i in picks]).mean(0)
+    mean_offset_units = (mean_offset * cfg.label_scale).float()
+    info_base = {
+        "role": REGRESSOR_ROLE,
+        "labels": {
+            "quantity": "manipulation point - centroid(initial cloud)",
+            "units": "mm",
+            "scale_from_metres": cfg.label_scale,
+        },
+        "inputs": {"units": "m", "num_points": enc.num_points, "order": "(initial, goal)"},
+        "data": summary,
+        "train_config": to_dict(cfg),
+    }
+    from tqdm import tqdm
+
+    rows: list[dict[str, Any]] = []
+    best = math.inf
+    for epoch in range(cfg.epochs):
+        t0 = time.perf_counter()
+        lr = opt.param_groups[0]["lr"]
+        n_steps = len(loader)
+        if cfg.max_steps_per_epoch is not None:
+            n_steps = min(n_steps, cfg.max_steps_per_epoch)
+        bar = tqdm(total=n_steps, desc=f"epoch {epoch + 1}", disable=not cfg.progress, leave=False)
+        sse, seen = 0.0, 0
+        for step, batch in enumerate(loader):
+            if step >= n_steps:
+                break
+            b = {k: (v.to(device) if hasattr(v, "to") else v) for k, v in batch.items()}
+            pred = model(b["cloud"], b["goal"], b["cloud_geometry"], b["goal_geometry"])
+            loss = (pred - b["dx"] * cfg.label_scale).square().mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            value = float(loss.detach())
+            if not math.isfinite(value):
+                raise FloatingPointError(f"epoch {epoch + 1} step {step}: loss is {value}")
+            sse += value * len(pred)
+            seen += len(pred)
+            bar.update(1)
+        bar.close()
+        sched.step()
+        train_mse = sse / max(seen, 1)
+        metrics = _validate(model, val_loader, cfg.label_scale, mean_offset_units, device)
+        row = {
+            "epoch": epoch + 1,
+            "lr": lr,
+            "train_mse_mm2": train_mse,
+            **{k: metrics.get(k, "") for k in CSV_FIELDS if k.startswith("val_")},
+            "epoch_time_s": round(time.perf_counter() - t0, 3),
+        }
+        info = {**info_base, "epoch": epoch + 1, "metrics": {"train_mse_mm2": train_mse, **metrics}}
+        score = metrics.get("val_mean_error_mm", train_mse)
+        if score < best:
+            best = score
+            save_checkpoint(run / "best", model, info)
+        save_checkpoint(run / "last", model, info)
+        rows.append(row)
+        _write_csv(run / "metrics.csv", rows)
+        txt = f" val error {metrics['val_mean_error_mm']:.2f} mm" if metrics else ""
+        print(f"epoch {epoch + 1}/{cfg.epochs}: train {train_mse:.4g} mm^2{txt}", file=sys.stderr)
+    return run
+
+
+def main(argv: Sequence[str] | None = None) -> Path:
+    """CLI entry (`deformernet train-mp-regressor ...`)."""
+    import tyro
+
+    cfg = tyro.cli(
+        MPRegressorTrainConfig,
+        args=list(argv) if argv is not None else None,
+        prog="deformernet train-mp-regressor",
+        description=MPRegressorTrainConfig.__doc__,
+    )
+    run = train_mp_regressor(cfg)
+    print(f"wrote {run}/best, {run}/last, {run}/metrics.csv")
+    return run
+
+
+__all__ = [
+    "ManipulationPointPairs",
+    "MPRegressorTrainConfig",
+    "main",
+    "open_mp_datasets",
+    "read_manipulation_point",
+    "train_mp_regressor",
+]

@@ -1,0 +1,229 @@
+"""Transporter keypoints on organized clouds: outputs, training signal, 3D lookup, I/O, errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from deformernet.models.keypoints import (
+    KeypointConfig,
+    KeypointNet,
+    PinholeView,
+    check_organized,
+    keypoint_positions,
+    object_mask,
+    organize_cloud,
+    pool_to_size,
+)
+from deformernet.training.keypoints import (
+    load_keypoint_model,
+    main,
+    save_keypoint_checkpoint,
+)
+
+torch.set_num_threads(1)
+VIEW = PinholeView()
+TINY = {"num_keypoints": 6, "image_size": 32, "widths": (8, 16), "center": (0.0, 0.0, 0.03)}
+
+
+def box_top(rng: np.random.Generator, lift: float = 0.0, n: int = 6000) -> np.ndarray:
+    """Dense points of a box's top and front faces; the free end (y > 0.03) bends up by `lift`."""
+    top = np.column_stack(
+        [rng.uniform(-0.04, 0.04, n), rng.uniform(-0.07, 0.07, n), np.full(n, 0.035)]
+    )
+    front = np.column_stack(
+        [
+            rng.uniform(-0.04, 0.04, n // 3),
+            np.full(n // 3, -0.07),
+            rng.uniform(0.005, 0.035, n // 3),
+        ]
+    )
+    pts = np.concatenate([top, front])
+    t = np.clip((pts[:, 1] - 0.03) / 0.04, 0, 1)
+    pts[:, 2] += lift * t
+    return pts
+
+
+def synthetic_pairs(n: int, size: int = 32, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    rng = np.random.default_rng(seed)
+    src, tgt = [], []
+    for _ in range(n):
+        src.append(organize_cloud(box_top(rng), VIEW, size))
+        tgt.append(organize_cloud(box_top(rng, lift=rng.uniform(0.02, 0.05)), VIEW, size))
+    return torch.from_numpy(np.stack(src)), torch.from_numpy(np.stack(tgt))
+
+
+def test_keypoints_are_finite_and_inside_the_image() -> None:
+    torch.manual_seed(0)
+    net = KeypointNet(KeypointConfig(**TINY, scale=0.05))
+    src, tgt = synthetic_pairs(3)
+    s = net.cfg.image_size
+    for scale_weights in (1.0, 200.0):  # 200: saturated softmax, one-hot heatmaps
+        with torch.no_grad():
+            net.heatmap_head.weight.mul_(scale_weights)
+            uv = net.keypoints(src)
+        assert uv.shape == (3, 6, 2)
+        assert torch.isfinite(uv).all()
+        assert (uv >= 0).all() and (uv <= s - 1).all()
+    uv, xyz = net.detect(src[0].numpy())
+    pts = src[0].numpy()[object_mask(src[0].numpy())]
+    assert np.isfinite(xyz).all() and xyz.shape == (6, 3)
+    assert (xyz >= pts.min(0) - 1e-6).all() and (xyz <= pts.max(0) + 1e-6).all()
+    out = net(src, tgt)
+    assert out.reconstruction.shape == (3, 4, s, s) and torch.isfinite(out.loss)
+
+
+def test_transport_loss_decreases_on_a_tiny_batch() -> None:
+    torch.manual_seed(0)
+    src, tgt = synthetic_pairs(4, seed=1)
+    net = KeypointNet(KeypointConfig(**TINY, scale=0.05))
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    head0 = net.heatmap_head.weight.detach().clone()
+    losses = []
+    for _ in range(30):
+        out = net(src, tgt)
+        opt.zero_grad()
+        out.loss.backward()
+        opt.step()
+        losses.append(float(out.loss.detach()))
+    assert np.isfinite(losses).all()
+    assert np.mean(losses[-3:]) < 0.5 * losses[0], losses
+    # The loss reaches the keypoints: the heatmap head learned too (through the transport).
+    assert (net.heatmap_head.weight - head0).abs().max() > 1e-3
+
+
+def test_keypoint_positions_bilinear_and_nearest_object_pixel() -> None:
+    img = np.zeros((8, 8, 3), np.float32)
+    rows, cols = np.mgrid[2:6, 2:6]
+    img[2:6, 2:6] = np.stack([cols * 0.01, rows * 0.02, np.full(cols.shape, 0.5)], -1)
+    uv = np.array([[3.25, 4.5], [0.0, 0.0], [7.0, 3.0]])
+    xyz = keypoint_positions(img, uv)
+    np.testing.assert_allclose(xyz[0], [0.0325, 0.09, 0.5], atol=1e-6)  # exact: linear field
+    np.testing.assert_allclose(xyz[1], img[2, 2], atol=1e-6)  # nearest object pixel
+    np.testing.assert_allclose(xyz[2], img[3, 5], atol=1e-6)
+    # At the object's edge only the object neighbours count (never the zeros around it).
+    edge = keypoint_positions(img, np.array([[5.5, 3.0]]))[0]
+    np.testing.assert_allclose(edge, img[3, 5], atol=1e-6)
+
+
+def test_pooling_matches_the_dataset_and_the_camera_is_reproduced(tmp_path, monkeypatch) -> None:
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes MUJOCO_LOG.TXT into the working directory
+    from deformernet.data.trajectories import pool_organized
+    from deformernet.sim.objects import sample_object
+    from deformernet.sim.world import SimWorld
+
+    world = SimWorld()
+    obs = world.reset(sample_object("box", 5, True, np.random.default_rng(0), 150), 0)
+    world.close()
+    pooled = pool_organized(obs.organized, 64)
+    np.testing.assert_array_equal(pool_to_size(obs.organized, 64), pooled)
+    # Re-organizing the cloud through the recorded pinhole camera gives the same image.
+    for cloud in (obs.raw_cloud, obs.cloud):
+        mine = organize_cloud(cloud, VIEW, 64)
+        a, b = object_mask(pooled), object_mask(mine)
+        iou = (a & b).sum() / (a | b).sum()
+        assert iou > 0.8, iou
+        assert np.abs(pooled[a & b] - mine[a & b]).mean() < 0.003
+
+
+def test_bad_inputs_fail_clearly() -> None:
+    with pytest.raises(ValueError, match="NaN"):
+        check_organized(np.full((4, 4, 3), np.nan))
+    with pytest.raises(ValueError, match=r"\(H, W, 3\)"):
+        check_organized(np.zeros((4, 4)))
+    with pytest.raises(ValueError, match="no pixel is on the object"):
+        check_organized(np.zeros((4, 4, 3)))
+    net = KeypointNet(KeypointConfig(**TINY))
+    with pytest.raises(ValueError, match=r"expected \[B, 32, 32, 3\]"):
+        net.keypoints(torch.zeros(1, 30, 30, 3))
+    bad = torch.zeros(1, 32, 32, 3)
+    bad[0, 3, 3, 0] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        net.keypoints(bad)
+    with pytest.raises(ValueError, match="cannot be pooled"):
+        net.detect(np.ones((50, 50, 3)))
+    with pytest.raises(ValueError, match="uv"):
+        keypoint_positions(np.ones((4, 4, 3)), np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="non-empty"):
+        organize_cloud(np.zeros((0, 3)), VIEW)
+    with pytest.raises(ValueError, match="NaN"):
+        organize_cloud(np.array([[0.0, np.nan, 0.0]]), VIEW)
+    with pytest.raises(ValueError, match="inside the camera"):
+        organize_cloud(np.array([[5.0, 5.0, -3.0]]), VIEW)
+    with pytest.raises(ValueError, match="divisible"):
+        KeypointConfig(image_size=30, widths=(8, 16, 32))
+    with pytest.raises(ValueError, match="num_keypoints"):
+        KeypointConfig(num_keypoints=0)
+
+
+def test_checkpoint_round_trip_and_damaged_files(tmp_path: Path) -> None:
+    torch.manual_seed(3)
+    net = KeypointNet(KeypointConfig(**TINY, scale=0.05))
+    save_keypoint_checkpoint(tmp_path / "kp", net, {"camera": {"fovy": 55.0}})
+    loaded, config = load_keypoint_model(tmp_path / "kp")
+    src, _ = synthetic_pairs(1)
+    with torch.no_grad():
+        torch.testing.assert_close(loaded.keypoints(src), net.eval().keypoints(src))
+    assert config["format"] == "deformernet-keypoints" and config["camera"]["fovy"] == 55.0
+    with pytest.raises(FileNotFoundError, match="nope"):
+        load_keypoint_model(tmp_path / "nope")
+    weights = tmp_path / "kp" / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[:100])
+    with pytest.raises(ValueError, match="safetensors"):
+        load_keypoint_model(tmp_path / "kp")
+    cfg = tmp_path / "kp" / "config.json"
+    cfg.write_text(json.dumps({"format": "something-else"}))
+    with pytest.raises(ValueError, match="not a keypoint-model config"):
+        load_keypoint_model(tmp_path / "kp")
+
+
+@pytest.fixture(scope="module")
+def ds(tmp_path_factory) -> Path:
+    from deformernet.data.config import GenerateConfig
+    from deformernet.data.generate import run_generate
+    from deformernet.sim.world import WorldConfig
+
+    root = tmp_path_factory.mktemp("kp_ds")
+    cfg = GenerateConfig(
+        out=root / "box5",
+        pairs=2,
+        targets=2,
+        target_vertices=150,
+        displacement_scale=0.5,
+        organized_size=32,
+        workers=1,
+        progress=False,
+        world=WorldConfig(hold_time=0.2, settle_time=0.5),
+    )
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(root)
+        return run_generate(cfg)
+
+
+def test_train_keypoints_command(ds: Path, tmp_path: Path, capsys) -> None:
+    run = tmp_path / "kp_run"
+    args = ["--data", str(ds), "--out", str(run), "--epochs", "2", "--batch-size", "4"]
+    args += ["--model.image-size", "32", "--model.widths", "8", "16"]
+    args += ["--model.num-keypoints", "5", "--val-fraction", "0.5", "--no-progress"]
+    main(args)
+    assert "wrote" in capsys.readouterr().out
+    config = json.loads((run / "best" / "config.json").read_text())
+    assert config["architecture"]["num_keypoints"] == 5
+    assert config["camera"]["fovy"] == 55.0 and config["camera"]["width"] == 256
+    assert 0.0 < config["architecture"]["scale"] < 1.0  # set from the data, not the default
+    assert config["data"]["split_by"] == "pair"
+    # The grasp error of the heuristic on held-out views is measured next to the loss.
+    m = config["metrics"]
+    assert m["val_mp_error_mm"] >= 0 and m["val_random_mp_error_mm"] > 0
+    rows = (run / "metrics.csv").read_text().strip().splitlines()
+    assert len(rows) == 3 and rows[0].startswith("epoch,lr,train_loss,val_loss")
+    model, _ = load_keypoint_model(run)  # a run folder resolves to its best/
+    assert model.cfg.image_size == 32
+    with pytest.raises(FileExistsError, match="already holds"):
+        main(args)
+    with pytest.raises(ValueError, match="image-size"):
+        main(["--data", str(ds), "--out", str(tmp_path / "other"), "--no-progress"])
