@@ -92,7 +92,7 @@ def test_segmentation_recovers_the_object_from_a_cluttered_scene(seed):
     kept_labels = lab[res.indices]
     assert (kept_labels == CLAMP).sum() == 0 and (kept_labels == OUTLIER).sum() <= 2
     assert res.removed["dark"] >= 0.9 * (lab == CLAMP).sum()
-    assert res.skipped == ["crop"]
+    assert res.skipped == ["crop", "grey"]
     np.testing.assert_array_equal(res.points, pts[res.indices])
     np.testing.assert_array_equal(res.colors, col[res.indices])
     # Same input, same output (RANSAC is seeded).

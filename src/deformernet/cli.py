@@ -56,6 +56,21 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
         "main_evaluate",
         "oracle vs keypoint vs regression vs random grasp selection on the same goals",
     ),
+    "train-fpfh": (
+        "deformernet.baselines.fpfh",
+        "main_train_fpfh",
+        "train the Hu et al. 2019 FPFH + PCA + MLP baseline on a DeformerNet dataset",
+    ),
+    "train-rl": (
+        "deformernet.baselines.rl",
+        "main_train_rl",
+        "train the PPO + hindsight-relabelling baseline (DeformerNet-encoder actor/critic)",
+    ),
+    "evaluate baselines": (
+        "deformernet.baselines.evaluate",
+        "main",
+        "DeformerNet vs RRT vs PPO+HER vs FPFH on the same goals: success vs tolerance, compute",
+    ),
     "evaluate generalization": (
         "deformernet.evaluation.generalization",
         "main",

@@ -49,6 +49,9 @@ class SegmentationConfig:
     min_intensity: float | None = None
     """With colours: drop points whose luminance (0.299 R + 0.587 G + 0.114 B, in [0, 1]) is
     below this; e.g. 0.2 removes black clamps and a dark instrument. None = off."""
+    min_saturation: float | None = None
+    """With colours: drop grey points (HSV saturation (max - min) / max below this), e.g. a metal
+    instrument shaft; unlike luminance it is not fooled by shadows on a coloured object."""
     outliers: bool = True
     outlier_neighbors: int = 20
     outlier_std_ratio: float = 2.0
@@ -116,6 +119,11 @@ class SegmentationResult:
 
 def _luminance(colors: np.ndarray) -> np.ndarray:
     return colors @ np.array([0.299, 0.587, 0.114])
+
+
+def _saturation(colors: np.ndarray) -> np.ndarray:
+    hi = colors.max(axis=1)
+    return np.divide(hi - colors.min(axis=1), hi, out=np.zeros_like(hi), where=hi > 1e-9)
 
 
 def _check_colors(colors: object, n: int) -> np.ndarray:
@@ -239,6 +247,10 @@ def segment_object(
         keep("dark", _luminance(cols[idx]) >= cfg.min_intensity)
     else:
         skipped.append("dark" if cols is not None else "dark (no colors)")
+    if cfg.min_saturation is not None and cols is not None:
+        keep("grey", _saturation(cols[idx]) >= cfg.min_saturation)
+    else:
+        skipped.append("grey" if cols is not None else "grey (no colors)")
     if cfg.outliers:
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[idx]))
         _, ok = pcd.remove_statistical_outlier(cfg.outlier_neighbors, cfg.outlier_std_ratio)

@@ -57,11 +57,10 @@ def _object_pixels(world) -> np.ndarray:
 
 
 def sim_segmentation_config() -> SegmentationConfig:
-    """Settings for the simulated scene: world frame (table normal +z), no intensity filter (the
-    simulator's shadows make parts of the object as dark as the tool), a looser outlier cut
-    (256 x 256 pixels leave the object's silhouette sparse). Measured on box, cylinder and
-    hemisphere scenes: precision >= 0.986, recall >= 0.974 against the segmentation mask."""
-    return SegmentationConfig(up=(0.0, 0.0, 1.0), outlier_std_ratio=3.0)
+    """Settings for the simulated scene: world frame (table normal +z); the grey instrument shaft
+    is removed by saturation, not intensity (the simulator's shadows make parts of the object as
+    dark as the tool); a looser outlier cut (256 x 256 pixels leave the silhouette sparse)."""
+    return SegmentationConfig(up=(0.0, 0.0, 1.0), outlier_std_ratio=3.0, min_saturation=0.3)
 
 
 class SimSceneCamera:

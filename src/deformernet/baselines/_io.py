@@ -1,0 +1,101 @@
+"""Checkpoint folders of the baseline models: `model.safetensors` + `config.json`, no pickle.
+
+The DeformerNet checkpoint code (`training.checkpoint`) is specific to that one architecture;
+the baselines store other tensors (PCA bases, actor and critic) under their own format tags, so
+a DeformerNet folder given to `--fpfh-checkpoint` (or the other way round) fails clearly.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import save_file
+
+from deformernet.config import load_json, to_dict
+
+MODEL_FILE = "model.safetensors"
+CONFIG_FILE = "config.json"
+
+
+def write_folder(
+    directory: str | os.PathLike[str],
+    tensors: Mapping[str, torch.Tensor],
+    config: Mapping[str, Any],
+    fmt: str,
+) -> Path:
+    """Write tensors and a JSON config to `directory` atomically (temp folder, then rename)."""
+    target = Path(directory)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.parent / f".{target.name}.tmp-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    try:
+        save_file(
+            {k: v.detach().cpu().contiguous() for k, v in tensors.items()},
+            str(tmp / MODEL_FILE),
+            metadata={"format": fmt},
+        )
+        payload = {"format": fmt, **dict(config)}
+        (tmp / CONFIG_FILE).write_text(json.dumps(to_dict(payload), indent=2) + "\n")
+        for f in tmp.iterdir():
+            f.chmod(0o644)
+        old = target.parent / f".{target.name}.old"
+        if old.exists():
+            shutil.rmtree(old)
+        if target.exists():
+            os.replace(target, old)
+        os.replace(tmp, target)
+        if old.exists():
+            shutil.rmtree(old)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return target
+
+
+def resolve_model_dir(path: str | os.PathLike[str]) -> Path:
+    """A model folder from itself, its files, or the run folder holding it as `model/`."""
+    p = Path(path)
+    if p.is_file() and p.name in (MODEL_FILE, CONFIG_FILE):
+        return p.parent
+    if not p.exists():
+        raise FileNotFoundError(f"{p}: no such checkpoint")
+    if p.is_dir() and not (p / CONFIG_FILE).is_file() and (p / "model").is_dir():
+        return p / "model"
+    return p
+
+
+def read_folder(
+    directory: str | os.PathLike[str], fmt: str
+) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """Tensors and config of a folder written by `write_folder` with the same format tag."""
+    p = resolve_model_dir(directory)
+    if not p.is_dir():
+        raise FileNotFoundError(f"{p}: no such checkpoint folder")
+    config = load_json(p / CONFIG_FILE)
+    if not isinstance(config, dict) or config.get("format") != fmt:
+        got = config.get("format") if isinstance(config, dict) else None
+        raise ValueError(f"{p / CONFIG_FILE}: not a {fmt} folder (format {got!r})")
+    path = p / MODEL_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+            tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118
+    except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
+        raise ValueError(f"{path}: not a readable safetensors file ({exc})") from exc
+    if meta.get("format") != fmt:
+        raise ValueError(f"{path}: safetensors file is not a {fmt} file")
+    for k, v in tensors.items():
+        if v.is_floating_point() and not torch.isfinite(v).all():
+            raise ValueError(f"{path}: {k} contains NaN or infinity")
+    return tensors, config

@@ -1,0 +1,534 @@
+"""Hu et al. 2019 baseline: a global FPFH descriptor per cloud, PCA to 30, an MLP on the difference.
+
+Hu, Sun, Pan, Wang, "3-D Deformable Object Manipulation Using Deep Neural Networks" (RA-L 2019)
+describe a deformable object by a fixed-length histogram feature built from FPFH and learn the
+controller from feature differences. As in the DeformerNet paper's comparison:
+
+1. per point: open3d's 33-bin FPFH (normals from a hybrid radius/kNN PCA, turned towards the
+   camera, so the sign is fixed for a partial view);
+2. per cloud: the mean of the per-point FPFH (each of its three 11-bin sub-histograms sums to
+   200 per point in open3d: the neighbours' weighted SPFH, normalised to 100, plus the point's
+   own SPFH; we divide by 200) and, per FPFH bin, a `value_bins`-bin histogram over the points
+   of that bin's value, so the descriptor sees the spread and not only the mean. Both are
+   symmetric functions of the points, so the descriptor does not depend on point order;
+3. PCA to 30 dimensions, fitted with numpy's SVD on the training clouds and stored in the
+   checkpoint;
+4. an MLP on PCA(goal) - PCA(current) (standardised per dimension with training statistics)
+   predicting the tool displacement, trained on exactly the pairs DeformerNet trains on
+   (`open_pair_datasets`, same split and seed), MSE in millimetres;
+5. at run time a `set_goal`/`predict` policy in the same servo loop as DeformerNet.
+
+`fpfh_reference` is a from-scratch numpy FPFH (open3d's formulas: pair features, SPFH, the
+1/d^2-weighted FPFH) used by the tests to check open3d's per-point features on a fixture.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+from torch import nn
+
+from deformernet.baselines._io import read_folder, write_folder
+from deformernet.config import atomic_write_text, from_dict, save_resolved_config, to_dict
+from deformernet.geometry import check_cloud, resample_cloud
+
+FORMAT = "deformernet-fpfh-mlp"
+FPFH_BINS = 33
+SUBHIST = 11
+FPFH_TOTAL = 200.0
+"""Sum of each 11-bin sub-histogram of one point's FPFH in open3d (weighted part + own SPFH)."""
+
+
+@dataclass(frozen=True)
+class DescriptorConfig:
+    """How the per-point FPFH is computed and aggregated into one vector per cloud.
+
+    Radii suit the ~4-5 mm point spacing of a 1024-point partial view of a box (open3d's usual
+    rule of thumb: normals at ~2x, features at ~5x the spacing).
+    """
+
+    normal_radius: float = 0.01
+    normal_max_nn: int = 30
+    feature_radius: float = 0.025
+    feature_max_nn: int = 100
+    value_bins: int = 5
+    """per FPFH bin, a histogram of its value over the points with this many bins"""
+    viewpoint: tuple[float, float, float] = (0.24, -0.27, 0.27)
+    """normals are turned towards this point (the simulated camera's position by default)"""
+    num_points: int = 1024
+    """larger clouds are FPS-resampled to this first (FPFH depends on density)"""
+
+    @property
+    def dim(self) -> int:
+        return FPFH_BINS * (1 + self.value_bins)
+
+
+# -- per-point features -------------------------------------------------------------------------
+def _o3d_cloud(points: np.ndarray, normals: np.ndarray | None = None):
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
+    if normals is not None:
+        pc.normals = o3d.utility.Vector3dVector(np.asarray(normals, np.float64))
+    return pc
+
+
+def estimate_normals(points: np.ndarray, cfg: DescriptorConfig | None = None) -> np.ndarray:
+    """Unit normals (N, 3) by open3d's neighbourhood PCA, oriented towards `cfg.viewpoint`."""
+    import open3d as o3d
+
+    cfg = cfg or DescriptorConfig()
+    pc = _o3d_cloud(points)
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(cfg.normal_radius, cfg.normal_max_nn))
+    pc.orient_normals_towards_camera_location(np.asarray(cfg.viewpoint, dtype=np.float64))
+    return np.asarray(pc.normals).copy()
+
+
+def fpfh_open3d(points: np.ndarray, normals: np.ndarray, radius: float, max_nn: int) -> np.ndarray:
+    """open3d's per-point FPFH (N, 33) with a hybrid radius / max_nn neighbourhood."""
+    import open3d as o3d
+
+    feat = o3d.pipelines.registration.compute_fpfh_feature(
+        _o3d_cloud(points, normals), o3d.geometry.KDTreeSearchParamHybrid(radius, max_nn)
+    )
+    return np.asarray(feat.data).T.copy()
+
+
+def _neighbours(points: np.ndarray, radius: float, max_nn: int) -> tuple[np.ndarray, np.ndarray]:
+    """Up to max_nn nearest points within radius, self first: (index, squared distance), -1 pad."""
+    k = min(max_nn, len(points))
+    dist, idx = cKDTree(points).query(points, k=k, distance_upper_bound=radius)
+    dist = dist.reshape(len(points), k)
+    idx = idx.reshape(len(points), k)
+    missing = ~np.isfinite(dist)
+    idx = np.where(missing, -1, idx)
+    return idx, np.where(missing, np.inf, dist**2)
+
+
+def _pair_features(
+    p1: np.ndarray, n1: np.ndarray, p2: np.ndarray, n2: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rusu's (alpha, phi, theta) Darboux-frame angles of point pairs, open3d's conventions."""
+    dp = p2 - p1
+    d = np.linalg.norm(dp, axis=-1)
+    zero = d == 0.0
+    ds = np.where(zero, 1.0, d)
+    a1 = (n1 * dp).sum(-1) / ds
+    a2 = (n2 * dp).sum(-1) / ds
+    swap = (np.arccos(np.clip(np.abs(a1), 0, 1)) > np.arccos(np.clip(np.abs(a2), 0, 1)))[..., None]
+    m1 = np.where(swap, n2, n1)
+    m2 = np.where(swap, n1, n2)
+    dp = np.where(swap, -dp, dp)
+    theta = np.where(swap[..., 0], -a2, a1)
+    v = np.cross(dp, m1)
+    vn = np.linalg.norm(v, axis=-1)
+    zero |= vn == 0.0
+    v = v / np.where(vn == 0.0, 1.0, vn)[..., None]
+    w = np.cross(m1, v)
+    phi = (v * m2).sum(-1)
+    alpha = np.arctan2((w * m2).sum(-1), (m1 * m2).sum(-1))
+    return tuple(np.where(zero, 0.0, f) for f in (alpha, phi, theta))  # type: ignore[return-value]
+
+
+def fpfh_reference(
+    points: np.ndarray, normals: np.ndarray, radius: float, max_nn: int
+) -> np.ndarray:
+    """From-scratch FPFH (N, 33) in numpy: SPFH of each point's neighbourhood, then the
+    1/d^2-weighted sum of the neighbours' SPFH (each sub-histogram scaled to 100) plus its own.
+
+    Slow-ish and for checking only (tests compare it with `fpfh_open3d`).
+    """
+    p = np.asarray(points, np.float64)
+    nrm = np.asarray(normals, np.float64)
+    n = len(p)
+    idx, d2 = _neighbours(p, radius, max_nn)
+    nb, nbd2 = idx[:, 1:], d2[:, 1:]  # drop self (nearest, distance 0)
+    valid = nb >= 0
+    count = valid.sum(1)
+    safe = np.where(valid, nb, 0)
+    alpha, phi, theta = _pair_features(p[:, None], nrm[:, None], p[safe], nrm[safe])
+    bins = [
+        np.floor(SUBHIST * (alpha + np.pi) / (2 * np.pi)),
+        np.floor(SUBHIST * (phi + 1.0) * 0.5),
+        np.floor(SUBHIST * (theta + 1.0) * 0.5),
+    ]
+    spfh = np.zeros((n, FPFH_BINS))
+    incr = np.where(count > 0, 100.0 / np.maximum(count, 1), 0.0)
+    rows = np.broadcast_to(np.arange(n)[:, None], nb.shape)[valid]
+    for j, b in enumerate(bins):
+        col = np.clip(b, 0, SUBHIST - 1).astype(np.int64)[valid] + SUBHIST * j
+        np.add.at(spfh, (rows, col), np.broadcast_to(incr[:, None], nb.shape)[valid])
+    weights = np.where(valid & (nbd2 > 0), 1.0 / np.where(nbd2 > 0, nbd2, 1.0), 0.0)
+    weighted = np.einsum("nk,nkc->nc", weights, spfh[safe])
+    sums = weighted.reshape(n, 3, SUBHIST).sum(-1, keepdims=True)
+    scale = np.where(sums != 0, 100.0 / np.where(sums != 0, sums, 1.0), 0.0)
+    fpfh = (weighted.reshape(n, 3, SUBHIST) * scale).reshape(n, FPFH_BINS) + spfh
+    return np.where((count > 0)[:, None], fpfh, 0.0)
+
+
+# -- the global descriptor ----------------------------------------------------------------------
+def aggregate_fpfh(features: np.ndarray, value_bins: int) -> np.ndarray:
+    """Per-point FPFH (N, 33) -> mean (33, scaled to sum 1 per sub-histogram) + per-bin value
+    histograms (33 x value_bins, fractions of the points): symmetric in the points."""
+    f = np.asarray(features, np.float64)
+    if f.ndim != 2 or f.shape[1] != FPFH_BINS or len(f) == 0:
+        raise ValueError(f"features: expected (N>0, {FPFH_BINS}), got {f.shape}")
+    mean = f.mean(0) / FPFH_TOTAL
+    which = np.clip(np.floor(f / FPFH_TOTAL * value_bins), 0, value_bins - 1).astype(np.int64)
+    hist = np.zeros((FPFH_BINS, value_bins))
+    np.add.at(hist, (np.broadcast_to(np.arange(FPFH_BINS), f.shape), which), 1.0)
+    return np.concatenate([mean, (hist / len(f)).ravel()])
+
+
+def _prepare(cloud: object, cfg: DescriptorConfig, name: str = "cloud") -> np.ndarray:
+    pts = check_cloud(cloud, name, min_points=16)
+    if len(pts) > cfg.num_points:
+        # Start FPS at the point farthest from the centroid, so the sample is order-free.
+        # Smaller clouds are used as they are: padding by repeats would add zero-distance pairs.
+        start = int(np.argmax(((pts - pts.mean(0)) ** 2).sum(1)))
+        pts = resample_cloud(pts, cfg.num_points, start_index=start)
+    return np.asarray(pts, np.float64)
+
+
+def cloud_descriptor(cloud: object, cfg: DescriptorConfig | None = None) -> np.ndarray:
+    """The global FPFH descriptor (cfg.dim,) of one cloud (metres)."""
+    cfg = cfg or DescriptorConfig()
+    pts = _prepare(cloud, cfg)
+    normals = estimate_normals(pts, cfg)
+    feats = fpfh_open3d(pts, normals, cfg.feature_radius, cfg.feature_max_nn)
+    return aggregate_fpfh(feats, cfg.value_bins)
+
+
+# -- PCA ----------------------------------------------------------------------------------------
+def fit_pca(x: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean (D,), the top-k principal directions (k, D) and their explained variance (k,).
+
+    numpy SVD of the centred data; each direction's sign is fixed (largest loading positive)
+    so that the same data always gives the same basis.
+    """
+    x = np.asarray(x, np.float64)
+    if x.ndim != 2 or len(x) < 2:
+        raise ValueError(f"PCA: need at least 2 descriptors, got shape {x.shape}")
+    k = int(k)
+    if not 0 < k <= min(x.shape):
+        raise ValueError(f"PCA: k={k} must be in 1..{min(x.shape)} (descriptors x dims)")
+    mean = x.mean(0)
+    _, s, vt = np.linalg.svd(x - mean, full_matrices=False)
+    comps = vt[:k]
+    signs = np.sign(comps[np.arange(k), np.abs(comps).argmax(1)])
+    comps = comps * np.where(signs == 0, 1.0, signs)[:, None]
+    return mean, comps, s[:k] ** 2 / (len(x) - 1)
+
+
+# -- the model ----------------------------------------------------------------------------------
+class FpfhMlp(nn.Module):
+    """Standardised PCA-feature difference (pca_dim,) -> displacement (3,) in label units."""
+
+    def __init__(self, pca_dim: int = 30, hidden: Sequence[int] = (128, 64)) -> None:
+        super().__init__()
+        widths = (int(pca_dim), *[int(h) for h in hidden])
+        layers: list[nn.Module] = []
+        for a, b in zip(widths[:-1], widths[1:], strict=True):
+            layers += [nn.Linear(a, b), nn.ReLU()]
+        layers.append(nn.Linear(widths[-1], 3))
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
+
+
+@dataclass
+class FpfhModel:
+    """Everything a run needs: descriptor settings, PCA basis, input scaling and the MLP."""
+
+    descriptor: DescriptorConfig
+    pca_mean: np.ndarray
+    pca_components: np.ndarray
+    input_scale: np.ndarray
+    mlp: FpfhMlp
+    hidden: tuple[int, ...]
+    label_scale: float = 1000.0
+
+    def project(self, descriptors: np.ndarray) -> np.ndarray:
+        return (np.asarray(descriptors, np.float64) - self.pca_mean) @ self.pca_components.T
+
+    def features(self, goal_pca: np.ndarray, current_pca: np.ndarray) -> np.ndarray:
+        return (np.asarray(goal_pca) - np.asarray(current_pca)) / self.input_scale
+
+    @torch.no_grad()
+    def predict_from_pca(self, goal_pca: np.ndarray, current_pca: np.ndarray) -> np.ndarray:
+        x = torch.as_tensor(self.features(goal_pca, current_pca), dtype=torch.float32)
+        out = self.mlp.eval()(x.reshape(-1, x.shape[-1])).double().numpy() / self.label_scale
+        return out.reshape(*np.shape(goal_pca)[:-1], 3)
+
+    def save(self, directory: str | Path, info: dict[str, Any] | None = None) -> Path:
+        tensors = {f"mlp.{k}": v for k, v in self.mlp.state_dict().items()}
+        tensors["pca.mean"] = torch.from_numpy(self.pca_mean.astype(np.float64))
+        tensors["pca.components"] = torch.from_numpy(self.pca_components.astype(np.float64))
+        tensors["input.scale"] = torch.from_numpy(self.input_scale.astype(np.float64))
+        config = {
+            "model": "FpfhMlp",
+            "descriptor": to_dict(self.descriptor),
+            "pca_dim": int(self.pca_components.shape[0]),
+            "hidden": list(self.hidden),
+            "label_scale": self.label_scale,
+            "labels": {"units": "m", "scale_from_metres": self.label_scale},
+            **(info or {}),
+        }
+        return write_folder(directory, tensors, config, FORMAT)
+
+    @classmethod
+    def load(cls, directory: str | Path) -> FpfhModel:
+        tensors, config = read_folder(directory, FORMAT)
+        try:
+            desc = from_dict(DescriptorConfig, config["descriptor"])
+            hidden = tuple(int(h) for h in config["hidden"])
+            pca_dim = int(config["pca_dim"])
+            mlp = FpfhMlp(pca_dim, hidden)
+            mlp.load_state_dict(
+                {k[4:]: v.float() for k, v in tensors.items() if k.startswith("mlp.")}
+            )
+            comps = tensors["pca.components"].double().numpy()
+            mean = tensors["pca.mean"].double().numpy()
+            scale = tensors["input.scale"].double().numpy()
+        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+            raise ValueError(
+                f"{directory}: FPFH checkpoint does not fit its config ({exc})"
+            ) from exc
+        if comps.shape != (pca_dim, desc.dim) or mean.shape != (desc.dim,):
+            raise ValueError(
+                f"{directory}: PCA basis {comps.shape} does not match descriptor dim {desc.dim}"
+            )
+        return cls(desc, mean, comps, scale, mlp.eval(), hidden, float(config["label_scale"]))
+
+
+class FpfhPolicy:
+    """The trained baseline as a servo policy: the goal's descriptor is computed once."""
+
+    def __init__(self, model: FpfhModel) -> None:
+        self.model = model
+        self._goal: np.ndarray | None = None
+
+    def encode(self, cloud: object) -> np.ndarray:
+        return self.model.project(cloud_descriptor(cloud, self.model.descriptor))
+
+    def set_goal(self, goal: object) -> None:
+        self._goal = self.encode(goal)
+
+    def predict(self, current: object) -> np.ndarray:
+        """Tool displacement (3,) in metres towards the goal given to `set_goal`."""
+        if self._goal is None:
+            raise RuntimeError("no goal: call set_goal(goal_cloud) before predict(current)")
+        dx = self.model.predict_from_pca(self._goal, self.encode(current))
+        if not np.isfinite(dx).all():
+            raise FloatingPointError(f"FPFH model output is not finite: {dx.tolist()}")
+        return dx
+
+    def __call__(self, current: object, goal: object) -> np.ndarray:
+        return self.model.predict_from_pca(self.encode(goal), self.encode(current))
+
+
+def load_fpfh_policy(path: str | Path) -> FpfhPolicy:
+    return FpfhPolicy(FpfhModel.load(path))
+
+
+# -- training -----------------------------------------------------------------------------------
+@dataclass
+class FpfhTrainConfig:
+    """Train the Hu et al. 2019 FPFH baseline on a DeformerNet dataset (same pairs and split)."""
+
+    data: str
+    """dataset folder written by `deformernet generate` (the one DeformerNet trained on), or
+    `synthetic:N` for N generated smoke-test pairs (as `deformernet train`)"""
+    out: Path
+    """run folder: model/ (checkpoint), metrics.json, resolved_config.json"""
+    val_fraction: float = 0.1
+    seed: int = 0
+    """split and initialisation seed (the split matches `deformernet train` with the same seed)"""
+    pca_dim: int = 30
+    hidden: tuple[int, ...] = (128, 64)
+    epochs: int = 150
+    batch_size: int = 64
+    lr: float = 1e-3
+    lr_step_epochs: int = 50
+    lr_gamma: float = 0.1
+    label_scale: float = 1000.0
+    """labels (metres) times this for the loss: millimetres, as DeformerNet"""
+    max_pairs: int | None = None
+    """use only the first N training pairs (quick runs); None = all"""
+    descriptor: DescriptorConfig = field(default_factory=DescriptorConfig)
+    threads: int = 1
+    progress: bool = True
+
+
+def _pair_clouds(ds: Any, limit: int | None) -> tuple[list, list, np.ndarray, dict]:
+    """(current keys, goal keys, labels, key -> cloud) with clouds read once per stored row."""
+    from deformernet.data.dataset import PairDataset
+
+    n = len(ds) if limit is None else min(len(ds), int(limit))
+    clouds: dict[Any, np.ndarray] = {}
+    cur_keys, goal_keys = [], []
+    if isinstance(ds, PairDataset):
+        for i in range(n):
+            ci, row, goal = (int(v) for v in ds.rows[i, :3])
+            for key in ((ci, row), (ci, goal)):
+                if key not in clouds:
+                    clouds[key] = np.asarray(ds.store.read(key[0], "cloud", key[1]), np.float64)
+            cur_keys.append((ci, row))
+            goal_keys.append((ci, goal))
+        labels = np.asarray(ds.dx[:n], np.float64)
+    else:
+        labels = np.zeros((n, 3))
+        for i in range(n):
+            item = ds[i]
+            clouds[("c", i)] = np.asarray(item["cloud"], np.float64)
+            clouds[("g", i)] = np.asarray(item["goal"], np.float64)
+            cur_keys.append(("c", i))
+            goal_keys.append(("g", i))
+            labels[i] = np.asarray(item["dx"], np.float64)
+    return cur_keys, goal_keys, labels, clouds
+
+
+def descriptors_of(
+    clouds: dict[Any, np.ndarray], cfg: DescriptorConfig, progress: bool = False
+) -> dict[Any, np.ndarray]:
+    from tqdm import tqdm
+
+    return {
+        k: cloud_descriptor(c, cfg)
+        for k, c in tqdm(clouds.items(), desc="FPFH", disable=not progress, unit="cloud")
+    }
+
+
+def open_data(data: str, val_fraction: float, seed: int) -> tuple[Any, Any, dict[str, Any]]:
+    """The same split `deformernet train` makes: a dataset folder, or `synthetic:N`."""
+    if data.startswith("synthetic:"):
+        from torch.utils.data import Subset
+
+        from deformernet.training.synthetic import SyntheticPairDataset
+
+        try:
+            n = int(data.split(":", 1)[1])
+        except ValueError as exc:
+            raise ValueError(f"--data {data}: expected synthetic:N with an integer N") from exc
+        full = SyntheticPairDataset(n, seed=seed)
+        order = torch.randperm(n, generator=torch.Generator().manual_seed(seed)).tolist()
+        n_val = int(round(val_fraction * n))
+        if val_fraction > 0 and n > 1:
+            n_val = min(max(n_val, 1), n - 1)
+        return Subset(full, order[n_val:]), Subset(full, order[:n_val]), {"data": data}
+    from deformernet.data.dataset import open_pair_datasets
+
+    return open_pair_datasets(data, val_fraction, seed)
+
+
+def train_fpfh(cfg: FpfhTrainConfig) -> dict[str, Any]:
+    """Descriptors -> PCA (training clouds only) -> MLP; returns the metrics written to disk."""
+    torch.set_num_threads(max(1, int(cfg.threads)))
+    torch.manual_seed(cfg.seed)
+    t0 = time.perf_counter()
+    train_ds, val_ds, summary = open_data(str(cfg.data), cfg.val_fraction, cfg.seed)
+    if len(train_ds) < 2:
+        raise ValueError(f"{cfg.data}: need at least 2 training pairs, got {len(train_ds)}")
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    save_resolved_config(cfg.out, cfg)
+    tc, tg, ty, tclouds = _pair_clouds(train_ds, cfg.max_pairs)
+    vc, vg, vy, vclouds = _pair_clouds(val_ds, None)
+    t1 = time.perf_counter()
+    tdesc = descriptors_of(tclouds, cfg.descriptor, cfg.progress)
+    vdesc = descriptors_of(vclouds, cfg.descriptor, cfg.progress)
+    t_desc = time.perf_counter() - t1
+    keys = list(tdesc)
+    mean, comps, var = fit_pca(np.stack([tdesc[k] for k in keys]), cfg.pca_dim)
+
+    def diffs(cur: list, goal: list, desc: dict) -> np.ndarray:
+        if not cur:
+            return np.zeros((0, cfg.pca_dim))
+        pc = (np.stack([desc[k] for k in cur]) - mean) @ comps.T
+        pg = (np.stack([desc[k] for k in goal]) - mean) @ comps.T
+        return pg - pc
+
+    xtr, xva = diffs(tc, tg, tdesc), diffs(vc, vg, vdesc)
+    scale = xtr.std(0)
+    scale = np.where(scale > 1e-12, scale, 1.0)
+    xtr_t = torch.as_tensor(xtr / scale, dtype=torch.float32)
+    ytr_t = torch.as_tensor(ty * cfg.label_scale, dtype=torch.float32)
+    xva_t = torch.as_tensor(xva / scale, dtype=torch.float32)
+    yva_t = torch.as_tensor(vy * cfg.label_scale, dtype=torch.float32)
+    mlp = FpfhMlp(cfg.pca_dim, cfg.hidden)
+    opt = torch.optim.Adam(mlp.parameters(), lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.StepLR(opt, cfg.lr_step_epochs, cfg.lr_gamma)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    history, best, best_state = [], np.inf, None
+
+    def mse(x: torch.Tensor, y: torch.Tensor) -> float:
+        with torch.no_grad():
+            return float(((mlp(x) - y) ** 2).mean()) if len(x) else float("nan")
+
+    for epoch in range(cfg.epochs):
+        mlp.train()
+        perm = torch.randperm(len(xtr_t), generator=gen)
+        for s in range(0, len(perm), cfg.batch_size):
+            b = perm[s : s + cfg.batch_size]
+            loss = ((mlp(xtr_t[b]) - ytr_t[b]) ** 2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        sched.step()
+        mlp.eval()
+        tr, va = mse(xtr_t, ytr_t), mse(xva_t, yva_t)
+        history.append({"epoch": epoch + 1, "train_mse_mm2": tr, "val_mse_mm2": va})
+        score = va if np.isfinite(va) else tr
+        if score < best:
+            best = score
+            best_state = {k: v.clone() for k, v in mlp.state_dict().items()}
+    mlp.load_state_dict(best_state)
+    mlp.eval()
+    model = FpfhModel(cfg.descriptor, mean, comps, scale, mlp, tuple(cfg.hidden), cfg.label_scale)
+    mean_label = ytr_t.mean(0)
+    metrics = {
+        "train_pairs": len(xtr),
+        "val_pairs": len(xva),
+        "clouds": len(tdesc) + len(vdesc),
+        "descriptor_dim": cfg.descriptor.dim,
+        "pca_explained_variance_ratio": float(
+            var.sum() / np.var(np.stack([tdesc[k] for k in keys]), axis=0, ddof=1).sum()
+        ),
+        "best_val_rmse_mm": float(np.sqrt(mse(xva_t, yva_t))),
+        "train_rmse_mm": float(np.sqrt(mse(xtr_t, ytr_t))),
+        "val_rmse_mm_predicting_train_mean": float(torch.sqrt(((yva_t - mean_label) ** 2).mean()))
+        if len(xva)
+        else float("nan"),
+        "descriptor_seconds": t_desc,
+        "descriptor_ms_per_cloud": 1000 * t_desc / max(1, len(tdesc) + len(vdesc)),
+        "seconds": time.perf_counter() - t0,
+        "history": history,
+    }
+    model.save(cfg.out / "model", {"training_data": summary, "metrics": _no_history(metrics)})
+    atomic_write_text(cfg.out / "metrics.json", json.dumps(to_dict(metrics), indent=2) + "\n")
+    return metrics
+
+
+def _no_history(m: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in m.items() if k != "history"}
+
+
+def main_train_fpfh(argv: list[str] | None = None) -> None:
+    import tyro
+
+    cfg = tyro.cli(FpfhTrainConfig, args=argv, description=FpfhTrainConfig.__doc__)
+    m = train_fpfh(cfg)
+    print(
+        f"FPFH baseline: {m['train_pairs']} train / {m['val_pairs']} val pairs, "
+        f"val RMSE {m['best_val_rmse_mm']:.2f} mm (predicting the mean: "
+        f"{m['val_rmse_mm_predicting_train_mean']:.2f} mm), "
+        f"{m['descriptor_ms_per_cloud']:.1f} ms per descriptor; wrote {cfg.out}/model"
+    )
