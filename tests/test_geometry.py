@@ -66,3 +66,10 @@ def test_distance_to_surface_of_a_triangle():
     verts = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], dtype=float)
     d = distance_to_surface(np.array([[0.2, 0.2, 0.5], [2.0, 0.0, 0.0]]), verts, [[0, 1, 2]])
     np.testing.assert_allclose(d, [0.5, 1.0], atol=1e-6)
+
+
+def test_resample_equals_indexing_by_fps():
+    pts = np.random.default_rng(5).random((3000, 3))
+    np.testing.assert_array_equal(
+        resample_cloud(pts, 512), pts[farthest_point_sample(pts, 512)].astype(np.float32)
+    )

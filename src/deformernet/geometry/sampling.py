@@ -32,6 +32,13 @@ def farthest_point_sample(cloud: np.ndarray, n: int, start_index: int = 0) -> np
 
 
 def resample_cloud(cloud: np.ndarray, n: int = 1024, start_index: int = 0) -> np.ndarray:
-    """FPS a cloud to exactly `n` points (float32), the fixed size the network expects."""
+    """FPS a cloud to exactly `n` points (float32), the fixed size the network expects.
+
+    The same points as `cloud[farthest_point_sample(cloud, n)]`, without the index lookup
+    (this runs on every observation).
+    """
     pts = check_cloud(cloud, "cloud")
-    return pts[farthest_point_sample(pts, n, start_index)].astype(np.float32)
+    if n <= 0 or pts.shape[0] <= n:
+        return pts[farthest_point_sample(pts, n, start_index)].astype(np.float32)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    return np.asarray(pcd.farthest_point_down_sample(n, start_index).points, dtype=np.float32)
