@@ -19,6 +19,7 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
 from deformernet.config import load_json, to_dict
+from deformernet.training.checkpoint import replace_dir
 
 MODEL_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
@@ -47,14 +48,7 @@ def write_folder(
         (tmp / CONFIG_FILE).write_text(json.dumps(to_dict(payload), indent=2) + "\n")
         for f in tmp.iterdir():
             f.chmod(0o644)
-        old = target.parent / f".{target.name}.old"
-        if old.exists():
-            shutil.rmtree(old)
-        if target.exists():
-            os.replace(target, old)
-        os.replace(tmp, target)
-        if old.exists():
-            shutil.rmtree(old)
+        replace_dir(tmp, target)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -61,7 +61,7 @@ def _load_tensors(path: Path) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
     return tensors, meta
 
 
-def _replace_dir(tmp: Path, target: Path) -> None:
+def replace_dir(tmp: Path, target: Path) -> None:
     """Swap `tmp` in as `target` with renames (the old folder is kept until the swap is done)."""
     old = target.parent / f".{target.name}.old"
     if old.exists():
@@ -82,7 +82,7 @@ def resolve_checkpoint_dir(path: str | os.PathLike[str]) -> Path:
     if p.is_dir():
         return p
     old = p.parent / f".{p.name}.old"
-    if old.is_dir():  # a crash between the two renames of _replace_dir
+    if old.is_dir():  # a crash between the two renames of replace_dir
         return old
     if p.exists():
         raise ValueError(f"{p}: expected a checkpoint folder or its {MODEL_FILE} / {CONFIG_FILE}")
@@ -134,7 +134,7 @@ def save_checkpoint(
             f.chmod(0o644)
         tmp.chmod(0o755)
         fsync_dir(tmp)
-        _replace_dir(tmp, target)
+        replace_dir(tmp, target)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

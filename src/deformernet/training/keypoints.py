@@ -112,7 +112,7 @@ def save_keypoint_checkpoint(
     directory: str | os.PathLike[str], model: KeypointNet, info: dict[str, Any] | None = None
 ) -> Path:
     """Write model.safetensors + config.json atomically (the DeformerNet checkpoint scheme)."""
-    from deformernet.training.checkpoint import _replace_dir, _save_tensors
+    from deformernet.training.checkpoint import _save_tensors, replace_dir
 
     target = Path(directory)
     target.parent.mkdir(parents=True, exist_ok=True)
@@ -138,7 +138,7 @@ def save_keypoint_checkpoint(
         for f in tmp.iterdir():
             f.chmod(0o644)
         tmp.chmod(0o755)
-        _replace_dir(tmp, target)
+        replace_dir(tmp, target)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
