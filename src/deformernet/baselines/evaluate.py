@@ -27,7 +27,7 @@ from deformernet.baselines._io import resolve_model_dir
 from deformernet.baselines.rrt import JointSpaceRRT, RRTConfig
 from deformernet.baselines.task import BaselineTask, task_episodes
 from deformernet.config import atomic_write_text, save_resolved_config, to_dict
-from deformernet.control.servo import ServoConfig, ShapeServo
+from deformernet.control.servo import ServoConfig, ShapeServo, policy_action
 from deformernet.geometry import chamfer_mm
 from deformernet.robots.sim import SimCamera, SimRobot
 from deformernet.sim.world import SimWorld, WorldConfig
@@ -127,9 +127,7 @@ class TimedPolicy:
     def predict(self, current: Any) -> Any:
         t = time.perf_counter()
         try:
-            if hasattr(self.policy, "predict") and hasattr(self.policy, "set_goal"):
-                return self.policy.predict(current)
-            return self.policy(current, self._goal)
+            return policy_action(self.policy, current, self._goal)
         finally:
             self.seconds += time.perf_counter() - t
 

@@ -42,8 +42,16 @@ from typing import Any, Literal
 
 import numpy as np
 
-from deformernet.control.servo import EpisodeRecord, ServoConfig, ShapeServo
-from deformernet.geometry import check_cloud, resample_cloud
+from deformernet.control.servo import (
+    EpisodeRecord,
+    ServoConfig,
+    ShapeServo,
+    check_policy,
+    encodes_goal,
+    observe_cloud,
+    policy_action,
+)
+from deformernet.geometry import check_cloud
 from deformernet.geometry.validation import check_vector
 from deformernet.robots.interface import Camera, Robot
 
@@ -479,16 +487,14 @@ class _UntilPassed:
 
     def set_goal(self, goal: np.ndarray) -> None:
         self.goal = goal
-        if hasattr(self.policy, "set_goal") and hasattr(self.policy, "predict"):
+        if encodes_goal(self.policy):
             self.policy.set_goal(goal)
 
     def predict(self, current: np.ndarray) -> np.ndarray:
         if fraction_beyond(current, self.plane) >= 1.0:
             self.passed = True
             return np.zeros(3)
-        if hasattr(self.policy, "set_goal") and hasattr(self.policy, "predict"):
-            return self.policy.predict(current)
-        return self.policy(current, self.goal)
+        return policy_action(self.policy, current, self.goal)
 
 
 class Retraction:
@@ -497,17 +503,14 @@ class Retraction:
     def __init__(
         self, policy: Any, robot: Robot, camera: Camera, config: RetractionConfig | None = None
     ) -> None:
-        if not (callable(policy) or hasattr(policy, "predict")):
-            raise TypeError("policy: needs predict(current) with set_goal(goal), or a callable")
-        self.policy = policy
+        self.policy = check_policy(policy)
         self.robot = robot
         self.camera = camera
         self.config = config or RetractionConfig()
         self.config.validate()
 
     def observe(self) -> np.ndarray:
-        raw = check_cloud(self.camera.object_cloud(), "camera cloud", min_points=16)
-        return resample_cloud(raw, self.config.servo.cloud_points)
+        return observe_cloud(self.camera, self.config.servo.cloud_points)
 
     def run(self, plane: Any, fixed_points: np.ndarray | None = None) -> RetractionResult:
         """Retract until no cloud point is on the wrong side of `plane`, or rounds run out."""

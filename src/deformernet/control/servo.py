@@ -71,6 +71,28 @@ class EpisodeRecord:
 PolicyFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
+def check_policy(policy: Any) -> Any:
+    """A policy is an object with `set_goal`/`predict` (goal encoded once) or a callable."""
+    if not (callable(policy) or hasattr(policy, "predict")):
+        raise TypeError("policy: needs predict(current) with set_goal(goal), or a callable")
+    return policy
+
+
+def encodes_goal(policy: Any) -> bool:
+    return hasattr(policy, "set_goal") and hasattr(policy, "predict")
+
+
+def policy_action(policy: Any, current: np.ndarray, goal: np.ndarray | None) -> np.ndarray:
+    """One raw action from either kind of policy (the goal was given to `set_goal` before)."""
+    return policy.predict(current) if encodes_goal(policy) else policy(current, goal)
+
+
+def observe_cloud(camera: Camera, points: int) -> np.ndarray:
+    """The camera's object cloud, validated and FPS'd to the network's size."""
+    raw = check_cloud(camera.object_cloud(), "camera cloud", min_points=16)
+    return resample_cloud(raw, points)
+
+
 class ShapeServo:
     """Run the closed loop with any policy: an object with `set_goal`/`predict` (the goal is
     encoded once) or a plain callable `policy(current, goal) -> dx`."""
@@ -78,19 +100,13 @@ class ShapeServo:
     def __init__(
         self, policy: Any, robot: Robot, camera: Camera, config: ServoConfig | None = None
     ) -> None:
-        if not (callable(policy) or hasattr(policy, "predict")):
-            raise TypeError("policy: needs predict(current) with set_goal(goal), or a callable")
-        self.policy = policy
+        self.policy = check_policy(policy)
         self.robot = robot
         self.camera = camera
         self.config = config or ServoConfig()
 
     def _predict(self, current: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        if hasattr(self.policy, "predict") and hasattr(self.policy, "set_goal"):
-            dx = self.policy.predict(current)
-        else:
-            dx = self.policy(current, goal)
-        dx = np.asarray(dx, dtype=np.float64).reshape(-1)
+        dx = np.asarray(policy_action(self.policy, current, goal), dtype=np.float64).reshape(-1)
         if dx.shape != (3,):
             raise ValueError(f"policy: returned {dx.size} values, expected a 3D displacement")
         if not np.isfinite(dx).all():
@@ -99,8 +115,7 @@ class ShapeServo:
 
     def _observe(self, timings: dict[str, float]) -> np.ndarray:
         t = time.perf_counter()
-        raw = check_cloud(self.camera.object_cloud(), "camera cloud", min_points=16)
-        cloud = resample_cloud(raw, self.config.cloud_points)
+        cloud = observe_cloud(self.camera, self.config.cloud_points)
         timings["observe_s"] += time.perf_counter() - t
         return cloud
 
