@@ -6,7 +6,6 @@ from deformernet.cli import main
 from deformernet.models.zoo import shipped_checkpoint
 
 
-@pytest.mark.skipif(shipped_checkpoint("box", 5) is None, reason="no shipped box model")
 def test_demo_one_goal_end_to_end(tmp_path):
     out = tmp_path / "demo"
     rc = main(["demo", "--goals", "1", "--out", str(out), "--target-vertices", "300"])
@@ -24,13 +23,21 @@ def test_demo_one_goal_end_to_end(tmp_path):
     ):
         assert k in g
     assert g["final_chamfer_mm"] < g["initial_chamfer_mm"]
+    assert g["mp_method"] in ("keypoint", "oracle")
+    assert res["manipulation_point"].startswith(g["mp_method"])
     assert (out / "episode.gif").stat().st_size > 0
     assert (out / "goal_0_before_after.png").stat().st_size > 0
 
 
-def test_shipped_box_model_is_present():
-    """The package ships a box 5 kPa model, so every command has one without training."""
-    path = shipped_checkpoint("box", 5)
-    assert path is not None
+@pytest.mark.parametrize("shape", ["box", "cylinder", "hemisphere"])
+def test_a_model_ships_for_every_primitive(shape):
+    """The package ships a 5 kPa model per primitive, each with its model card."""
+    path = shipped_checkpoint(shape, 5)
+    assert path is not None, f"no {shape} 5 kPa model ships"
     cfg = json.loads((path / "config.json").read_text())
-    assert cfg["model_card"]["training_data"]["trajectories"] > 0
+    card = cfg["model_card"]
+    assert card["object_type"] == f"{shape}_5kpa"
+    assert card["training_data"]["trajectories"] > 0 and card["training_data"]["command"]
+    assert card["training"]["command"] and card["training"]["wall_seconds"] > 0
+    assert f"{shape}_5kpa/inside" in card["evaluation"]["summary"]
+    assert (path / "model.safetensors").stat().st_size < 8 * 2**20

@@ -72,6 +72,48 @@ def test_missing_model_is_a_clear_error(tmp_path):
         run_generalization(cfg)
 
 
+def test_several_object_types_each_get_their_own_model(tmp_path):
+    import pytest
+
+    from deformernet.evaluation.generalization import _checkpoints
+    from deformernet.models.zoo import shipped_checkpoint
+
+    calls = []
+
+    def policy_for(name):
+        def policy(current, goal):
+            calls.append(name)
+            return np.zeros(3)
+
+        return policy
+
+    cfg = GeneralizationConfig(
+        out=tmp_path / "ev", shape=("box", "cylinder"), stiffness=(1, 10), objects_inside=1,
+        objects_outside=0, goals_per_object=1, target_vertices=150,
+        servo=ServoConfig(max_steps=1), mp_method="oracle", progress=False,
+    )  # fmt: skip
+    names = ["box_1kpa", "box_10kpa", "cylinder_1kpa", "cylinder_10kpa"]
+    res = run_generalization(cfg, policies={n: policy_for(n) for n in names})
+    assert [e["object_type"] for e in res["episodes"]] == names
+    assert [e["stiffness_kpa"] for e in res["episodes"]] == [1, 10, 1, 10]
+    assert set(calls) == set(names)
+    assert set(res["summary"]) == {f"{n}/inside" for n in names}
+    # --models-dir: a run folder per type (its best/ is used), shipped models for the rest.
+    run = tmp_path / "models" / "box_1kpa" / "best"
+    run.mkdir(parents=True)
+    paths = _checkpoints(
+        GeneralizationConfig(shape=("box",), stiffness=(1, 5), models_dir=tmp_path / "models"),
+        [("box", 1), ("box", 5)],
+    )
+    assert paths == {"box_1kpa": run, "box_5kpa": shipped_checkpoint("box", 5)}
+    with pytest.raises(ValueError, match="one per object type"):
+        _checkpoints(
+            GeneralizationConfig(stiffness=(1, 5), checkpoint=(run,)), [("box", 1), ("box", 5)]
+        )
+    with pytest.raises(ValueError, match="stiffness"):
+        run_generalization(GeneralizationConfig(out=tmp_path / "x", stiffness=(7,)))
+
+
 def test_servo_video_frames_show_the_goal_in_red(tmp_path):
     from deformernet.evaluation.video import ServoVideoConfig, servo_video
 

@@ -256,3 +256,30 @@ def test_torchrun_two_processes_end_with_identical_weights(tmp_path: Path) -> No
     assert float(rows_ddp[0].split(",")[2]) == pytest.approx(
         float(rows_one[0].split(",")[2]), rel=1e-3
     )
+
+
+def test_init_fine_tunes_from_a_checkpoint_and_adopts_its_architecture(tmp_path: Path) -> None:
+    source = run_training(_cfg(tmp_path / "source", epochs=1))
+    # The run asks for the default (large) architecture, but --init's weights decide it.
+    tuned = run_training(
+        _cfg(tmp_path / "tuned", epochs=1, init=str(source), lr=1e-9, model=DeformerNetConfig())
+    )
+    a, _ = load_checkpoint(source / "best")
+    b, config = load_checkpoint(tuned / "last")
+    assert config["architecture"]["encoder"]["num_points"] == 128
+    diffs = [
+        (va - vb).abs().max().item()
+        for va, vb in zip(a.state_dict().values(), b.state_dict().values(), strict=True)
+        if va.is_floating_point()
+    ]
+    assert max(diffs) < 1e-5  # a 1e-9 learning rate leaves the loaded weights in place
+    moved = run_training(_cfg(tmp_path / "moved", epochs=1, init=str(source), lr=1e-2))
+    c, _ = load_checkpoint(moved / "last")
+    assert any(
+        not torch.equal(va, vc)
+        for va, vc in zip(a.state_dict().values(), c.state_dict().values(), strict=True)
+    )
+    with pytest.raises(FileNotFoundError):
+        run_training(_cfg(tmp_path / "missing", init=str(tmp_path / "nope")))
+    with pytest.raises(ValueError, match="exclude"):
+        _cfg(tmp_path / "both", init=str(source), resume=True)

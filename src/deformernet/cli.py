@@ -36,6 +36,11 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
         "main_train",
         "train DeformerNet on a generated dataset (CPU, GPU, torchrun); safetensors checkpoints",
     ),
+    "evaluate model": (
+        "deformernet.evaluation.model_error",
+        "main",
+        "a checkpoint's displacement error on held-out data vs predicting the mean",
+    ),
     "train-keypoints": (
         "deformernet.training.keypoints",
         "main",

@@ -523,7 +523,7 @@ def rollout_returns(
 # -- the command ----------------------------------------------------------------------------------
 @dataclass
 class TrainRLConfig:
-    """Train the PPO + hindsight-relabelling baseline (tiny by default; see docs/baselines.md)."""
+    """Train the PPO + hindsight-relabelling baseline (see the README, "Baselines")."""
 
     out: Path
     """run folder: model/ (checkpoint), metrics.json, resolved_config.json"""

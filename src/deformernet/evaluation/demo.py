@@ -7,12 +7,14 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import imageio.v3 as iio
 import numpy as np
 from tqdm import tqdm
 
 from deformernet.config import atomic_write_text, save_resolved_config
+from deformernet.control.manipulation_point import resolve_selector
 from deformernet.control.servo import ServoConfig, ShapeServo
 from deformernet.evaluation.episodes import goal_episodes
 from deformernet.evaluation.video import record_episode, write_animation
@@ -33,6 +35,11 @@ class DemoConfig:
     """Model folder; default: the model shipped for the object type."""
     out: Path = Path("demo_out")
     target_vertices: int = 500
+    mp_method: Literal["auto", "oracle", "keypoint", "random"] = "auto"
+    """Where to grasp. auto: the shipped keypoint model's choice from the initial and goal views
+    when one ships for the object type, else the point that generated the goal (oracle)."""
+    keypoint_checkpoint: Path | None = None
+    """Keypoint model for mp_method auto/keypoint; default: the shipped one."""
     servo: ServoConfig = field(default_factory=lambda: ServoConfig(max_steps=10))
     world: WorldConfig = field(default_factory=WorldConfig)
 
@@ -49,6 +56,9 @@ def run_demo(cfg: DemoConfig, policy: object | None = None) -> dict:
 
         path = resolve_checkpoint(cfg.checkpoint, cfg.shape, cfg.stiffness)
         policy, source = load_policy(path), str(path)
+    selector, _, mp_note = resolve_selector(
+        cfg.mp_method, cfg.shape, cfg.stiffness, cfg.keypoint_checkpoint, seed=cfg.seed
+    )
     cfg.out.mkdir(parents=True, exist_ok=True)
     save_resolved_config(cfg.out, cfg)
     world = SimWorld(cfg.world)
@@ -56,7 +66,15 @@ def run_demo(cfg: DemoConfig, policy: object | None = None) -> dict:
     rows = []
     t0 = time.perf_counter()
     episodes = goal_episodes(
-        world, cfg.shape, cfg.stiffness, True, 1, cfg.goals, cfg.seed, cfg.target_vertices
+        world,
+        cfg.shape,
+        cfg.stiffness,
+        True,
+        1,
+        cfg.goals,
+        cfg.seed,
+        cfg.target_vertices,
+        mp_selector=selector,
     )
     for k, ep in enumerate(tqdm(episodes, total=cfg.goals, desc="goals", unit="goal")):
         rec, frames = record_episode(world, servo, ep.goal_cloud)
@@ -67,13 +85,22 @@ def run_demo(cfg: DemoConfig, policy: object | None = None) -> dict:
             cfg.out / f"goal_{k}_before_after.png",
             np.concatenate([frames[0], frames[-1]], axis=1),
         )
-        rows.append({"goal": k, **s, "manipulation_point": ep.manipulation_point.tolist()})
+        rows.append(
+            {
+                "goal": k,
+                **s,
+                "mp_method": ep.mp_method,
+                "manipulation_point": ep.manipulation_point.tolist(),
+                "grasp_point": ep.grasp_point.tolist(),
+                "mp_error_mm": float(np.linalg.norm(ep.grasp_point - ep.manipulation_point) * 1e3),
+            }
+        )
     world.close()
     result = {
         "shape": cfg.shape,
         "stiffness_kpa": cfg.stiffness,
         "checkpoint": source,
-        "manipulation_point": "oracle: the point that generated the goal",
+        "manipulation_point": mp_note,
         "metric_note": "chamfer_mm symmetric mean (mm); chamfer_paper goal->current norm (m), "
         "1024 FPS points",
         "goals": rows,

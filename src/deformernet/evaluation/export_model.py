@@ -30,6 +30,8 @@ class ExportConfig:
     train_command: str = ""
     dest: Path | None = None
     """Default: src/deformernet/assets/models/<shape>_<kpa>kpa in this package."""
+    object_type: str | None = None
+    """Name in the card; default <shape>_<kpa>kpa (e.g. `tissue` for the retraction model)."""
 
 
 def model_card(cfg: ExportConfig) -> dict:
@@ -37,8 +39,9 @@ def model_card(cfg: ExportConfig) -> dict:
     with open(cfg.run / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
     data = best.get("data", {})
+    name = cfg.object_type or f"{cfg.shape}_{cfg.stiffness}kpa"
     card = {
-        "object_type": f"{cfg.shape}_{cfg.stiffness}kpa",
+        "object_type": name,
         "training_data": {
             "command": cfg.data_command,
             "trajectories": sum(data.get("trajectories", {}).values()),
@@ -56,18 +59,35 @@ def model_card(cfg: ExportConfig) -> dict:
             "wall_seconds": round(sum(float(r["epoch_time_s"]) for r in rows), 1),
             "hardware": f"{platform.machine()}, {os.cpu_count()} CPU cores, no GPU",
             "world_size": best.get("world_size"),
+            "initialised_from": best.get("train_config", {}).get("init"),
         },
         "validation": best.get("metrics", {}),
         "weights": "float16 (cast to float32 on load)",
     }
     if cfg.evaluation is not None:
-        res = load_json(cfg.evaluation)
-        card["evaluation"] = {
-            "command": "deformernet evaluate generalization (see README)",
-            "manipulation_point": res.get("manipulation_point"),
-            "summary": res.get("summary", {}),
-        }
+        card["evaluation"] = _evaluation_card(load_json(cfg.evaluation), name)
     return card
+
+
+def _evaluation_card(res: dict, name: str) -> dict:
+    """This type's part of an `evaluate generalization` or `evaluate retraction` results.json."""
+    if "summary" in res:
+        notes = str(res.get("manipulation_point", "")).split("; ")
+        own = [n.removeprefix(f"{name}: ") for n in notes if n.startswith(f"{name}: ")]
+        return {
+            "command": "deformernet evaluate generalization (see README)",
+            "manipulation_point": own[0] if own else "; ".join(notes),
+            "summary": {k: v for k, v in res["summary"].items() if k.startswith(f"{name}/")},
+        }
+    if "success_rate" in res and "planes" in res:
+        return {
+            "command": "deformernet evaluate retraction (see README)",
+            "planes": res["planes"],
+            "success_rate": res["success_rate"],
+            "mean_seconds_per_plane": res.get("mean_seconds_per_plane"),
+            "by_family": res.get("by_family"),
+        }
+    raise ValueError("evaluation: expected a results.json of evaluate generalization/retraction")
 
 
 def export_model(cfg: ExportConfig) -> Path:

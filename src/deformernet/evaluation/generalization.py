@@ -52,10 +52,15 @@ class GeneralizationConfig:
     """Evaluate a checkpoint on goals it has never seen, inside and outside its training range."""
 
     shape: tuple[str, ...] = ("box",)
-    """One or more of box, cylinder, hemisphere (each evaluated with its own model)."""
-    stiffness: int = 5
+    """One or more of box, cylinder, hemisphere (each object type evaluated with its own model)."""
+    stiffness: tuple[int, ...] = (5,)
+    """One or more stiffness classes (kPa: 1, 5, 10); object types are shape x stiffness."""
     checkpoint: tuple[Path, ...] = ()
-    """Model folder per shape (in the same order); empty uses the shipped models."""
+    """Model folder per object type, in shape-major order (box 1, box 5, ..., cylinder 1, ...);
+    empty: --models-dir, else the shipped models."""
+    models_dir: Path | None = None
+    """Folder holding one `<shape>_<k>kpa` model or run folder per object type (types missing
+    there use the shipped model)."""
     out: Path = Path("eval_generalization")
     scale: Literal["default", "paper"] = "default"
     """default: 2 inside + 2 outside objects x 2 goals; paper: 10 + 10 x 10."""
@@ -92,38 +97,60 @@ def _counts(cfg: GeneralizationConfig) -> tuple[int, int, int]:
     return i, o, g
 
 
+def _type_name(shape: str, stiffness: int) -> str:
+    return f"{shape}_{int(stiffness)}kpa"
+
+
+def _checkpoints(cfg: GeneralizationConfig, types: list[tuple[str, int]]) -> dict[str, Path]:
+    """Model folder per object type: --checkpoint (in order), else --models-dir, else shipped."""
+    from deformernet.models.zoo import resolve_checkpoint
+
+    if cfg.checkpoint and len(cfg.checkpoint) != len(types):
+        raise ValueError(
+            f"checkpoint: give one per object type ({len(types)}: "
+            f"{', '.join(_type_name(*t) for t in types)}), got {len(cfg.checkpoint)}"
+        )
+    if cfg.models_dir is not None and not Path(cfg.models_dir).is_dir():
+        raise FileNotFoundError(f"--models-dir {cfg.models_dir}: no such folder")
+    paths = {}
+    for i, (s, k) in enumerate(types):
+        given = cfg.checkpoint[i] if cfg.checkpoint else None
+        if given is None and cfg.models_dir is not None:
+            candidate = Path(cfg.models_dir) / _type_name(s, k)
+            given = candidate if candidate.exists() else None
+        path = resolve_checkpoint(given, s, k)
+        paths[_type_name(s, k)] = path / "best" if (path / "best").is_dir() else path
+    return paths
+
+
 def run_generalization(
     cfg: GeneralizationConfig, policies: dict[str, object] | None = None
 ) -> dict:
     """Run the evaluation; `policies` (shape -> policy) overrides the checkpoints (tests use it)."""
     for s in cfg.shape:
         check_shape(s)
-    check_stiffness_class(cfg.stiffness)
+    for k in cfg.stiffness:
+        check_stiffness_class(k)
+    types = [(s, k) for s in cfg.shape for k in cfg.stiffness]
     n_in, n_out, n_goals = _counts(cfg)
     if policies is None:
         from deformernet.models.policy import load_policy
-        from deformernet.models.zoo import resolve_checkpoint
 
-        if cfg.checkpoint and len(cfg.checkpoint) != len(cfg.shape):
-            raise ValueError(
-                f"checkpoint: give one per shape ({len(cfg.shape)}), got {len(cfg.checkpoint)}"
-            )
-        paths = {
-            s: resolve_checkpoint(cfg.checkpoint[k] if cfg.checkpoint else None, s, cfg.stiffness)
-            for k, s in enumerate(cfg.shape)
-        }
-        policies = {s: load_policy(p) for s, p in paths.items()}
-        sources = {s: str(p) for s, p in paths.items()}
-    else:
-        sources = {s: "injected" for s in policies}
+        paths = _checkpoints(cfg, types)
+        policies = {t: load_policy(p) for t, p in paths.items()}
+        sources = {t: str(p) for t, p in paths.items()}
+    else:  # injected (tests): keyed by object type or by shape
+        policies = {_type_name(s, k): policies.get(_type_name(s, k), policies.get(s))
+                    for s, k in types}  # fmt: skip
+        sources = {t: "injected" for t in policies}
     cfg.out.mkdir(parents=True, exist_ok=True)
     save_resolved_config(cfg.out, cfg)
     selectors, mp_notes = {}, {}
-    for s in cfg.shape:
-        selectors[s], _, mp_notes[s] = resolve_selector(
+    for s, k in types:
+        selectors[_type_name(s, k)], _, mp_notes[_type_name(s, k)] = resolve_selector(
             cfg.mp_method,
             s,
-            cfg.stiffness,
+            k,
             cfg.keypoint_checkpoint,
             cfg.mp_regressor,
             cfg.mp_top_m,
@@ -131,28 +158,29 @@ def run_generalization(
         )
     world = SimWorld(cfg.world)
     episodes: list[dict] = []
-    total = len(cfg.shape) * (n_in + n_out) * n_goals
+    total = len(types) * (n_in + n_out) * n_goals
     bar = tqdm(total=total, desc="episodes", disable=not cfg.progress, unit="ep")
     t_all = time.perf_counter()
-    for shape in cfg.shape:
-        servo = ShapeServo(policies[shape], SimRobot(world), SimCamera(world), cfg.servo)
+    for shape, stiffness in types:
+        name = _type_name(shape, stiffness)
+        servo = ShapeServo(policies[name], SimRobot(world), SimCamera(world), cfg.servo)
         for inside, n_obj in ((True, n_in), (False, n_out)):
             for ep in goal_episodes(
                 world,
                 shape,
-                cfg.stiffness,
+                stiffness,
                 inside,
                 n_obj,
                 n_goals,
                 cfg.seed,
                 cfg.target_vertices,
-                mp_selector=selectors[shape],
+                mp_selector=selectors[name],
             ):
                 rec = servo.run(ep.goal_cloud)
                 row = {
-                    "object_type": f"{shape}_{cfg.stiffness}kpa",
+                    "object_type": name,
                     "shape": shape,
-                    "stiffness_kpa": cfg.stiffness,
+                    "stiffness_kpa": stiffness,
                     "inside": inside,
                     "object_index": ep.object_index,
                     "goal_index": ep.goal_index,
@@ -176,7 +204,7 @@ def run_generalization(
         "metric_note": "chamfer_paper: goal->current norm on 1024 FPS points (m); chamfer_mm: "
         "symmetric mean, mm",
         "manipulation_point": "; ".join(
-            mp_notes[s] if len(cfg.shape) == 1 else f"{s}: {mp_notes[s]}" for s in cfg.shape
+            note if len(types) == 1 else f"{t}: {note}" for t, note in mp_notes.items()
         ),
         "checkpoints": sources,
         "seed": cfg.seed,

@@ -48,6 +48,9 @@ class TrainConfig:
     """DataLoader worker processes (geometry is precomputed, so 0 is usually fastest)"""
     precompute_geometry: bool = True
     """compute every cloud's FPS/kNN/density once before training (else: lazily, cached)"""
+    init: str | None = None
+    """start from this checkpoint's weights (fine-tuning: a new optimizer and schedule); a run
+    folder, its best/ or last/, or `shipped:box_5kpa`; the architecture comes from it"""
     resume: bool = False
     """continue the run in `out` from its last checkpoint (model, optimizer, scheduler, epoch)"""
     tensorboard: bool = True
@@ -70,6 +73,8 @@ class TrainConfig:
             raise ValueError("lr and lr_gamma must be positive and lr_step_epochs >= 1")
         if self.micro_batch is not None and self.micro_batch < 1:
             raise ValueError(f"micro_batch: must be >= 1, got {self.micro_batch}")
+        if self.init is not None and self.resume:
+            raise ValueError("init and resume exclude each other: resume continues its own run")
         if self.label_scale <= 0:
             raise ValueError(f"label_scale: must be positive, got {self.label_scale}")
 

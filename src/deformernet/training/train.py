@@ -288,6 +288,21 @@ def run_training(cfg: TrainConfig) -> Path:
             dist.destroy_process_group()
 
 
+def _initial_model(cfg: TrainConfig) -> DeformerNet:
+    """Weights to fine-tune from; the run adopts their architecture (saved in its config)."""
+    from deformernet.models.zoo import assets_dir
+
+    source = str(cfg.init)
+    if source.startswith("shipped:"):
+        source = str(assets_dir() / "models" / source.removeprefix("shipped:"))
+    path = Path(source)
+    if (path / "best").is_dir():
+        path = path / "best"
+    model, _ = load_checkpoint(path)
+    cfg.model = model.cfg
+    return model
+
+
 def _run(cfg: TrainConfig, ctx: _Dist) -> Path:
     if cfg.batch_size % ctx.world:
         raise ValueError(f"batch_size {cfg.batch_size} is not divisible by {ctx.world} processes")
@@ -307,12 +322,11 @@ def _run(cfg: TrainConfig, ctx: _Dist) -> Path:
             f"{run_dir}: already holds a training run; pass --resume to continue it or choose "
             "another --out"
         )
+    torch.manual_seed(cfg.seed)
+    model = _initial_model(cfg) if cfg.init is not None else DeformerNet(cfg.model)
     if ctx.main:
         run_dir.mkdir(parents=True, exist_ok=True)
         save_resolved_config(run_dir, cfg)
-
-    torch.manual_seed(cfg.seed)
-    model = DeformerNet(cfg.model)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     scheduler = torch.optim.lr_scheduler.StepLR(optimizer, cfg.lr_step_epochs, gamma=cfg.lr_gamma)
     start_epoch, global_step = 0, 0

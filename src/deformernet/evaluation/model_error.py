@@ -1,0 +1,116 @@
+"""`deformernet evaluate model`: a checkpoint's displacement error on data it never saw.
+
+The yardstick is predicting the mean training label (from the checkpoint's own data summary):
+a network that learned nothing scores a ratio of about 1, and the ratio is what the learning
+check bounds. Use a dataset generated with a seed the training data did not use.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+from torch.utils.data import DataLoader
+
+from deformernet.config import save_json, save_resolved_config
+
+
+@dataclass
+class ModelErrorConfig:
+    """Displacement error (mm) of a DeformerNet checkpoint on every pair of a dataset."""
+
+    data: Path
+    """a dataset folder from `deformernet generate` (all of its pairs are used)"""
+    checkpoint: Path | None = None
+    """checkpoint folder; default: the shipped model for --shape/--stiffness"""
+    shape: str = "box"
+    stiffness: int = 5
+    split: Literal["all", "val"] = "all"
+    """all: every pair (a held-out dataset); val: only the trajectories of the checkpoint's own
+    validation split (the dataset it trained on, or a regeneration of its first pairs with the
+    same seed: generation is a pure function of the seed and the pair index)"""
+    out: Path | None = None
+    """folder for model_error.json and the resolved config; default: print only"""
+    batch_size: int = 32
+
+
+def heldout_error(
+    checkpoint: Path, data: Path, batch_size: int = 32, split: str = "all"
+) -> dict[str, Any]:
+    """Metrics of `training.train.evaluate` over the pairs of `data` (all, or the checkpoint's
+    validation trajectories), with the checkpoint's training-label mean as the baseline."""
+    import numpy as np
+
+    from deformernet.data.dataset import PairDataset, TrajectoryStore
+    from deformernet.training.checkpoint import load_checkpoint
+    from deformernet.training.config import TrainConfig
+    from deformernet.training.precompute import GeometryCache, collate_pairs
+    from deformernet.training.train import _Dist, evaluate
+
+    if not Path(data).exists():
+        raise FileNotFoundError(f"{data}: no such dataset folder")
+    model, config = load_checkpoint(checkpoint)
+    stats = config.get("data", {}).get("label_stats", {}).get("train", {})
+    if "mean" not in stats:
+        raise ValueError(f"{checkpoint}: its config.json has no training label mean")
+    scale = float(config.get("labels", {}).get("scale_from_metres", 1000.0))
+    if split not in ("all", "val"):
+        raise ValueError(f"split: {split!r}; choose all or val")
+    store = TrajectoryStore(data)
+    rows, dx = store.pair_table()
+    if split == "val":
+        val = config.get("data", {}).get("val_trajectories")
+        if not val:
+            raise ValueError(f"{checkpoint}: its config.json lists no validation trajectories")
+        keep = np.isin(rows[:, 3], np.asarray(val, dtype=np.int64))
+        rows, dx = rows[keep], dx[keep]
+    pairs = PairDataset(store, rows, dx)
+    if len(pairs) == 0:
+        what = "pairs" if split == "all" else "pairs of the checkpoint's validation trajectories"
+        raise ValueError(f"{data}: holds no {what}")
+    summary = {"generate_config": store.meta.get("config", {})}
+    cache = GeometryCache(pairs, model.cfg.encoder)
+    loader = DataLoader(cache, batch_size=batch_size, shuffle=False, collate_fn=collate_pairs)
+    cfg = TrainConfig(data=str(data), out=Path("."), label_scale=scale)
+    ctx = _Dist(0, 1, 0, 1, torch.device("cpu"))
+    mean_mm = torch.tensor(stats["mean"], dtype=torch.float64) * scale
+    with torch.no_grad():
+        metrics = evaluate(model, loader, cfg, ctx, mean_mm)
+    metrics = {k.removeprefix("val_"): v for k, v in metrics.items()}
+    return {
+        "checkpoint": str(checkpoint),
+        "data": str(data),
+        "split": split,
+        "pairs": len(pairs),
+        "trajectories": int(len(pairs.trajectories())),
+        "data_seed": summary.get("generate_config", {}).get("seed"),
+        "train_data_seed": config.get("data", {}).get("generate_config", {}).get("seed"),
+        **metrics,
+    }
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    import tyro
+
+    from deformernet.models.zoo import resolve_checkpoint
+
+    cfg = tyro.cli(ModelErrorConfig, args=argv, prog="deformernet evaluate model",
+                   description=ModelErrorConfig.__doc__)  # fmt: skip
+    checkpoint = resolve_checkpoint(cfg.checkpoint, cfg.shape, cfg.stiffness)
+    result = heldout_error(checkpoint, cfg.data, cfg.batch_size, cfg.split)
+    same_seed = result["data_seed"] is not None and result["data_seed"] == result["train_data_seed"]
+    if cfg.split == "all" and same_seed:
+        print("warning: the dataset was generated with the training data's seed; it is not "
+              "held out (--split val keeps the checkpoint's validation trajectories)")  # fmt: skip
+    if cfg.split == "val" and not same_seed:
+        print("warning: --split val on data from another seed: these trajectories are not the "
+              "checkpoint's validation split")  # fmt: skip
+    if cfg.out is not None:
+        Path(cfg.out).mkdir(parents=True, exist_ok=True)
+        save_resolved_config(cfg.out, cfg)
+        save_json(Path(cfg.out) / "model_error.json", result)
+    print(json.dumps(result, indent=2))
+    return result

@@ -1,0 +1,78 @@
+"""`deformernet export-model`: float16 copy plus a model card that keeps only its own type."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from deformernet.evaluation.export_model import ExportConfig, export_model
+from deformernet.models.deformernet import DeformerNetConfig
+from deformernet.models.pointconv import EncoderConfig
+from deformernet.training.checkpoint import load_checkpoint
+from deformernet.training.config import TrainConfig
+from deformernet.training.train import run_training
+
+TINY = DeformerNetConfig(
+    encoder=EncoderConfig(
+        num_points=128, npoints=(32, 8), nsamples=(8, 8), mlps=((16,), (32,), (64,))
+    ),
+    head=(32, 16, 8),
+)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("export") / "run"
+    cfg = TrainConfig(
+        data="synthetic:16", out=out, epochs=1, batch_size=8, model=TINY, progress=False,
+        tensorboard=False,
+    )  # fmt: skip
+    return run_training(cfg)
+
+
+def _summary() -> dict:
+    return {"episodes": 2, "median_final_chamfer_mm": 3.0}
+
+
+def test_card_keeps_only_its_own_object_type(run: Path, tmp_path: Path) -> None:
+    results = {
+        "manipulation_point": "box_5kpa: oracle: A; cylinder_5kpa: oracle: B",
+        "summary": {
+            "box_5kpa/inside": _summary(),
+            "cylinder_5kpa/inside": _summary(),
+            "cylinder_5kpa/outside": _summary(),
+        },
+    }
+    (tmp_path / "results.json").write_text(json.dumps(results))
+    dest = export_model(
+        ExportConfig(run=run, shape="cylinder", stiffness=5, evaluation=tmp_path / "results.json",
+                     data_command="gen", train_command="train", dest=tmp_path / "model")
+    )  # fmt: skip
+    card = json.loads((dest / "config.json").read_text())["model_card"]
+    assert card["object_type"] == "cylinder_5kpa"
+    assert set(card["evaluation"]["summary"]) == {"cylinder_5kpa/inside", "cylinder_5kpa/outside"}
+    assert card["evaluation"]["manipulation_point"] == "oracle: B"
+    assert card["training"]["initialised_from"] is None
+    a, _ = load_checkpoint(run / "best")
+    b, config = load_checkpoint(dest)
+    assert config["dtype"] == "float16"
+    for va, vb in zip(a.state_dict().values(), b.state_dict().values(), strict=True):
+        if va.is_floating_point():
+            assert torch.allclose(va.half().float(), vb)
+
+
+def test_retraction_results_and_bad_files(run: Path, tmp_path: Path) -> None:
+    (tmp_path / "r.json").write_text(json.dumps({"planes": 20, "success_rate": 0.95}))
+    dest = export_model(
+        ExportConfig(run=run, object_type="tissue", evaluation=tmp_path / "r.json",
+                     dest=tmp_path / "tissue")
+    )  # fmt: skip
+    card = json.loads((dest / "config.json").read_text())["model_card"]
+    assert card["object_type"] == "tissue"
+    assert card["evaluation"]["planes"] == 20 and card["evaluation"]["success_rate"] == 0.95
+    (tmp_path / "bad.json").write_text(json.dumps({"hello": 1}))
+    with pytest.raises(ValueError, match="evaluation"):
+        export_model(ExportConfig(run=run, evaluation=tmp_path / "bad.json", dest=tmp_path / "x"))

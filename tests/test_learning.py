@@ -1,0 +1,65 @@
+"""The real learning check (issue 4), on the shipped box 5 kPa model and regenerated data.
+
+Data generation is a pure function of the config, the seed and the pair index, so generating
+the first 12 pairs with the training data's own config reproduces the first 120 of its 600
+trajectories; the checkpoint lists which of them formed its validation split.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+
+from deformernet.config import from_dict
+from deformernet.data.generate import GenerateConfig, run_generate
+from deformernet.evaluation.model_error import heldout_error
+from deformernet.models.zoo import shipped_checkpoint
+from deformernet.training.checkpoint import read_checkpoint_config
+
+HELD_OUT_SEED = 4242
+
+
+def _training_data_config(checkpoint: Path) -> GenerateConfig:
+    return from_dict(GenerateConfig, read_checkpoint_config(checkpoint)["data"]["generate_config"])
+
+
+@pytest.mark.slow
+def test_shipped_model_beats_predicting_the_mean_on_its_validation_split(tmp_path: Path) -> None:
+    checkpoint = shipped_checkpoint("box", 5)
+    assert checkpoint is not None, "no box 5 kPa model ships"
+    train_cfg = _training_data_config(checkpoint)
+    cfg = dataclasses.replace(
+        train_cfg, out=tmp_path / "first_pairs", pairs=12, workers=2, progress=False
+    )
+    result = heldout_error(checkpoint, run_generate(cfg), split="val")
+    assert result["trajectories"] >= 10 and result["pairs"] >= 50, result
+    # Validation error at most 30 % of predicting the training labels' mean (issue 4).
+    assert result["rmse_over_mean_baseline"] <= 0.30, result
+
+
+@pytest.mark.slow
+def test_shipped_model_beats_predicting_the_mean_on_new_objects(tmp_path: Path) -> None:
+    """New objects and grasps (another seed): harder than the trajectory-level validation
+    split, whose trajectories share objects with training ones (README: 0.37 measured)."""
+    checkpoint = shipped_checkpoint("box", 5)
+    assert checkpoint is not None
+    train_cfg = _training_data_config(checkpoint)
+    assert train_cfg.seed != HELD_OUT_SEED
+    cfg = dataclasses.replace(
+        train_cfg, out=tmp_path / "heldout", pairs=6, seed=HELD_OUT_SEED, workers=2,
+        progress=False,
+    )  # fmt: skip
+    result = heldout_error(checkpoint, run_generate(cfg))
+    assert result["pairs"] >= 150
+    assert result["rmse_over_mean_baseline"] <= 0.5, result
+
+
+def test_heldout_error_rejects_bad_input(tmp_path: Path) -> None:
+    checkpoint = shipped_checkpoint("box", 5)
+    assert checkpoint is not None
+    with pytest.raises(FileNotFoundError, match="no such dataset"):
+        heldout_error(checkpoint, tmp_path / "nope")
+    with pytest.raises(ValueError, match="split"):
+        heldout_error(checkpoint, tmp_path, split="train")
