@@ -63,3 +63,42 @@ def test_heldout_error_rejects_bad_input(tmp_path: Path) -> None:
         heldout_error(checkpoint, tmp_path / "nope")
     with pytest.raises(ValueError, match="split"):
         heldout_error(checkpoint, tmp_path, split="train")
+
+
+def test_split_val_uses_exactly_the_checkpoints_validation_trajectories(tmp_path: Path) -> None:
+    import json
+
+    from deformernet.models.deformernet import DeformerNetConfig
+    from deformernet.models.pointconv import EncoderConfig
+    from deformernet.sim.world import WorldConfig
+    from deformernet.training.config import TrainConfig
+    from deformernet.training.train import run_training
+
+    data = run_generate(
+        GenerateConfig(
+            out=tmp_path / "data", pairs=3, targets=2, target_vertices=150,
+            displacement_scale=0.3, progress=False,
+            world=WorldConfig(hold_time=0.2, settle_time=0.5),
+        )
+    )  # fmt: skip
+    tiny = DeformerNetConfig(
+        encoder=EncoderConfig(
+            num_points=1024, npoints=(32, 8), nsamples=(8, 8), mlps=((16,), (32,), (64,))
+        ),
+        head=(32, 16, 8),
+    )
+    run = run_training(
+        TrainConfig(data=str(data), out=tmp_path / "run", epochs=1, batch_size=4, model=tiny,
+                    val_fraction=0.34, progress=False, tensorboard=False)
+    )  # fmt: skip
+    config = json.loads((run / "best" / "config.json").read_text())
+    val = heldout_error(run / "best", data, split="val")
+    every = heldout_error(run / "best", data)
+    assert val["pairs"] == config["data"]["pairs"]["val"] > 0
+    assert val["trajectories"] == len(config["data"]["val_trajectories"])
+    assert every["pairs"] == val["pairs"] + config["data"]["pairs"]["train"]
+    # The same numbers the trainer logged for its validation split.
+    assert val["rmse_mm"] == pytest.approx(config["metrics"]["val_rmse_mm"], rel=1e-5)
+    assert val["mean_baseline_rmse_mm"] == pytest.approx(
+        config["metrics"]["val_mean_baseline_rmse_mm"], rel=1e-5
+    )

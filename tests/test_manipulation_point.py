@@ -217,10 +217,10 @@ def test_auto_uses_keypoints_only_when_a_model_exists(tmp_path: Path) -> None:
     kp = tiny_keypoint_model(tmp_path)
     sel, method, note = resolve_selector("auto", "box", 5, keypoint_checkpoint=kp)
     assert method == "keypoint" and isinstance(sel, KeypointSelector) and "keypoint" in note
-    if shipped_keypoint_checkpoint("box", 5) is None:
-        sel, method, note = resolve_selector("auto", "box", 5)
-        assert sel is None and method == "oracle"
-        assert "oracle" in note and "no keypoint model" in note
+    assert shipped_keypoint_checkpoint("cylinder", 5) is None  # only box 5 kPa ships one
+    sel, method, note = resolve_selector("auto", "cylinder", 5)
+    assert sel is None and method == "oracle"
+    assert "oracle" in note and "no keypoint model" in note
 
 
 # -- regressor data and training, select-mp ---------------------------------------------------

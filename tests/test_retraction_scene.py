@@ -168,6 +168,16 @@ def test_model_policy_without_a_model_says_how_to_make_one(tmp_path, monkeypatch
         ev.main_retract(["--plane", "0 0 0 1", "--policy", "oracle"])
 
 
+def test_a_tissue_model_ships_with_its_card():
+    from deformernet.evaluation import retraction as ev
+
+    path = ev.resolve_tissue_checkpoint(None)
+    card = json.loads((path / "config.json").read_text())["model_card"]
+    assert card["object_type"] == "tissue"
+    assert "retraction_scene" in card["training_data"]["command"]
+    assert card["evaluation"]["planes"] >= 20 and card["evaluation"]["success_rate"] >= 0.95
+
+
 def test_tissue_data_generation_in_the_retraction_scene():
     from deformernet.data.config import GenerateConfig
     from deformernet.data.trajectories import generate_pair

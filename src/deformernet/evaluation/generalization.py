@@ -219,7 +219,7 @@ def run_generalization(
 
 def summarize(episodes: list[dict]) -> dict:
     out: dict[str, dict] = {}
-    for ot in sorted({e["object_type"] for e in episodes}):
+    for ot in dict.fromkeys(e["object_type"] for e in episodes):  # in evaluation order
         for inside in (True, False):
             sel = [e for e in episodes if e["object_type"] == ot and e["inside"] == inside]
             if not sel:

@@ -48,7 +48,7 @@ def heldout_error(
     from deformernet.training.checkpoint import load_checkpoint
     from deformernet.training.config import TrainConfig
     from deformernet.training.precompute import GeometryCache, collate_pairs
-    from deformernet.training.train import _Dist, evaluate
+    from deformernet.training.train import evaluate, single_process
 
     if not Path(data).exists():
         raise FileNotFoundError(f"{data}: no such dataset folder")
@@ -75,7 +75,7 @@ def heldout_error(
     cache = GeometryCache(pairs, model.cfg.encoder)
     loader = DataLoader(cache, batch_size=batch_size, shuffle=False, collate_fn=collate_pairs)
     cfg = TrainConfig(data=str(data), out=Path("."), label_scale=scale)
-    ctx = _Dist(0, 1, 0, 1, torch.device("cpu"))
+    ctx = single_process()
     mean_mm = torch.tensor(stats["mean"], dtype=torch.float64) * scale
     with torch.no_grad():
         metrics = evaluate(model, loader, cfg, ctx, mean_mm)

@@ -68,6 +68,11 @@ class _Dist:
         return self.rank == 0
 
 
+def single_process(device: str = "cpu") -> _Dist:
+    """The context of a plain one-process run (for `evaluate` outside training)."""
+    return _Dist(0, 1, 0, 1, torch.device(device))
+
+
 def _setup_distributed(cfg: TrainConfig) -> _Dist:
     """Join the torchrun job if there is one (gloo on the CPU, nccl on GPUs)."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -538,7 +543,15 @@ def main_train(argv: Sequence[str] | None = None) -> Path:
     return run_training(cfg)
 
 
-__all__ = ["TrainConfig", "evaluate", "main_train", "run_training", "train_step", "tune_malloc"]
+__all__ = [
+    "TrainConfig",
+    "evaluate",
+    "main_train",
+    "run_training",
+    "single_process",
+    "train_step",
+    "tune_malloc",
+]
 
 if __name__ == "__main__":
     main_train()
