@@ -334,8 +334,7 @@ def load_regression_selector(
     path: str | os.PathLike[str], device: str = "cpu"
 ) -> RegressionSelector:
     """A RegressionSelector from a `train-mp-regressor` run or model folder."""
-    from deformernet.training.checkpoint import load_checkpoint
-    from deformernet.training.keypoints import resolve_run_dir
+    from deformernet.training.checkpoint import load_checkpoint, resolve_run_dir
 
     directory = resolve_run_dir(path)
     model, config = load_checkpoint(directory, device)

@@ -92,7 +92,7 @@ def run_demo(cfg: DemoConfig, policy: object | None = None) -> dict:
                 "mp_method": ep.mp_method,
                 "manipulation_point": ep.manipulation_point.tolist(),
                 "grasp_point": ep.grasp_point.tolist(),
-                "mp_error_mm": float(np.linalg.norm(ep.grasp_point - ep.manipulation_point) * 1e3),
+                "mp_error_mm": ep.mp_error_mm,
             }
         )
     world.close()

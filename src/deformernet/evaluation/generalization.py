@@ -104,6 +104,7 @@ def _type_name(shape: str, stiffness: int) -> str:
 def _checkpoints(cfg: GeneralizationConfig, types: list[tuple[str, int]]) -> dict[str, Path]:
     """Model folder per object type: --checkpoint (in order), else --models-dir, else shipped."""
     from deformernet.models.zoo import resolve_checkpoint
+    from deformernet.training.checkpoint import resolve_run_dir
 
     if cfg.checkpoint and len(cfg.checkpoint) != len(types):
         raise ValueError(
@@ -118,8 +119,7 @@ def _checkpoints(cfg: GeneralizationConfig, types: list[tuple[str, int]]) -> dic
         if given is None and cfg.models_dir is not None:
             candidate = Path(cfg.models_dir) / _type_name(s, k)
             given = candidate if candidate.exists() else None
-        path = resolve_checkpoint(given, s, k)
-        paths[_type_name(s, k)] = path / "best" if (path / "best").is_dir() else path
+        paths[_type_name(s, k)] = resolve_run_dir(resolve_checkpoint(given, s, k))
     return paths
 
 
@@ -190,9 +190,7 @@ def run_generalization(
                     "manipulation_point": ep.manipulation_point.tolist(),
                     "mp_method": ep.mp_method,
                     "grasp_point": ep.grasp_point.tolist(),
-                    "mp_error_mm": float(
-                        np.linalg.norm(ep.grasp_point - ep.manipulation_point) * 1000
-                    ),
+                    "mp_error_mm": ep.mp_error_mm,
                     "timings_s": rec.timings,
                 }
                 episodes.append(row)

@@ -50,6 +50,8 @@ def heldout_error(
     from deformernet.training.precompute import GeometryCache, collate_pairs
     from deformernet.training.train import evaluate, single_process
 
+    if split not in ("all", "val"):
+        raise ValueError(f"split: {split!r}; choose all or val")
     if not Path(data).exists():
         raise FileNotFoundError(f"{data}: no such dataset folder")
     model, config = load_checkpoint(checkpoint)
@@ -57,8 +59,6 @@ def heldout_error(
     if "mean" not in stats:
         raise ValueError(f"{checkpoint}: its config.json has no training label mean")
     scale = float(config.get("labels", {}).get("scale_from_metres", 1000.0))
-    if split not in ("all", "val"):
-        raise ValueError(f"split: {split!r}; choose all or val")
     store = TrajectoryStore(data)
     rows, dx = store.pair_table()
     if split == "val":
@@ -71,7 +71,6 @@ def heldout_error(
     if len(pairs) == 0:
         what = "pairs" if split == "all" else "pairs of the checkpoint's validation trajectories"
         raise ValueError(f"{data}: holds no {what}")
-    summary = {"generate_config": store.meta.get("config", {})}
     cache = GeometryCache(pairs, model.cfg.encoder)
     loader = DataLoader(cache, batch_size=batch_size, shuffle=False, collate_fn=collate_pairs)
     cfg = TrainConfig(data=str(data), out=Path("."), label_scale=scale)
@@ -86,7 +85,7 @@ def heldout_error(
         "split": split,
         "pairs": len(pairs),
         "trajectories": int(len(pairs.trajectories())),
-        "data_seed": summary.get("generate_config", {}).get("seed"),
+        "data_seed": store.meta.get("config", {}).get("seed"),
         "train_data_seed": config.get("data", {}).get("generate_config", {}).get("seed"),
         **metrics,
     }

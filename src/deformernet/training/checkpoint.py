@@ -89,6 +89,14 @@ def resolve_checkpoint_dir(path: str | os.PathLike[str]) -> Path:
     raise FileNotFoundError(f"{p}: no such checkpoint folder")
 
 
+def resolve_run_dir(path: str | os.PathLike[str]) -> Path:
+    """A checkpoint folder from itself, its files, or a training run folder (then its best/)."""
+    p = Path(path)
+    if p.is_dir() and not (p / MODEL_FILE).is_file() and (p / "best").is_dir():
+        p = p / "best"
+    return resolve_checkpoint_dir(p)
+
+
 def save_checkpoint(
     directory: str | os.PathLike[str],
     model: DeformerNet,
@@ -262,5 +270,6 @@ __all__ = [
     "load_training_state",
     "read_checkpoint_config",
     "resolve_checkpoint_dir",
+    "resolve_run_dir",
     "save_checkpoint",
 ]

@@ -40,6 +40,7 @@ from deformernet.models.keypoints import (
     PinholeView,
     normalisation_from_images,
 )
+from deformernet.training.checkpoint import resolve_run_dir
 
 FORMAT = "deformernet-keypoints"
 FORMAT_VERSION = 1
@@ -143,16 +144,6 @@ def save_keypoint_checkpoint(
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return target
-
-
-def resolve_run_dir(path: str | os.PathLike[str]) -> Path:
-    """A model folder from itself, its files, or a run folder (then its best/)."""
-    from deformernet.training.checkpoint import resolve_checkpoint_dir
-
-    p = Path(path)
-    if p.is_dir() and not (p / MODEL_FILE).is_file() and (p / "best").is_dir():
-        p = p / "best"
-    return resolve_checkpoint_dir(p)
 
 
 def load_keypoint_model(

@@ -34,6 +34,7 @@ from deformernet.training.checkpoint import (
     load_checkpoint,
     load_training_state,
     resolve_checkpoint_dir,
+    resolve_run_dir,
     save_checkpoint,
 )
 from deformernet.training.config import TrainConfig
@@ -300,10 +301,7 @@ def _initial_model(cfg: TrainConfig) -> DeformerNet:
     source = str(cfg.init)
     if source.startswith("shipped:"):
         source = str(assets_dir() / "models" / source.removeprefix("shipped:"))
-    path = Path(source)
-    if (path / "best").is_dir():
-        path = path / "best"
-    model, _ = load_checkpoint(path)
+    model, _ = load_checkpoint(resolve_run_dir(source))
     cfg.model = model.cfg
     return model
 
