@@ -5,6 +5,12 @@ def test_new_options_that_are_off_do_not_block_resume():
     old = {"seed": 0, "world": {"camera": {"fovy": 55.0}}}
     new = {"seed": 0, "world": {"camera": {"fovy": 55.0, "noise": None}}, "dims": None}
     assert config_differences(old, new) == []
+    # A new switch left off (e.g. `material`) is the old behaviour too; turned on, it is not.
+    assert config_differences(old, {**old, "material": False}) == []
+    assert config_differences(old, {**old, "material": True}) == ["material: '<absent>' -> True"]
+    assert config_differences({**old, "material": True}, {**old, "material": False}) == [
+        "material: True -> False"
+    ]
 
 
 def test_real_differences_are_listed():

@@ -30,6 +30,7 @@ from deformernet.data.generate import (
 from deformernet.data.trajectories import (
     generate_pair,
     manipulation_candidates,
+    material_image,
     pool_organized,
     select_checkpoints,
 )
@@ -97,6 +98,21 @@ def read_all(root: Path) -> dict[int, dict]:
                 "attempt": int(f.attrs["attempt"]),
             }
     return out
+
+
+def test_material_image_maps_each_pixel_back_to_its_rest_position() -> None:
+    rng = np.random.default_rng(0)
+    rest = rng.uniform(-0.05, 0.05, (200, 3))
+    now = rest + np.array([0.02, -0.01, 0.03])  # the whole surface moved rigidly
+    org = np.zeros((8, 8, 3))
+    org[2:5, 3:6] = now[:9].reshape(3, 3, 3)  # pixels that see vertices 0..8
+    org[6, 6] = 0.5 * (now[20] + now[20])  # one more, exactly on vertex 20
+    mat = material_image(org, now, rest)
+    np.testing.assert_allclose(mat[2:5, 3:6].reshape(9, 3), rest[:9], atol=1e-4)
+    np.testing.assert_allclose(mat[6, 6], rest[20], atol=1e-4)
+    assert (mat[np.all(org == 0, axis=-1)] == 0).all()  # off the object stays zero
+    with pytest.raises(ValueError, match="surface vertices"):
+        material_image(org, now, rest[:-1])
 
 
 # -- a tiny generation ----------------------------------------------------------------------------
@@ -228,6 +244,7 @@ def test_non_dataset_folder_and_bad_options_are_refused(tmp_path: Path) -> None:
         ({"pairs": 0}, "pairs"),
         ({"targets": -1}, "targets"),
         ({"organized_size": 50}, "organized_size"),
+        ({"organized_size": 0, "material": True}, "material: needs organized"),
         ({"record_every": 0.0}, "record_every"),
         ({"workers": 0}, "workers"),
         ({"target_vertices": 10}, "target_vertices"),

@@ -73,6 +73,14 @@ def test_retraction_results_and_bad_files(run: Path, tmp_path: Path) -> None:
     card = json.loads((dest / "config.json").read_text())["model_card"]
     assert card["object_type"] == "tissue"
     assert card["evaluation"]["planes"] == 20 and card["evaluation"]["success_rate"] == 0.95
+    # An `evaluate mp` results.json is a card too (for a shipped regressor).
+    mp = {"methods": {"regression": {"success_rate": 0.9}}, "objects": 2, "goals_per_object": 3}
+    (tmp_path / "mp.json").write_text(json.dumps({**mp, "seed": 5}))
+    dest = export_model(ExportConfig(run=run, evaluation=tmp_path / "mp.json", dest=tmp_path / "m"))
+    card = json.loads((dest / "config.json").read_text())["model_card"]
+    assert card["evaluation"]["goals"] == 6 and card["evaluation"]["seed"] == 5
+    assert card["evaluation"]["methods"]["regression"]["success_rate"] == 0.9
+    assert card["role"] == "displacement"
     (tmp_path / "bad.json").write_text(json.dumps({"hello": 1}))
     with pytest.raises(ValueError, match="evaluation"):
         export_model(ExportConfig(run=run, evaluation=tmp_path / "bad.json", dest=tmp_path / "x"))

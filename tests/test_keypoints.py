@@ -18,8 +18,11 @@ from deformernet.models.keypoints import (
     object_mask,
     organize_cloud,
     pool_to_size,
+    sample_at,
 )
 from deformernet.training.keypoints import (
+    OrganizedPairs,
+    correspondence_loss,
     load_keypoint_model,
     main,
     save_keypoint_checkpoint,
@@ -195,6 +198,7 @@ def ds(tmp_path_factory) -> Path:
         target_vertices=150,
         displacement_scale=0.5,
         organized_size=32,
+        material=True,
         workers=1,
         progress=False,
         world=WorldConfig(hold_time=0.2, settle_time=0.5),
@@ -202,6 +206,86 @@ def ds(tmp_path_factory) -> Path:
     with pytest.MonkeyPatch.context() as mp:
         mp.chdir(root)
         return run_generate(cfg)
+
+
+def test_material_images_name_the_rest_position_of_what_each_pixel_sees(ds: Path) -> None:
+    from deformernet.data.dataset import TrajectoryStore
+
+    store = TrajectoryStore(ds)
+    assert store.has_material
+    for t in (0, 1):
+        ci, start, count = store.trajectories[t]
+        org = store.read(ci, "organized", slice(start, start + count))
+        mat = store.read(ci, "material", slice(start, start + count))
+        assert mat.shape == org.shape
+        on = np.any(org != 0, axis=-1)
+        np.testing.assert_array_equal(np.any(mat != 0, axis=-1), on)
+        # The first checkpoint of the first trajectory is the just-grasped, un-deformed
+        # object: every pixel shows (nearly) its own rest position.
+        moved = np.linalg.norm(org - mat, axis=-1)
+        if t == 0:
+            assert np.median(moved[0][on[0]]) < 0.002
+        # At the goal the material differs from the current surface by how far it moved, and
+        # the rest positions stay inside the rest object (the first view).
+        goal_moved = moved[-1][on[-1]]
+        tool_move = np.linalg.norm(
+            store.chunks[ci].tool_position[start + count - 1]
+            - store.chunks[ci].tool_position[store.chunks[ci].traj_start[0]]
+        )
+        assert goal_moved.max() > 0.5 * tool_move > 0.003
+        rest = org[0][on[0]] if t == 0 else None
+        if rest is not None:
+            lo, hi = rest.min(0) - 0.01, rest.max(0) + 0.01
+            assert ((mat[-1][on[-1]] >= lo) & (mat[-1][on[-1]] <= hi)).all()
+
+
+def test_sample_at_and_the_correspondence_loss() -> None:
+    img = torch.zeros(1, 8, 8, 3)
+    img[0, 2:6, 2:6] = torch.tensor([1.0, 2.0, 3.0])
+    img[0, 2:6, 5] = torch.tensor([5.0, 2.0, 3.0])  # column 5 differs
+    uv = torch.tensor([[[3.0, 3.0], [5.0, 4.0], [0.0, 0.0]]], requires_grad=True)
+    val = sample_at(img, uv, std_px=0.3)
+    torch.testing.assert_close(val[0, 0], torch.tensor([1.0, 2.0, 3.0]), atol=0.03, rtol=0)
+    torch.testing.assert_close(val[0, 1], torch.tensor([5.0, 2.0, 3.0]), atol=0.03, rtol=0)
+    assert torch.isfinite(val).all()  # off the object: the nearest object pixels' value
+    wide = sample_at(img, uv, std_px=1.0)
+    wide[0, 0, 0].backward()
+    assert uv.grad[0, 0, 0] > 0  # moving right, towards column 5, raises the value
+    with pytest.raises(ValueError, match="sample_at"):
+        sample_at(img[0], uv, 1.0)
+
+    torch.manual_seed(0)
+    net = KeypointNet(KeypointConfig(**TINY, scale=0.05))
+    src, tgt = synthetic_pairs(2, seed=3)
+    with torch.no_grad():
+        out = net(src, src)
+    same = {"source_material": src, "target_material": src}
+    assert float(correspondence_loss(net, out, same)) < 1e-10  # same view, same keypoints
+    shifted = {"source_material": src, "target_material": src + 0.01 * (src != 0)}
+    expected = 3 * 0.01**2 / 0.05**2  # every keypoint 1 cm off in x, y and z, in scale units
+    assert float(correspondence_loss(net, out, shifted)) == pytest.approx(expected, rel=1e-3)
+
+
+def test_correspondence_loss_teaches_the_keypoints_to_track(ds: Path) -> None:
+    """On real (source, goal) views, optimising transport + correspondence lowers the distance
+    between the material points under matching keypoints."""
+    from deformernet.data.dataset import open_organized_datasets
+
+    pairs, _, _ = open_organized_datasets(ds, 0.0, 0, split_by="pair")
+    data = OrganizedPairs(pairs, material=True)
+    batch = {k: torch.stack([data[i][k] for i in range(0, len(data), 2)]) for k in data[0]}
+    torch.manual_seed(0)
+    net = KeypointNet(KeypointConfig(**TINY, scale=0.05))
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    first = None
+    for _ in range(40):
+        out = net(batch["source"], batch["target"])
+        corr = correspondence_loss(net, out, batch)
+        first = float(corr) if first is None else first
+        opt.zero_grad()
+        (out.loss + corr).backward()
+        opt.step()
+    assert float(corr) < 0.5 * first, (first, float(corr))
 
 
 def test_train_keypoints_command(ds: Path, tmp_path: Path, capsys) -> None:
@@ -227,3 +311,21 @@ def test_train_keypoints_command(ds: Path, tmp_path: Path, capsys) -> None:
         main(args)
     with pytest.raises(ValueError, match="image-size"):
         main(["--data", str(ds), "--out", str(tmp_path / "other"), "--no-progress"])
+
+    # Fine-tune it with the material-correspondence term: architecture and normalisation come
+    # from the initial run, and the held-out correspondence error is logged.
+    tuned = tmp_path / "kp_tuned"
+    main(
+        ["--data", str(ds), "--out", str(tuned), "--init", str(run), "--epochs", "1"]
+        + ["--batch-size", "4", "--val-fraction", "0.5", "--correspondence-weight", "1"]
+        + ["--no-progress"]
+    )
+    tuned_cfg = json.loads((tuned / "last" / "config.json").read_text())
+    assert tuned_cfg["architecture"] == config["architecture"]
+    assert tuned_cfg["metrics"]["val_correspondence_mm"] > 0
+    assert tuned_cfg["metrics"]["train_correspondence"] > 0
+    assert "val_correspondence_mm" in (tuned / "metrics.csv").read_text().splitlines()[0]
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        main(["--data", str(ds), "--out", str(tmp_path / "x"), "--correspondence-weight", "-1"])
+    assert "correspondence_weight" in " ".join(capsys.readouterr().err.split())

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -24,6 +25,7 @@ from deformernet.control.manipulation_point import (
     load_regression_selector,
     resolve_selector,
     shipped_keypoint_checkpoint,
+    shipped_regressor_checkpoint,
     snap_to_candidates,
 )
 from deformernet.models.deformernet import DeformerNet, DeformerNetConfig
@@ -210,17 +212,26 @@ def test_bad_inputs_fail_clearly(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="mp_method"):
         resolve_selector("best", "box", 5)
     with pytest.raises(FileNotFoundError, match="mp-regressor"):
-        resolve_selector("regression", "box", 5)
+        resolve_selector("regression", "hemisphere", 5)  # none given, none ships
 
 
 def test_auto_uses_keypoints_only_when_a_model_exists(tmp_path: Path) -> None:
     kp = tiny_keypoint_model(tmp_path)
     sel, method, note = resolve_selector("auto", "box", 5, keypoint_checkpoint=kp)
     assert method == "keypoint" and isinstance(sel, KeypointSelector) and "keypoint" in note
-    assert shipped_keypoint_checkpoint("cylinder", 5) is None  # only box 5 kPa ships one
+    assert shipped_keypoint_checkpoint("cylinder", 5) is None  # none ships for cylinders
     sel, method, note = resolve_selector("auto", "cylinder", 5)
     assert sel is None and method == "oracle"
-    assert "oracle" in note and "no keypoint model" in note
+    assert "oracle" in note and "no keypoint model or regressor" in note
+    # Without a keypoint model, auto falls to a regressor when there is one.
+    assert shipped_regressor_checkpoint("cylinder", 5) is None
+    reg = tiny_regressor(tmp_path)
+    sel, method, note = resolve_selector("auto", "cylinder", 5, regressor_checkpoint=reg)
+    assert method == "regression" and isinstance(sel, RegressionSelector) and str(reg) in note
+    sel, method, _ = resolve_selector("auto", "cylinder", 5, kp, reg)  # keypoints come first
+    assert method == "keypoint"
+    with pytest.raises(FileNotFoundError, match="no regressor for cylinder 5 kPa"):
+        resolve_selector("regression", "cylinder", 5)
 
 
 # -- regressor data and training, select-mp ---------------------------------------------------
@@ -316,6 +327,38 @@ def test_train_regressor_then_select_mp_from_files(ds: Path, tmp_path: Path, cap
         main_select(["--initial", str(tmp_path / "no.ply"), "--goal", str(tmp_path / "b.ply")])
 
 
+def test_regressor_init_starts_from_a_displacement_model(ds: Path, tmp_path: Path) -> None:
+    """--init adopts the checkpoint's (non-default) architecture and starts from its weights."""
+    from deformernet.training.checkpoint import load_checkpoint
+    from deformernet.training.mp_regressor import main as train_main
+
+    torch.manual_seed(3)
+    encoder = dataclasses.replace(TINY_ENCODER, num_points=1024)  # the dataset's clouds
+    source = DeformerNet(DeformerNetConfig(encoder=encoder, head=(16,)))
+    src = save_checkpoint(tmp_path / "displacement_model", source, {})
+    run = tmp_path / "reg_init"
+    train_main(
+        ["--data", str(ds), "--out", str(run), "--init", str(src), "--epochs", "1"]
+        + ["--batch-size", "4", "--max-steps-per-epoch", "1", "--lr", "1e-12", "--no-progress"]
+    )
+    resolved = json.loads((run / "resolved_config.json").read_text())["config"]
+    assert resolved["init"] == str(src)
+    assert resolved["model"]["head"] == [16]
+    assert resolved["model"]["encoder"]["npoints"] == [64, 16]
+    trained, _ = load_checkpoint(run / "last")
+    for name, value in source.state_dict().items():  # lr 1e-12: one step leaves the weights
+        torch.testing.assert_close(trained.state_dict()[name], value, rtol=0, atol=1e-6)
+    wide = save_checkpoint(
+        tmp_path / "six_outputs",
+        DeformerNet(DeformerNetConfig(encoder=encoder, head=(16,), out_dim=6)),
+        {},
+    )
+    with pytest.raises(ValueError, match="6 outputs, need 3"):
+        train_main(["--data", str(ds), "--out", str(tmp_path / "r6"), "--init", str(wide)])
+    with pytest.raises(FileNotFoundError, match="no such checkpoint"):
+        train_main(["--data", str(ds), "--out", str(tmp_path / "r7"), "--init", "nowhere"])
+
+
 # -- in the servo evaluations -------------------------------------------------------------------
 
 
@@ -379,3 +422,29 @@ def test_evaluate_mp_at_tiny_scale_writes_the_results(tmp_path: Path) -> None:
     assert seen[0].goal_organized is not None
     for f in ("results.csv", "final_chamfer_by_method.png", "mp_error_by_method.png"):
         assert (tmp_path / "ev" / f).stat().st_size > 0
+
+
+def test_the_shipped_regressor_grasps_near_the_point_that_made_the_goal() -> None:
+    """On goals it has never seen (not the training or evaluation seeds), the shipped box
+    regressor picks points far closer to the oracle's than a random graspable point does."""
+    from deformernet.evaluation.episodes import goal_episodes
+    from deformernet.sim.world import SimWorld
+
+    path = shipped_regressor_checkpoint("box", 5)
+    assert path is not None, "the box 5 kPa manipulation-point regressor should ship"
+    config = json.loads((path / "config.json").read_text())
+    assert config["role"] == "manipulation-point-regressor" and config["model_card"]["evaluation"]
+    reg, rnd = load_regression_selector(path), RandomSelector(seed=0)
+    world = SimWorld()
+    errors: dict[str, list[float]] = {"regression": [], "random": []}
+    try:
+        for ep in goal_episodes(world, "box", 5, True, 2, 4, seed=8080):
+            for name, sel in (("regression", reg), ("random", rnd)):
+                point = sel.select(ep.mp_inputs()).point
+                assert np.linalg.norm(ep.candidates - point, axis=1).min() < 1e-12
+                errors[name].append(1000 * np.linalg.norm(point - ep.manipulation_point))
+    finally:
+        world.close()
+    med = {k: float(np.median(v)) for k, v in errors.items()}
+    assert med["regression"] < 25.0, med
+    assert med["regression"] < 0.5 * med["random"], med

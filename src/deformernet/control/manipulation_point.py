@@ -320,6 +320,14 @@ def shipped_keypoint_checkpoint(shape: str, stiffness_kpa: int) -> Path | None:
     return path if (path / "model.safetensors").is_file() else None
 
 
+def shipped_regressor_checkpoint(shape: str, stiffness_kpa: int) -> Path | None:
+    """The regressor shipped for an object type (assets/mp_regressor/<shape>_<k>kpa), if any."""
+    from deformernet.models.zoo import assets_dir
+
+    path = assets_dir() / "mp_regressor" / f"{shape}_{int(stiffness_kpa)}kpa"
+    return path if (path / "model.safetensors").is_file() else None
+
+
 def load_keypoint_selector(
     path: str | os.PathLike[str], top_m: int | None = None, device: str = "cpu"
 ) -> KeypointSelector:
@@ -362,24 +370,29 @@ def resolve_selector(
     """(selector or None for the oracle, the method used, a one-line note for results files).
 
     `method="auto"`: the keypoint heuristic when a keypoint model is available (the given
-    checkpoint, else the one shipped for the object type), otherwise the oracle, and the note
-    says so.
+    checkpoint, else the one shipped for the object type); else the regressor when one is
+    (given or shipped); otherwise the oracle, and the note says so.
     """
     if method not in ("auto", *METHODS):
         raise ValueError(f"mp_method: {method!r}; choose auto or one of {METHODS}")
     if method == "auto":
         kp = keypoint_checkpoint or shipped_keypoint_checkpoint(shape, stiffness_kpa)
-        if kp is None:
+        reg = regressor_checkpoint or shipped_regressor_checkpoint(shape, stiffness_kpa)
+        if kp is not None:
+            keypoint_checkpoint, method = kp, "keypoint"
+        elif reg is not None:
+            regressor_checkpoint, method = reg, "regression"
+        else:
             return (
                 None,
                 "oracle",
                 (
-                    f"{ORACLE_NOTE} (no keypoint model for {shape} {stiffness_kpa} kPa: pass "
-                    f"--keypoint-checkpoint or ship one under assets/keypoints/{shape}_"
+                    f"{ORACLE_NOTE} (no keypoint model or regressor for {shape} "
+                    f"{stiffness_kpa} kPa: pass --keypoint-checkpoint / --mp-regressor or ship "
+                    f"one under assets/keypoints/ or assets/mp_regressor/{shape}_"
                     f"{stiffness_kpa}kpa)"
                 ),
             )
-        keypoint_checkpoint, method = kp, "keypoint"
     if method == "oracle":
         return None, "oracle", ORACLE_NOTE
     if method == "random":
@@ -398,9 +411,13 @@ def resolve_selector(
             f"graspable surface (model {kp})"
         )
         return sel, "keypoint", note
+    regressor_checkpoint = regressor_checkpoint or shipped_regressor_checkpoint(
+        shape, stiffness_kpa
+    )
     if regressor_checkpoint is None:
         raise FileNotFoundError(
-            "mp_method regression: pass --mp-regressor RUN (from `deformernet train-mp-regressor`)"
+            f"mp_method regression: no regressor for {shape} {stiffness_kpa} kPa; pass "
+            "--mp-regressor RUN (from `deformernet train-mp-regressor`)"
         )
     sel = load_regression_selector(regressor_checkpoint)
     note = f"regression: DeformerNet-encoder regressor (model {regressor_checkpoint}), snapped"
@@ -425,5 +442,6 @@ __all__ = [
     "load_regression_selector",
     "resolve_selector",
     "shipped_keypoint_checkpoint",
+    "shipped_regressor_checkpoint",
     "snap_to_candidates",
 ]

@@ -84,6 +84,10 @@ class GenerateConfig:
     """Most checkpoints kept per trajectory, the final (goal) one included."""
     organized_size: int = 64
     """Side of the stored organized cloud (area-pooled from the camera's); 0 stores none."""
+    material: bool = False
+    """Also store, per organized pixel, the rest-state position of the object point it shows:
+    the simulator's ground-truth correspondence, which `train-keypoints` uses to teach keypoints
+    to stay on the same material point (`--correspondence-weight`)."""
     grasp_free_fraction: float = 0.25
     """Manipulation points lie beyond the fixed end + this fraction of the object's length."""
     grasp_min_normal_z: float = 0.5
@@ -166,6 +170,8 @@ class GenerateConfig:
                 f"organized_size: must be 0 or divide the camera's {cam.width}x{cam.height} "
                 f"pixels, got {self.organized_size}"
             )
+        if self.material and not self.organized_size:
+            raise ValueError("material: needs organized clouds (organized_size > 0)")
         if cam.width != cam.height and self.organized_size:
             raise ValueError("organized_size: pooling needs a square camera image")
         # ObjectParams validates density and the mesh resolution with its own messages.
@@ -201,13 +207,14 @@ def data_fields(cfg: GenerateConfig) -> dict[str, Any]:
 def config_differences(old: dict[str, Any], new: dict[str, Any], prefix: str = "") -> list[str]:
     """Human-readable 'field: old -> new' lines between two (nested) config dicts.
 
-    A field the old config did not have yet and the new one leaves at None (how new options
-    arrive: off, i.e. the old behaviour) is not a difference, so datasets outlive new options.
+    A field the old config did not have yet and the new one leaves at None or False (how new
+    options arrive: off, i.e. the old behaviour) is not a difference, so datasets outlive new
+    options.
     """
     out = []
     for k in sorted(set(old) | set(new)):
         a, b = old.get(k, "<absent>"), new.get(k, "<absent>")
-        if a == "<absent>" and b is None:
+        if a == "<absent>" and (b is None or b is False):
             continue
         if isinstance(a, dict) and isinstance(b, dict):
             out += config_differences(a, b, f"{prefix}{k}.")

@@ -99,6 +99,11 @@ class TrajectoryStore:
     def organized_size(self) -> int:
         return min((c.organized_size for c in self.chunks), default=0)
 
+    @property
+    def has_material(self) -> bool:
+        """Every chunk stores per-pixel rest positions (`generate --material`)."""
+        return bool(self.chunks) and all(c.has_material for c in self.chunks)
+
     def trajectory_indices(self) -> np.ndarray:
         return np.array(sorted(self.trajectories), dtype=np.int64)
 

@@ -15,6 +15,8 @@ Inside a chunk (K checkpoints over all its trajectories, G trajectories):
            failures (JSON list), compute_seconds, complete
     checkpoints/cloud           (K, P, 3) float32   FPS'd object cloud, world frame, metres
     checkpoints/organized       (K, R, R, 3) float32 pooled organized cloud (absent if R = 0)
+    checkpoints/material        (K, R, R, 3) float32 rest-state position of the object point
+                                                    each organized pixel shows (`--material`)
     checkpoints/tool_position   (K, 3) float64
     checkpoints/joint_positions (K, 6) float64
     checkpoints/time            (K,) float64        simulation time of the checkpoint
@@ -163,6 +165,8 @@ class ChunkIndex:
     n_points: int
     organized_size: int
     """Side of the stored organized cloud; 0 when none was stored."""
+    has_material: bool = False
+    """Whether checkpoints/material (per-pixel rest positions) was stored."""
 
     @property
     def n_checkpoints(self) -> int:
@@ -223,6 +227,9 @@ def read_chunk_index(path: str | os.PathLike[str], expected_size: int | None = N
                 if shp[0] != k_rows or len(shp) != 4 or shp[3] != 3:
                     raise _corrupt(path, f"organized shape {shp}")
                 org = int(shp[1])
+            has_material = "material" in ck
+            if has_material and ck["material"].shape != ck.get("organized", ck["cloud"]).shape:
+                raise _corrupt(path, f"material shape {ck['material'].shape}, not the organized's")
             tool = ck["tool_position"][()]
             traj_of_row = ck["trajectory"][()]
             is_goal = ck["is_goal"][()]
@@ -266,6 +273,7 @@ def read_chunk_index(path: str | os.PathLike[str], expected_size: int | None = N
         tool_position=tool.astype(np.float64),
         n_points=int(cloud_shape[1]),
         organized_size=org,
+        has_material=has_material,
     )
 
 

@@ -88,6 +88,29 @@ def pool_organized(organized: np.ndarray, size: int) -> np.ndarray:
     return out.astype(np.float32)
 
 
+def material_image(
+    organized: np.ndarray, surface_now: np.ndarray, surface_rest: np.ndarray, k: int = 3
+) -> np.ndarray:
+    """H x W x 3 rest-state positions of the object points an organized cloud shows (zeros off
+    the object): inverse-distance weights of the k nearest current surface vertices, applied to
+    their rest positions. A pixel's value names *which* material point it sees, so two views of
+    a deforming object can be put in correspondence."""
+    from scipy.spatial import cKDTree
+
+    org = np.asarray(organized, dtype=np.float64)
+    now = np.asarray(surface_now, dtype=np.float64)
+    rest = np.asarray(surface_rest, dtype=np.float64)
+    if now.shape != rest.shape or now.ndim != 2 or now.shape[1] != 3 or len(now) < k:
+        raise ValueError(f"surface vertices: now {now.shape} and rest {rest.shape} must match")
+    on = np.any(org != 0, axis=-1)
+    out = np.zeros_like(org)
+    if on.any():
+        dist, idx = cKDTree(now).query(org[on], k=k)
+        w = 1.0 / np.maximum(dist, 1e-6)
+        out[on] = (w[..., None] * rest[idx]).sum(axis=1) / w.sum(axis=1, keepdims=True)
+    return out
+
+
 def select_checkpoints(n: int, keep: int) -> np.ndarray:
     """Indices of at most `keep` of `n` motion checkpoints, evenly spread, the first included."""
     if n <= keep:
@@ -137,6 +160,7 @@ def _run_attempt(
             # or a camera that sees too little of it: all specific to the drawn object.
             failures.append({**base, "stage": "reset", "reason": f"{type(exc).__name__}: {exc}"})
             return None
+        rest_surface = world.surface_positions() if cfg.material else None  # before the grasp
         point, held, why = _pick_grasp(world, cfg, rng)
         if not held:
             failures.append({**base, "stage": "grasp", "reason": why})
@@ -149,6 +173,7 @@ def _run_attempt(
             for k in (
                 "cloud",
                 "organized",
+                "material",
                 "tool_position",
                 "joint_positions",
                 "time",
@@ -175,6 +200,9 @@ def _run_attempt(
             rows["cloud"].append(np.asarray(ck["cloud"], dtype=np.float32))
             if cfg.organized_size:
                 rows["organized"].append(pool_organized(ck["organized"], cfg.organized_size))
+            if rest_surface is not None:
+                mat = material_image(ck["organized"], ck["surface_vertices"], rest_surface)
+                rows["material"].append(pool_organized(mat, cfg.organized_size))
             rows["tool_position"].append(np.asarray(ck["tool_position"], dtype=np.float64))
             rows["joint_positions"].append(np.asarray(ck["joint_positions"], dtype=np.float64))
             rows["time"].append(float(ck["time"]))
@@ -245,6 +273,8 @@ def _run_attempt(
     }
     if cfg.organized_size:
         checkpoints["organized"] = np.stack(rows["organized"]).astype(np.float32)
+    if rows["material"]:
+        checkpoints["material"] = np.stack(rows["material"]).astype(np.float32)
     trajectories = {
         "index": np.asarray(traj["index"], dtype=np.int64),
         "start": np.asarray(traj["start"], dtype=np.int64),

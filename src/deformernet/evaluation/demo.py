@@ -35,11 +35,14 @@ class DemoConfig:
     """Model folder; default: the model shipped for the object type."""
     out: Path = Path("demo_out")
     target_vertices: int = 500
-    mp_method: Literal["auto", "oracle", "keypoint", "random"] = "auto"
-    """Where to grasp. auto: the shipped keypoint model's choice from the initial and goal views
-    when one ships for the object type, else the point that generated the goal (oracle)."""
+    mp_method: Literal["auto", "oracle", "keypoint", "regression", "random"] = "auto"
+    """Where to grasp. auto: chosen from the initial and goal views by the shipped keypoint
+    model, else by the shipped regressor, when one ships for the object type; else the point
+    that generated the goal (oracle)."""
     keypoint_checkpoint: Path | None = None
     """Keypoint model for mp_method auto/keypoint; default: the shipped one."""
+    mp_regressor: Path | None = None
+    """Regressor (`train-mp-regressor` run) for mp_method auto/regression; default: shipped."""
     servo: ServoConfig = field(default_factory=lambda: ServoConfig(max_steps=10))
     world: WorldConfig = field(default_factory=WorldConfig)
 
@@ -57,7 +60,12 @@ def run_demo(cfg: DemoConfig, policy: object | None = None) -> dict:
         path = resolve_checkpoint(cfg.checkpoint, cfg.shape, cfg.stiffness)
         policy, source = load_policy(path), str(path)
     selector, _, mp_note = resolve_selector(
-        cfg.mp_method, cfg.shape, cfg.stiffness, cfg.keypoint_checkpoint, seed=cfg.seed
+        cfg.mp_method,
+        cfg.shape,
+        cfg.stiffness,
+        cfg.keypoint_checkpoint,
+        cfg.mp_regressor,
+        seed=cfg.seed,
     )
     cfg.out.mkdir(parents=True, exist_ok=True)
     save_resolved_config(cfg.out, cfg)
@@ -113,14 +121,15 @@ def run_demo(cfg: DemoConfig, policy: object | None = None) -> dict:
 def format_table(result: dict) -> str:
     head = (
         f"{'goal':>4} {'initial mm':>10} {'final mm':>9} {'initial paper':>13} "
-        f"{'final paper':>11} {'steps':>5} {'seconds':>7}  stop"
+        f"{'final paper':>11} {'grasp error mm':>14} {'steps':>5} {'seconds':>7}  stop"
     )
     lines = [head, "-" * len(head)]
     for r in result["goals"]:
         lines.append(
             f"{r['goal']:>4} {r['initial_chamfer_mm']:>10.2f} {r['final_chamfer_mm']:>9.2f} "
             f"{r['initial_chamfer_paper']:>13.3f} {r['final_chamfer_paper']:>11.3f} "
-            f"{r['steps']:>5} {r['seconds']:>7.1f}  {r['stop_reason']}"
+            f"{r.get('mp_error_mm', 0.0):>14.1f} {r['steps']:>5} {r['seconds']:>7.1f}  "
+            f"{r['stop_reason']}"
         )
     return "\n".join(lines)
 

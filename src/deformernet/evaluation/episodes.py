@@ -50,14 +50,13 @@ class GoalEpisode:
     """The point actually grasped in `start_state` (the oracle's unless a selector chose)."""
     mp_method: str = "oracle"
     selection: MPSelection | None = None
+    """What the selector chose and why (None: the oracle point)."""
 
     @property
     def mp_error_mm(self) -> float:
         """Distance from the grasped point to the one that generated the goal (mm)."""
         grasp = self.manipulation_point if self.grasp_point is None else self.grasp_point
         return float(np.linalg.norm(grasp - self.manipulation_point) * 1e3)
-
-    """What the selector chose and why (None: the oracle point)."""
 
     def mp_inputs(self) -> MPInputs:
         """The selector's inputs: clouds and organized images only, plus the candidates."""

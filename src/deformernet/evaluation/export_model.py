@@ -29,7 +29,8 @@ class ExportConfig:
     data_command: str = ""
     train_command: str = ""
     dest: Path | None = None
-    """Default: src/deformernet/assets/models/<shape>_<kpa>kpa in this package."""
+    """Default: src/deformernet/assets/models/<shape>_<kpa>kpa in this package, or
+    assets/mp_regressor/<shape>_<kpa>kpa for a `train-mp-regressor` run."""
     object_type: str | None = None
     """Name in the card; default <shape>_<kpa>kpa (e.g. `tissue` for the retraction model)."""
 
@@ -39,18 +40,23 @@ def model_card(cfg: ExportConfig) -> dict:
     with open(cfg.run / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
     data = best.get("data", {})
+    gen = data.get("generate_config")
+    trajectories = sum(data.get("trajectories", {}).values())
+    meta_path = Path(data.get("path", "")) / "meta.json"
+    if gen is None and data.get("path") and meta_path.is_file():  # regressor runs: the dataset's
+        meta = load_json(meta_path)
+        gen, trajectories = meta.get("config", {}), meta.get("counts", {}).get("trajectories")
+    gen = gen or {}
     name = cfg.object_type or f"{cfg.shape}_{cfg.stiffness}kpa"
     card = {
         "object_type": name,
+        "role": best.get("role", "displacement"),
         "training_data": {
             "command": cfg.data_command,
-            "trajectories": sum(data.get("trajectories", {}).values()),
+            "trajectories": trajectories,
             "pairs": data.get("pairs", {}),
-            "seed": data.get("generate_config", {}).get("seed"),
-            "pairs_x_targets": [
-                data.get("generate_config", {}).get("pairs"),
-                data.get("generate_config", {}).get("targets"),
-            ],
+            "seed": gen.get("seed"),
+            "pairs_x_targets": [gen.get("pairs"), gen.get("targets")],
         },
         "training": {
             "command": cfg.train_command,
@@ -87,17 +93,29 @@ def _evaluation_card(res: dict, name: str) -> dict:
             "mean_seconds_per_plane": res.get("mean_seconds_per_plane"),
             "by_family": res.get("by_family"),
         }
-    raise ValueError("evaluation: expected a results.json of evaluate generalization/retraction")
+    if "methods" in res and "goals_per_object" in res:
+        return {
+            "command": "deformernet evaluate mp (see README)",
+            "goals": int(res["objects"]) * int(res["goals_per_object"]),
+            "seed": res.get("seed"),
+            "success": res.get("success"),
+            "methods": res["methods"],
+        }
+    raise ValueError(
+        "evaluation: expected a results.json of evaluate generalization, retraction or mp"
+    )
 
 
 def export_model(cfg: ExportConfig) -> Path:
     import torch
 
+    from deformernet.control.manipulation_point import REGRESSOR_ROLE
     from deformernet.models.zoo import assets_dir
     from deformernet.training.checkpoint import load_checkpoint, save_checkpoint
 
-    dest = cfg.dest or assets_dir() / "models" / f"{cfg.shape}_{cfg.stiffness}kpa"
     model, config = load_checkpoint(cfg.run / "best")
+    kind = "mp_regressor" if config.get("role") == REGRESSOR_ROLE else "models"
+    dest = cfg.dest or assets_dir() / kind / f"{cfg.shape}_{cfg.stiffness}kpa"
     skip = {"format", "format_version", "model", "architecture", "parameters", "dtype"}
     info = {k: v for k, v in config.items() if k not in skip}
     info["exported_from"] = cfg.run.name

@@ -72,12 +72,14 @@ class GeneralizationConfig:
     target_vertices: int = 500
     mp_method: Literal["auto", "oracle", "keypoint", "regression", "random"] = "auto"
     """How the grasp is chosen. auto: the keypoint heuristic when a keypoint model is available
-    (--keypoint-checkpoint, or shipped under assets/keypoints/<shape>_<k>kpa), else the oracle
-    (the point that generated the goal); results.json's `manipulation_point` says which."""
+    (--keypoint-checkpoint, or shipped under assets/keypoints/<shape>_<k>kpa), else the
+    regressor when one is (--mp-regressor, or assets/mp_regressor/<shape>_<k>kpa), else the
+    oracle (the point that generated the goal); results.json's `manipulation_point` says which."""
     keypoint_checkpoint: Path | None = None
     """Keypoint model (`deformernet train-keypoints` run) for mp_method auto/keypoint."""
     mp_regressor: Path | None = None
-    """Regressor (`deformernet train-mp-regressor` run) for mp_method regression."""
+    """Regressor (`deformernet train-mp-regressor` run) for mp_method auto/regression; default:
+    the shipped one."""
     mp_top_m: int | None = None
     """Keypoints averaged by the heuristic (default 5 % of K, at least 3)."""
     servo: ServoConfig = field(default_factory=ServoConfig)

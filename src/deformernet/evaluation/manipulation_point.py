@@ -34,6 +34,7 @@ from deformernet.control.manipulation_point import (
     load_regression_selector,
     resolve_selector,
     shipped_keypoint_checkpoint,
+    shipped_regressor_checkpoint,
 )
 from deformernet.control.servo import ServoConfig
 from deformernet.models.keypoints import PinholeView
@@ -86,7 +87,8 @@ class MPEvalConfig:
     keypoint_checkpoint: Path | None = None
     """Keypoint model (`deformernet train-keypoints` run); default: the shipped one."""
     mp_regressor: Path | None = None
-    """Regressor (`deformernet train-mp-regressor` run); needed for the regression method."""
+    """Regressor (`deformernet train-mp-regressor` run) for the regression method; default: the
+    shipped one."""
     methods: tuple[Literal["oracle", "keypoint", "regression", "random"], ...] = METHODS
     """Methods to compare (oracle keypoint regression random)."""
     top_m: int | None = None
@@ -378,9 +380,13 @@ def select_from_files(cfg: SelectMPConfig) -> tuple[MPSelection, MPInputs]:
     candidates = candidates_from_cloud(initial, cfg.fixed_side)
     inputs = MPInputs(initial_cloud=initial, goal_cloud=goal, candidates=candidates)
     if cfg.method == "regression":
-        if cfg.checkpoint is None:
-            raise FileNotFoundError("--method regression: pass --checkpoint REGRESSOR_RUN")
-        return load_regression_selector(cfg.checkpoint).select(inputs), inputs
+        reg = cfg.checkpoint or shipped_regressor_checkpoint(cfg.shape, cfg.stiffness)
+        if reg is None:
+            raise FileNotFoundError(
+                f"--method regression: no regressor ships for {cfg.shape} {cfg.stiffness} kPa; "
+                "pass --checkpoint REGRESSOR_RUN (from `deformernet train-mp-regressor`)"
+            )
+        return load_regression_selector(reg).select(inputs), inputs
     ckpt = cfg.checkpoint or shipped_keypoint_checkpoint(cfg.shape, cfg.stiffness)
     if ckpt is None:
         raise FileNotFoundError(

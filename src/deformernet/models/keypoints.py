@@ -167,6 +167,23 @@ def keypoint_positions(organized: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return out
 
 
+def sample_at(image: Tensor, uv: Tensor, std_px: float) -> Tensor:
+    """Differentiable values [B, K, C] of images [B, S, S, C] (zeros off the object) at image
+    positions uv [B, K, 2] (column, row): the object pixels' values under a Gaussian of
+    `std_px` pixels around each position, renormalised over the object."""
+    if image.dim() != 4 or uv.dim() != 3 or uv.shape[-1] != 2 or uv.shape[0] != image.shape[0]:
+        raise ValueError(f"sample_at: image {tuple(image.shape)} and uv {tuple(uv.shape)}")
+    b, h, w, _ = image.shape
+    mask = (image != 0).any(dim=-1).to(image.dtype)
+    rows = torch.arange(h, dtype=image.dtype, device=image.device)
+    cols = torch.arange(w, dtype=image.dtype, device=image.device)
+    gx = torch.exp(-(cols - uv[..., :1]).square() / (2 * std_px**2))  # [B, K, W]
+    gy = torch.exp(-(rows - uv[..., 1:]).square() / (2 * std_px**2))  # [B, K, H]
+    weight = gy[..., :, None] * gx[..., None, :] * mask[:, None]
+    total = torch.einsum("bkij,bijc->bkc", weight, image)
+    return total / weight.sum(dim=(-1, -2))[..., None].clamp_min(1e-8)
+
+
 @dataclass(frozen=True)
 class PinholeView:
     """A look-at pinhole camera (the simulator's convention: z up, image y down)."""
@@ -430,4 +447,5 @@ __all__ = [
     "object_mask",
     "organize_cloud",
     "pool_to_size",
+    "sample_at",
 ]

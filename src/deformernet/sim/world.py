@@ -427,6 +427,7 @@ class SimWorld:
             "tool_position": obs.tool_position,
             "joint_positions": obs.joint_positions,
             "time": self.time,
+            "surface_vertices": obs.surface_vertices,
         }
 
     def observe(self) -> Observation:

@@ -97,6 +97,18 @@ def resolve_run_dir(path: str | os.PathLike[str]) -> Path:
     return resolve_checkpoint_dir(p)
 
 
+def load_init_model(source: str | os.PathLike[str]) -> DeformerNet:
+    """Weights to fine-tune from: a run folder, its best/ or last/, or `shipped:<name>` (a model
+    under the package's assets/models); the caller adopts the returned model's architecture."""
+    from deformernet.models.zoo import assets_dir
+
+    text = str(source)
+    if text.startswith("shipped:"):
+        text = str(assets_dir() / "models" / text.removeprefix("shipped:"))
+    model, _ = load_checkpoint(resolve_run_dir(text))
+    return model
+
+
 def save_checkpoint(
     directory: str | os.PathLike[str],
     model: DeformerNet,

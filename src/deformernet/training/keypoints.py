@@ -9,6 +9,14 @@ validation object is never seen in training. The loss is the transport reconstru
 the normalised 4-channel images; "copy-source" (predict the target by the source image) is
 logged next to it as the yardstick.
 
+Transport alone does not make keypoint j sit on the same *material* point in both views: on a
+deforming object it drifts along the surface, and the heuristic then reads that drift as motion.
+With a dataset generated with `--material` (each organized pixel's rest-state position, the
+simulator's ground truth) `--correspondence-weight W` adds W x the mean squared distance
+between the rest positions under keypoint j in the source and in the target view (in units of
+the image normalisation `scale`), so the keypoints learn to track material. Test-time inputs
+are unchanged: clouds only. `--init RUN` fine-tunes an earlier keypoint run.
+
 A run folder holds `best/` and `last/` (each `model.safetensors` + `config.json`, written
 atomically, no pickle), `metrics.csv` and `resolved_config.json`. config.json also records the
 camera the data was rendered with, so `select-mp` can organize clouds read from files.
@@ -31,6 +39,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch import Tensor
 from torch.utils.data import DataLoader, Dataset
 
 from deformernet.config import atomic_write_text, from_dict, save_resolved_config, to_dict
@@ -38,7 +47,9 @@ from deformernet.models.keypoints import (
     KeypointConfig,
     KeypointNet,
     PinholeView,
+    TransportOutput,
     normalisation_from_images,
+    sample_at,
 )
 from deformernet.training.checkpoint import resolve_run_dir
 
@@ -55,6 +66,8 @@ CSV_FIELDS = (
     "val_loss_over_copy_source",
     "val_mp_error_mm",
     "val_random_mp_error_mm",
+    "train_correspondence",
+    "val_correspondence_mm",
     "epoch_time_s",
 )
 
@@ -93,6 +106,11 @@ class KeypointTrainConfig:
     (-y) end that is not graspable (the data's `grasp_free_fraction`)"""
     max_val_goals: int = 64
     """validation (initial, goal) views on which the heuristic's grasp error is measured"""
+    correspondence_weight: float = 0.0
+    """weight of the material-correspondence term (needs data generated with --material);
+    0: the plain Transporter loss"""
+    init: str | None = None
+    """fine-tune from this keypoint run or model folder (its architecture and normalisation)"""
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -104,6 +122,10 @@ class KeypointTrainConfig:
             raise ValueError(f"swap: must be in [0, 1], got {self.swap}")
         if self.lr <= 0 or self.lr_gamma <= 0 or self.lr_step_epochs < 1:
             raise ValueError("lr and lr_gamma must be positive and lr_step_epochs >= 1")
+        if not (self.correspondence_weight >= 0 and math.isfinite(self.correspondence_weight)):
+            raise ValueError(
+                f"correspondence_weight: must be finite and >= 0, got {self.correspondence_weight}"
+            )
 
 
 # -- checkpoint folders ------------------------------------------------------------------------
@@ -191,11 +213,18 @@ def camera_view(config: dict[str, Any]) -> PinholeView | None:
 
 
 class OrganizedPairs(Dataset):
-    """(source, target) organized images of a PairDataset's rows; nothing else is read."""
+    """(source, target) organized images of a PairDataset's rows, and with `material` their
+    per-pixel rest positions ("source_material", "target_material"); nothing else is read."""
 
-    def __init__(self, pairs: Any) -> None:
+    def __init__(self, pairs: Any, material: bool = False) -> None:
         self.store = pairs.store
         self.rows = np.asarray(pairs.rows)[:, :3]
+        self.material = bool(material)
+        if self.material and not self.store.has_material:
+            raise ValueError(
+                f"{self.store.root}: no per-pixel material positions stored; generate the data "
+                "with `deformernet generate --material`, or train with --correspondence-weight 0"
+            )
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -203,10 +232,24 @@ class OrganizedPairs(Dataset):
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         ci, row, goal = (int(x) for x in self.rows[i])
         read = self.store.read
-        return {
+        item = {
             "source": torch.from_numpy(np.ascontiguousarray(read(ci, "organized", row))).float(),
             "target": torch.from_numpy(np.ascontiguousarray(read(ci, "organized", goal))).float(),
         }
+        if self.material:
+            for key, r in (("source_material", row), ("target_material", goal)):
+                item[key] = torch.from_numpy(np.ascontiguousarray(read(ci, "material", r))).float()
+        return item
+
+
+def correspondence_loss(model: KeypointNet, out: TransportOutput, batch: dict) -> Tensor:
+    """Mean squared distance (in `scale` units) between the rest-state positions under each
+    keypoint in the source and in the target view: zero when every keypoint tracks material."""
+    std = model.cfg.gaussian_std * model.cfg.image_size / 2  # the transport blob, in pixels
+    dev = out.source_keypoints.device
+    src = sample_at(batch["source_material"].to(dev), out.source_keypoints, std)
+    tgt = sample_at(batch["target_material"].to(dev), out.target_keypoints, std)
+    return (src - tgt).square().sum(dim=-1).mean() / model.cfg.scale**2
 
 
 def _camera_from_meta(meta: dict[str, Any]) -> dict[str, Any] | None:
@@ -226,22 +269,28 @@ def _subset_evenly(n: int, limit: int | None) -> list[int]:
 @torch.no_grad()
 def _validate(model: KeypointNet, loader: DataLoader, device: torch.device) -> dict[str, float]:
     model.eval()
-    total, copy, n = 0.0, 0.0, 0
+    total, copy, corr, n = 0.0, 0.0, 0.0, 0
     for batch in loader:
         s, t = batch["source"].to(device), batch["target"].to(device)
         out = model(s, t)
         b = s.shape[0]
         total += float(out.loss) * b
         copy += float(torch.nn.functional.mse_loss(model.preprocess(s), out.target_input)) * b
+        if "source_material" in batch:
+            corr += float(correspondence_loss(model, out, batch)) * b
         n += b
     model.train()
     if n == 0:
         return {}
-    return {
+    metrics = {
         "val_loss": total / n,
         "val_copy_source_loss": copy / n,
         "val_loss_over_copy_source": (total / n) / max(copy / n, 1e-12),
     }
+    if "source_material" in loader.dataset[0]:
+        # RMS distance (mm) between the material points under matching keypoints
+        metrics["val_correspondence_mm"] = math.sqrt(corr / n) * model.cfg.scale * 1000
+    return metrics
 
 
 @dataclass
@@ -325,7 +374,9 @@ def train_keypoints(cfg: KeypointTrainConfig) -> Path:
     train_pairs, val_pairs, summary = open_organized_datasets(
         cfg.data, cfg.val_fraction, cfg.seed, split_by="pair"
     )
-    train_set, val_set = OrganizedPairs(train_pairs), OrganizedPairs(val_pairs)
+    use_material = cfg.correspondence_weight > 0
+    train_set = OrganizedPairs(train_pairs, use_material)
+    val_set = OrganizedPairs(val_pairs, use_material)
     if len(train_set) == 0:
         raise ValueError(f"--data {cfg.data}: the training split is empty")
     rng = np.random.default_rng(cfg.seed)
@@ -334,6 +385,10 @@ def train_keypoints(cfg: KeypointTrainConfig) -> Path:
         np.stack([train_set[int(i)]["source"].numpy() for i in picks])
     )
     arch = dataclasses.replace(cfg.model, center=center, scale=scale)
+    init_model = None
+    if cfg.init is not None:
+        init_model, _ = load_keypoint_model(cfg.init)
+        arch = cfg.model = init_model.cfg
     size = train_pairs.store.organized_size
     if size != arch.image_size:
         raise ValueError(
@@ -344,7 +399,7 @@ def train_keypoints(cfg: KeypointTrainConfig) -> Path:
     save_resolved_config(run, cfg)
     torch.manual_seed(cfg.seed)
     device = torch.device(cfg.device)
-    model = KeypointNet(arch).to(device)
+    model = (init_model if init_model is not None else KeypointNet(arch)).to(device).train()
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.StepLR(opt, cfg.lr_step_epochs, gamma=cfg.lr_gamma)
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -375,22 +430,30 @@ def train_keypoints(cfg: KeypointTrainConfig) -> Path:
         if cfg.max_steps_per_epoch is not None:
             n_steps = min(n_steps, cfg.max_steps_per_epoch)
         bar = tqdm(total=n_steps, desc=f"epoch {epoch + 1}", disable=not cfg.progress, leave=False)
-        loss_sum, seen = 0.0, 0
+        loss_sum, corr_sum, seen = 0.0, 0.0, 0
         for step, batch in enumerate(loader):
             if step >= n_steps:
                 break
+            flip = torch.from_numpy(swap_rng.random(len(batch["source"])) < cfg.swap)
+            for a, b in (("source", "target"), ("source_material", "target_material")):
+                if a in batch:
+                    f = flip[:, None, None, None]
+                    batch[a], batch[b] = (
+                        torch.where(f, batch[b], batch[a]),
+                        torch.where(f, batch[a], batch[b]),
+                    )
             s, t = batch["source"], batch["target"]
-            flip = torch.from_numpy(swap_rng.random(len(s)) < cfg.swap)
-            s, t = (
-                torch.where(flip[:, None, None, None], t, s),
-                torch.where(flip[:, None, None, None], s, t),
-            )
             out = model(s.to(device), t.to(device))
+            total = out.loss
+            if use_material:
+                corr = correspondence_loss(model, out, batch)
+                total = total + cfg.correspondence_weight * corr
+                corr_sum += float(corr.detach()) * len(s)
             opt.zero_grad(set_to_none=True)
-            out.loss.backward()
+            total.backward()
             opt.step()
             loss = float(out.loss.detach())
-            if not math.isfinite(loss):
+            if not math.isfinite(float(total.detach())):
                 raise FloatingPointError(f"epoch {epoch + 1} step {step}: loss is {loss}")
             loss_sum += loss * len(s)
             seen += len(s)
@@ -401,15 +464,20 @@ def train_keypoints(cfg: KeypointTrainConfig) -> Path:
         train_loss = loss_sum / max(seen, 1)
         metrics = _validate(model, val_loader, device)
         metrics.update(grasp_errors(model, cases, cfg.seed))
+        if use_material:
+            metrics["train_correspondence"] = corr_sum / max(seen, 1)
         row = {
             "epoch": epoch + 1,
             "lr": lr,
             "train_loss": train_loss,
-            **{k: metrics.get(k, "") for k in CSV_FIELDS if k.startswith("val_")},
+            **{k: metrics.get(k, "") for k in CSV_FIELDS if k.startswith(("val_", "train_c"))},
             "epoch_time_s": round(time.perf_counter() - t0, 3),
         }
         info = {**info_base, "epoch": epoch + 1, "metrics": {"train_loss": train_loss, **metrics}}
         score = metrics.get("val_loss", train_loss)
+        if "val_correspondence_mm" in metrics:  # the trained objective: transport + W x corr.
+            corr_units = (metrics["val_correspondence_mm"] / 1000 / model.cfg.scale) ** 2
+            score += cfg.correspondence_weight * corr_units
         if score < best:
             best = score
             save_keypoint_checkpoint(run / "best", model, info)
@@ -420,7 +488,12 @@ def train_keypoints(cfg: KeypointTrainConfig) -> Path:
             f" val {metrics['val_loss']:.4g} (copy-source {metrics['val_copy_source_loss']:.4g}),"
             f" grasp error {metrics.get('val_mp_error_mm', float('nan')):.1f} mm (random "
             f"{metrics.get('val_random_mp_error_mm', float('nan')):.1f})"
-            if metrics
+            + (
+                f", correspondence {metrics['val_correspondence_mm']:.1f} mm"
+                if "val_correspondence_mm" in metrics
+                else ""
+            )
+            if "val_loss" in metrics
             else ""
         )
         print(f"epoch {epoch + 1}/{cfg.epochs}: train {train_loss:.4g}{val_txt}", file=sys.stderr)

@@ -61,6 +61,10 @@ class MPRegressorTrainConfig:
     goals: Literal["all", "final"] = "all"
     """goal clouds: every later checkpoint of the pair, or only trajectory-final shapes"""
     model: DeformerNetConfig = field(default_factory=DeformerNetConfig)
+    init: str | None = None
+    """start from these DeformerNet weights (a run folder, its best/ or last/, or
+    `shipped:box_5kpa`): the displacement model's encoder already sees deformation, so
+    fine-tuning needs far fewer (object, point) pairs; the architecture comes from it"""
     epochs: int = 60
     batch_size: int = 32
     lr: float = 1e-3
@@ -218,7 +222,7 @@ def train_mp_regressor(cfg: MPRegressorTrainConfig) -> Path:
     """Train per `cfg`; returns the run folder (best/ and last/ inside)."""
     from torch.utils.data import Subset
 
-    from deformernet.training.checkpoint import save_checkpoint
+    from deformernet.training.checkpoint import load_init_model, save_checkpoint
     from deformernet.training.precompute import GeometryCache, collate_pairs
 
     if cfg.threads is not None:
@@ -229,11 +233,18 @@ def train_mp_regressor(cfg: MPRegressorTrainConfig) -> Path:
     train_set, val_set, summary = open_mp_datasets(cfg.data, cfg.val_fraction, cfg.seed, cfg.goals)
     if len(train_set) == 0:
         raise ValueError(f"--data {cfg.data}: the training split has no examples")
-    run.mkdir(parents=True, exist_ok=True)
-    save_resolved_config(run, cfg)
     torch.manual_seed(cfg.seed)
     device = torch.device(cfg.device)
-    model = DeformerNet(cfg.model).to(device)
+    if cfg.init is not None:
+        model = load_init_model(cfg.init)
+        if model.cfg.out_dim != 3:
+            raise ValueError(f"--init {cfg.init}: has {model.cfg.out_dim} outputs, need 3")
+        cfg.model = model.cfg
+    else:
+        model = DeformerNet(cfg.model)
+    model = model.to(device)
+    run.mkdir(parents=True, exist_ok=True)
+    save_resolved_config(run, cfg)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.StepLR(opt, cfg.lr_step_epochs, gamma=cfg.lr_gamma)
     enc = cfg.model.encoder

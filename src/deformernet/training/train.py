@@ -32,9 +32,9 @@ from deformernet.models.deformernet import DeformerNet
 from deformernet.models.pointconv import CloudGeometry
 from deformernet.training.checkpoint import (
     load_checkpoint,
+    load_init_model,
     load_training_state,
     resolve_checkpoint_dir,
-    resolve_run_dir,
     save_checkpoint,
 )
 from deformernet.training.config import TrainConfig
@@ -296,12 +296,7 @@ def run_training(cfg: TrainConfig) -> Path:
 
 def _initial_model(cfg: TrainConfig) -> DeformerNet:
     """Weights to fine-tune from; the run adopts their architecture (saved in its config)."""
-    from deformernet.models.zoo import assets_dir
-
-    source = str(cfg.init)
-    if source.startswith("shipped:"):
-        source = str(assets_dir() / "models" / source.removeprefix("shipped:"))
-    model, _ = load_checkpoint(resolve_run_dir(source))
+    model = load_init_model(str(cfg.init))
     cfg.model = model.cfg
     return model
 
