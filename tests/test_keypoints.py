@@ -281,11 +281,11 @@ def test_correspondence_loss_teaches_the_keypoints_to_track(ds: Path) -> None:
     for _ in range(40):
         out = net(batch["source"], batch["target"])
         corr = correspondence_loss(net, out, batch)
-        first = float(corr) if first is None else first
+        first = float(corr.detach()) if first is None else first
         opt.zero_grad()
         (out.loss + corr).backward()
         opt.step()
-    assert float(corr) < 0.5 * first, (first, float(corr))
+    assert float(corr.detach()) < 0.5 * first, (first, float(corr.detach()))
 
 
 def test_train_keypoints_command(ds: Path, tmp_path: Path, capsys) -> None:
