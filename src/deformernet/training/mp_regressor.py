@@ -63,8 +63,8 @@ class MPRegressorTrainConfig:
     model: DeformerNetConfig = field(default_factory=DeformerNetConfig)
     init: str | None = None
     """start from these DeformerNet weights (a run folder, its best/ or last/, or
-    `shipped:box_5kpa`): the displacement model's encoder already sees deformation, so
-    fine-tuning needs far fewer (object, point) pairs; the architecture comes from it"""
+    `shipped:box_5kpa`), whose encoder already responds to deformation (the shipped regressor
+    was fine-tuned from the box model); the architecture comes from it"""
     epochs: int = 60
     batch_size: int = 32
     lr: float = 1e-3
