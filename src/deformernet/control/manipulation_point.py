@@ -314,18 +314,16 @@ class OracleSelector:
 
 def shipped_keypoint_checkpoint(shape: str, stiffness_kpa: int) -> Path | None:
     """The keypoint model shipped for an object type (assets/keypoints/<shape>_<k>kpa), if any."""
-    from deformernet.models.zoo import assets_dir
+    from deformernet.models.zoo import shipped_checkpoint
 
-    path = assets_dir() / "keypoints" / f"{shape}_{int(stiffness_kpa)}kpa"
-    return path if (path / "model.safetensors").is_file() else None
+    return shipped_checkpoint(shape, stiffness_kpa, "keypoints")
 
 
 def shipped_regressor_checkpoint(shape: str, stiffness_kpa: int) -> Path | None:
     """The regressor shipped for an object type (assets/mp_regressor/<shape>_<k>kpa), if any."""
-    from deformernet.models.zoo import assets_dir
+    from deformernet.models.zoo import shipped_checkpoint
 
-    path = assets_dir() / "mp_regressor" / f"{shape}_{int(stiffness_kpa)}kpa"
-    return path if (path / "model.safetensors").is_file() else None
+    return shipped_checkpoint(shape, stiffness_kpa, "mp_regressor")
 
 
 def load_keypoint_selector(

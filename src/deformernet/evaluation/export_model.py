@@ -110,12 +110,12 @@ def export_model(cfg: ExportConfig) -> Path:
     import torch
 
     from deformernet.control.manipulation_point import REGRESSOR_ROLE
-    from deformernet.models.zoo import assets_dir
+    from deformernet.models.zoo import asset_path
     from deformernet.training.checkpoint import load_checkpoint, save_checkpoint
 
     model, config = load_checkpoint(cfg.run / "best")
     kind = "mp_regressor" if config.get("role") == REGRESSOR_ROLE else "models"
-    dest = cfg.dest or assets_dir() / kind / f"{cfg.shape}_{cfg.stiffness}kpa"
+    dest = cfg.dest or asset_path(kind, cfg.shape, cfg.stiffness)
     skip = {"format", "format_version", "model", "architecture", "parameters", "dtype"}
     info = {k: v for k, v in config.items() if k not in skip}
     info["exported_from"] = cfg.run.name

@@ -10,9 +10,14 @@ def assets_dir() -> Path:
     return Path(str(resources.files("deformernet") / "assets"))
 
 
-def shipped_checkpoint(shape: str, stiffness_kpa: int) -> Path | None:
-    """The shipped model folder for an object type, or None when none ships."""
-    path = assets_dir() / "models" / f"{shape}_{int(stiffness_kpa)}kpa"
+def asset_path(kind: str, shape: str, stiffness_kpa: int) -> Path:
+    """Where an object type's shipped model of `kind` (models, keypoints, mp_regressor) lives."""
+    return assets_dir() / kind / f"{shape}_{int(stiffness_kpa)}kpa"
+
+
+def shipped_checkpoint(shape: str, stiffness_kpa: int, kind: str = "models") -> Path | None:
+    """The shipped folder of `kind` for an object type, or None when none ships."""
+    path = asset_path(kind, shape, stiffness_kpa)
     return path if (path / "model.safetensors").is_file() else None
 
 

@@ -269,7 +269,7 @@ def _subset_evenly(n: int, limit: int | None) -> list[int]:
 @torch.no_grad()
 def _validate(model: KeypointNet, loader: DataLoader, device: torch.device) -> dict[str, float]:
     model.eval()
-    total, copy, corr, n = 0.0, 0.0, 0.0, 0
+    total, copy, corr, n, has_material = 0.0, 0.0, 0.0, 0, False
     for batch in loader:
         s, t = batch["source"].to(device), batch["target"].to(device)
         out = model(s, t)
@@ -278,6 +278,7 @@ def _validate(model: KeypointNet, loader: DataLoader, device: torch.device) -> d
         copy += float(torch.nn.functional.mse_loss(model.preprocess(s), out.target_input)) * b
         if "source_material" in batch:
             corr += float(correspondence_loss(model, out, batch)) * b
+            has_material = True
         n += b
     model.train()
     if n == 0:
@@ -287,7 +288,7 @@ def _validate(model: KeypointNet, loader: DataLoader, device: torch.device) -> d
         "val_copy_source_loss": copy / n,
         "val_loss_over_copy_source": (total / n) / max(copy / n, 1e-12),
     }
-    if "source_material" in loader.dataset[0]:
+    if has_material:
         # RMS distance (mm) between the material points under matching keypoints
         metrics["val_correspondence_mm"] = math.sqrt(corr / n) * model.cfg.scale * 1000
     return metrics
