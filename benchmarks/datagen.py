@@ -1,12 +1,14 @@
 """Data-generation throughput: trajectories per CPU-hour at the default mesh, 1 vs 2 workers.
 
-Runs the same small workload (default 6 pairs x 3 targets, ~500-vertex meshes) twice into
-fresh temporary folders, once in-process and once with two spawned workers, and prints ONE JSON
-object. CPU time counts this process and its (joined) worker processes. On a machine shared
-with other jobs the wall-clock numbers (and so the speed-up) depend on the load, which is
-reported as `load_average_before`.
+Runs the same small workload (default 4 pairs x 3 targets, ~500-vertex meshes) into fresh
+temporary folders: with the previous world settings (generic kinematics, fixed 0.5 s hold)
+in-process, then with `hold_until_still` in-process and with two spawned workers. Prints ONE
+JSON object, with the data statistics of the previous and current runs on the same seeds. CPU
+time counts this process and its (joined) worker processes. On a machine shared with other
+jobs the wall-clock numbers (and so the speed-up) depend on the load, which is reported as
+`load_average_before`.
 
-    python benchmarks/datagen.py [--pairs 6] [--targets 3] [--target-vertices 500]
+    python benchmarks/datagen.py [--pairs 4] [--targets 3] [--target-vertices 500]
 """
 
 from __future__ import annotations
@@ -25,6 +27,13 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from deformernet.data.config import GenerateConfig  # noqa: E402
 from deformernet.data.generate import run_generate  # noqa: E402
+from deformernet.sim.robot import PSMConfig  # noqa: E402
+from deformernet.sim.world import WorldConfig  # noqa: E402
+
+PREVIOUS_WORLD = WorldConfig(robot=PSMConfig(legacy_kinematics=True))
+"""The world as generated before the speed work: generic DH kinematics, full 0.5 s hold."""
+FAST_WORLD = WorldConfig(hold_until_still=True)
+"""`--world.hold-until-still`: the hold ends once the object is at rest."""
 
 
 def _cpu() -> float:
@@ -33,8 +42,9 @@ def _cpu() -> float:
     return s.ru_utime + s.ru_stime + c.ru_utime + c.ru_stime
 
 
-def _run(root: Path, workers: int, args: argparse.Namespace) -> dict:
+def _run(root: Path, workers: int, args: argparse.Namespace, world: WorldConfig) -> dict:
     cfg = GenerateConfig(
+        world=world,
         out=root,
         shape=args.shape,
         stiffness=args.stiffness,
@@ -71,7 +81,7 @@ def _same_clouds(a: Path, b: Path) -> bool:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--pairs", type=int, default=6)
+    ap.add_argument("--pairs", type=int, default=4)
     ap.add_argument("--targets", type=int, default=3)
     ap.add_argument("--target-vertices", type=int, default=500)
     ap.add_argument("--shape", default="box")
@@ -81,21 +91,44 @@ def main() -> None:
     load = os.getloadavg()
     tmp = Path(tempfile.mkdtemp(prefix="datagen_bench_"))
     try:
-        one = _run(tmp / "w1", 1, args)
-        two = _run(tmp / "w2", 2, args)
+        prev = _run(tmp / "prev", 1, args, PREVIOUS_WORLD)
+        one = _run(tmp / "w1", 1, args, FAST_WORLD)
+        two = _run(tmp / "w2", 2, args, FAST_WORLD)
         same = _same_clouds(tmp / "w1", tmp / "w2")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     n = one["meta"]["counts"]["trajectories"]
     sim_cpu = one["meta"]["compute_seconds_total"]
     per_wall_2 = n / two["wall"] * 3600
+
+    def stats(run: dict) -> dict:
+        lab = run["meta"]["label_stats"]
+        return {
+            "reached_fraction": run["meta"]["counts"]["reached_fraction"],
+            "checkpoints_per_trajectory": round(
+                run["meta"]["counts"]["checkpoints_per_trajectory"]["mean"], 3
+            ),
+            "training_pairs": lab.get("pairs", 0),
+            "label_mean_m": [round(x, 5) for x in lab.get("mean", [])],
+            "label_std_m": [round(x, 5) for x in lab.get("std", [])],
+            "label_magnitude_mean_m": round(lab.get("magnitude_mean", 0.0), 5),
+        }
+
     out = {
+        "world": "hold_until_still=True (previous: legacy kinematics, fixed 0.5 s hold)",
         "trajectories_per_cpu_hour": round(n / one["cpu"] * 3600, 1),
         "speedup_2_workers": round(one["wall"] / two["wall"], 3),
         "trajectories_per_wall_hour_1_worker": round(n / one["wall"] * 3600, 1),
         "trajectories_per_wall_hour_2_workers": round(per_wall_2, 1),
         "projected_hours_3000_trajectories_2_workers": round(3000 / per_wall_2, 3),
-        "goal_3000_in_2h_on_2_cores_met": bool(3000 / per_wall_2 <= 2.0),
+        "goal_3000_in_1h_on_2_cores_met": bool(3000 / per_wall_2 <= 1.0),
+        "previous": {
+            "cpu_seconds_per_trajectory": round(prev["cpu"] / n, 3),
+            "wall_seconds_1_worker": round(prev["wall"], 2),
+            **stats(prev),
+        },
+        "vs_previous": {"cpu_seconds_per_trajectory": round(prev["cpu"] / one["cpu"], 3)},
+        "data_statistics": stats(one),
         "cpu_seconds_per_trajectory": round(one["cpu"] / n, 3),
         "sim_cpu_seconds_per_trajectory": round(sim_cpu / n, 3),
         "cpu_seconds_2_workers_total": round(two["cpu"], 1),

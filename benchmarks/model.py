@@ -11,6 +11,14 @@
   the trainer's CPU defaults (micro-batches of 8, glibc malloc tuning).
 * *_1thread: the same with torch.set_num_threads(1) (on this 2-core machine one thread
   was as fast or faster for batch 1: each op is too small to split well).
+* previous / vs_previous: training with the first GroupNorm as a separate pass
+  (`PointConvSetAbstraction.fuse_norm = False`), alternated with the current path in this run;
+  vs_previous = current / previous samples per second. (Inference is unchanged: the folded
+  norm only runs with gradients on.)
+* --compile: also torch.compile (inductor) the encoder layers; reports the one-off compile
+  seconds and the compiled figures (adds a few minutes on 2 cores; the inductor cache in
+  /tmp makes a second run much faster). Without a C++ compiler it reports why and skips.
+* cpu_model / native_bf16: from /proc/cpuinfo (bf16 autocast only pays with native bf16).
 """
 
 from __future__ import annotations
@@ -29,11 +37,37 @@ import time  # noqa: E402
 import torch  # noqa: E402
 
 from deformernet.models.deformernet import DeformerNet  # noqa: E402
+from deformernet.models.pointconv import PointConvSetAbstraction  # noqa: E402
 from deformernet.models.policy import DeformerNetPolicy  # noqa: E402
 from deformernet.training.config import TrainConfig  # noqa: E402
 from deformernet.training.precompute import GeometryCache, collate_pairs  # noqa: E402
 from deformernet.training.synthetic import SyntheticPairDataset  # noqa: E402
-from deformernet.training.train import train_step, tune_malloc  # noqa: E402
+from deformernet.training.train import (  # noqa: E402
+    cpu_has_native_bf16,
+    train_step,
+    tune_malloc,
+)
+
+
+def _cpu_model() -> str:
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _train_rate(model, batches, cfg, micro: int, steps: int) -> float:  # type: ignore[no-untyped-def]
+    """Samples per second over `steps` optimizer steps (after one warm-up step)."""
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    cpu = torch.device("cpu")
+    train_step(model, batches[1], opt, cfg, micro, cpu)  # warm-up
+    t0 = time.perf_counter()
+    for i in range(steps):
+        train_step(model, batches[i % 2], opt, cfg, micro, cpu)
+    return 32 * steps / (time.perf_counter() - t0)
 
 
 def _median_ms(fn, repeats: int, warmup: int = 3) -> float:  # type: ignore[no-untyped-def]
@@ -53,6 +87,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--train-steps", type=int, default=4)
     parser.add_argument("--micro-batch", type=int, default=8)
+    parser.add_argument("--compile", action="store_true", help="also measure torch.compile")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -94,22 +129,55 @@ def main() -> None:
         result["forward_b32_ms"] = round(_median_ms(fwd, max(3, args.repeats // 6), 1), 1)
     result["forward_b32_includes_geometry"] = False
 
-    # Training, as `deformernet train` runs on the CPU.
+    # Training, as `deformernet train` runs on the CPU. The current path and the previous one
+    # (first norm as its own pass) alternate, so both see the same load.
     tune_malloc()
     model.train()
-    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
     cfg = TrainConfig(data="synthetic:64", out="unused")  # type: ignore[arg-type]
-    cpu = torch.device("cpu")
     batches = [collate_pairs([cache[i] for i in range(a, a + 32)]) for a in (0, 32)]
-    train_step(model, batches[1], opt, cfg, args.micro_batch, cpu)  # warm-up
-    t0 = time.perf_counter()
-    for i in range(args.train_steps):
-        train_step(model, batches[i % 2], opt, cfg, args.micro_batch, cpu)
-    elapsed = time.perf_counter() - t0
-    result["train_samples_per_s"] = round(32 * args.train_steps / elapsed, 2)
+    rates: dict[bool, list[float]] = {True: [], False: []}
+    for _ in range(2):
+        for fold in (True, False):
+            PointConvSetAbstraction.fuse_norm = fold
+            steps = max(1, args.train_steps // 2)
+            rates[fold].append(_train_rate(model, batches, cfg, args.micro_batch, steps))
+    PointConvSetAbstraction.fuse_norm = True
+    rate = statistics.mean(rates[True])
+    previous = {"train_samples_per_s": round(statistics.mean(rates[False]), 2)}
+    result["train_samples_per_s"] = round(rate, 2)
     result["train_batch"] = 32
     result["train_micro_batch"] = args.micro_batch
     result["train_dtype"] = "float32"
+    result["previous"] = previous
+    result["vs_previous"] = {
+        "train_samples_per_s": round(rate / previous["train_samples_per_s"], 3)
+    }
+
+    if args.compile:
+        model.eval()
+        reason = model.enable_compile()
+        if reason is not None:
+            result["compile"] = {"unavailable": reason}
+        else:
+            comp = model.encoder.compiled
+            policy.set_goal(goal)  # compiles the batch-1 graph
+            fwd_compile_s = comp.compile_seconds
+            compiled = {
+                "compile_s_inference": round(fwd_compile_s, 1),
+                "forward_b1_cached_goal_ms": round(
+                    _median_ms(lambda: policy.predict(cur), args.repeats), 2
+                ),
+            }
+            model.train()
+            t0 = time.perf_counter()
+            rate_c = _train_rate(model, batches, cfg, args.micro_batch, args.train_steps)
+            compiled["compile_s_training"] = round(comp.compile_seconds - fwd_compile_s, 1)
+            compiled["train_samples_per_s"] = round(rate_c, 2)
+            compiled["train_wall_s_with_compile"] = round(time.perf_counter() - t0, 1)
+            compiled["active"] = comp.active
+            compiled["fallback"] = comp.failure
+            result["compile"] = compiled
+            model.enable_compile(False)
 
     result["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     result["threads"] = torch.get_num_threads()
@@ -117,6 +185,8 @@ def main() -> None:
     result["cpu_count"] = os.cpu_count()
     result["loadavg_1min_before"] = round(load_before, 2)
     result["machine"] = platform.processor() or platform.machine()
+    result["cpu_model"] = _cpu_model()
+    result["native_bf16"] = cpu_has_native_bf16()
     result["torch"] = torch.__version__
     print(json.dumps(result))
 

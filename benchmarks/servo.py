@@ -1,11 +1,18 @@
 """Servo-step cost split into its parts, and seconds per episode, with the shipped box model.
 
-Prints one JSON object: {"step_ms": {"render", "cloud", "fps", "network", "controller",
-"physics"}, "episode_s", ...}. Goal on a 2-core CPU: <= 30 ms per step for everything but physics.
+Prints one JSON object: {"step_ms": {"capture" (render, segment, unproject), "fps", "network",
+"controller", "physics"}, "episode_s", ..., "previous": {...}, "vs_previous": {...}}. The same
+seeded episode runs twice in this process: with the previous paths (generic DH kinematics, two
+renders per observation, a fixed 0.5 s hold) and with the current defaults plus
+`hold_until_still`, so the ratios are measured under the same load.
+Goal on a 2-core CPU: <= 30 ms per step for everything but physics, controller <= 5 ms.
+
+    python benchmarks/servo.py [--steps 6] [--compile]
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import time
@@ -20,25 +27,30 @@ from deformernet.geometry import resample_cloud  # noqa: E402
 from deformernet.models.policy import load_policy  # noqa: E402
 from deformernet.models.zoo import resolve_checkpoint  # noqa: E402
 from deformernet.robots.sim import SimCamera, SimRobot  # noqa: E402
-from deformernet.sim.world import SimWorld  # noqa: E402
+from deformernet.sim.robot import PSMConfig  # noqa: E402
+from deformernet.sim.world import SimWorld, WorldConfig  # noqa: E402
 
 
-def timed(fn, n: int = 20) -> float:
+def timed(fn, n: int = 20) -> float:  # type: ignore[no-untyped-def]
+    """Median ms of `n` calls after one warm-up (the median resists other jobs' bursts)."""
     fn()
-    t = time.perf_counter()
+    times = []
     for _ in range(n):
+        t = time.perf_counter()
         fn()
-    return (time.perf_counter() - t) / n * 1000
+        times.append(time.perf_counter() - t)
+    return sorted(times)[n // 2] * 1000
 
 
-def main() -> None:
-    policy = load_policy(resolve_checkpoint(None, "box", 5))
-    world = SimWorld()
-    ep = next(goal_episodes(world, "box", 5, True, 1, 1, seed=99))
+def measure(previous: bool, steps: int, policy, seed: int) -> dict:  # type: ignore[no-untyped-def]
+    cfg = WorldConfig(robot=PSMConfig(legacy_kinematics=previous), hold_until_still=not previous)
+    world = SimWorld(cfg)
+    ep = next(goal_episodes(world, "box", 5, True, 1, 1, seed=seed))
     policy.set_goal(ep.goal_cloud)
     d = world.data
-    render = timed(lambda: world.camera.render_depth_and_segmentation(d))
-    capture = timed(lambda: world.camera.capture(d))
+    single = not previous
+    render = timed(lambda: world.camera.render_depth_and_segmentation(d, single_pass=single))
+    capture = timed(lambda: world.camera.capture(d, single_pass=single))  # render + unproject
     raw = world.camera.capture(d).cloud
     fps = timed(lambda: resample_cloud(raw, 1024))
     cloud = resample_cloud(raw, 1024)
@@ -46,33 +58,73 @@ def main() -> None:
 
     world.set_state(ep.start_state)
     world.timing = {"controller_s": 0.0, "physics_s": 0.0}
-    servo = ShapeServo(policy, SimRobot(world), SimCamera(world), ServoConfig(max_steps=10))
+    # Every step runs (no early stop), so both paths execute the same number of actions.
+    scfg = ServoConfig(max_steps=steps, success_chamfer_paper=0.0, min_action=0.0, patience=steps)
+    servo = ShapeServo(policy, SimRobot(world), SimCamera(world), scfg)
     t = time.perf_counter()
     rec = servo.run(ep.goal_cloud)
     episode_s = time.perf_counter() - t
-    steps = max(rec.steps, 1)
+    n = max(rec.steps, 1)
     step_ms = {
-        "render": round(render, 2),
-        "cloud": round(capture - render, 2),
+        "capture": round(capture, 2),
         "fps": round(fps, 2),
         "network": round(network, 2),
-        "controller": round(world.timing["controller_s"] / steps * 1000, 2),
-        "physics": round(world.timing["physics_s"] / steps * 1000, 2),
+        "controller": round(world.timing["controller_s"] / n * 1000, 2),
+        "physics": round(world.timing["physics_s"] / n * 1000, 2),
     }
     world.close()
+    return {
+        "step_ms": step_ms,
+        "step_ms_without_physics": round(sum(v for k, v in step_ms.items() if k != "physics"), 2),
+        "render_only_ms": round(render, 2),
+        "episode_s": round(episode_s, 2),
+        "episode_steps": rec.steps,
+        "episode_chamfer_mm": [round(rec.chamfer_mm[0], 2), round(rec.chamfer_mm[-1], 2)],
+        "world": {
+            "legacy_kinematics": previous,
+            "hold_until_still": cfg.hold_until_still,
+            "single_pass_render": single,
+        },
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=6, help="servo steps per episode")
+    ap.add_argument("--seed", type=int, default=99)
+    ap.add_argument("--compile", action="store_true", help="torch.compile the encoder (slow)")
+    args = ap.parse_args()
+    load = os.getloadavg()
+    policy = load_policy(resolve_checkpoint(None, "box", 5))
+    old = measure(True, args.steps, policy, args.seed)
+    compile_note = None
+    if args.compile:
+        compile_note = policy.model.enable_compile()  # None, or why it runs eagerly
+    new = measure(False, args.steps, policy, args.seed)
+    compiled = policy.model.encoder.compiled
+    ratio = {
+        k: round(old["step_ms"][k] / new["step_ms"][k], 2)
+        for k in new["step_ms"]
+        if new["step_ms"][k] > 0
+    }
+    ratio["step_ms_without_physics"] = round(
+        old["step_ms_without_physics"] / new["step_ms_without_physics"], 2
+    )
+    ratio["episode_s"] = round(old["episode_s"] / new["episode_s"], 2)
     print(
         json.dumps(
             {
-                "step_ms": step_ms,
-                "step_ms_without_physics": round(
-                    sum(v for k, v in step_ms.items() if k != "physics"), 2
-                ),
-                "episode_s": round(episode_s, 2),
-                "episode_steps": rec.steps,
-                "episode_chamfer_mm": [round(rec.chamfer_mm[0], 2), round(rec.chamfer_mm[-1], 2)],
+                **new,
+                "previous": old,
+                "vs_previous": ratio,
+                "compiled": bool(compiled and compiled.active),
+                "compile_s": round(compiled.compile_seconds, 1) if compiled else None,
+                "compile_fallback": compile_note,
                 "threads": torch.get_num_threads(),
+                "load_average_before": [round(x, 2) for x in load],
                 "note": "controller and physics are per servo step (each executes one action: "
-                "up to 1.5 s of motion plus a 0.5 s hold at 5 ms steps)",
+                "up to 1.5 s of motion plus a hold of at most 0.5 s at 5 ms steps); the "
+                "speed-ups are previous / current, measured back to back in this process",
             }
         )
     )

@@ -1,7 +1,10 @@
-"""Simulator speed: CPU seconds per "move 8 cm and settle" per primitive, ms per observation.
+"""Simulator speed: CPU seconds per "move 8 cm and settle" per primitive and per new object
+family (ellipsoid, capsule, blob), ms per observation.
 
-Prints one JSON object. Targets on a 2-core machine: <= 3 s per trajectory, <= 15 ms per
-observation (render + segment + cloud + FPS).
+Prints one JSON object. Targets on a 2-core machine: <= 3 s per trajectory, <= 10 ms per
+observation (render + segment + cloud + FPS). `observation_ms_previous` is the same observation
+with the previous two-render capture, measured in this run (`observation_vs_previous` = the
+ratio).
 """
 
 from __future__ import annotations
@@ -15,13 +18,30 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np  # noqa: E402
 
 from deformernet.geometry import resample_cloud  # noqa: E402
-from deformernet.sim.objects import SHAPES, sample_object  # noqa: E402
+from deformernet.sim.objects import NEW_FAMILIES, SHAPES, sample_object  # noqa: E402
 from deformernet.sim.world import SimWorld  # noqa: E402
+
+
+def family_trajectories(world: SimWorld) -> tuple[dict[str, float], dict[str, int]]:
+    """CPU seconds of the same 8 cm move (then 0.5 s hold) for the new object families, and
+    their vertex counts; target <= 3 s each like the primitives."""
+    traj, verts = {}, {}
+    direction = np.array([0.0, 0.5, 1.0]) / np.linalg.norm([0.0, 0.5, 1.0])
+    for family in NEW_FAMILIES:
+        rng = np.random.default_rng(0)
+        world.reset(sample_object(family, 5, True, rng), seed=0)
+        verts[family] = int(len(world.scene.mesh.vertices))
+        world.grasp(world.sample_manipulation_point(rng))
+        t = time.process_time()
+        world.move_tool(0.08 * direction)
+        traj[family] = round(time.process_time() - t, 3)
+    return traj, verts
 
 
 def main() -> None:
     world = SimWorld()
     traj, verts, obs_ms, parts = {}, {}, [], {"render_ms": [], "fps_ms": []}
+    previous = []  # the same observation with the two-render capture (the previous path)
     for shape in SHAPES:
         rng = np.random.default_rng(0)
         params = sample_object(shape, 5, True, rng)
@@ -33,11 +53,11 @@ def main() -> None:
         world.move_tool(0.08 * direction)  # move 8 cm, then hold (settle) 0.5 s
         traj[shape] = round(time.process_time() - t, 3)
         for _ in range(3):
-            world.observe()  # warm-up
+            _ = world.observe().cloud  # warm-up
         n = 20
         t = time.perf_counter()
         for _ in range(n):
-            world.observe()
+            _ = world.observe().cloud  # the FPS cloud is sampled on first access
         obs_ms.append((time.perf_counter() - t) / n * 1000)
         t = time.perf_counter()
         for _ in range(n):
@@ -45,16 +65,25 @@ def main() -> None:
         parts["render_ms"].append((time.perf_counter() - t) / n * 1000)
         t = time.perf_counter()
         for _ in range(n):
+            world.camera.capture(world.data, single_pass=False)
+        two_pass = (time.perf_counter() - t) / n * 1000
+        previous.append(obs_ms[-1] - parts["render_ms"][-1] + two_pass)
+        t = time.perf_counter()
+        for _ in range(n):
             resample_cloud(frame.cloud, 1024)
         parts["fps_ms"].append((time.perf_counter() - t) / n * 1000)
+    family_traj, family_verts = family_trajectories(world)
     world.close()
     print(
         json.dumps(
             {
-                "trajectory_cpu_s": traj,
+                "trajectory_cpu_s": {**traj, **family_traj},
                 "observation_ms": round(float(np.mean(obs_ms)), 2),
                 "observation_parts_ms": {k: round(float(np.mean(v)), 2) for k, v in parts.items()},
-                "vertices": verts,
+                "observation_ms_previous": round(float(np.mean(previous)), 2),
+                "observation_vs_previous": round(float(np.mean(previous) / np.mean(obs_ms)), 3),
+                "load_average": [round(x, 2) for x in os.getloadavg()],
+                "vertices": {**verts, **family_verts},
                 "move": "8 cm at <= 0.1 m/s through the resolved-rate controller, then 0.5 s hold",
                 "timestep_s": world.config.scene.sim.timestep,
                 "camera": [world.config.scene.camera.width, world.config.scene.camera.height],

@@ -1,6 +1,13 @@
 import json
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
 
 from deformernet.cli import main
+from deformernet.evaluation.video import check_animation_path, write_animation
 
 
 def test_show_object_writes_picture_and_params(tmp_path, capsys):
@@ -22,7 +29,7 @@ def test_show_object_writes_picture_and_params(tmp_path, capsys):
     png = out / "object.png"
     assert png.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     params = json.loads((out / "object_params.json").read_text())
-    assert params["shape"] == "cylinder" and 600 <= params["young"] <= 1400
+    assert params["family"] == "cylinder" and 600 <= params["young"] <= 1400
     resolved = json.loads((out / "resolved_config.json").read_text())
     assert resolved["config"]["shape"] == "cylinder"
 
@@ -36,3 +43,128 @@ def test_bad_shape_is_a_clear_error(tmp_path, capsys):
 def test_unknown_command(capsys):
     assert main(["fly"]) == 2
     assert "unknown command" in capsys.readouterr().err
+
+
+# -- issue 19: one clear line, checked before any work ------------------------------------------
+def _one_line_error(capsys) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    return err[0]
+
+
+def test_a_group_alone_lists_its_subcommands(capsys):
+    assert main(["evaluate"]) == 0
+    out = capsys.readouterr().out
+    assert "evaluate mp" in out and "evaluate baselines" in out and "unknown" not in out
+    assert main(["evaluate", "nonsense"]) == 2
+    assert "unknown subcommand 'nonsense'" in capsys.readouterr().err
+
+
+def test_subcommand_usage_names_the_command(capsys):
+    with pytest.raises(SystemExit) as stop:
+        main(["predict", "--help"])
+    assert stop.value.code == 0
+    out = capsys.readouterr().out
+    assert "usage: deformernet predict" in out and ".venv" not in out and "bin/" not in out
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["demo", "--goals", "1"],
+        ["show-object"],
+        ["servo"],
+        ["evaluate", "generalization"],
+        ["evaluate", "mp"],
+        ["evaluate", "robustness"],
+        ["evaluate", "baselines"],
+    ],
+)
+def test_out_naming_an_existing_file_is_refused_up_front(tmp_path, capsys, argv):
+    taken = tmp_path / "taken"
+    taken.write_text("not a folder")
+    t = time.perf_counter()
+    assert main([*argv, "--out", str(taken)]) == 1
+    line = _one_line_error(capsys)
+    assert str(taken) in line and "exists and is a file" in line
+    assert time.perf_counter() - t < 20, "the check must come before any work"
+    assert taken.read_text() == "not a folder"
+
+
+def test_out_under_a_file_is_refused_up_front(tmp_path, capsys):
+    (tmp_path / "f").write_text("x")
+    assert main(["servo-video", "--out", str(tmp_path / "f" / "v.gif")]) == 1
+    assert "is a file, not a folder" in _one_line_error(capsys)
+    assert main(["servo-video", "--out", str(tmp_path / "v.avi")]) == 1
+    assert "must end in .gif or .mp4" in _one_line_error(capsys)
+
+
+def test_mp4_is_written_or_refused_up_front(tmp_path, monkeypatch):
+    frames = [np.full((21, 33, 3), 40 * k, np.uint8) for k in range(4)]
+    path = write_animation(frames, tmp_path / "v.mp4", 2.0)
+    assert path.stat().st_size > 0
+    import imageio.v3 as iio
+
+    assert iio.imread(path, plugin="FFMPEG").shape[0] == 4
+    monkeypatch.setitem(sys.modules, "imageio_ffmpeg", None)  # not installed
+    with pytest.raises(ValueError, match=r"\.mp4 needs ffmpeg.*imageio-ffmpeg==0\.8\.1"):
+        check_animation_path(tmp_path / "w.mp4")
+
+
+def test_oserror_is_one_line(tmp_path, capsys, monkeypatch):
+    import deformernet.evaluation.show_object as show
+
+    def boom(cfg):
+        raise PermissionError(13, "Permission denied", str(tmp_path / "x"))
+
+    monkeypatch.setattr(show, "show_object", boom)
+    assert main(["show-object", "--out", str(tmp_path / "o")]) == 1
+    assert _one_line_error(capsys) == f"deformernet show-object: error: {tmp_path / 'x'}: " + (
+        "Permission denied"
+    )
+
+
+def test_ctrl_c_on_generate_is_one_line_and_resumable(tmp_path, capsys, monkeypatch):
+    import deformernet.data.generate as gen
+
+    real = gen.generate_pair
+    calls = []
+
+    def interrupted_after_one(cfg, i):
+        if calls:
+            raise KeyboardInterrupt
+        calls.append(i)
+        return real(cfg, i)
+
+    argv = [
+        "generate", "--out", str(tmp_path / "ds"), "--pairs", "2", "--targets", "1",
+        "--target-vertices", "150", "--displacement-scale", "0.3", "--organized-size", "0",
+        "--no-progress", "--world.hold-time", "0.2", "--world.settle-time", "0.5",
+    ]  # fmt: skip
+    monkeypatch.setattr(gen, "generate_pair", interrupted_after_one)
+    assert main(argv) == 130
+    line = _one_line_error(capsys)
+    assert "interrupted" in line and "run the same command again to resume" in line
+    monkeypatch.setattr(gen, "generate_pair", real)
+    assert main(argv) == 0
+    meta = json.loads((tmp_path / "ds" / "meta.json").read_text())
+    assert meta["status"] == "complete" and meta["runs"][-1]["resumed_with_pairs"] == 1
+
+
+@pytest.mark.parametrize(
+    "module",
+    [
+        "deformernet.evaluation.realworld",  # predict, servo
+        "deformernet.data.generate",
+        "deformernet.evaluation.show_object",
+        "deformernet.evaluation.robustness",
+        "deformernet.evaluation.video",  # servo-video
+    ],
+)
+def test_help_of_these_commands_loads_no_heavy_library(module):
+    """--help imports the command's module for its config: open3d, scipy, torch and matplotlib
+    (~3 s together) load only when the command runs."""
+    heavy = "{'open3d', 'scipy', 'torch', 'matplotlib'}"
+    code = f"import sys, {module}; print(sorted(set(sys.modules) & {heavy}))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"

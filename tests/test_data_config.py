@@ -20,3 +20,30 @@ def test_real_differences_are_listed():
     assert "seed: 0 -> 3" in diff
     assert "world.camera.fovy: 55.0 -> 60.0" in diff
     assert any(d.startswith("world.camera.noise: '<absent>'") for d in diff)
+
+
+def test_object_options_validate_and_a_new_off_group_does_not_block_resume(tmp_path):
+    import pytest
+
+    from deformernet.data.config import GenerateConfig, data_fields
+    from deformernet.sim.objects import ObjectOptions
+
+    cfg = GenerateConfig(out=tmp_path / "d", obj=ObjectOptions(object="ellipsoid")).resolved()
+    assert cfg.obj.family(cfg.shape) == "ellipsoid"
+    with pytest.raises(ValueError, match="object: 'banana' is neither"):
+        GenerateConfig(out=tmp_path / "d", obj=ObjectOptions(object="banana")).resolved()
+    with pytest.raises(ValueError, match="object: mesh file .*missing.obj does not exist"):
+        GenerateConfig(out=tmp_path / "d", obj=ObjectOptions(object="missing.obj")).resolved()
+    with pytest.raises(ValueError, match="dims: kidney has a fixed size"):
+        GenerateConfig(
+            out=tmp_path / "d", obj=ObjectOptions(object="kidney"), dims={"radius": 0.1}
+        ).resolved()
+    with pytest.raises(ValueError, match="fixed: cannot read"):
+        GenerateConfig(out=tmp_path / "d", obj=ObjectOptions(fixed="y=3")).resolved()
+    new = data_fields(GenerateConfig(out=tmp_path / "d").resolved())
+    old = {k: v for k, v in new.items() if k != "obj"}  # written before --object existed
+    assert config_differences(old, new) == []
+    blob = data_fields(
+        GenerateConfig(out=tmp_path / "d", obj=ObjectOptions(object="blob")).resolved()
+    )
+    assert config_differences(old, blob) == ["obj: '<absent>' -> " + repr(blob["obj"])]

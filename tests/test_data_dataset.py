@@ -154,7 +154,8 @@ def test_missing_folder_and_corrupt_chunks_are_clear(ds: Path, tmp_path: Path) -
     with pytest.raises(CorruptChunkError, match=r"pair_00002\.h5"):
         open_pair_datasets(trunc)
 
-    # A flipped byte inside one compressed cloud row: the Fletcher-32 check reports it on read.
+    # A flipped byte inside one compressed cloud row (same size): meta.json's sha256 refuses the
+    # chunk when the dataset is opened, not on the first item read.
     flip = tmp_path / "flip"
     shutil.copytree(ds, flip)
     p = chunk_path(flip, 1)
@@ -163,6 +164,13 @@ def test_missing_folder_and_corrupt_chunks_are_clear(ds: Path, tmp_path: Path) -
     raw = bytearray(p.read_bytes())
     raw[info.byte_offset + info.size // 2] ^= 0xFF
     p.write_bytes(bytes(raw))
+    with pytest.raises(CorruptChunkError, match=r"pair_00001\.h5.*sha256 .* meta.json recorded"):
+        open_pair_datasets(flip, val_fraction=0.0)
+    # Without a recorded sha256 the Fletcher-32 check still reports it on read.
+    meta = json.loads((flip / "meta.json").read_text())
+    for c in meta["chunks"]:
+        c.pop("sha256")
+    (flip / "meta.json").write_text(json.dumps(meta))
     train, val, _ = open_pair_datasets(flip, val_fraction=0.0)  # structure still fine
     row_of = {(int(r[4]), int(r[1])): i for i, r in enumerate(train.rows)}
     with pytest.raises(CorruptChunkError, match=r"pair_00001\.h5.*checkpoints/cloud"):

@@ -124,6 +124,8 @@ def test_tiny_generation_counts_labels_and_clouds(tiny_run: Path) -> None:
     assert meta["counts"]["pairs"] == 2 and meta["counts"]["trajectories"] == 4
     assert meta["planned"] == {"pairs": 2, "targets_per_pair": 2, "trajectories": 4}
     assert len(meta["objects"]) == 2 and len(meta["chunks"]) == 2
+    assert meta["counts"]["pairs_by_family"] == {"box": 2}
+    assert "mix" not in meta and "mix" not in meta["data_config"]  # off: not part of the data
     assert (tiny_run / "resolved_config.json").is_file()
     data = read_all(tiny_run)
     assert sorted(data) == [0, 1]
@@ -489,3 +491,64 @@ def test_pool_organized_and_checkpoint_selection() -> None:
     np.testing.assert_array_equal(select_checkpoints(5, 14), np.arange(5))
     idx = select_checkpoints(30, 14)
     assert len(idx) == 14 and idx[0] == 0 and idx[-1] == 29 and (np.diff(idx) > 0).all()
+
+
+OLD_CAMERA_FIELDS = {"position", "target", "fovy", "width", "height", "table_margin", "noise"}
+
+
+def _age_dataset(root: Path) -> None:
+    """Rewrite a fresh dataset the way the code before ObjectSpec wrote it: no `obj` options or
+    new camera fields in the stored config, ObjectParams-style object records."""
+    from deformernet.config import save_json
+    from deformernet.data.format import file_sha256
+
+    meta = load_json(root / "meta.json")
+    for key in ("config", "data_config"):
+        assert all(v is None for v in meta[key].pop("obj").values())
+        assert meta[key].pop("mix", {"families": None})["families"] is None
+        cam = meta[key]["world"]["scene"]["camera"]
+        for k in set(cam) - OLD_CAMERA_FIELDS:
+            assert cam.pop(k) is None, k
+
+    def legacy(o: dict) -> dict:
+        assert o["fixed"] is None and o["mesh"] is None and o["name"] is None
+        return {
+            "shape": o["family"],
+            "dims": o["dims"],
+            "young": o["young"],
+            "poisson": o["poisson"],
+            "density": o["density"],
+            "target_vertices": o["target_vertices"],
+            "stiffness_class_kpa": o["stiffness_kpa"],
+            "inside": o["inside"],
+        }
+
+    for p in list_chunks(root).values():
+        with h5py.File(p, "r+") as f:
+            f.attrs["object"] = json.dumps(legacy(json.loads(f.attrs["object"])))
+    meta["objects"] = [{"pair": o["pair"], **legacy(o)} for o in meta["objects"]]
+    for c in meta["chunks"]:
+        c["size"] = (root / c["file"]).stat().st_size
+        c["sha256"] = file_sha256(root / c["file"])
+    save_json(root / "meta.json", meta)
+
+
+def test_old_primitive_datasets_still_open_and_resume(tmp_path: Path) -> None:
+    from deformernet.data.dataset import TrajectoryStore
+    from deformernet.sim.objects import ObjectSpec
+
+    root = run_generate(tiny(tmp_path / "old", pairs=2, targets=1))
+    _age_dataset(root)
+    store = TrajectoryStore(root)
+    assert store.meta["objects"][0]["shape"] == "box"
+    spec = ObjectSpec.from_dict({k: v for k, v in store.meta["objects"][0].items() if k != "pair"})
+    assert spec.family == "box" and spec.stiffness_kpa == 5
+    before = read_all(root)
+    chunk_path(root, 1).unlink()  # an unfinished old run: resume it with today's code
+    run_generate(tiny(root, pairs=2, targets=1))
+    after = read_all(root)
+    assert json.loads((root / "meta.json").read_text())["status"] == "complete"
+    for k, v in before[1]["ck"].items():
+        np.testing.assert_array_equal(after[1]["ck"][k], v)  # byte-identical data
+    assert ObjectSpec.from_dict(after[1]["object"]) == ObjectSpec.from_dict(before[1]["object"])
+    TrajectoryStore(root).pair_table()

@@ -40,3 +40,16 @@ def test_nan_action_and_unknown_options_fail_clearly(env):
         ShapeServoEnv(shape="torus")
     with pytest.raises(ValueError, match="unknown option"):
         ShapeServoEnv(colour="red")
+
+
+def test_env_servoes_another_family_with_object_options():
+    env = ShapeServoEnv(obj="capsule", target_vertices=300, max_steps=1)
+    try:
+        obs, info = env.reset(seed=2)
+        assert env.world.scene.params.family == "capsule"
+        obs, reward, terminated, truncated, info = env.step(np.zeros(3))
+        assert np.isfinite(reward) and (terminated or truncated)
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="neither a family"):
+        ShapeServoEnv(obj="banana")

@@ -104,3 +104,23 @@ def test_missing_baseline_models_fail_before_any_simulation(tmp_path):
             )
         )
     assert not (tmp_path / "a").exists()
+
+
+def test_defaults_run_the_methods_that_have_models(tmp_path, capsys):
+    """No --methods: DeformerNet (shipped) and RRT run; rl and fpfh are named as left out."""
+    main(
+        [
+            "--out", str(tmp_path / "d"),
+            "--goals", "1",
+            "--task.target-vertices", "150",
+            "--servo.max-steps", "1",
+            "--rrt.max-samples", "2",
+            "--no-progress",
+        ]
+    )  # fmt: skip
+    res = json.loads((tmp_path / "d" / "results.json").read_text())
+    assert list(res["methods"]) == ["deformernet", "rrt"]
+    assert set(res["methods_left_out"]) == {"rl", "fpfh"}
+    err = capsys.readouterr().err
+    assert "left out rl: pass --rl-checkpoint RUN" in err
+    assert "left out fpfh: pass --fpfh-checkpoint RUN" in err

@@ -126,3 +126,98 @@ def test_servo_video_frames_show_the_goal_in_red(tmp_path):
     red = (frames[0][..., 0] > 200) & (frames[0][..., 1] < 80) & (frames[0][..., 2] < 80)
     assert red.sum() > 50  # goal points drawn
     assert summary["stop_reason"] == "no_progress_small_action"
+
+
+def _row(initial: float, final: float, inside: bool = True, **kw) -> dict:
+    return {
+        "object_type": "box_5kpa", "shape": "box", "object": "box", "inside": inside,
+        "initial_chamfer_paper": initial, "final_chamfer_paper": final,
+        "initial_chamfer_mm": initial * 50, "final_chamfer_mm": final * 50,
+        "steps": 3, "seconds": 1.0, "mp_method": "oracle", **kw,
+    }  # fmt: skip
+
+
+def test_goals_starting_below_a_tolerance_are_counted_apart():
+    from deformernet.evaluation.generalization import format_table, summarize
+
+    rows = [
+        _row(0.50, 0.08),  # a success at every tolerance
+        _row(0.40, 0.12),  # below 0.15 and 0.2, not 0.1
+        _row(0.30, 0.18),  # below 0.2 only
+        _row(0.30, 0.25),  # no success
+        _row(0.18, 0.05),  # starts below 0.2: left out there, counts at 0.1 and 0.15
+        _row(0.09, 0.09),  # starts below every tolerance: never a success
+        _row(0.60, 0.30, inside=False),
+    ]
+    s = summarize(rows, loop_tol=0.2, tolerances=(0.1, 0.15, 0.2))
+    inside = s["box_5kpa/inside"]
+    assert inside["episodes"] == 6 and inside["start_below_tol"] == 2
+    got = {
+        t: (v["successes"], v["evaluated"], v["start_below"]) for t, v in inside["success"].items()
+    }
+    assert got == {"0.1": (2, 5, 1), "0.15": (3, 5, 1), "0.2": (3, 4, 2)}
+    assert inside["success"]["0.2"]["success_rate"] == 0.75 == inside["success_rate_loop_tolerance"]
+    assert [inside["success"][t]["loop_ran_to_it"] for t in ("0.1", "0.15", "0.2")] == [
+        False, False, True,
+    ]  # fmt: skip
+    assert inside["mp_methods"] == ["oracle"]
+    assert s["box_5kpa/outside"]["success"]["0.2"] == {
+        "success_rate": 0.0, "successes": 0, "evaluated": 1, "start_below": 0,
+        "loop_ran_to_it": True,
+    }  # fmt: skip
+    only_below = summarize([_row(0.05, 0.04)], 0.2)["box_5kpa/inside"]
+    assert only_below["success"]["0.2"]["success_rate"] is None  # nothing left to rate
+    table = format_table(s, (0.1, 0.15, 0.2))
+    line = next(x for x in table.splitlines() if x.startswith("box_5kpa/inside"))
+    assert "1/1/2" in line and "2/5  40%*" in line and "3/5  60%*" in line and "3/4  75% " in line
+    # Run to 0.1, every column is meaningful: no mark.
+    s01 = summarize(rows, loop_tol=0.1, tolerances=(0.1, 0.15, 0.2))["box_5kpa/inside"]
+    assert all(v["loop_ran_to_it"] for v in s01["success"].values())
+    assert "*" not in format_table({"k": s01}, (0.1, 0.15, 0.2)).splitlines()[1]
+
+
+def test_loop_to_0_1_rows_and_outputs(tmp_path):
+    import tyro
+
+    from deformernet.evaluation.generalization import write_results
+
+    cfg = tyro.cli(
+        GeneralizationConfig,
+        args=["--out", str(tmp_path / "ev"), "--servo.success-chamfer-paper", "0.1",
+              "--objects-inside", "1", "--objects-outside", "0", "--goals-per-object", "1",
+              "--target-vertices", "150", "--mp-method", "oracle", "--servo.max-steps", "1",
+              "--no-progress"],
+    )  # fmt: skip
+    assert cfg.servo.success_chamfer_paper == 0.1
+    res = run_generalization(cfg, policies={"box": lambda c, g: np.zeros(3)})
+    assert res["loop_tolerance_chamfer_paper"] == 0.1 and res["tolerances"] == [0.1, 0.15, 0.2]
+    assert (
+        "ran to chamfer_paper < 0.1" in res["tolerance_note"] and "*" not in res["tolerance_note"]
+    )
+    (e,) = res["episodes"]
+    assert e["mp_method"] == "oracle" and e["start_below_tol"] == (e["initial_chamfer_paper"] < 0.1)
+    csv_head = (tmp_path / "ev" / "results.csv").read_text().splitlines()[0].split(",")
+    assert {"mp_method", "start_below_tol", "success"} <= set(csv_head)
+    # A loop tolerance of 0.2 marks the rates below it, in results.json and the note.
+    rows = [_row(0.5, 0.15), _row(0.1, 0.05), _row(0.3, 0.25, inside=False)]
+    from deformernet.evaluation.generalization import summarize, tolerance_note
+
+    out = tmp_path / "hand"
+    out.mkdir()
+    write_results(out, {
+        "episodes": rows, "summary": summarize(rows, 0.2), "tolerances": [0.1, 0.15, 0.2],
+        "loop_tolerance_chamfer_paper": 0.2,
+        "tolerance_note": tolerance_note(0.2, (0.1, 0.15, 0.2)),
+    })  # fmt: skip
+    data = json.loads((out / "results.json").read_text())
+    assert data["summary"]["box_5kpa/inside"]["success"]["0.1"]["loop_ran_to_it"] is False
+    assert "* at 0.1, 0.15" in data["tolerance_note"]
+    assert (out / "success_vs_tolerance.png").stat().st_size > 0
+    import pytest
+
+    for bad in (["--tolerances", "0.1", "0.1"], ["--tolerances", "-1"],
+                ["--servo.success-chamfer-paper", "0"]):  # fmt: skip
+        with pytest.raises(ValueError, match="tolerances|success_chamfer_paper"):
+            run_generalization(
+                tyro.cli(GeneralizationConfig, args=["--out", str(tmp_path / "b"), *bad])
+            )

@@ -80,7 +80,7 @@ def test_retraction_results_and_bad_files(run: Path, tmp_path: Path) -> None:
     card = json.loads((dest / "config.json").read_text())["model_card"]
     assert card["evaluation"]["goals"] == 6 and card["evaluation"]["seed"] == 5
     assert card["evaluation"]["methods"]["regression"]["success_rate"] == 0.9
-    assert card["role"] == "displacement"
+    assert card["role"] == "deformernet"
     (tmp_path / "bad.json").write_text(json.dumps({"hello": 1}))
     with pytest.raises(ValueError, match="evaluation"):
         export_model(ExportConfig(run=run, evaluation=tmp_path / "bad.json", dest=tmp_path / "x"))

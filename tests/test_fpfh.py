@@ -123,7 +123,7 @@ def test_train_fpfh_tiny_and_checkpoint_round_trip(tmp_path):
     dx = policy.predict(item["cloud"].numpy())
     assert dx.shape == (3,) and np.isfinite(dx).all()
     np.testing.assert_allclose(dx, policy(item["cloud"].numpy(), item["goal"].numpy()))
-    with pytest.raises(ValueError, match="not a deformernet-ppo-her folder"):
+    with pytest.raises(ValueError, match="role is 'fpfh'.*'rl' folder"):
         from deformernet.baselines.rl import load_agent
 
         load_agent(tmp_path / "run" / "model")

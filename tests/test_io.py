@@ -268,3 +268,115 @@ def test_depth_png_unprojects_with_the_intrinsics(tmp_path):
         read_cloud(tmp_path / "z.png", intrinsics=k)
     with pytest.raises(ValueError, match="fx, fy must be positive"):
         depth_to_cloud(np.ones((2, 2)), Intrinsics(0, 1, 0, 0))
+
+
+# -- structure checks (issue 19) -----------------------------------------------------------------
+PLY_XYZ = "property float x\nproperty float y\nproperty float z\n"
+
+
+def test_ply_whose_body_is_shorter_or_longer_than_its_header_is_refused(tmp_path):
+    rows = "".join(f"{x} {y} {z}\n" for x, y, z in POINTS)
+    for declared, match in ((120, "early end-of-file"), (30, "60 data lines.*declares 30")):
+        p = tmp_path / f"n{declared}.ply"
+        head = f"ply\nformat ascii 1.0\nelement vertex {declared}\n{PLY_XYZ}end_header\n"
+        p.write_text(head + rows)
+        with pytest.raises(ValueError, match=match) as err:
+            read_cloud(p)
+        assert str(p) in str(err.value)
+    good = write_cloud(tmp_path / "g.ply", POINTS)
+    (tmp_path / "long.ply").write_bytes(good.read_bytes() + b"\x00" * 24)
+    with pytest.raises(ValueError, match="24 bytes after the 60 vertices"):
+        read_cloud(tmp_path / "long.ply")
+
+
+def test_ply_without_z_or_with_a_list_coordinate_is_refused(tmp_path):
+    p = tmp_path / "xy.ply"
+    head = "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+    p.write_text(head + "end_header\n1 2\n3 4\n5 6\n")
+    with pytest.raises(ValueError, match=r"xy.ply: PLY vertex has no z property"):
+        read_cloud(p)
+    p.write_text(
+        "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\n"
+        "property list uchar float z\nend_header\n1 2 2 3 4\n"
+    )
+    with pytest.raises(ValueError, match="'z' is a list"):
+        read_cloud(p)
+
+
+def test_pcd_structure_is_checked(tmp_path):
+    head = (
+        "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH {w}\nHEIGHT 1\n"
+        "POINTS {n}\nDATA ascii\n"
+    )
+    rows = "".join(f"{x} {y} {z}\n" for x, y, z in POINTS)
+    cases = [
+        (head.format(w=100, n=100) + rows, "declares 100 points, the body has 60 lines"),
+        (head.format(w=30, n=30) + rows, "declares 30 points, the body has 60 lines"),
+        (head.format(w=61, n=60) + rows, "POINTS 60, WIDTH x HEIGHT 61"),
+        (head.format(w=60, n=60).replace("SIZE 4 4 4", "SIZE 4 4") + rows, "differ in length"),
+        (head.format(w=60, n=60).replace("TYPE F F F", "TYPE F F Q") + rows, "field z: TYPE Q"),
+    ]
+    for k, (text, match) in enumerate(cases):
+        p = tmp_path / f"c{k}.pcd"
+        p.write_text(text)
+        with pytest.raises(ValueError, match=match) as err:
+            read_cloud(p)
+        assert str(p) in str(err.value)
+
+
+@pytest.mark.parametrize("ascii_, compressed", [(True, False), (False, False), (False, True)])
+def test_pcd_written_by_open3d_reads_back(tmp_path, ascii_, compressed):
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(POINTS))
+    pcd.colors = o3d.utility.Vector3dVector(COLORS_U8 / 255.0)
+    p = str(tmp_path / "o.pcd")
+    assert o3d.io.write_point_cloud(p, pcd, write_ascii=ascii_, compressed=compressed)
+    data = read_cloud(p)
+    np.testing.assert_allclose(data.points, POINTS, atol=1e-7)
+    np.testing.assert_allclose(data.colors, COLORS_U8 / 255.0, atol=0.5 / 255)
+    if compressed:  # a cut or malformed LZF stream is refused, not decoded into garbage
+        raw = open(p, "rb").read()
+        open(p, "wb").write(raw[:-10])
+        with pytest.raises(ValueError, match="truncated PCD"):
+            read_cloud(p)
+        at = raw.index(b"DATA binary_compressed\n") + len(b"DATA binary_compressed\n") + 8
+        open(p, "wb").write(raw[:at] + b"\xe0\xff" + raw[at + 2 :])  # reference before start
+        with pytest.raises(ValueError, match="corrupt PCD compressed body"):
+            read_cloud(p)
+
+
+def test_written_clouds_have_normal_file_permissions(tmp_path):
+    import os
+
+    old = os.umask(0o022)
+    try:
+        for suffix in (".ply", ".pcd", ".npz"):
+            p = write_cloud(tmp_path / f"m{suffix}", POINTS)
+            assert p.stat().st_mode & 0o777 == 0o644, suffix
+    finally:
+        os.umask(old)
+
+
+def test_npz_members_must_be_numeric_arrays(tmp_path):
+    p = tmp_path / "s.npz"
+    np.savez(p, points=np.array([["a", "b", "c"]]))
+    with pytest.raises(ValueError, match="must hold numbers"):
+        read_cloud(p)
+
+
+def test_ply_colour_types_other_than_uchar(tmp_path):
+    head = "ply\nformat ascii 1.0\nelement vertex 2\n" + PLY_XYZ
+    for kind, rows, ok in (
+        ("ushort", "0 0 0 255 0 10\n1 1 1 0 0 0\n", True),
+        ("char", "0 0 0 -5 0 10\n1 1 1 0 0 0\n", False),
+        ("ushort", "0 0 0 256 0 10\n1 1 1 0 0 0\n", False),
+    ):
+        p = tmp_path / f"{kind}.ply"
+        props = "".join(f"property {kind} {c}\n" for c in ("red", "green", "blue"))
+        p.write_text(head + props + "end_header\n" + rows)
+        if ok:
+            np.testing.assert_allclose(read_cloud(p).colors[0], [1.0, 0.0, 10 / 255])
+        else:
+            with pytest.raises(ValueError, match="colour values outside 0..255"):
+                read_cloud(p)

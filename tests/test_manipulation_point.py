@@ -202,12 +202,12 @@ def test_bad_inputs_fail_clearly(tmp_path: Path) -> None:
         KeypointSelector(kp.model, top_m=99)
     with pytest.raises(FileNotFoundError, match="missing"):
         load_keypoint_selector(tmp_path / "missing")
-    with pytest.raises(ValueError, match="not a keypoint-model config"):
+    with pytest.raises(ValueError, match="role is 'mp_regressor'.*'keypoints' folder"):
         load_keypoint_selector(tmp_path / "reg")
-    with pytest.raises(ValueError, match="not a DeformerNet checkpoint"):
+    with pytest.raises(ValueError, match="role is 'keypoints'.*'mp_regressor' folder"):
         load_regression_selector(tmp_path / "kp")
     plain = save_checkpoint(tmp_path / "plain", DeformerNet(DeformerNetConfig(TINY_ENCODER)))
-    with pytest.raises(ValueError, match="not a manipulation-point regressor"):
+    with pytest.raises(ValueError, match="role is 'deformernet'.*'mp_regressor' folder"):
         load_regression_selector(plain)
     with pytest.raises(ValueError, match="mp_method"):
         resolve_selector("best", "box", 5)
@@ -299,7 +299,7 @@ def test_train_regressor_then_select_mp_from_files(ds: Path, tmp_path: Path, cap
         + ["--max-steps-per-epoch", "1", "--val-fraction", "0.5", "--no-progress"]
     )
     config = json.loads((run / "best" / "config.json").read_text())
-    assert config["role"] == "manipulation-point-regressor"
+    assert config["role"] == "mp_regressor"
     assert "val_mean_error_mm" in config["metrics"]
     assert (run / "metrics.csv").is_file()
     capsys.readouterr()
@@ -345,7 +345,7 @@ def test_regressor_init_starts_from_a_displacement_model(ds: Path, tmp_path: Pat
     assert resolved["init"] == str(src)
     assert resolved["model"]["head"] == [16]
     assert resolved["model"]["encoder"]["npoints"] == [64, 16]
-    trained, _ = load_checkpoint(run / "last")
+    trained, _ = load_checkpoint(run / "last", role="mp_regressor")
     for name, value in source.state_dict().items():  # lr 1e-12: one step leaves the weights
         torch.testing.assert_close(trained.state_dict()[name], value, rtol=0, atol=1e-6)
     wide = save_checkpoint(
@@ -433,7 +433,7 @@ def test_the_shipped_regressor_grasps_near_the_point_that_made_the_goal() -> Non
     path = shipped_regressor_checkpoint("box", 5)
     assert path is not None, "the box 5 kPa manipulation-point regressor should ship"
     config = json.loads((path / "config.json").read_text())
-    assert config["role"] == "manipulation-point-regressor" and config["model_card"]["evaluation"]
+    assert config["role"] == "mp_regressor" and config["model_card"]["evaluation"]
     reg, rnd = load_regression_selector(path), RandomSelector(seed=0)
     world = SimWorld()
     errors: dict[str, list[float]] = {"regression": [], "random": []}
@@ -448,3 +448,23 @@ def test_the_shipped_regressor_grasps_near_the_point_that_made_the_goal() -> Non
     med = {k: float(np.median(v)) for k, v in errors.items()}
     assert med["regression"] < 25.0, med
     assert med["regression"] < 0.5 * med["random"], med
+
+
+def test_evaluate_mp_defaults_leave_out_methods_without_a_model(tmp_path: Path) -> None:
+    """No --methods and no keypoint model anywhere: the keypoint method is left out and named."""
+    from deformernet.control.servo import ServoConfig
+    from deformernet.evaluation.manipulation_point import MPEvalConfig, run_mp_evaluation
+
+    cfg = MPEvalConfig(
+        out=tmp_path / "ev",
+        objects=1,
+        goals_per_object=1,
+        target_vertices=150,
+        oracle_policy=True,
+        servo=ServoConfig(max_steps=1),
+        progress=False,
+    )
+    res = run_mp_evaluation(cfg)
+    assert list(res["methods"]) == ["oracle", "regression", "random"]  # a regressor ships
+    assert "train-keypoints" in res["methods_left_out"]["keypoint"]
+    assert "--keypoint-checkpoint" in res["methods_left_out"]["keypoint"]

@@ -135,3 +135,21 @@ def test_bad_noise_settings_are_refused():
             DepthNoiseConfig(dropout=0.1),
             np.random.default_rng(),
         )
+
+
+def test_robustness_knobs_not_given_mean_zero():
+    from deformernet.evaluation.robustness import SCALES, RobustnessConfig, noise_levels
+
+    levels = noise_levels(RobustnessConfig(sigmas_mm=(0.0, 2.0), dropouts=(0.0, 0.1)))
+    assert [lv.sigma0_mm for lv in levels] == [0.0, 2.0]
+    assert [lv.dropout for lv in levels] == [0.0, 0.1]
+    for lv in levels:  # not the preset's harshest flying pixels and extrinsic error
+        assert lv.flying_pixel_prob == 0.0
+        assert lv.extrinsic_rotation_deg == 0.0 and lv.extrinsic_translation_mm == 0.0
+    one = noise_levels(RobustnessConfig(dropouts=(0.2,)))
+    assert len(one) == 1 and one[0].dropout == 0.2 and one[0].sigma0_mm == 0.0
+    preset = noise_levels(RobustnessConfig())  # nothing given: the preset, level by level
+    expected = [row[2] for row in SCALES["default"]["levels"]]
+    assert [lv.flying_pixel_prob for lv in preset] == expected
+    with pytest.raises(ValueError, match="sigmas_mm: give 1 or 3 values"):
+        noise_levels(RobustnessConfig(sigmas_mm=(0.0, 2.0), dropouts=(0.0, 0.1, 0.2)))

@@ -1,6 +1,7 @@
 """`deformernet predict` / `servo` / `evaluate robustness`, the driver template, file replay."""
 
 import json
+import re
 import textwrap
 
 import numpy as np
@@ -308,3 +309,64 @@ def test_robustness_evaluation_tiny_with_an_oracle(tmp_path):
         assert ep[key]["final_chamfer_mm"] > ep[key]["final_chamfer_true_mm"]
     assert by[1, "noisy"]["median_goal_noise_chamfer_mm"] > 0.5
     assert by[1, "clean"]["depth_sigma_mm"] == 3.0 and by[1, "clean"]["dropout"] == 0.3
+
+
+# -- input sanity (issue 19) ---------------------------------------------------------------------
+def _predict_rc(tmp_path, capsys, current, goal=None, extra=()):
+    """`deformernet predict` exit status, stdout and stderr lines (shipped model)."""
+    from deformernet.cli import main as cli_main
+
+    goal = current if goal is None else goal
+    rc = cli_main(["predict", "--current", str(current), "--goal", str(goal), *extra])
+    out = capsys.readouterr()
+    return rc, out.out, out.err.strip().splitlines()
+
+
+def test_predict_refuses_a_malformed_ply_instead_of_reading_garbage(tmp_path, capsys):
+    rows = "".join(f"{x:.5f} {y:.5f} {z:.5f}\n" for x, y, z in BLOB[:250])
+    head = "ply\nformat ascii 1.0\nelement vertex 500\n"
+    (tmp_path / "short.ply").write_text(
+        head + "property float x\nproperty float y\nproperty float z\nend_header\n" + rows
+    )
+    rows_xy = "".join(f"{x:.5f} {y:.5f}\n" for x, y, _ in BLOB)
+    (tmp_path / "xy.ply").write_text(
+        head.replace("500", "300") + "property float x\nproperty float y\nend_header\n" + rows_xy
+    )
+    for name, why in (("short.ply", "early end-of-file"), ("xy.ply", "no z property")):
+        rc, out, err = _predict_rc(tmp_path, capsys, tmp_path / name)
+        assert rc == 1 and out == "" and len(err) == 1, (name, err)
+        assert name in err[0] and why in err[0]
+
+
+@pytest.mark.parametrize(
+    "cloud, match",
+    [
+        (np.repeat(BLOB[:10], 30, axis=0), r"10 distinct points \(300 in all\), at least 64"),
+        (BLOB * 1000.0, r"spans .* m, more than .* in metres \(a cloud in millimetres"),
+        (BLOB * 1e-4, r"spans only .* mm.*in metres"),
+        (BLOB * 1e20, r"beyond 1e\+06 m; points must be in metres"),
+    ],
+)
+def test_predict_input_sanity_names_the_file(tmp_path, capsys, cloud, match):
+    write_cloud(tmp_path / "c.npz", cloud)
+    rc, out, err = _predict_rc(tmp_path, capsys, tmp_path / "c.npz")
+    assert rc == 1 and out == "" and len(err) == 1
+    assert "c.npz" in err[0]
+    assert re.search(match, err[0]), err[0]
+
+
+def test_predict_coordinates_of_1e40_name_the_file(tmp_path, capsys):
+    p = tmp_path / "huge.ply"
+    p.write_text(
+        "ply\nformat ascii 1.0\nelement vertex 2\nproperty double x\nproperty double y\n"
+        "property double z\nend_header\n1e40 0 0\n0 1e40 0\n"
+    )
+    rc, _, err = _predict_rc(tmp_path, capsys, p)
+    assert rc == 1 and len(err) == 1 and "huge.ply" in err[0] and "metres" in err[0]
+
+
+def test_predict_unknown_object_type_is_named_as_such(tmp_path, capsys):
+    write_cloud(tmp_path / "c.ply", BLOB)
+    rc, _, err = _predict_rc(tmp_path, capsys, tmp_path / "c.ply", extra=["--shape", "sphere"])
+    assert rc == 1 and len(err) == 1
+    assert "unknown object type 'sphere'" in err[0] and "no model ships" not in err[0]

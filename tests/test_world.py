@@ -141,3 +141,28 @@ def test_instrument_shaft_runs_from_the_tip_to_the_rcm(world):
     assert along > 0.1  # above the tip, toward the remote centre of motion
     assert np.linalg.norm((centre - tip) - along * axis) < 1e-6
     assert centre[2] > tip[2]
+
+
+def test_reset_takes_an_object_spec_of_a_new_family_with_its_fixed_region():
+    from deformernet.sim.objects import ObjectSpec
+
+    spec = ObjectSpec(
+        family="ellipsoid",
+        dims={"length": 0.12, "width": 0.07, "height": 0.04},
+        fixed="y<10%",
+        target_vertices=300,
+    )
+    world = SimWorld()
+    try:
+        world.reset(spec, seed=0)
+        pinned = world.scene.mesh.fixed
+        y = world.scene.mesh.vertices[:, 1]
+        assert (y[pinned] <= y.min() + 0.1 * np.ptp(y) + 1e-12).all()
+        world.grasp(world.sample_manipulation_point(np.random.default_rng(0)))
+        world.move_tool(np.array([0.0, 0.01, 0.02]))
+        # Pinned vertices never move; the grasped free end does.
+        rest = world.scene.mesh.vertices[pinned]
+        assert np.allclose(world.vertex_positions()[pinned], rest, atol=1e-6)
+        assert world.tool_position()[2] > world.scene.mesh.vertices[:, 2].max() - 0.02
+    finally:
+        world.close()

@@ -91,6 +91,16 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
         "main_predict",
         "one tool displacement from a current and a goal cloud file, printed as JSON",
     ),
+    "calibrate": (
+        "deformernet.robots.calibration",
+        "main_calibrate",
+        "camera-to-robot transform from tool-tip pairs + the table plane -> calibration JSON",
+    ),
+    "capture": (
+        "deformernet.robots.cameras",
+        "main_capture",
+        "one scene cloud from a Kinect/RealSense/recording (robot frame): a goal or a table",
+    ),
     "evaluate robustness": (
         "deformernet.evaluation.robustness",
         "main",
@@ -128,6 +138,19 @@ def usage() -> str:
     return "\n".join(lines)
 
 
+def _group_usage(group: str) -> str:
+    """The subcommands of a two-word group ("evaluate", "data") with their help lines."""
+    subs = {k: v for k, v in COMMANDS.items() if k.startswith(group + " ")}
+    width = max(len(k) for k in subs)
+    lines = [f"usage: deformernet {group} SUBCOMMAND [options]", "", f"{group} subcommands:"]
+    lines += [f"  {k.ljust(width)}  {h}" for k, (_, _, h) in subs.items()]
+    return "\n".join(lines)
+
+
+def _groups() -> set[str]:
+    return {k.split()[0] for k in COMMANDS if " " in k}
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
@@ -138,15 +161,51 @@ def main(argv: list[str] | None = None) -> int:
     if rest and f"{name} {rest[0]}" in COMMANDS:
         name, rest = f"{name} {rest[0]}", rest[1:]
     if name not in COMMANDS:
+        if name in _groups():
+            asked = not rest or rest[0] in ("-h", "--help")
+            if asked:
+                print(_group_usage(name))
+                return 0
+            print(
+                f"deformernet {name}: unknown subcommand {rest[0]!r}\n\n{_group_usage(name)}",
+                file=sys.stderr,
+            )
+            return 2
         print(f"deformernet: unknown command {name!r}\n\n{usage()}", file=sys.stderr)
         return 2
     module, func, _ = COMMANDS[name]
+    prog = f"deformernet {name}"
+    saved = sys.argv[0]
+    sys.argv[0] = prog  # argparse/tyro name the program after argv[0] in usage lines
     try:
         getattr(importlib.import_module(module), func)(rest)
-    except (ValueError, FileNotFoundError, RuntimeError) as exc:
-        print(f"deformernet {name}: error: {exc}", file=sys.stderr)
+    except (ValueError, OSError, RuntimeError) as exc:
+        # OSError covers FileNotFoundError, FileExistsError, PermissionError, disk full ...
+        print(f"{prog}: error: {_one_line(exc)}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print(
+            f"{prog}: interrupted; {_RESUME_HINT.get(name, 'nothing was left half-written')}",
+            file=sys.stderr,
+        )
+        return 130
+    finally:
+        sys.argv[0] = saved
     return 0
+
+
+_RESUME_HINT = {
+    "generate": "finished pairs are kept, run the same command again to resume",
+    "train": "run the same command with --resume to continue from the last epoch",
+}
+
+
+def _one_line(exc: BaseException) -> str:
+    """An exception as one line: OSErrors as 'PATH: reason', others by their message."""
+    if isinstance(exc, OSError) and exc.strerror and not str(exc).startswith(str(exc.filename)):
+        where = f"{exc.filename}: " if exc.filename is not None else ""
+        return f"{where}{exc.strerror}"
+    return " ".join(str(exc).split()) or type(exc).__name__
 
 
 if __name__ == "__main__":

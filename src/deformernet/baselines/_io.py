@@ -19,7 +19,7 @@ from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
 from deformernet.config import load_json, to_dict
-from deformernet.training.checkpoint import replace_dir
+from deformernet.training.checkpoint import FORMAT_ROLES, check_role, replace_dir
 
 MODEL_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
@@ -44,7 +44,7 @@ def write_folder(
             str(tmp / MODEL_FILE),
             metadata={"format": fmt},
         )
-        payload = {"format": fmt, **dict(config)}
+        payload = {"format": fmt, "role": FORMAT_ROLES[fmt], **dict(config)}
         (tmp / CONFIG_FILE).write_text(json.dumps(to_dict(payload), indent=2) + "\n")
         for f in tmp.iterdir():
             f.chmod(0o644)
@@ -75,6 +75,8 @@ def read_folder(
     if not p.is_dir():
         raise FileNotFoundError(f"{p}: no such checkpoint folder")
     config = load_json(p / CONFIG_FILE)
+    if isinstance(config, dict):
+        check_role(config, FORMAT_ROLES[fmt], p)
     if not isinstance(config, dict) or config.get("format") != fmt:
         got = config.get("format") if isinstance(config, dict) else None
         raise ValueError(f"{p / CONFIG_FILE}: not a {fmt} folder (format {got!r})")

@@ -16,6 +16,7 @@ import csv
 import dataclasses
 import io
 import json
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,22 +24,24 @@ from typing import Any, Literal
 
 import numpy as np
 
-from deformernet.baselines._io import resolve_model_dir
 from deformernet.baselines.rrt import JointSpaceRRT, RRTConfig
 from deformernet.baselines.task import BaselineTask, task_episodes
 from deformernet.config import atomic_write_text, save_resolved_config, to_dict
 from deformernet.control.servo import ServoConfig, ShapeServo, policy_action
 from deformernet.geometry import chamfer_mm
+from deformernet.geometry.validation import check_output_dir
 from deformernet.robots.sim import SimCamera, SimRobot
 from deformernet.sim.world import SimWorld, WorldConfig
 
 METHODS = ("deformernet", "rrt", "rl", "fpfh")
 Method = Literal["deformernet", "rrt", "rl", "fpfh"]
 SCALES: dict[str, dict[str, Any]] = {
+    "quick": {"goals": 2, "rrt_max_samples": 50, "rrt_time_budget_s": 20.0},
     "default": {"goals": 3, "rrt_max_samples": 200, "rrt_time_budget_s": 120.0},
     "paper": {"goals": 10, "rrt_max_samples": None, "rrt_time_budget_s": None},
 }
-"""default caps RRT per goal (the paper's ran 3-122 min per goal); paper uses --rrt.* as given."""
+"""quick and default cap RRT per goal (the paper's ran 3-122 min per goal); paper uses --rrt.*
+as given. quick is what a run without --scale uses: about a minute, a first look."""
 DEFAULT_TOLERANCES = tuple(round(0.05 * k, 2) for k in range(1, 21))
 
 
@@ -47,16 +50,19 @@ class BaselinesConfig:
     """Compare DeformerNet with RRT, PPO+HER and Hu et al.'s FPFH model on one box and grasp."""
 
     out: Path = Path("eval_baselines")
-    methods: tuple[Method, ...] = METHODS
+    methods: tuple[Method, ...] | None = None
+    """methods to compare; default: every method that has a model (DeformerNet's given or
+    shipped one, RRT, and rl/fpfh when their checkpoint is given); the rest are named"""
     checkpoint: Path | None = None
     """DeformerNet model folder; None uses the shipped model for the task's shape/stiffness"""
     fpfh_checkpoint: Path | None = None
     """run folder (or its model/) of `deformernet train-fpfh`; needed for method fpfh"""
     rl_checkpoint: Path | None = None
     """run folder (or its model/) of `deformernet train-rl`; needed for method rl"""
-    scale: Literal["default", "paper"] = "default"
-    """default: 3 goals, RRT capped at 200 samples and 120 s per goal; paper: 10 goals and
-    the RRT budget of the rrt options (the original's 10,000 samples, no time limit)"""
+    scale: Literal["quick", "default", "paper"] = "quick"
+    """quick: 2 goals, RRT capped at 50 samples and 20 s per goal (about a minute); default: 3
+    goals, RRT capped at 200 samples and 120 s per goal (the results in docs/baselines.md, minutes);
+    paper: 10 goals and the RRT budget of the rrt options (10,000 samples, no time limit)"""
     goals: int | None = None
     """number of goals (overrides the scale)"""
     seed: int = 424242
@@ -72,10 +78,47 @@ class BaselinesConfig:
     progress: bool = True
 
 
-def load_policies(cfg: BaselinesConfig, given: dict[str, object]) -> dict[str, tuple[Any, str]]:
+def unavailable_methods(cfg: BaselinesConfig, given: dict[str, object]) -> dict[str, str]:
+    """Learned methods with no model given, shipped or injected: method -> how to add one."""
+    from deformernet.models.zoo import shipped_checkpoint
+
+    out: dict[str, str] = {}
+    task = cfg.task
+    if (
+        "deformernet" not in given
+        and cfg.checkpoint is None
+        and shipped_checkpoint(task.shape, task.stiffness_kpa) is None
+    ):
+        out["deformernet"] = (
+            f"no model ships for {task.shape} {task.stiffness_kpa} kPa: pass --checkpoint RUN "
+            "(from `deformernet train`)"
+        )
+    if "rl" not in given and cfg.rl_checkpoint is None:
+        out["rl"] = "pass --rl-checkpoint RUN (train one with `deformernet train-rl --out RUN`)"
+    if "fpfh" not in given and cfg.fpfh_checkpoint is None:
+        out["fpfh"] = (
+            "pass --fpfh-checkpoint RUN (train one with `deformernet train-fpfh --data DATA "
+            "--out RUN`)"
+        )
+    return out
+
+
+def chosen_methods(
+    cfg: BaselinesConfig, given: dict[str, object]
+) -> tuple[tuple[str, ...], dict[str, str]]:
+    """(methods to run, methods left out -> how to add them): --methods, else all available."""
+    if cfg.methods is not None:
+        return tuple(dict.fromkeys(cfg.methods)), {}
+    left_out = unavailable_methods(cfg, given)
+    return tuple(m for m in METHODS if m not in left_out), left_out
+
+
+def load_policies(
+    cfg: BaselinesConfig, given: dict[str, object], methods: tuple[str, ...] | None = None
+) -> dict[str, tuple[Any, str]]:
     """(policy, source) of every learned method asked for; all load before any episode runs."""
     out: dict[str, tuple[Any, str]] = {}
-    for m in cfg.methods:
+    for m in chosen_methods(cfg, given)[0] if methods is None else methods:
         if m == "rrt":
             continue
         if m in given:
@@ -92,6 +135,7 @@ def load_policies(cfg: BaselinesConfig, given: dict[str, object]) -> dict[str, t
                     "fpfh: pass --fpfh-checkpoint RUN (train one with "
                     "`deformernet train-fpfh --data DATA --out RUN`) or leave fpfh out of --methods"
                 )
+            from deformernet.baselines._io import resolve_model_dir
             from deformernet.baselines.fpfh import load_fpfh_policy
 
             path = resolve_model_dir(cfg.fpfh_checkpoint)
@@ -102,6 +146,7 @@ def load_policies(cfg: BaselinesConfig, given: dict[str, object]) -> dict[str, t
                     "rl: pass --rl-checkpoint RUN (train one with `deformernet train-rl --out "
                     "RUN`) or leave rl out of --methods"
                 )
+            from deformernet.baselines._io import resolve_model_dir
             from deformernet.baselines.rl import load_rl_policy
 
             path = resolve_model_dir(cfg.rl_checkpoint)
@@ -167,9 +212,10 @@ def summarize(rows: list[dict], methods: tuple[str, ...], tolerances: tuple[floa
 
 def run_baselines(cfg: BaselinesConfig, policies: dict[str, object] | None = None) -> dict:
     """Run every method on the same goals; `policies` (method -> policy) replaces loading."""
-    if not cfg.methods:
+    methods, left_out = chosen_methods(cfg, policies or {})
+    if not methods:
         raise ValueError("methods: choose at least one of " + ", ".join(METHODS))
-    unknown = sorted(set(cfg.methods) - set(METHODS))
+    unknown = sorted(set(methods) - set(METHODS))
     if unknown:
         raise ValueError(f"methods: unknown {unknown}; choose from {list(METHODS)}")
     preset = SCALES[cfg.scale]
@@ -187,14 +233,14 @@ def run_baselines(cfg: BaselinesConfig, policies: dict[str, object] | None = Non
     import torch
 
     torch.set_num_threads(max(1, int(cfg.threads)))
-    loaded = load_policies(cfg, policies or {})
+    check_output_dir(cfg.out)
+    loaded = load_policies(cfg, policies or {}, methods)
     cfg.out.mkdir(parents=True, exist_ok=True)
     save_resolved_config(cfg.out, cfg)
     world = SimWorld(cfg.world)
     t_all = time.perf_counter()
     episodes = task_episodes(world, cfg.task, n_goals, cfg.seed)
     rows: list[dict] = []
-    methods = tuple(dict.fromkeys(cfg.methods))  # each method once, in the order given
     for m in methods:
         for ep in episodes:
             world.set_state(ep.start_state)
@@ -246,6 +292,7 @@ def run_baselines(cfg: BaselinesConfig, policies: dict[str, object] | None = Non
             "servo_success_chamfer_paper": cfg.servo.success_chamfer_paper,
             "torch_threads": int(cfg.threads),
         },
+        "methods_left_out": left_out,
         "sources": {m: s for m, (_, s) in loaded.items()}
         | ({"rrt": "planner"} if "rrt" in methods else {}),
         "episodes": rows,
@@ -310,6 +357,8 @@ def main(argv: list[str] | None = None) -> None:
 
     cfg = tyro.cli(BaselinesConfig, args=argv, description=BaselinesConfig.__doc__)
     res = run_baselines(cfg)
+    for m, why in res["methods_left_out"].items():
+        print(f"left out {m}: {why}", file=sys.stderr)
     print(compute_table(res), end="")
     for m, v in res["methods"].items():
         rates = ", ".join(f"{k}: {r:.0%}" for k, r in list(v["success_by_tolerance"].items())[::4])

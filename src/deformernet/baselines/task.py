@@ -9,7 +9,7 @@ and grasp with goals from its own seed (the env below), so its test goals are un
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
@@ -18,10 +18,11 @@ import numpy as np
 from deformernet.envs.shape_servo import ShapeServoConfig, ShapeServoEnv
 from deformernet.evaluation.episodes import GoalEpisode
 from deformernet.sim.objects import (
-    ObjectParams,
+    ObjectArgs,
+    ObjectOptions,
+    ObjectSpec,
     check_shape,
     check_stiffness_class,
-    sample_object,
     sample_target_offset,
     target_offset_range,
 )
@@ -39,13 +40,15 @@ class BaselineTask:
     """the object and its manipulation point come from this seed (not a training-data seed)"""
     target_vertices: int = 500
     """mesh size; 500 matches the documented training data"""
+    obj: ObjectArgs = field(default_factory=ObjectOptions)
+    """`--object`: another family or a mesh file instead of the `shape` primitive"""
 
 
 @dataclass
 class TaskState:
     """The prepared task: the world is grasped at `start_state`."""
 
-    params: ObjectParams
+    params: ObjectSpec
     manipulation_point: np.ndarray
     start_state: dict
     offset_range: float
@@ -55,8 +58,9 @@ def setup_task(world: SimWorld, task: BaselineTask) -> TaskState:
     """Build the task's object in `world`, grasp its manipulation point; deterministic in seed."""
     check_shape(task.shape)
     check_stiffness_class(task.stiffness_kpa)
+    task.obj.validate()
     rng = np.random.default_rng(np.random.SeedSequence(int(task.object_seed), spawn_key=(7,)))
-    params = sample_object(
+    params = task.obj.sample(
         task.shape, task.stiffness_kpa, task.inside, rng, int(task.target_vertices)
     )
     world.reset(params, seed=int(rng.integers(2**31)))
@@ -105,6 +109,7 @@ class TaskServoEnv(ShapeServoEnv):
             self.task.inside,
         )
         cfg.target_vertices = self.task.target_vertices
+        cfg.obj = self.task.obj
         super().__init__(cfg)
         self._task_state: TaskState | None = None
 

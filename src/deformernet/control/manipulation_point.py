@@ -38,7 +38,7 @@ from deformernet.models.keypoints import (
 )
 
 METHODS = ("oracle", "keypoint", "regression", "random")
-REGRESSOR_ROLE = "manipulation-point-regressor"
+REGRESSOR_ROLE = "mp_regressor"
 
 
 @dataclass
@@ -343,12 +343,7 @@ def load_regression_selector(
     from deformernet.training.checkpoint import load_checkpoint, resolve_run_dir
 
     directory = resolve_run_dir(path)
-    model, config = load_checkpoint(directory, device)
-    if config.get("role") != REGRESSOR_ROLE:
-        raise ValueError(
-            f"{directory}: a DeformerNet checkpoint, but not a manipulation-point regressor "
-            f"(config.json role {config.get('role')!r}); train one with train-mp-regressor"
-        )
+    model, config = load_checkpoint(directory, device, role=REGRESSOR_ROLE)
     scale = float(config.get("labels", {}).get("scale_from_metres", 1000.0))
     return RegressionSelector(model, scale)
 

@@ -501,13 +501,20 @@ class Retraction:
     """Retract the observed tissue past a plane with any servo policy (DeformerNet, scripted)."""
 
     def __init__(
-        self, policy: Any, robot: Robot, camera: Camera, config: RetractionConfig | None = None
+        self,
+        policy: Any,
+        robot: Robot,
+        camera: Camera,
+        config: RetractionConfig | None = None,
+        observer: Any | None = None,
     ) -> None:
         self.policy = check_policy(policy)
         self.robot = robot
         self.camera = camera
         self.config = config or RetractionConfig()
         self.config.validate()
+        self.observer = observer
+        """Passed to each round's ShapeServo (see control.servo.StepObserver)."""
 
     def observe(self) -> np.ndarray:
         return observe_cloud(self.camera, self.config.servo.cloud_points)
@@ -524,7 +531,7 @@ class Retraction:
         if first >= 1.0:
             res.success, res.stop_reason = True, "already_passed"
         wrapped = _UntilPassed(self.policy, p)
-        servo = ShapeServo(wrapped, self.robot, self.camera, cfg.servo)
+        servo = ShapeServo(wrapped, self.robot, self.camera, cfg.servo, observer=self.observer)
         while not res.success:
             if res.rounds >= cfg.max_rounds:
                 res.stop_reason = "max_rounds"

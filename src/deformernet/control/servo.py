@@ -9,7 +9,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -71,6 +71,26 @@ class EpisodeRecord:
 PolicyFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
+class StepObserver(Protocol):
+    """Watches an episode (e.g. `evaluation.view.StepViewer`); the loop never depends on it."""
+
+    def start(self, goal: np.ndarray) -> None:
+        """A new episode towards `goal` (the resampled goal cloud) begins."""
+        ...
+
+    def step(
+        self,
+        i: int,
+        cloud: np.ndarray,
+        action: np.ndarray | None,
+        tool: np.ndarray,
+        chamfer: float,
+    ) -> None:
+        """Observation `i` (0 = before any move): the cloud, the displacement that led to it
+        (None at 0), the tool position and chamfer_mm to the goal."""
+        ...
+
+
 def check_policy(policy: Any) -> Any:
     """A policy is an object with `set_goal`/`predict` (goal encoded once) or a callable."""
     if not (callable(policy) or hasattr(policy, "predict")):
@@ -98,12 +118,19 @@ class ShapeServo:
     encoded once) or a plain callable `policy(current, goal) -> dx`."""
 
     def __init__(
-        self, policy: Any, robot: Robot, camera: Camera, config: ServoConfig | None = None
+        self,
+        policy: Any,
+        robot: Robot,
+        camera: Camera,
+        config: ServoConfig | None = None,
+        observer: StepObserver | None = None,
     ) -> None:
         self.policy = check_policy(policy)
         self.robot = robot
         self.camera = camera
         self.config = config or ServoConfig()
+        self.observer = observer
+        """Told about every episode start and observation (a live 3D view); None: nothing."""
 
     def _predict(self, current: np.ndarray, goal: np.ndarray) -> np.ndarray:
         dx = np.asarray(policy_action(self.policy, current, goal), dtype=np.float64).reshape(-1)
@@ -129,6 +156,8 @@ class ShapeServo:
         goal = resample_cloud(check_cloud(goal_cloud, "goal cloud", 64), cfg.cloud_points)
         if hasattr(self.policy, "set_goal"):
             self.policy.set_goal(goal)
+        if self.observer is not None:
+            self.observer.start(goal)
         rec = EpisodeRecord()
         timings = {"observe_s": 0.0, "policy_s": 0.0, "move_s": 0.0}
         t0 = time.perf_counter()
@@ -139,6 +168,10 @@ class ShapeServo:
             rec.tool_path.append(np.asarray(self.robot.tool_position(), dtype=np.float64))
             rec.chamfer_paper.append(chamfer_paper(goal, cloud))
             rec.chamfer_mm.append(chamfer_mm(goal, cloud))
+            if self.observer is not None:
+                action = rec.actions[-1] if rec.actions else None
+                i = len(rec.clouds) - 1
+                self.observer.step(i, cloud, action, rec.tool_path[-1], rec.chamfer_mm[-1])
             if on_observation is not None:
                 on_observation(rec)
 

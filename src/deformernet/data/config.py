@@ -18,6 +18,7 @@ Reading of DESIGN.md 6 used here (documented in docs/data.md):
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -26,7 +27,11 @@ import numpy as np
 
 from deformernet.config import to_dict
 from deformernet.sim.objects import (
-    ObjectParams,
+    DEFAULT_DIMS,
+    FAMILIES,
+    ObjectArgs,
+    ObjectOptions,
+    ObjectSpec,
     check_shape,
     check_stiffness_class,
     target_offset_range,
@@ -47,16 +52,112 @@ attempts are numbered the same whatever the limit, so raising `max_pair_attempts
 stubborn pair leaves every other pair's data unchanged."""
 
 
+MIX_ALL = "all"
+"""`--mix.families all`: every procedural family (FAMILIES)."""
+
+
+@dataclass
+class MixConfig:
+    """Mixed training data (one run over several object types, docs/data.md "Mixed data").
+
+    Pair i gets its family from a seeded permutation of the families per block of len(families)
+    pairs (so the counts differ by at most one), its size and Young's modulus from its own
+    attempt seed; all three are stored with the pair's object parameters.
+    """
+
+    families: tuple[str, ...] | None = None
+    """Families to mix (box cylinder hemisphere ellipsoid capsule blob, or 'all'); None = off:
+    one object type from --shape/--object and --stiffness."""
+    exclude: tuple[str, ...] = ()
+    """Families held out of the data entirely (e.g. blob, for a held-out test)."""
+    stiffness_kpa_range: tuple[float, float] = (1.0, 10.0)
+    """Young's modulus range (kPa), drawn continuously per pair (replaces --stiffness)."""
+    stiffness_distribution: Literal["log-uniform", "uniform"] = "log-uniform"
+    """log-uniform: as many pairs per factor of stiffness (1-2 kPa as many as 5-10 kPa)."""
+    inside_fraction: float = 1.0
+    """Probability that a pair's sizes come from its family's training (inside) ranges; the
+    rest are drawn outside them (replaces --inside)."""
+
+    @property
+    def enabled(self) -> bool:
+        return self.families is not None
+
+    def active_families(self) -> tuple[str, ...]:
+        """The families pairs are drawn from: `families` ('all' expanded) minus `exclude`."""
+        if self.families is None:
+            return ()
+        names = FAMILIES if tuple(self.families) == (MIX_ALL,) else tuple(self.families)
+        return tuple(f for f in names if f not in self.exclude)
+
+    def validate(self) -> None:
+        """One-line errors naming the option."""
+        if self.families is None:
+            if self.exclude:
+                raise ValueError("mix.exclude: needs --mix.families (the families to mix)")
+            return
+        fams = tuple(self.families)
+        if not fams:
+            raise ValueError("mix.families: give at least one family (or 'all')")
+        if MIX_ALL in fams and len(fams) > 1:
+            raise ValueError("mix.families: 'all' stands alone; use --mix.exclude to drop some")
+        for name, group in (("families", fams), ("exclude", tuple(self.exclude))):
+            for f in group:
+                if f == MIX_ALL and name == "families":
+                    continue
+                if f not in FAMILIES:
+                    raise ValueError(
+                        f"mix.{name}: unknown family {f!r}; choose from {', '.join(FAMILIES)}"
+                    )
+            dup = sorted({f for f in group if group.count(f) > 1})
+            if dup:
+                raise ValueError(f"mix.{name}: {', '.join(dup)} given more than once")
+        listed = FAMILIES if fams == (MIX_ALL,) else fams
+        stray = [f for f in self.exclude if f not in listed]
+        if stray:
+            raise ValueError(f"mix.exclude: {', '.join(stray)} is not in mix.families")
+        if not self.active_families():
+            raise ValueError("mix.exclude: excludes every family of mix.families")
+        r = np.asarray(self.stiffness_kpa_range, dtype=float)
+        if r.shape != (2,) or not np.isfinite(r).all() or r[0] <= 0 or r[0] > r[1]:
+            raise ValueError(
+                "mix.stiffness_kpa_range: need two positive kPa values, low <= high, got "
+                f"{self.stiffness_kpa_range}"
+            )
+        if self.stiffness_distribution not in ("log-uniform", "uniform"):
+            raise ValueError(
+                f"mix.stiffness_distribution: unknown {self.stiffness_distribution!r}; "
+                "choose log-uniform or uniform"
+            )
+        if not (0.0 <= self.inside_fraction <= 1.0):
+            raise ValueError(f"mix.inside_fraction: must be in [0, 1], got {self.inside_fraction}")
+
+    def sample_young(self, rng: np.random.Generator) -> float:
+        """Young's modulus (Pa) from `stiffness_kpa_range` and `stiffness_distribution`."""
+        lo, hi = (float(v) for v in self.stiffness_kpa_range)
+        if self.stiffness_distribution == "uniform":
+            kpa = rng.uniform(lo, hi)
+        else:
+            kpa = math.exp(rng.uniform(math.log(lo), math.log(hi)))
+        return float(kpa * 1000.0)
+
+
 @dataclass
 class GenerateConfig:
-    """Training data for one object type (primitive x stiffness class), resumable and parallel."""
+    """Training data for one object type (family x stiffness class), or for several mixed
+    (`--mix.families`), resumable and parallel."""
 
     out: Path
     """Dataset folder; created if missing, resumed if it holds a run of the same config."""
     shape: str = "box"
     """Primitive: box, cylinder or hemisphere."""
+    obj: ObjectArgs = field(default_factory=ObjectOptions)
+    """`--object` (a family such as ellipsoid, capsule, blob, or a mesh file) replaces the
+    primitive; `--fixed`, `--mesh-units`, `--placement` go with it (docs/objects.md)."""
     stiffness: int = 5
     """Stiffness class in kPa: 1, 5 or 10 (E ~ N(1, 0.2), N(5, 1), N(10, 1) kPa)."""
+    mix: MixConfig = field(default_factory=MixConfig)
+    """`--mix.families ...`: many object types in one dataset (replaces --shape/--object,
+    --stiffness and --inside); off by default."""
     scale: Literal["default", "paper"] = "default"
     """Sets pairs x targets when they are not given: default 6 x 5, paper 300 x 10."""
     pairs: int | None = None
@@ -162,6 +263,7 @@ class GenerateConfig:
                 f"grasp_min_normal_z: must be in [-1, 1), got {self.grasp_min_normal_z}"
             )
         cam = self.world.scene.camera
+        cam.validate()
         if self.organized_size < 0 or (
             self.organized_size
             and (cam.width % self.organized_size or cam.height % self.organized_size)
@@ -174,12 +276,22 @@ class GenerateConfig:
             raise ValueError("material: needs organized clouds (organized_size > 0)")
         if cam.width != cam.height and self.organized_size:
             raise ValueError("organized_size: pooling needs a square camera image")
-        # ObjectParams validates density and the mesh resolution with its own messages.
-        ObjectParams(
-            shape=self.shape,
-            dims=dict(self.dims) if self.dims is not None else _example_dims(self.shape),
+        self.obj.validate()
+        self.mix.validate()
+        if self.mix.enabled and self.obj.object is not None:
+            raise ValueError("mix.families: draws the objects itself; drop --object")
+        if self.mix.enabled and self.dims is not None:
+            raise ValueError("mix.families: draws each object's size; drop --dims")
+        family = self.obj.family(self.shape)
+        if self.dims is not None and family not in FAMILIES:
+            raise ValueError(f"dims: {family} has a fixed size; drop --dims")
+        # ObjectSpec validates density and the mesh resolution with its own messages.
+        ObjectSpec(
+            family=family if family in FAMILIES else "box",
+            dims=dict(self.dims) if self.dims is not None else _example_dims(family),
             density=self.density,
             target_vertices=self.target_vertices,
+            fixed=self.obj.fixed,
         )
         if self.ray is not None and not str(self.ray).strip():
             raise ValueError("ray: give a cluster address, 'auto' or 'local'")
@@ -190,18 +302,20 @@ class GenerateConfig:
         return self.pairs * self.targets
 
 
-def _example_dims(shape: str) -> dict[str, float]:
-    return {
-        "box": {"width": 0.1, "length": 0.16, "thickness": 0.035},
-        "cylinder": {"radius": 0.02, "length": 0.15},
-        "hemisphere": {"radius": 0.12},
-    }[shape]
+def _example_dims(family: str) -> dict[str, float]:
+    return dict(DEFAULT_DIMS.get(family, DEFAULT_DIMS["box"]))
 
 
 def data_fields(cfg: GenerateConfig) -> dict[str, Any]:
-    """The part of a resolved config that determines the data (compared on resume)."""
+    """The part of a resolved config that determines the data (compared on resume). The `mix`
+    block is left out while it is off (it then changes nothing), so datasets written before it
+    existed resume unchanged."""
     d = to_dict(cfg)
-    return {k: v for k, v in d.items() if k not in RUNTIME_FIELDS}
+    return {
+        k: v
+        for k, v in d.items()
+        if k not in RUNTIME_FIELDS and not (k == "mix" and not cfg.mix.enabled)
+    }
 
 
 def config_differences(old: dict[str, Any], new: dict[str, Any], prefix: str = "") -> list[str]:
@@ -214,7 +328,7 @@ def config_differences(old: dict[str, Any], new: dict[str, Any], prefix: str = "
     out = []
     for k in sorted(set(old) | set(new)):
         a, b = old.get(k, "<absent>"), new.get(k, "<absent>")
-        if a == "<absent>" and (b is None or b is False):
+        if a == "<absent>" and _is_off(b):
             continue
         if isinstance(a, dict) and isinstance(b, dict):
             out += config_differences(a, b, f"{prefix}{k}.")
@@ -223,7 +337,14 @@ def config_differences(old: dict[str, Any], new: dict[str, Any], prefix: str = "
     return out
 
 
-def displacement_bound(params: ObjectParams, cfg: GenerateConfig) -> np.ndarray:
+def _is_off(value: Any) -> bool:
+    """None, False, or a group of options that are all off (a new nested option group)."""
+    if isinstance(value, dict):
+        return all(_is_off(v) for v in value.values())
+    return value is None or value is False
+
+
+def displacement_bound(params: ObjectSpec, cfg: GenerateConfig) -> np.ndarray:
     """Per-axis bound m (metres) of the target offsets for this object (DESIGN.md 6)."""
     if cfg.max_displacement is not None:
         m = np.asarray(cfg.max_displacement, dtype=float)

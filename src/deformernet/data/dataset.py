@@ -29,6 +29,7 @@ from deformernet.data.format import (
     list_chunks,
     pair_labels,
     read_chunk_index,
+    recorded_chunks,
 )
 
 SPLIT_UNITS = ("trajectory", "pair")
@@ -71,15 +72,17 @@ class TrajectoryStore:
             raise ValueError(
                 f"{meta_path}: format version {version}, this reader knows {FORMAT_VERSION}"
             )
-        sizes = {c["file"]: c["size"] for c in self.meta.get("chunks", [])}
+        recorded = recorded_chunks(self.meta)
         files = list_chunks(self.root)
         if not files:
             raise FileNotFoundError(f"{self.root / CHUNK_DIR}: no chunk files; nothing generated")
-        for rel in sizes:
+        for rel in recorded:
             if not (self.root / rel).is_file():
                 raise CorruptChunkError(f"{self.root / rel}: listed in {META_FILE} but missing")
+        # size and sha256 against meta.json: a flipped byte is refused here, not at item 1000
         self.chunks: list[ChunkIndex] = [
-            read_chunk_index(p, sizes.get(f"{CHUNK_DIR}/{p.name}")) for p in files.values()
+            read_chunk_index(p, *recorded.get(f"{CHUNK_DIR}/{p.name}", (None, None)))
+            for p in files.values()
         ]
         self._handles: dict[int, h5py.File] = {}
         self._pid = os.getpid()

@@ -180,12 +180,18 @@ def _corrupt(path: Path, why: str) -> CorruptChunkError:
     )
 
 
-def read_chunk_index(path: str | os.PathLike[str], expected_size: int | None = None) -> ChunkIndex:
+def read_chunk_index(
+    path: str | os.PathLike[str],
+    expected_size: int | None = None,
+    expected_sha256: str | None = None,
+    verify_data: bool = False,
+) -> ChunkIndex:
     """Open a chunk, check its structure and consistency, and return its small index arrays.
 
     Any problem raises CorruptChunkError naming the file: truncation, a missing dataset, a
-    mismatched shape, a checksum error in the arrays read here, or a size that differs from the
-    one recorded in meta.json.
+    mismatched shape, a checksum error in the arrays read here, or a size or sha256 that differs
+    from the one recorded in meta.json. `verify_data` also reads every array, so that HDF5's
+    Fletcher-32 checksums catch damage anywhere (for chunks meta.json does not list yet).
     """
     path = Path(path)
     m = CHUNK_RE.match(path.name)
@@ -195,8 +201,16 @@ def read_chunk_index(path: str | os.PathLike[str], expected_size: int | None = N
         size = path.stat().st_size
         if size != expected_size:
             raise _corrupt(path, f"{size} bytes, meta.json recorded {expected_size}")
+    if expected_sha256 is not None:
+        digest = file_sha256(path)
+        if digest != expected_sha256:
+            raise _corrupt(
+                path, f"sha256 {digest[:12]}..., meta.json recorded {expected_sha256[:12]}..."
+            )
     try:
         with h5py.File(path, "r") as f:
+            if verify_data:
+                _read_every_array(f)
             if not bool(f.attrs.get("complete", False)):
                 raise _corrupt(path, "not marked complete")
             version = int(f.attrs.get("format_version", -1))
@@ -275,6 +289,23 @@ def read_chunk_index(path: str | os.PathLike[str], expected_size: int | None = N
         organized_size=org,
         has_material=has_material,
     )
+
+
+def _read_every_array(f: h5py.File) -> None:
+    """Read each dataset in full: a Fletcher-32 or gzip error surfaces as OSError."""
+    names: list[str] = []
+    f.visititems(lambda name, obj: names.append(name) if isinstance(obj, h5py.Dataset) else None)
+    for name in names:
+        f[name][()]
+
+
+def recorded_chunks(meta: dict[str, Any]) -> dict[str, tuple[int | None, str | None]]:
+    """`chunks/pair_NNNNN.h5` -> (size, sha256) as meta.json records them."""
+    out: dict[str, tuple[int | None, str | None]] = {}
+    for c in meta.get("chunks", []) or []:
+        if isinstance(c, dict) and "file" in c:
+            out[str(c["file"])] = (c.get("size"), c.get("sha256"))
+    return out
 
 
 def list_chunks(root: str | os.PathLike[str]) -> dict[int, Path]:

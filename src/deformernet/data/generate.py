@@ -38,6 +38,7 @@ from deformernet.data.format import (
     label_statistics,
     list_chunks,
     read_chunk_index,
+    recorded_chunks,
     remove_stale_tmp,
     write_chunk,
 )
@@ -136,11 +137,12 @@ def _prepare_folder(root: Path, cfg: GenerateConfig) -> dict[str, Any]:
 
 def _scan_done(root: Path, cfg: GenerateConfig, meta: dict[str, Any]) -> dict[int, ChunkIndex]:
     """Validate every committed chunk (clear error naming a corrupt one); pair -> index."""
-    sizes = {c["file"]: c["size"] for c in meta.get("chunks", [])}
+    recorded = recorded_chunks(meta)
     done: dict[int, ChunkIndex] = {}
     for pair, path in list_chunks(root).items():
-        rel = f"{CHUNK_DIR}/{path.name}"
-        idx = read_chunk_index(path, sizes.get(rel))
+        size, sha = recorded.get(f"{CHUNK_DIR}/{path.name}", (None, None))
+        # sha256 from meta.json when a finished run recorded it, else every Fletcher-32 checksum
+        idx = read_chunk_index(path, size, sha, verify_data=sha is None)
         if pair >= int(cfg.pairs) or len(idx.traj_index) != int(cfg.targets):
             raise CorruptChunkError(
                 f"{path}: holds {len(idx.traj_index)} trajectories of pair {pair}, but the config "
@@ -265,6 +267,40 @@ def _run_ray(cfg: GenerateConfig, pending: list[int]) -> Iterator[tuple[str, Any
 # -- finalize -----------------------------------------------------------------------------------
 
 
+def _family(obj: dict[str, Any]) -> str:
+    return str(obj.get("family", obj.get("shape")))  # old chunks say `shape`
+
+
+def family_counts(chunks: list[ChunkIndex]) -> dict[str, int]:
+    """Finished pairs per object family."""
+    out: dict[str, int] = {}
+    for c in chunks:
+        out[_family(c.object)] = out.get(_family(c.object), 0) + 1
+    return dict(sorted(out.items()))
+
+
+def mix_summary(cfg: GenerateConfig, chunks: list[ChunkIndex]) -> dict[str, Any]:
+    """meta.json's `mix`: the families drawn, the held-out ones and, per family, its pairs,
+    trajectories, inside fraction and Young's modulus range (kPa) on disk."""
+    per: dict[str, dict[str, Any]] = {}
+    for fam in cfg.mix.active_families():
+        sel = [c for c in chunks if _family(c.object) == fam]
+        kpa = [float(c.object["young"]) / 1000.0 for c in sel]
+        per[fam] = {
+            "pairs": len(sel),
+            "trajectories": sum(len(c.traj_index) for c in sel),
+            "inside_fraction": sum(bool(c.object.get("inside")) for c in sel) / max(len(sel), 1),
+            "young_kpa": {"min": min(kpa), "max": max(kpa)} if kpa else None,
+        }
+    return {
+        "families": list(cfg.mix.active_families()),
+        "excluded": list(cfg.mix.exclude),
+        "stiffness_kpa_range": list(cfg.mix.stiffness_kpa_range),
+        "stiffness_distribution": cfg.mix.stiffness_distribution,
+        "per_family": per,
+    }
+
+
 def _finalize(
     root: Path,
     cfg: GenerateConfig,
@@ -300,7 +336,10 @@ def _finalize(
             for s in sorted({f["stage"] for f in failures})
         },
         "failed_pairs": sorted(failed_pairs),
+        "pairs_by_family": family_counts(chunks),
     }
+    if cfg.mix.enabled:
+        meta["mix"] = mix_summary(cfg, chunks)
     meta.update(
         status="complete" if complete else "incomplete",
         updated=_now(),
@@ -373,7 +412,11 @@ def _generate_locked(root: Path, cfg: GenerateConfig) -> Path:
         total=cfg.n_trajectories,
         initial=len(done) * g,
         unit="traj",
-        desc=f"{cfg.shape} {cfg.stiffness} kPa",
+        desc=(
+            f"mix of {len(cfg.mix.active_families())} families"
+            if cfg.mix.enabled
+            else f"{Path(cfg.obj.family(cfg.shape)).stem} {cfg.stiffness} kPa"
+        ),
         disable=not cfg.progress,
         dynamic_ncols=True,
         file=sys.stderr,
@@ -408,6 +451,7 @@ def _generate_locked(root: Path, cfg: GenerateConfig) -> Path:
         "training_pairs": c["training_pairs"],
         "failures": c["failures"],
         "reached_fraction": round(c["reached_fraction"], 3),
+        "pairs_by_family": c["pairs_by_family"],
         "generated_this_run": run["generated_pairs"] * g,
         "wall_seconds": round(run["wall_seconds"], 1),
         "compute_seconds_total": round(meta["compute_seconds_total"], 1),
@@ -427,7 +471,8 @@ def main_generate(argv: list[str] | None = None) -> Path:
     cfg = tyro.cli(
         GenerateConfig,
         args=argv,
-        description="Generate DeformerNet training trajectories for one object type.",
+        description="Generate DeformerNet training trajectories for one object type, or for "
+        "several (--mix.families).",
     )
     try:
         return run_generate(cfg)

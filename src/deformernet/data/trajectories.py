@@ -17,12 +17,15 @@ from typing import Any
 import numpy as np
 
 from deformernet.data.config import GenerateConfig, displacement_bound
-from deformernet.sim.objects import ObjectParams, sample_object, sample_target_offset
+from deformernet.sim.objects import ObjectSpec, sample_dims, sample_target_offset
 from deformernet.sim.world import SimulationDiverged, SimWorld
 
 # Sub-streams of a pair attempt's SeedSequence spawn key.
 _STREAM_OBJECT = 0
 _STREAM_TARGET = 1
+# Spawn key (MIX_KEY, block) of the family permutation of a block of mixed pairs; keys of pair
+# attempts are (pair, attempt, stream, ...), so a length-2 key never collides with them.
+_MIX_KEY = 2**31 - 1
 
 
 class PairFailedError(RuntimeError):
@@ -61,6 +64,46 @@ def worker_init(parent_pid: int, poll_seconds: float = 1.0) -> None:
 def seed_sequence(base: int, *key: int) -> np.random.SeedSequence:
     """The SeedSequence of a (pair, attempt, stream, ...) key: reproducible by index alone."""
     return np.random.SeedSequence(entropy=int(base), spawn_key=tuple(int(k) for k in key))
+
+
+def mixed_family(cfg: GenerateConfig, pair_index: int) -> str:
+    """The family of mixed pair `pair_index`: pairs come in blocks of F = len(families), each
+    block a seeded permutation of the families, so every family gets N/F pairs (+-1) and the
+    choice depends on (seed, pair index) only (resume and any worker agree)."""
+    fams = cfg.mix.active_families()
+    block, k = divmod(int(pair_index), len(fams))
+    perm = np.random.default_rng(seed_sequence(cfg.seed, _MIX_KEY, block)).permutation(len(fams))
+    return fams[int(perm[k])]
+
+
+def sample_pair_object(
+    cfg: GenerateConfig, pair_index: int, rng: np.random.Generator
+) -> ObjectSpec:
+    """The object of one pair attempt: the configured type, or with `--mix.families` the pair's
+    family with sizes (inside with probability `inside_fraction`) and a continuous Young's
+    modulus drawn from the attempt's `rng` (`stiffness_kpa` None: not a class)."""
+    if not cfg.mix.enabled:
+        params = cfg.obj.sample(
+            cfg.shape, cfg.stiffness, cfg.inside, rng, cfg.target_vertices, cfg.density
+        )
+        if cfg.dims is not None:  # fixed dimensions (e.g. the tissue layer); stiffness sampled
+            params = dataclasses.replace(params, dims=dict(cfg.dims), inside=None)
+        return params
+    family = mixed_family(cfg, pair_index)
+    inside = bool(rng.random() < cfg.mix.inside_fraction)
+    dims = sample_dims(family, inside, rng)
+    young = cfg.mix.sample_young(rng)
+    return ObjectSpec(
+        family=family,
+        dims=dims,
+        young=young,
+        density=cfg.density,
+        target_vertices=cfg.target_vertices,
+        stiffness_kpa=None,
+        inside=inside,
+        fixed=cfg.obj.fixed,
+        shape_seed=int(rng.integers(2**31)) if family == "blob" else 0,
+    )
 
 
 def manipulation_candidates(world: SimWorld, cfg: GenerateConfig) -> np.ndarray:
@@ -144,11 +187,7 @@ def _run_attempt(
     g_count = int(cfg.targets)
     obj_ss = seed_sequence(cfg.seed, pair_index, attempt, _STREAM_OBJECT)
     rng = np.random.default_rng(obj_ss)
-    params: ObjectParams = sample_object(
-        cfg.shape, cfg.stiffness, cfg.inside, rng, cfg.target_vertices, cfg.density
-    )
-    if cfg.dims is not None:  # fixed dimensions (e.g. the tissue layer); stiffness still sampled
-        params = dataclasses.replace(params, dims=dict(cfg.dims), inside=None)
+    params = sample_pair_object(cfg, pair_index, rng)
     world_seed = int(obj_ss.generate_state(1)[0])
     base = {"pair": pair_index, "pair_attempt": attempt, "trajectory": None, "attempt": None}
     world = SimWorld(cfg.world)

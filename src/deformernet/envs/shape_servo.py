@@ -11,9 +11,9 @@ from gymnasium import spaces
 
 from deformernet.geometry import chamfer_mm, chamfer_paper
 from deformernet.sim.objects import (
+    ObjectOptions,
     check_shape,
     check_stiffness_class,
-    sample_object,
     sample_target_offset,
     target_offset_range,
 )
@@ -34,6 +34,8 @@ class ShapeServoConfig:
     stiffness_kpa: int = 5
     inside: bool = True
     target_vertices: int = 500
+    obj: ObjectOptions = field(default_factory=ObjectOptions)
+    """The simulated object when not the `shape` primitive (a family or a mesh file)."""
     max_steps: int = 10
     max_action: float = 0.05
     """Per-axis clip of the tool displacement action (m)."""
@@ -60,6 +62,9 @@ class ShapeServoEnv(gym.Env):
             setattr(cfg, k, v)
         check_shape(cfg.shape)
         check_stiffness_class(cfg.stiffness_kpa)
+        if isinstance(cfg.obj, str):  # ShapeServoEnv(obj="ellipsoid") or a mesh path
+            cfg.obj = ObjectOptions(object=cfg.obj)
+        cfg.obj.validate()
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode: {render_mode!r} not supported; use 'rgb_array'")
         self.config = cfg
@@ -92,7 +97,7 @@ class ShapeServoEnv(gym.Env):
         super().reset(seed=seed)
         rng = self.np_random
         cfg = self.config
-        params = sample_object(cfg.shape, cfg.stiffness_kpa, cfg.inside, rng, cfg.target_vertices)
+        params = cfg.obj.sample(cfg.shape, cfg.stiffness_kpa, cfg.inside, rng, cfg.target_vertices)
         self.world.reset(params, seed=int(rng.integers(2**31)))
         self.manipulation_point = self.world.sample_manipulation_point(rng)
         self.world.grasp(self.manipulation_point)

@@ -14,17 +14,18 @@ import numpy as np
 from tqdm import tqdm
 
 from deformernet.config import atomic_write_text, save_resolved_config
-from deformernet.control.manipulation_point import resolve_selector
 from deformernet.control.servo import ServoConfig, ShapeServo
 from deformernet.evaluation.episodes import goal_episodes
 from deformernet.evaluation.video import record_episode, write_animation
+from deformernet.evaluation.view import ViewOptions, check_view_options, make_viewer
+from deformernet.geometry.validation import check_output_dir
 from deformernet.robots.sim import SimCamera, SimRobot
-from deformernet.sim.objects import check_shape, check_stiffness_class
+from deformernet.sim.objects import ObjectArgs, ObjectOptions, check_shape, check_stiffness_class
 from deformernet.sim.world import SimWorld, WorldConfig
 
 
 @dataclass
-class DemoConfig:
+class DemoConfig(ViewOptions):
     """Servo one object to a few goal shapes it has never seen, with a shipped DeformerNet."""
 
     shape: str = "box"
@@ -35,6 +36,8 @@ class DemoConfig:
     """Model folder; default: the model shipped for the object type."""
     out: Path = Path("demo_out")
     target_vertices: int = 500
+    obj: ObjectArgs = field(default_factory=ObjectOptions)
+    """`--object`: another family or a mesh file to servo with the `--shape` model."""
     mp_method: Literal["auto", "oracle", "keypoint", "regression", "random"] = "auto"
     """Where to grasp. auto: chosen from the initial and goal views by the shipped keypoint
     model, else by the shipped regressor, when one ships for the object type; else the point
@@ -50,8 +53,11 @@ class DemoConfig:
 def run_demo(cfg: DemoConfig, policy: object | None = None) -> dict:
     check_shape(cfg.shape)
     check_stiffness_class(cfg.stiffness)
+    cfg.obj.validate()
     if cfg.goals < 1:
         raise ValueError(f"goals: need at least 1, got {cfg.goals}")
+    check_output_dir(cfg.out)
+    check_view_options(cfg)
     source = "injected"
     if policy is None:
         from deformernet.models.policy import load_policy
@@ -59,6 +65,8 @@ def run_demo(cfg: DemoConfig, policy: object | None = None) -> dict:
 
         path = resolve_checkpoint(cfg.checkpoint, cfg.shape, cfg.stiffness)
         policy, source = load_policy(path), str(path)
+    from deformernet.control.manipulation_point import resolve_selector  # torch: lazy
+
     selector, _, mp_note = resolve_selector(
         cfg.mp_method,
         cfg.shape,
@@ -70,7 +78,8 @@ def run_demo(cfg: DemoConfig, policy: object | None = None) -> dict:
     cfg.out.mkdir(parents=True, exist_ok=True)
     save_resolved_config(cfg.out, cfg)
     world = SimWorld(cfg.world)
-    servo = ShapeServo(policy, SimRobot(world), SimCamera(world), cfg.servo)
+    viewer = make_viewer(cfg, "demo")
+    servo = ShapeServo(policy, SimRobot(world), SimCamera(world), cfg.servo, observer=viewer)
     rows = []
     t0 = time.perf_counter()
     episodes = goal_episodes(
@@ -83,6 +92,7 @@ def run_demo(cfg: DemoConfig, policy: object | None = None) -> dict:
         cfg.seed,
         cfg.target_vertices,
         mp_selector=selector,
+        objects=cfg.obj,
     )
     for k, ep in enumerate(tqdm(episodes, total=cfg.goals, desc="goals", unit="goal")):
         rec, frames = record_episode(world, servo, ep.goal_cloud)
@@ -104,6 +114,8 @@ def run_demo(cfg: DemoConfig, policy: object | None = None) -> dict:
             }
         )
     world.close()
+    if viewer is not None:
+        viewer.close()
     result = {
         "shape": cfg.shape,
         "stiffness_kpa": cfg.stiffness,

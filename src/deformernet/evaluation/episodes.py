@@ -15,8 +15,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from deformernet.sim.objects import (
-    ObjectParams,
-    sample_object,
+    ObjectOptions,
+    ObjectSpec,
     sample_target_offset,
     target_offset_range,
 )
@@ -32,7 +32,7 @@ class GoalEpisode:
 
     object_index: int
     goal_index: int
-    params: ObjectParams
+    params: ObjectSpec
     manipulation_point: np.ndarray
     goal_cloud: np.ndarray
     goal_tool_position: np.ndarray
@@ -108,8 +108,11 @@ def goal_episodes(
     seed: int,
     target_vertices: int = 500,
     mp_selector: Selector | None = None,
+    objects: ObjectOptions | None = None,
 ) -> Iterator[GoalEpisode]:
     """Yield episodes object by object; each goal has its own manipulation point and target.
+
+    `objects` (`--object` ...) replaces the `shape` primitive by another family or a mesh file.
 
     Seeds come from (seed, inside, object, goal) so every method sees the same goals. The goal
     is made by grasping the oracle point; with `mp_selector`, the episode then re-grasps the
@@ -118,7 +121,9 @@ def goal_episodes(
     for i in range(n_objects):
         ss = np.random.SeedSequence(seed, spawn_key=(int(inside), i))
         rng = np.random.default_rng(ss)
-        params = sample_object(shape, stiffness_kpa, inside, rng, target_vertices)
+        params = (objects or ObjectOptions()).sample(
+            shape, stiffness_kpa, inside, rng, target_vertices
+        )
         initial = world.reset(params, seed=int(rng.integers(2**31)))
         rest = world.get_state()
         candidates = graspable_points(world)

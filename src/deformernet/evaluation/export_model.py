@@ -111,10 +111,10 @@ def export_model(cfg: ExportConfig) -> Path:
 
     from deformernet.control.manipulation_point import REGRESSOR_ROLE
     from deformernet.models.zoo import asset_path
-    from deformernet.training.checkpoint import load_checkpoint, save_checkpoint
+    from deformernet.training.checkpoint import folder_role, load_checkpoint, save_checkpoint
 
-    model, config = load_checkpoint(cfg.run / "best")
-    kind = "mp_regressor" if config.get("role") == REGRESSOR_ROLE else "models"
+    model, config = load_checkpoint(cfg.run / "best", role=None)
+    kind = "mp_regressor" if folder_role(config) == REGRESSOR_ROLE else "models"
     dest = cfg.dest or asset_path(kind, cfg.shape, cfg.stiffness)
     skip = {"format", "format_version", "model", "architecture", "parameters", "dtype"}
     info = {k: v for k, v in config.items() if k not in skip}

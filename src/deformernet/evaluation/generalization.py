@@ -1,6 +1,12 @@
 """`deformernet evaluate generalization`: servo to unseen goals, inside and outside the training
 distribution, with the paper's protocol (DESIGN.md 5-6); writes results, a box plot and a
-success-rate curve."""
+success-rate curve.
+
+Success at a tolerance t is final chamfer_paper < t (the loop's own test), over the episodes
+whose goal starts at or above t; goals that start below t are counted apart (`start_below`),
+never as successes. A rate at a t below the loop's tolerance (`--servo.success-chamfer-paper`)
+is flagged: the loop stopped as soon as it got below its own tolerance (docs/servoing.md).
+"""
 
 from __future__ import annotations
 
@@ -16,18 +22,22 @@ import numpy as np
 from tqdm import tqdm
 
 from deformernet.config import atomic_write_text, save_resolved_config
-from deformernet.control.manipulation_point import resolve_selector
 from deformernet.control.servo import ServoConfig, ShapeServo
 from deformernet.evaluation.episodes import goal_episodes
 from deformernet.evaluation.plots import box_plot, success_curve
+from deformernet.evaluation.view import ViewOptions, check_view_options, make_viewer
+from deformernet.geometry.validation import check_output_dir
 from deformernet.robots.sim import SimCamera, SimRobot
-from deformernet.sim.objects import check_shape, check_stiffness_class
+from deformernet.sim.objects import ObjectArgs, ObjectOptions, check_shape, check_stiffness_class
 from deformernet.sim.world import SimWorld, WorldConfig
 
 SCALES = {"default": (2, 2, 2), "paper": (10, 10, 10)}
 """(inside objects, outside objects, goals per object)."""
 
 MP_NOTE = "oracle: the manipulation point that generated the goal"
+
+TOLERANCES = (0.1, 0.15, 0.2)
+"""chamfer_paper tolerances the summary reports success at."""
 
 EPISODE_FIELDS = (
     "object_type",
@@ -43,12 +53,15 @@ EPISODE_FIELDS = (
     "steps",
     "seconds",
     "stop_reason",
+    "start_below_tol",
     "success",
+    "mp_method",
+    "object",
 )
 
 
 @dataclass
-class GeneralizationConfig:
+class GeneralizationConfig(ViewOptions):
     """Evaluate a checkpoint on goals it has never seen, inside and outside its training range."""
 
     shape: tuple[str, ...] = ("box",)
@@ -70,6 +83,8 @@ class GeneralizationConfig:
     seed: int = 424242
     """Goal seed; the training data used other seeds (0 and 1 in the documented runs)."""
     target_vertices: int = 500
+    obj: ObjectArgs = field(default_factory=ObjectOptions)
+    """`--object ellipsoid` (or a mesh file ...) servoes that object with the `--shape` model."""
     mp_method: Literal["auto", "oracle", "keypoint", "regression", "random"] = "auto"
     """How the grasp is chosen. auto: the keypoint heuristic when a keypoint model is available
     (--keypoint-checkpoint, or shipped under assets/keypoints/<shape>_<k>kpa), else the
@@ -82,9 +97,23 @@ class GeneralizationConfig:
     the shipped one."""
     mp_top_m: int | None = None
     """Keypoints averaged by the heuristic (default 5 % of K, at least 3)."""
+    tolerances: tuple[float, ...] = TOLERANCES
+    """chamfer_paper tolerances the summary reports success at (from each final chamfer)."""
     servo: ServoConfig = field(default_factory=ServoConfig)
+    """`--servo.success-chamfer-paper` is the loop's own tolerance (it stops below it); run it
+    at 0.1 for a meaningful success rate at 0.1."""
     world: WorldConfig = field(default_factory=WorldConfig)
     progress: bool = True
+
+
+def check_tolerances(tolerances: tuple[float, ...], loop: float) -> tuple[float, ...]:
+    """Positive finite tolerances, each given once, in increasing order; the loop's too."""
+    if not (isinstance(loop, (int, float)) and np.isfinite(loop) and loop > 0):
+        raise ValueError(f"servo.success_chamfer_paper: must be a positive number, got {loop!r}")
+    t = tuple(float(v) for v in tolerances)
+    if not t or not all(np.isfinite(v) and v > 0 for v in t) or len(set(t)) != len(t):
+        raise ValueError(f"tolerances: need distinct positive chamfer_paper values, got {t}")
+    return tuple(sorted(t))
 
 
 def _counts(cfg: GeneralizationConfig) -> tuple[int, int, int]:
@@ -133,8 +162,13 @@ def run_generalization(
         check_shape(s)
     for k in cfg.stiffness:
         check_stiffness_class(k)
+    cfg.obj.validate()
+    loop_tol = float(cfg.servo.success_chamfer_paper)
+    tolerances = check_tolerances(cfg.tolerances, loop_tol)
     types = [(s, k) for s in cfg.shape for k in cfg.stiffness]
     n_in, n_out, n_goals = _counts(cfg)
+    check_output_dir(cfg.out)
+    check_view_options(cfg)
     if policies is None:
         from deformernet.models.policy import load_policy
 
@@ -148,6 +182,8 @@ def run_generalization(
     cfg.out.mkdir(parents=True, exist_ok=True)
     save_resolved_config(cfg.out, cfg)
     selectors, mp_notes = {}, {}
+    from deformernet.control.manipulation_point import resolve_selector  # torch: lazy
+
     for s, k in types:
         selectors[_type_name(s, k)], _, mp_notes[_type_name(s, k)] = resolve_selector(
             cfg.mp_method,
@@ -159,13 +195,16 @@ def run_generalization(
             cfg.seed,
         )
     world = SimWorld(cfg.world)
+    viewer = make_viewer(cfg, "generalization")
     episodes: list[dict] = []
     total = len(types) * (n_in + n_out) * n_goals
     bar = tqdm(total=total, desc="episodes", disable=not cfg.progress, unit="ep")
     t_all = time.perf_counter()
     for shape, stiffness in types:
         name = _type_name(shape, stiffness)
-        servo = ShapeServo(policies[name], SimRobot(world), SimCamera(world), cfg.servo)
+        servo = ShapeServo(
+            policies[name], SimRobot(world), SimCamera(world), cfg.servo, observer=viewer
+        )
         for inside, n_obj in ((True, n_in), (False, n_out)):
             for ep in goal_episodes(
                 world,
@@ -177,8 +216,10 @@ def run_generalization(
                 cfg.seed,
                 cfg.target_vertices,
                 mp_selector=selectors[name],
+                objects=cfg.obj,
             ):
                 rec = servo.run(ep.goal_cloud)
+                below = bool(rec.chamfer_paper[0] < loop_tol)
                 row = {
                     "object_type": name,
                     "shape": shape,
@@ -187,6 +228,9 @@ def run_generalization(
                     "object_index": ep.object_index,
                     "goal_index": ep.goal_index,
                     **rec.summary(),
+                    # a goal that starts below the loop's tolerance is no success of the loop
+                    "start_below_tol": below,
+                    "success": bool(rec.success and not below),
                     "young_pa": ep.params.young,
                     "dims": ep.params.dims,
                     "manipulation_point": ep.manipulation_point.tolist(),
@@ -194,12 +238,15 @@ def run_generalization(
                     "grasp_point": ep.grasp_point.tolist(),
                     "mp_error_mm": ep.mp_error_mm,
                     "timings_s": rec.timings,
+                    "object": ep.params.label,
                 }
                 episodes.append(row)
                 bar.update(1)
                 bar.set_postfix(final_mm=f"{row['final_chamfer_mm']:.1f}")
     bar.close()
     world.close()
+    if viewer is not None:
+        viewer.close()
     results = {
         "metric_note": "chamfer_paper: goal->current norm on 1024 FPS points (m); chamfer_mm: "
         "symmetric mean, mm",
@@ -208,8 +255,11 @@ def run_generalization(
         ),
         "checkpoints": sources,
         "seed": cfg.seed,
-        "success_chamfer_paper": cfg.servo.success_chamfer_paper,
-        "summary": summarize(episodes),
+        "success_chamfer_paper": loop_tol,
+        "loop_tolerance_chamfer_paper": loop_tol,
+        "tolerances": list(tolerances),
+        "tolerance_note": tolerance_note(loop_tol, tolerances),
+        "summary": summarize(episodes, loop_tol, tolerances),
         "episodes": episodes,
         "wall_seconds": time.perf_counter() - t_all,
     }
@@ -217,25 +267,66 @@ def run_generalization(
     return results
 
 
-def summarize(episodes: list[dict]) -> dict:
+def tolerance_note(loop_tol: float, tolerances: tuple[float, ...]) -> str:
+    """What the success columns mean for this run (printed under the table, in results.json)."""
+    note = (
+        f"the loop ran to chamfer_paper < {loop_tol:g} (--servo.success-chamfer-paper); success "
+        "at t = final chamfer_paper < t, over the goals that start at or above t (those below "
+        "are counted apart as start_below)"
+    )
+    low = [f"{t:g}" for t in tolerances if t < loop_tol]
+    if low:
+        note += (
+            f"; * at {', '.join(low)}: below the loop's tolerance, the loop stopped before "
+            f"trying to reach it (rerun with --servo.success-chamfer-paper {min(tolerances):g})"
+        )
+    return note
+
+
+def success_at(sel: list[dict], t: float, loop_tol: float) -> dict:
+    """Success at tolerance t over the episodes whose goal starts at or above t."""
+    evaluated = [e for e in sel if e["initial_chamfer_paper"] >= t]
+    wins = sum(1 for e in evaluated if e["final_chamfer_paper"] < t)
+    return {
+        "success_rate": wins / len(evaluated) if evaluated else None,
+        "successes": wins,
+        "evaluated": len(evaluated),
+        "start_below": len(sel) - len(evaluated),
+        "loop_ran_to_it": bool(loop_tol <= t),
+    }
+
+
+def summarize(
+    episodes: list[dict], loop_tol: float = 0.2, tolerances: tuple[float, ...] = TOLERANCES
+) -> dict:
+    """Per object type and inside/outside: medians, success at each tolerance (goals that
+    start below it left out and counted), steps and time."""
     out: dict[str, dict] = {}
     for ot in dict.fromkeys(e["object_type"] for e in episodes):  # in evaluation order
         for inside in (True, False):
             sel = [e for e in episodes if e["object_type"] == ot and e["inside"] == inside]
             if not sel:
                 continue
-            key = f"{ot}/{'inside' if inside else 'outside'}"
+            obj = sel[0].get("object", sel[0]["shape"])
+            label = ot if obj == sel[0]["shape"] else f"{ot} on {obj}"
+            key = f"{label}/{'inside' if inside else 'outside'}"
 
             def med(k: str, sel: list[dict] = sel) -> float:
                 return float(np.median([e[k] for e in sel]))
 
+            by_tol = {f"{t:g}": success_at(sel, t, loop_tol) for t in tolerances}
+            loop = success_at(sel, loop_tol, loop_tol)
             out[key] = {
                 "episodes": len(sel),
+                "start_below_tol": loop["start_below"],
+                "loop_tolerance_chamfer_paper": loop_tol,
                 "median_initial_chamfer_paper": med("initial_chamfer_paper"),
                 "median_final_chamfer_paper": med("final_chamfer_paper"),
                 "median_initial_chamfer_mm": med("initial_chamfer_mm"),
                 "median_final_chamfer_mm": med("final_chamfer_mm"),
-                "success_rate_chamfer_paper_0.2": float(np.mean([e["success"] for e in sel])),
+                "success": by_tol,
+                "success_rate_loop_tolerance": loop["success_rate"],
+                "mp_methods": sorted({str(e.get("mp_method")) for e in sel}),
                 "mean_steps": float(np.mean([e["steps"] for e in sel])),
                 "mean_seconds": float(np.mean([e["seconds"] for e in sel])),
             }
@@ -261,28 +352,57 @@ def write_results(out: Path, results: dict) -> None:
         "Final Chamfer after servoing",
         out / "final_chamfer_boxplot.png",
     )
-    curves = {}
+    curves: dict[str, list[float]] = {}
+    starts: dict[str, list[float]] = {}
     for e in episodes:
         name = f"{e['object_type']} {'inside' if e['inside'] else 'outside'}"
-        curves.setdefault(name, []).append(e["final_chamfer_mm"])
+        curves.setdefault(name, []).append(e["final_chamfer_paper"])
+        starts.setdefault(name, []).append(e["initial_chamfer_paper"])
+    loop_tol = results.get("loop_tolerance_chamfer_paper", results.get("success_chamfer_paper"))
     success_curve(
         curves,
-        np.linspace(0, 20, 41),
-        "tolerance on final chamfer_mm (mm, 1024 pts)",
-        "Success rate vs tolerance",
+        np.round(np.arange(0.05, 0.4001, 0.025), 3),
+        "tolerance t on final chamfer_paper (goal->current, 1024 pts)",
+        "Success rate vs tolerance (goals starting below t left out)",
         out / "success_vs_tolerance.png",
+        initials=starts,
+        loop_tolerance=loop_tol,
+        marks=results.get("tolerances"),
     )
 
 
-def format_summary_line(key: str, v: dict) -> str:
-    return (
-        f"{key:28s} n={v['episodes']:3d}  "
-        f"chamfer_mm {v['median_initial_chamfer_mm']:6.2f} -> {v['median_final_chamfer_mm']:6.2f}  "
-        f"chamfer_paper {v['median_initial_chamfer_paper']:.3f} -> "
-        f"{v['median_final_chamfer_paper']:.3f}  "
-        f"success@0.2 {v['success_rate_chamfer_paper_0.2']:.0%}  "
-        f"steps {v['mean_steps']:.1f}  {v['mean_seconds']:.1f} s"
+def _cell(v: dict) -> str:
+    if v["success_rate"] is None:
+        return f"{'-':>13s}"
+    mark = "" if v["loop_ran_to_it"] else "*"
+    frac = f"{v['successes']}/{v['evaluated']}"
+    return f"{frac:>7s} {v['success_rate']:4.0%}{mark:1s}"
+
+
+def format_table(summary: dict, tolerances: tuple[float, ...] | list[float]) -> str:
+    """The summary as a text table: one row per object type x inside/outside."""
+    tols = [f"{t:g}" for t in tolerances]
+    head = (
+        f"{'group':30s} {'n':>3s} {'start<tol':>9s}  {'chamfer_mm median':>17s}  "
+        f"{'chamfer_paper median':>20s}  "
+        + "  ".join(f"{'@' + t:>12s} " for t in tols)
+        + f"  {'steps':>5s} {'s/ep':>5s}  mp"
     )
+    lines = [head]
+    for key, v in summary.items():
+        below = "/".join(str(v["success"][t]["start_below"]) for t in tols)
+        lines.append(
+            f"{key:30s} {v['episodes']:3d} {below:>9s}  "
+            f"{v['median_initial_chamfer_mm']:7.2f} -> {v['median_final_chamfer_mm']:6.2f}  "
+            f"{v['median_initial_chamfer_paper']:9.3f} -> {v['median_final_chamfer_paper']:7.3f}  "
+            + "  ".join(_cell(v["success"][t]) for t in tols)
+            + f"  {v['mean_steps']:5.1f} {v['mean_seconds']:5.1f}  {','.join(v['mp_methods'])}"
+        )
+    lines.append(
+        f"start<tol: goals starting below {' / '.join(tols)} (left out of that column's rate); "
+        "@t: successes/evaluated rate"
+    )
+    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -291,8 +411,8 @@ def main(argv: list[str] | None = None) -> None:
     cfg = tyro.cli(GeneralizationConfig, args=argv, description=GeneralizationConfig.__doc__)
     res = run_generalization(cfg)
     print(f"manipulation point: {res['manipulation_point']}")
-    for k, v in res["summary"].items():
-        print(format_summary_line(k, v))
+    print(format_table(res["summary"], res["tolerances"]))
+    print(res["tolerance_note"])
     print(
         f"wrote {cfg.out}/results.json, results.csv, final_chamfer_boxplot.png, "
         "success_vs_tolerance.png"

@@ -17,6 +17,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,7 +38,9 @@ from deformernet.control.manipulation_point import (
     shipped_regressor_checkpoint,
 )
 from deformernet.control.servo import ServoConfig
+from deformernet.geometry.validation import check_output_dir
 from deformernet.models.keypoints import PinholeView
+from deformernet.sim.objects import ObjectArgs, ObjectOptions
 from deformernet.sim.world import WorldConfig
 
 SCALES = {"default": (2, 2), "paper": (10, 10)}
@@ -89,8 +92,9 @@ class MPEvalConfig:
     mp_regressor: Path | None = None
     """Regressor (`deformernet train-mp-regressor` run) for the regression method; default: the
     shipped one."""
-    methods: tuple[Literal["oracle", "keypoint", "regression", "random"], ...] = METHODS
-    """Methods to compare (oracle keypoint regression random)."""
+    methods: tuple[Literal["oracle", "keypoint", "regression", "random"], ...] | None = None
+    """Methods to compare (oracle keypoint regression random); default: every method that has a
+    model (the given or shipped one); the results say which were left out and why."""
     top_m: int | None = None
     """Keypoints the heuristic averages (default 5 % of K, at least 3)."""
     out: Path = Path("eval_mp")
@@ -102,6 +106,8 @@ class MPEvalConfig:
     """Objects from the training distribution (False: outside it)."""
     seed: int = 424242
     target_vertices: int = 500
+    obj: ObjectArgs = field(default_factory=ObjectOptions)
+    """`--object`: another family or a mesh file instead of the `--shape` primitive."""
     servo: ServoConfig = field(default_factory=ServoConfig)
     world: WorldConfig = field(default_factory=WorldConfig)
     progress: bool = True
@@ -144,6 +150,29 @@ def summarize_methods(rows: list[dict[str, Any]], methods: tuple[str, ...]) -> d
     return out
 
 
+def unavailable_methods(cfg: MPEvalConfig, selectors: dict[str, Any]) -> dict[str, str]:
+    """Model-based methods with no model (given, shipped or injected): method -> how to add one."""
+    kind = f"{cfg.shape} {cfg.stiffness} kPa"
+    folder = f"{cfg.shape}_{cfg.stiffness}kpa"
+    out: dict[str, str] = {}
+    if "keypoint" not in selectors and (
+        cfg.keypoint_checkpoint is None
+        and shipped_keypoint_checkpoint(cfg.shape, cfg.stiffness) is None
+    ):
+        out["keypoint"] = (
+            f"no keypoint model for {kind}: train one (`deformernet train-keypoints`) and pass "
+            f"--keypoint-checkpoint RUN, or ship it as assets/keypoints/{folder}"
+        )
+    if "regression" not in selectors and (
+        cfg.mp_regressor is None and shipped_regressor_checkpoint(cfg.shape, cfg.stiffness) is None
+    ):
+        out["regression"] = (
+            f"no regressor for {kind}: train one (`deformernet train-mp-regressor`) and pass "
+            f"--mp-regressor RUN, or ship it as assets/mp_regressor/{folder}"
+        )
+    return out
+
+
 def run_mp_evaluation(
     cfg: MPEvalConfig,
     policy: Any | None = None,
@@ -164,7 +193,14 @@ def run_mp_evaluation(
 
     check_shape(cfg.shape)
     check_stiffness_class(cfg.stiffness)
-    methods = tuple(cfg.methods)
+    check_output_dir(cfg.out)
+    selectors = dict(selectors or {})
+    left_out: dict[str, str] = {}
+    if cfg.methods is None:
+        left_out = unavailable_methods(cfg, selectors)
+        methods = tuple(m for m in METHODS if m not in left_out)
+    else:
+        methods = tuple(cfg.methods)
     bad = [m for m in methods if m not in METHODS]
     if bad or not methods or len(set(methods)) != len(methods):
         raise ValueError(f"methods: {list(methods)}; choose distinct ones of {METHODS}")
@@ -173,7 +209,6 @@ def run_mp_evaluation(
     n_goals = n_goals if cfg.goals_per_object is None else cfg.goals_per_object
     if n_obj < 1 or n_goals < 1:
         raise ValueError(f"need at least one object and one goal, got {n_obj} x {n_goals}")
-    selectors = dict(selectors or {})
     notes: dict[str, str] = {}
     for m in methods:
         if m == "oracle":
@@ -215,8 +250,17 @@ def run_mp_evaluation(
     rows: list[dict[str, Any]] = []
     bar = tqdm(total=n_obj * n_goals * len(methods), disable=not cfg.progress, unit="ep")
     t_all = time.perf_counter()
+    cfg.obj.validate()
     for ep in goal_episodes(
-        world, cfg.shape, cfg.stiffness, cfg.inside, n_obj, n_goals, cfg.seed, cfg.target_vertices
+        world,
+        cfg.shape,
+        cfg.stiffness,
+        cfg.inside,
+        n_obj,
+        n_goals,
+        cfg.seed,
+        cfg.target_vertices,
+        objects=cfg.obj,
     ):
         goal = resample_cloud(ep.goal_cloud, cfg.servo.cloud_points)
         for m in methods:
@@ -278,6 +322,7 @@ def run_mp_evaluation(
     results = {
         "methods": summarize_methods(rows, methods),
         "method_notes": notes,
+        "methods_left_out": left_out,
         "policy": source,
         "shape": cfg.shape,
         "stiffness_kpa": cfg.stiffness,
@@ -314,6 +359,8 @@ def main_evaluate(argv: list[str] | None = None) -> dict[str, Any]:
         MPEvalConfig, args=argv, prog="deformernet evaluate mp", description=MPEvalConfig.__doc__
     )
     res = run_mp_evaluation(cfg)
+    for m, why in res["methods_left_out"].items():
+        print(f"left out {m}: {why}", file=sys.stderr)
 
     def fmt(x: float | None) -> str:
         return "-" if x is None else f"{x:.2f}"

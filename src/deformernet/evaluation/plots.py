@@ -41,14 +41,40 @@ def success_curve(
     xlabel: str,
     title: str,
     path: Path,
+    *,
+    initials: dict[str, Sequence[float]] | None = None,
+    loop_tolerance: float | None = None,
+    marks: Sequence[float] | None = None,
 ) -> Path:
-    """Success rate (fraction of episodes whose final error is below each tolerance)."""
+    """Success rate (fraction of episodes whose final error is below each tolerance).
+
+    With `initials` (each episode's starting error) the rate at t counts only the episodes that
+    start at or above t and success is final < t; `loop_tolerance` shades the tolerances below
+    the one the loop stopped at; `marks` draws dotted lines at the reported tolerances.
+    """
     plt = _plt()
     fig, ax = plt.subplots(figsize=(5.5, 4))
     for name, finals in curves.items():
         f = np.asarray(finals, dtype=float)
-        rate = [(f <= t).mean() if len(f) else np.nan for t in tolerances]
+        if initials is None:
+            rate = [(f <= t).mean() if len(f) else np.nan for t in tolerances]
+        else:
+            s = np.asarray(initials[name], dtype=float)
+            rate = [(f[s >= t] < t).mean() if (s >= t).any() else np.nan for t in tolerances]
         ax.plot(tolerances, rate, marker=".", label=f"{name} (n={len(f)})")
+    for t in marks or ():
+        ax.axvline(float(t), color="0.6", linestyle=":", linewidth=0.8)
+    if loop_tolerance is not None:
+        lo = float(np.min(tolerances))
+        if loop_tolerance > lo:
+            ax.axvspan(lo, float(loop_tolerance), color="0.85", alpha=0.5, zorder=0)
+        ax.axvline(
+            float(loop_tolerance),
+            color="k",
+            linestyle="--",
+            linewidth=1.0,
+            label=f"loop stopped below {loop_tolerance:g}",
+        )
     ax.set_xlabel(xlabel)
     ax.set_ylabel("success rate")
     ax.set_ylim(-0.02, 1.02)

@@ -26,8 +26,19 @@ import numpy as np
 
 from deformernet.config import atomic_write_text, save_resolved_config
 from deformernet.control.servo import EpisodeRecord, ServoConfig, ShapeServo
+from deformernet.evaluation.view import ViewOptions, check_view_options, make_viewer
 from deformernet.geometry.io import CloudData, Intrinsics, read_cloud, write_cloud
+from deformernet.geometry.validation import check_object_cloud, check_output_dir
 from deformernet.perception.segmentation import SegmentationConfig, segment_object
+from deformernet.robots.calibration import Calibration
+from deformernet.robots.cameras import (
+    BUILTIN_CAMERAS,
+    SensorConfig,
+    frame_segmentation,
+    make_camera,
+)
+from deformernet.robots.dvrk_ros import DvrkConfig, DvrkPsm
+from deformernet.sim.objects import ObjectArgs, ObjectOptions
 from deformernet.sim.world import WorldConfig
 
 ROBOT_METHODS = ("tool_position", "joint_positions", "move_tool")
@@ -64,12 +75,12 @@ def load_input_cloud(
     except FileNotFoundError as exc:
         raise FileNotFoundError(f"{name}: {exc}") from exc
     if segmentation is None:
-        return data.points, None
+        return check_object_cloud(data.points, f"{name} ({path})"), None
     try:
         seg = segment_object(data.points, data.colors, segmentation)
     except ValueError as exc:
         raise ValueError(f"{name} ({path}): {exc}") from exc
-    return seg.points, seg.summary()
+    return check_object_cloud(seg.points, f"{name} ({path}, segmented)"), seg.summary()
 
 
 def _load_policy(checkpoint: Path | None, shape: str, stiffness: int):
@@ -201,7 +212,7 @@ class SegmentingCamera:
 
 # -- servo ----------------------------------------------------------------------------------------
 @dataclass
-class ServoCommandConfig:
+class ServoCommandConfig(ViewOptions):
     """Run the shape-servo loop with a trained model on the simulator or on your robot."""
 
     goal: Path | None = None
@@ -210,10 +221,18 @@ class ServoCommandConfig:
     checkpoint: Path | None = None
     """Model folder; default: the shipped model for --shape/--stiffness."""
     robot: str = "sim"
-    """'sim', or 'module:Class' / 'path/to/file.py:Class' implementing the Robot protocol
-    (constructed with no arguments; see robots/driver_template.py)."""
+    """'sim', 'dvrk' (a dVRK PSM over rosbridge: --dvrk.*), or 'module:Class' /
+    'path/to/file.py:Class' implementing the Robot protocol (constructed with no arguments;
+    see robots/driver_template.py)."""
     camera: str | None = None
-    """'module:Class' implementing Camera; default: the robot object itself (or the simulator)."""
+    """'kinect', 'realsense', 'recorded' (--sensor.*; docs/real_robot.md), or 'module:Class'
+    implementing Camera; default: the robot object itself (or the simulator)."""
+    calibration: Path | None = None
+    """Calibration JSON (`deformernet calibrate`): the camera-to-robot transform (and table)."""
+    dvrk: DvrkConfig = field(default_factory=DvrkConfig)
+    """--robot dvrk: rosbridge address, topics, motion limits and workspace box."""
+    sensor: SensorConfig = field(default_factory=SensorConfig)
+    """--camera kinect/realsense/recorded: depth range, device, recording folders."""
     replay: Path | None = None
     """Replay recorded clouds as the camera: a folder of cloud files or a ROS bag."""
     segment: bool = False
@@ -230,6 +249,8 @@ class ServoCommandConfig:
     seed: int = 0
     """Simulated object, manipulation point and goal; the same seed gives the same episode."""
     target_vertices: int = 500
+    obj: ObjectArgs = field(default_factory=ObjectOptions)
+    """`--object` (--robot sim): another family or a mesh file instead of the primitive."""
     servo: ServoConfig = field(default_factory=ServoConfig)
     world: WorldConfig = field(default_factory=WorldConfig)
     """Simulator settings (--robot sim)."""
@@ -239,12 +260,13 @@ def _sim_setup(cfg: ServoCommandConfig):
     """A grasped simulated object, its camera, and the env-style goal (cloud, tool position)."""
     from deformernet.perception.sim_scene import SimSceneCamera
     from deformernet.robots.sim import SimCamera, SimRobot
-    from deformernet.sim.objects import sample_object, sample_target_offset, target_offset_range
+    from deformernet.sim.objects import sample_target_offset, target_offset_range
     from deformernet.sim.world import SimWorld
 
     rng = np.random.default_rng(np.random.SeedSequence(cfg.seed, spawn_key=(0x5E7,)))
     world = SimWorld(cfg.world)
-    params = sample_object(cfg.shape, cfg.stiffness, cfg.inside, rng, cfg.target_vertices)
+    cfg.obj.validate()
+    params = cfg.obj.sample(cfg.shape, cfg.stiffness, cfg.inside, rng, cfg.target_vertices)
     world.reset(params, seed=int(rng.integers(2**31)))
     world.grasp(world.sample_manipulation_point(rng))
     camera = SimSceneCamera(world) if cfg.segment else SimCamera(world)
@@ -261,6 +283,11 @@ def run_servo(cfg: ServoCommandConfig, policy: Any | None = None) -> dict[str, A
     from deformernet.robots.files import FileCamera, RecordingRobot
 
     seg_cfg = cfg.segmentation.validate() if cfg.segment else None
+    calibration = None if cfg.calibration is None else Calibration.load(cfg.calibration)
+    if seg_cfg is not None and calibration is not None:  # robot-frame clouds: camera side up
+        seg_cfg = frame_segmentation(seg_cfg, calibration)
+    check_view_options(cfg)
+    check_output_dir(cfg.out)
     source = "injected"
     if policy is None:
         policy, source = _load_policy(cfg.checkpoint, cfg.shape, cfg.stiffness)
@@ -283,7 +310,10 @@ def run_servo(cfg: ServoCommandConfig, policy: Any | None = None) -> dict[str, A
             raise ValueError("goal: --goal FILE is required with a real robot")
         goal_cloud, goal_seg = load_input_cloud(cfg.goal, "goal", cfg.input, seg_cfg)
         info["goal"] = str(cfg.goal)
-        robot = _instantiate(cfg.robot, "robot", ROBOT_METHODS)
+        if cfg.robot == "dvrk":
+            robot = DvrkPsm(cfg.dvrk)
+        else:
+            robot = _instantiate(cfg.robot, "robot", ROBOT_METHODS)
         camera = None
     if cfg.replay is not None:
         replay = Path(cfg.replay)
@@ -291,6 +321,13 @@ def run_servo(cfg: ServoCommandConfig, policy: Any | None = None) -> dict[str, A
             camera = FileCamera.from_directory(replay, segmentation=seg_cfg)
         else:
             camera = FileCamera.from_rosbag(replay, cfg.input.topic, segmentation=seg_cfg)
+    elif cfg.camera in BUILTIN_CAMERAS:
+        try:
+            camera = make_camera(cfg.camera, cfg.sensor, calibration, seg_cfg)
+        except BaseException:
+            if callable(getattr(robot, "close", None)) and cfg.robot != "sim":
+                robot.close()
+            raise
     elif cfg.camera is not None:
         camera = _instantiate(cfg.camera, "camera", CAMERA_METHODS)
         if seg_cfg is not None:
@@ -304,12 +341,18 @@ def run_servo(cfg: ServoCommandConfig, policy: Any | None = None) -> dict[str, A
         camera = SegmentingCamera(robot, seg_cfg) if seg_cfg is not None else robot
     write_cloud(cfg.out / "goal.ply", goal_cloud)
     recorder = RecordingRobot(robot, cfg.out / "moves.json")
+    viewer = None
     try:
-        rec = ShapeServo(policy, recorder, camera, cfg.servo).run(goal_cloud)
+        viewer = make_viewer(cfg, "servo")
+        rec = ShapeServo(policy, recorder, camera, cfg.servo, observer=viewer).run(goal_cloud)
     finally:
         close = getattr(robot, "close", None)
         if cfg.robot != "sim" and callable(close):
-            close()
+            close()  # a real arm holds its pose and disconnects, also on Ctrl-C
+        if cfg.camera in BUILTIN_CAMERAS:
+            camera.close()
+        if viewer is not None:
+            viewer.close()
         if world is not None:
             world.close()
     recorder.save(cfg.out / "moves.json")

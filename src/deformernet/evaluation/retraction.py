@@ -29,6 +29,7 @@ from deformernet.control.retraction import (
     check_plane,
     sample_plane,
 )
+from deformernet.evaluation.view import ViewOptions, check_view_options, make_viewer
 from deformernet.robots.sim import SimCamera, SimRobot
 from deformernet.sim.retraction_scene import (
     ASSETS,
@@ -101,7 +102,7 @@ def _rest_world(world_cfg: WorldConfig, young: float, target_vertices: int) -> S
 
 
 @dataclass
-class RetractConfig:
+class RetractConfig(ViewOptions):
     """Retract the tissue past one plane and record it as a GIF or MP4 (plane drawn in)."""
 
     plane: str = "0 1 0 -0.02"
@@ -178,9 +179,12 @@ def retract(cfg: RetractConfig, policy: Any | None = None) -> dict[str, Any]:
     if cfg.out.suffix.lower() not in (".gif", ".mp4"):
         raise ValueError(f"out: {cfg.out} must end in .gif or .mp4")
     plane = Plane.from_coefficients(cfg.plane)
+    check_view_options(cfg)
     model = _load_model(cfg.checkpoint) if cfg.policy == "model" and policy is None else policy
     world = _rest_world(cfg.world, cfg.young, cfg.target_vertices)
+    viewer = None
     try:
+        viewer = make_viewer(cfg, "retract")
         plane = check_plane(
             plane, cfg.retraction.workspace, cfg.retraction.offset, pinned_positions(world)
         )
@@ -190,13 +194,15 @@ def retract(cfg: RetractConfig, policy: Any | None = None) -> dict[str, Any]:
         robot = SimRobot(world)
         camera = _FilmingCamera(world, plane, cfg.scale)
         pol = _make_policy(cfg.policy, model, robot, point, plane)
-        res = Retraction(pol, robot, camera, cfg.retraction).run(
+        res = Retraction(pol, robot, camera, cfg.retraction, observer=viewer).run(
             plane, fixed_points=pinned_positions(world)
         )
         summary = _episode(res, point, exposure0, kidney_exposure(world))
         frames = camera.frames
     finally:
         world.close()
+        if viewer is not None:
+            viewer.close()
     write_video(frames + frames[-1:] * 3, cfg.out, cfg.fps)
     summary["video"] = str(cfg.out)
     atomic_write_text(cfg.out.with_suffix(".json"), json.dumps(summary, indent=2) + "\n")

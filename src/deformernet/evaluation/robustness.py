@@ -29,12 +29,14 @@ from tqdm import tqdm
 from deformernet.config import atomic_write_text, save_resolved_config
 from deformernet.control.servo import ServoConfig, ShapeServo
 from deformernet.geometry import chamfer_mm, chamfer_paper
+from deformernet.geometry.validation import check_output_dir
 from deformernet.robots.sim import SimCamera, SimRobot
 from deformernet.sim.noise import DepthNoise, DepthNoiseConfig
 from deformernet.sim.objects import (
+    ObjectArgs,
+    ObjectOptions,
     check_shape,
     check_stiffness_class,
-    sample_object,
     sample_target_offset,
     target_offset_range,
 )
@@ -84,7 +86,8 @@ class RobustnessConfig:
     """Episodes (one object, manipulation point and goal each); default from --scale."""
     sigmas_mm: tuple[float, ...] | None = None
     """Axial noise sigma0 (mm at z0) per level; the other knobs below are per level too (one
-    value = the same for every level). None: the --scale preset."""
+    value = the same for every level). When none of the five knobs is given: the --scale
+    preset; when any is, the knobs not given are zero (no noise of that kind)."""
     dropouts: tuple[float, ...] | None = None
     flying_pixel_probs: tuple[float, ...] | None = None
     extrinsic_rotation_deg: tuple[float, ...] | None = None
@@ -95,13 +98,15 @@ class RobustnessConfig:
     target_vertices: int = 300
     oracle_max_step: float = 0.03
     """Per-axis step (m) of the oracle policy."""
+    obj: ObjectArgs = field(default_factory=ObjectOptions)
+    """`--object`: another family or a mesh file instead of the `--shape` primitive."""
     servo: ServoConfig = field(default_factory=lambda: ServoConfig(max_steps=10))
     world: WorldConfig = field(default_factory=WorldConfig)
     progress: bool = True
 
 
 def noise_levels(cfg: RobustnessConfig) -> list[DepthNoiseConfig]:
-    """The DepthNoiseConfig of every level, from the preset and the per-level overrides."""
+    """The DepthNoiseConfig of every level: the preset, or the knobs given (others zero)."""
     preset = np.array(SCALES[cfg.scale]["levels"], dtype=float)
     columns = [
         ("sigmas_mm", cfg.sigmas_mm),
@@ -110,12 +115,15 @@ def noise_levels(cfg: RobustnessConfig) -> list[DepthNoiseConfig]:
         ("extrinsic_rotation_deg", cfg.extrinsic_rotation_deg),
         ("extrinsic_translation_mm", cfg.extrinsic_translation_mm),
     ]
+    custom = any(v is not None for _, v in columns)
     given = [len(v) for _, v in columns if v is not None and len(v) > 1]
-    n = max(given) if given else preset.shape[0]
+    n = max(given) if given else (1 if custom else preset.shape[0])
     table = []
     for k, (name, values) in enumerate(columns):
+        if values is not None and len(values) == 0:
+            raise ValueError(f"{name}: give at least one value")
         if values is None:
-            col = preset[:, k] if n == preset.shape[0] else np.full(n, preset[-1, k])
+            col = np.zeros(n) if custom else preset[:, k]
         elif len(values) in (1, n):
             col = np.broadcast_to(np.asarray(values, dtype=float), (n,))
         else:
@@ -162,6 +170,7 @@ def run_robustness(cfg: RobustnessConfig, policy: Any | None = None) -> dict[str
     """
     check_shape(cfg.shape)
     check_stiffness_class(cfg.stiffness)
+    cfg.obj.validate()
     for m in cfg.goal_modes:
         if m not in GOAL_MODES:
             raise ValueError(f"goal_modes: {m!r} is not one of {GOAL_MODES}")
@@ -169,6 +178,7 @@ def run_robustness(cfg: RobustnessConfig, policy: Any | None = None) -> dict[str
     if n_episodes < 1:
         raise ValueError(f"episodes: need at least 1, got {n_episodes}")
     levels = noise_levels(cfg)
+    check_output_dir(cfg.out)
     world = SimWorld(cfg.world)
     robot = SimRobot(world)
     oracle = None
@@ -200,7 +210,7 @@ def run_robustness(cfg: RobustnessConfig, policy: Any | None = None) -> dict[str
     try:
         for e in range(n_episodes):
             rng = np.random.default_rng(np.random.SeedSequence(cfg.seed, spawn_key=(e,)))
-            params = sample_object(cfg.shape, cfg.stiffness, True, rng, cfg.target_vertices)
+            params = cfg.obj.sample(cfg.shape, cfg.stiffness, True, rng, cfg.target_vertices)
             world.reset(params, seed=int(rng.integers(2**31)))
             mp = world.sample_manipulation_point(rng)
             world.grasp(mp)

@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 
 from deformernet.config import save_json, save_resolved_config
-from deformernet.sim.objects import check_shape, check_stiffness_class, sample_object
+from deformernet.geometry.validation import check_output_dir
+from deformernet.sim.objects import ObjectArgs, ObjectOptions, check_shape, check_stiffness_class
 from deformernet.sim.world import SimWorld, WorldConfig
 
 
@@ -18,6 +19,8 @@ class ShowObjectConfig:
 
     shape: str = "box"
     """box, cylinder or hemisphere."""
+    obj: ObjectArgs = field(default_factory=ObjectOptions)
+    """`--object`: a family (ellipsoid, capsule, blob, ...) or a mesh file to show instead."""
     stiffness: int = 5
     """Stiffness class in kPa: 1, 5 or 10."""
     out: Path = Path("show_object_out")
@@ -39,10 +42,12 @@ def show_object(cfg: ShowObjectConfig) -> Path:
 
     check_shape(cfg.shape)
     check_stiffness_class(cfg.stiffness)
+    cfg.obj.validate()
     if cfg.lift < 0:
         raise ValueError(f"lift: must be >= 0 m, got {cfg.lift}")
+    check_output_dir(cfg.out)
     rng = np.random.default_rng(cfg.seed)
-    params = sample_object(cfg.shape, cfg.stiffness, cfg.inside, rng, cfg.target_vertices)
+    params = cfg.obj.sample(cfg.shape, cfg.stiffness, cfg.inside, rng, cfg.target_vertices)
     world = SimWorld(cfg.world)
     world.reset(params, seed=cfg.seed)
     if cfg.lift > 0:
@@ -82,11 +87,16 @@ def show_object(cfg: ShowObjectConfig) -> Path:
     ax.set_xlim(mid[0] - span, mid[0] + span)
     ax.set_ylim(mid[1] - span, mid[1] + span)
     ax.set_zlim(max(0.0, mid[2] - span), mid[2] + span)
-    dims = ", ".join(f"{k} {v * 100:.1f} cm" for k, v in params.dims.items())
-    where = "inside" if cfg.inside else "outside"
-    fig.suptitle(
-        f"{cfg.shape} ({where} the training range): {dims}; E = {params.young / 1000:.2f} kPa"
+    if params.dims:
+        dims = ", ".join(f"{k} {v * 100:.1f} cm" for k, v in params.dims.items())
+    else:
+        v = world.scene.mesh.vertices
+        ext = np.ptp(v, axis=0) * 100
+        dims = f"{ext[0]:.1f} x {ext[1]:.1f} x {ext[2]:.1f} cm, {len(v)} vertices"
+    where = {True: "inside the training range", False: "outside the training range"}.get(
+        params.inside, "fixed size"
     )
+    fig.suptitle(f"{params.label} ({where}): {dims}; E = {params.young / 1000:.2f} kPa")
     fig.tight_layout()
     png = cfg.out / "object.png"
     fig.savefig(png, dpi=110)

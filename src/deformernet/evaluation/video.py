@@ -11,8 +11,9 @@ import numpy as np
 from deformernet.config import save_json, save_resolved_config
 from deformernet.control.servo import EpisodeRecord, ServoConfig, ShapeServo
 from deformernet.evaluation.episodes import goal_episodes
+from deformernet.geometry.validation import check_output_file
 from deformernet.robots.sim import SimCamera, SimRobot
-from deformernet.sim.objects import check_shape, check_stiffness_class
+from deformernet.sim.objects import ObjectArgs, ObjectOptions, check_shape, check_stiffness_class
 from deformernet.sim.world import SimWorld, WorldConfig
 
 
@@ -29,6 +30,8 @@ class ServoVideoConfig:
     inside: bool = True
     seed: int = 7
     target_vertices: int = 500
+    obj: ObjectArgs = field(default_factory=ObjectOptions)
+    """`--object`: another family or a mesh file to servo with the `--shape` model."""
     fps: float = 2.0
     servo: ServoConfig = field(default_factory=ServoConfig)
     world: WorldConfig = field(default_factory=WorldConfig)
@@ -73,24 +76,52 @@ def record_episode(
     return rec, frames
 
 
+ANIMATION_SUFFIXES = (".gif", ".mp4")
+
+
+def check_animation_path(path: Path, option: str = "--out") -> Path:
+    """Refuse, before any work, an animation path that cannot be written: wrong suffix, an
+    unwritable folder, or .mp4 without the ffmpeg binary that `imageio-ffmpeg` ships."""
+    check_output_file(path, option, ANIMATION_SUFFIXES)
+    if path.suffix.lower() == ".mp4":
+        try:
+            import imageio_ffmpeg
+
+            imageio_ffmpeg.get_ffmpeg_exe()
+        except (ImportError, RuntimeError) as exc:
+            raise ValueError(
+                f"{option}: {path}: writing .mp4 needs ffmpeg (`pip install imageio-ffmpeg==0.8.1`"
+                f" ships one) and none was found ({exc}); or write a .gif"
+            ) from exc
+    return path
+
+
 def write_animation(frames: list[np.ndarray], path: Path, fps: float) -> Path:
     import imageio.v3 as iio
 
+    check_animation_path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.suffix.lower() == ".gif":
         iio.imwrite(path, np.stack(frames), duration=1000.0 / fps, loop=0)
-    elif path.suffix.lower() == ".mp4":
-        iio.imwrite(path, np.stack(frames), fps=fps, codec="libx264")
-    else:
-        raise ValueError(f"out: {path} must end in .gif or .mp4")
+    else:  # H.264 needs even sides: pad instead of imageio's resize to 16-pixel blocks
+        iio.imwrite(
+            path,
+            np.stack(frames),
+            plugin="FFMPEG",
+            fps=fps,
+            codec="libx264",
+            pixelformat="yuv420p",
+            macro_block_size=1,
+            output_params=["-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2"],
+        )
     return path
 
 
 def servo_video(cfg: ServoVideoConfig, policy: object | None = None) -> dict:
     check_shape(cfg.shape)
     check_stiffness_class(cfg.stiffness)
-    if cfg.out.suffix.lower() not in (".gif", ".mp4"):
-        raise ValueError(f"out: {cfg.out} must end in .gif or .mp4")
+    cfg.obj.validate()
+    check_animation_path(cfg.out)
     if policy is None:
         from deformernet.models.policy import load_policy
         from deformernet.models.zoo import resolve_checkpoint
@@ -99,7 +130,15 @@ def servo_video(cfg: ServoVideoConfig, policy: object | None = None) -> dict:
     world = SimWorld(cfg.world)
     ep = next(
         goal_episodes(
-            world, cfg.shape, cfg.stiffness, cfg.inside, 1, 1, cfg.seed, cfg.target_vertices
+            world,
+            cfg.shape,
+            cfg.stiffness,
+            cfg.inside,
+            1,
+            1,
+            cfg.seed,
+            cfg.target_vertices,
+            objects=cfg.obj,
         )
     )
     servo = ShapeServo(policy, SimRobot(world), SimCamera(world), cfg.servo)

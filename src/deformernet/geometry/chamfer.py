@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from deformernet.geometry.validation import check_cloud
+
+# scipy loads on first use (~0.5 s): every command's --help imports this module.
 
 
 def chamfer_paper(goal: np.ndarray, current: np.ndarray) -> float:
@@ -16,6 +17,8 @@ def chamfer_paper(goal: np.ndarray, current: np.ndarray) -> float:
     """
     g = check_cloud(goal, "goal")
     c = check_cloud(current, "current")
+    from scipy.spatial import cKDTree
+
     d, _ = cKDTree(c).query(g, k=1)
     return float(np.linalg.norm(d))
 
@@ -24,6 +27,8 @@ def chamfer_mm(a: np.ndarray, b: np.ndarray) -> float:
     """Symmetric Chamfer (mm): mean of the two directed mean nearest-neighbour distances."""
     pa = check_cloud(a, "a")
     pb = check_cloud(b, "b")
+    from scipy.spatial import cKDTree
+
     dab, _ = cKDTree(pb).query(pa, k=1)
     dba, _ = cKDTree(pa).query(pb, k=1)
     return float(500.0 * (dab.mean() + dba.mean()))

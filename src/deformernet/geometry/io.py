@@ -2,8 +2,10 @@
 
 Real data arrives in many containers; every reader here returns the same `CloudData` (points in
 metres, optional colours in [0, 1]) and fails with a `FileNotFoundError` or `ValueError` that
-names the file and says what is wrong, instead of handing a silently empty cloud to the loop
-(open3d alone returns an empty or partly garbage cloud on a malformed file).
+names the file and says what is wrong, instead of handing a silently empty or partly garbage
+cloud to the loop. Structure is checked, not only values: PLY is parsed by `plyfile` (x/y/z
+properties, element count against the body), PCD by our own parser (header consistency, body
+size), NPZ members must be numeric arrays (docs/inputs.md).
 
     from deformernet.geometry.io import read_cloud, write_cloud
     data = read_cloud("scene.ply")                 # .ply .pcd .npz .bag, or a rosbag2 folder
@@ -16,6 +18,7 @@ here from its `fields`, `point_step`, `row_step` and `data`.
 
 from __future__ import annotations
 
+import io
 import os
 import re
 import tempfile
@@ -23,7 +26,9 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import lzf
 import numpy as np
+import plyfile
 
 PathLike = str | os.PathLike[str]
 
@@ -31,6 +36,10 @@ CLOUD_SUFFIXES = (".ply", ".pcd", ".npz")
 """Formats `write_cloud` writes and `read_cloud` reads directly (plus ROS bags and folders)."""
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
+
+MAX_ABS_COORDINATE = 1.0e6
+"""Coordinates beyond this (metres, 1000 km) are refused: no sensor produces them, and they
+overflow the float32 the model uses; a file in wrong units or garbage is the usual cause."""
 
 
 @dataclass
@@ -96,6 +105,12 @@ def _finish(points: np.ndarray, colors: np.ndarray | None, source: str) -> Cloud
     if pts.shape[0] == 0:
         reason = f"all {dropped} points are NaN or infinite" if dropped else "it holds no points"
         raise ValueError(f"{source}: no usable points ({reason})")
+    big = float(np.abs(pts).max())
+    if big > MAX_ABS_COORDINATE:
+        raise ValueError(
+            f"{source}: a coordinate is {big:.3g} m, beyond {MAX_ABS_COORDINATE:.0e} m; points "
+            "must be in metres (wrong units or a corrupt file?)"
+        )
     return CloudData(pts, cols, source, dropped)
 
 
@@ -115,107 +130,268 @@ def _normalise_colors(cols: np.ndarray, source: str) -> np.ndarray:
     return c
 
 
-# -- PLY / PCD (open3d, with our own header check) -----------------------------------------------
-_PLY_SIZES = {
-    "char": 1, "uchar": 1, "int8": 1, "uint8": 1,
-    "short": 2, "ushort": 2, "int16": 2, "uint16": 2,
-    "int": 4, "uint": 4, "int32": 4, "uint32": 4,
-    "float": 4, "float32": 4, "double": 8, "float64": 8,
-}  # fmt: skip
-
-
-def _ply_header(path: Path) -> tuple[str, int, int | None]:
-    """(format, vertex count, expected file size or None) from a PLY header.
-
-    open3d reads a truncated binary PLY without complaint (the tail is garbage), so the size a
-    fixed-layout binary file must have is computed here and checked.
-    """
-    with open(path, "rb") as f:
-        head = f.read(65536)
-    if not head.startswith(b"ply"):
-        raise ValueError(f"{path}: not a PLY file (it must start with 'ply', got {head[:16]!r})")
-    end = re.search(rb"end_header\r?\n", head)
-    if end is None:
-        raise ValueError(f"{path}: malformed PLY header (no 'end_header' line)")
-    lines = head[: end.start()].decode("ascii", errors="replace").splitlines()
-    fmt, elements = "", []
-    for line in lines[1:]:
-        tok = line.split()
-        if not tok or tok[0] in ("comment", "obj_info"):
-            continue
-        if tok[0] == "format" and len(tok) >= 2:
-            fmt = tok[1]
-        elif tok[0] == "element" and len(tok) == 3:
-            try:
-                elements.append([tok[1], int(tok[2]), 0, False])
-            except ValueError:
-                raise ValueError(f"{path}: malformed PLY header line {line!r}") from None
-        elif tok[0] == "property" and elements:
-            if tok[1] == "list":
-                elements[-1][3] = True
-            elif tok[1] in _PLY_SIZES:
-                elements[-1][2] += _PLY_SIZES[tok[1]]
-            else:
-                raise ValueError(f"{path}: unknown PLY property type in {line!r}")
-    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
-        raise ValueError(f"{path}: malformed PLY header (format {fmt!r} unknown)")
-    vertex = [e for e in elements if e[0] == "vertex"]
-    if not vertex:
-        raise ValueError(f"{path}: PLY file has no 'element vertex'")
-    expected = None
-    if fmt != "ascii" and not any(e[3] for e in elements):
-        expected = end.end() + sum(e[1] * e[2] for e in elements)
-    return fmt, int(vertex[0][1]), expected
-
-
-def _pcd_points_declared(path: Path) -> int:
-    with open(path, "rb") as f:
-        head = f.read(4096)
-    text = head.decode("ascii", errors="replace")
-    fields = {ln.split()[0]: ln.split()[1:] for ln in text.splitlines() if ln and ln[0] != "#"}
-    for key in ("FIELDS", "POINTS", "DATA"):
-        if key not in fields:
-            raise ValueError(f"{path}: not a PCD file (header has no {key} line)")
-    if not {"x", "y", "z"} <= set(fields["FIELDS"]):
-        raise ValueError(f"{path}: PCD has no x y z fields (FIELDS {' '.join(fields['FIELDS'])})")
+# -- PLY (plyfile) / PCD (own parser) ------------------------------------------------------------
+def _read_bytes(path: Path) -> bytes:
     try:
-        return int(fields["POINTS"][0])
-    except (IndexError, ValueError):
-        raise ValueError(f"{path}: malformed PCD header (POINTS {fields['POINTS']})") from None
+        return path.read_bytes()
+    except IsADirectoryError:
+        raise ValueError(f"{path}: is a folder, not a cloud file") from None
 
 
-def _read_open3d(path: Path, expected: int, kind: str) -> CloudData:
-    import open3d as o3d
-
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        pcd = o3d.io.read_point_cloud(
-            str(path), format="auto", remove_nan_points=False, remove_infinite_points=False
-        )
-    n = len(pcd.points)
-    if n != expected:
-        raise ValueError(
-            f"{path}: malformed or truncated {kind} (header declares {expected} points, "
-            f"{n} could be read)"
-        )
-    colors = np.asarray(pcd.colors) if pcd.has_colors() else None
-    return _finish(np.asarray(pcd.points), colors, str(path))
+def _xyz_colors(fields: dict[str, np.ndarray], source: str) -> tuple[np.ndarray, np.ndarray | None]:
+    """(N, 3) points from x/y/z columns and colours from red/green/blue (or r/g/b) if present."""
+    pts = np.stack([np.asarray(fields[k], dtype=np.float64) for k in "xyz"], axis=1)
+    for names in (
+        ("red", "green", "blue"),
+        ("r", "g", "b"),
+        ("diffuse_red", "diffuse_green", "diffuse_blue"),
+    ):
+        if all(n in fields for n in names):
+            cols = np.stack([np.asarray(fields[n]) for n in names], axis=1)
+            if np.issubdtype(cols.dtype, np.integer) and cols.dtype != np.uint8:
+                if cols.min(initial=0) < 0 or cols.max(initial=0) > 255:
+                    raise ValueError(f"{source}: colour values outside 0..255")
+                cols = cols.astype(np.uint8)
+            return pts, cols
+    return pts, None
 
 
 def read_ply(path: PathLike) -> CloudData:
-    """PLY (ascii or binary) vertices, with colours when the file has them."""
+    """PLY (ascii or binary) vertices via `plyfile`, with colours when the file has them.
+
+    Checked: the header parses, `element vertex` has float-or-int x, y and z properties, and the
+    body holds exactly the rows the header declares (no fewer, no trailing data).
+    """
     p = _existing(path)
-    _, n, size = _ply_header(p)
-    if size is not None and p.stat().st_size < size:
+    raw = _read_bytes(p)
+    if not raw.startswith(b"ply"):
+        raise ValueError(f"{p}: not a PLY file (it must start with 'ply', got {raw[:16]!r})")
+    end = re.search(rb"end_header\r?\n", raw[:65536])
+    if end is None:
+        raise ValueError(f"{p}: malformed PLY header (no 'end_header' line)")
+    stream = io.BytesIO(raw)
+    try:
+        ply = plyfile.PlyData.read(stream, mmap=False)
+    except plyfile.PlyHeaderParseError as exc:
+        raise ValueError(f"{p}: malformed PLY header ({exc})") from None
+    except plyfile.PlyElementParseError as exc:
+        raise ValueError(f"{p}: malformed or truncated PLY body ({exc})") from None
+    except (
+        plyfile.PlyParseError,
+        ValueError,
+        TypeError,
+        IndexError,
+        OverflowError,
+        UnicodeDecodeError,
+        MemoryError,
+    ) as exc:
+        raise ValueError(f"{p}: not a readable PLY file ({type(exc).__name__}: {exc})") from None
+    names = [e.name for e in ply.elements]
+    if "vertex" not in names:
+        raise ValueError(f"{p}: PLY file has no 'element vertex' (elements: {names})")
+    vertex = ply["vertex"]
+    props = {q.name: q for q in vertex.properties}
+    missing = [k for k in "xyz" if k not in props]
+    if missing:
         raise ValueError(
-            f"{p}: truncated PLY ({p.stat().st_size} bytes, the header's {n} vertices need {size})"
+            f"{p}: PLY vertex has no {'/'.join(missing)} property (properties: {list(props)})"
         )
-    return _read_open3d(p, n, "PLY")
+    for k in "xyz":
+        if isinstance(props[k], plyfile.PlyListProperty):
+            raise ValueError(f"{p}: PLY vertex property {k!r} is a list, not a number")
+    if ply.text:
+        body = raw[end.end() :]
+        rows = sum(1 for line in body.splitlines() if line.strip())
+        declared = sum(int(e.count) for e in ply.elements)
+        if rows != declared:
+            raise ValueError(
+                f"{p}: PLY body has {rows} data lines, the header declares {declared} rows"
+            )
+    elif stream.tell() != len(raw):
+        raise ValueError(
+            f"{p}: PLY body has {len(raw) - stream.tell()} bytes after the "
+            f"{int(vertex.count)} vertices the header declares (wrong count or junk)"
+        )
+    data = vertex.data
+    pts, cols = _xyz_colors({n: data[n] for n in data.dtype.names}, str(p))
+    return _finish(pts, cols, str(p))
+
+
+_PCD_TYPES = {
+    ("F", 4): "f4",
+    ("F", 8): "f8",
+    ("U", 1): "u1",
+    ("U", 2): "u2",
+    ("U", 4): "u4",
+    ("U", 8): "u8",
+    ("I", 1): "i1",
+    ("I", 2): "i2",
+    ("I", 4): "i4",
+    ("I", 8): "i8",
+}
+
+
+def _pcd_header(path: Path, raw: bytes) -> tuple[dict[str, list[str]], int]:
+    """Header entries and the offset of the body; any malformation raises ValueError."""
+    head: dict[str, list[str]] = {}
+    pos = 0
+    while True:
+        nl = raw.find(b"\n", pos)
+        if nl < 0 or pos > 65536:
+            missing = [k for k in ("FIELDS", "POINTS", "DATA") if k not in head]
+            raise ValueError(f"{path}: not a PCD file (header has no {missing[0]} line)")
+        line = raw[pos:nl].decode("ascii", errors="replace").strip()
+        pos = nl + 1
+        if not line or line.startswith("#"):
+            continue
+        tok = line.split()
+        head[tok[0].upper()] = tok[1:]
+        if tok[0].upper() == "DATA":
+            break
+    for key in ("FIELDS", "POINTS"):
+        if key not in head:
+            raise ValueError(f"{path}: not a PCD file (header has no {key} line)")
+    return head, pos
+
+
+def _pcd_int(path: Path, head: dict[str, list[str]], key: str, default: int | None = None) -> int:
+    vals = head.get(key)
+    if vals is None and default is not None:
+        return default
+    try:
+        v = int(vals[0])
+    except (TypeError, IndexError, ValueError):
+        raise ValueError(f"{path}: malformed PCD header ({key} {vals})") from None
+    if v < 0:
+        raise ValueError(f"{path}: malformed PCD header ({key} {v} is negative)")
+    return v
 
 
 def read_pcd(path: PathLike) -> CloudData:
-    """PCL's PCD (ascii, binary or binary_compressed); NaN points (no return) are dropped."""
+    """PCL's PCD (ascii, binary or binary_compressed); NaN points (no return) are dropped.
+
+    Checked: FIELDS has x y z, SIZE/TYPE/COUNT agree with FIELDS, POINTS = WIDTH x HEIGHT, and
+    the body holds exactly POINTS rows (ascii lines or binary bytes).
+    """
     p = _existing(path)
-    return _read_open3d(p, _pcd_points_declared(p), "PCD")
+    raw = _read_bytes(p)
+    head, body_at = _pcd_header(p, raw)
+    names = head["FIELDS"]
+    if not {"x", "y", "z"} <= set(names):
+        raise ValueError(f"{p}: PCD has no x y z fields (FIELDS {' '.join(names)})")
+    if len(set(names)) != len(names):
+        raise ValueError(f"{p}: PCD FIELDS repeats a name ({' '.join(names)})")
+    nf = len(names)
+    sizes = head.get("SIZE", ["4"] * nf)
+    types = head.get("TYPE", ["F"] * nf)
+    counts = head.get("COUNT", ["1"] * nf)
+    if not (len(sizes) == len(types) == len(counts) == nf):
+        raise ValueError(f"{p}: malformed PCD header (FIELDS, SIZE, TYPE, COUNT differ in length)")
+    dtypes = []
+    for n, s, t, c in zip(names, sizes, types, counts, strict=True):
+        try:
+            code = _PCD_TYPES[(t.upper(), int(s))]
+            cnt = int(c)
+        except (KeyError, ValueError):
+            raise ValueError(f"{p}: malformed PCD header (field {n}: TYPE {t} SIZE {s})") from None
+        if cnt < 1 or (n in "xyz" and cnt != 1):
+            raise ValueError(f"{p}: malformed PCD header (field {n}: COUNT {c})")
+        dtypes.append((n, "<" + code, (cnt,)) if cnt > 1 else (n, "<" + code))
+    dt = np.dtype(dtypes)
+    n_points = _pcd_int(p, head, "POINTS")
+    width = _pcd_int(p, head, "WIDTH", n_points)
+    height = _pcd_int(p, head, "HEIGHT", 1)
+    if width * height != n_points:
+        raise ValueError(f"{p}: PCD header says POINTS {n_points}, WIDTH x HEIGHT {width * height}")
+    kind = (head.get("DATA") or [""])[0].lower()
+    body = raw[body_at:]
+    if kind == "ascii":
+        lines = [ln for ln in body.splitlines() if ln.strip()]
+        if len(lines) != n_points:
+            raise ValueError(
+                f"{p}: malformed or truncated PCD (header declares {n_points} points, the body "
+                f"has {len(lines)} lines)"
+            )
+        ncol = sum(int(c) for c in counts)
+        try:
+            table = np.array([ln.split() for ln in lines], dtype=np.float64).reshape(-1, ncol)
+        except ValueError:
+            raise ValueError(
+                f"{p}: malformed PCD body (a line that is not {ncol} numbers)"
+            ) from None
+        rec = np.zeros(n_points, dtype=dt)
+        col = 0
+        for n, c in zip(names, counts, strict=True):
+            vals = table[:, col : col + int(c)]
+            col += int(c)
+            if n in ("rgb", "rgba"):  # packed 0x00RRGGBB, written as a float or an integer
+                vals = _pcd_packed_ascii(vals[:, 0], dt[n], p)
+            rec[n] = vals.reshape(rec[n].shape)
+    elif kind == "binary":
+        need = n_points * dt.itemsize
+        if len(body) != need:
+            raise ValueError(
+                f"{p}: malformed or truncated PCD (binary body has {len(body)} bytes, "
+                f"{n_points} points need {need})"
+            )
+        rec = np.frombuffer(body, dtype=dt, count=n_points)
+    elif kind == "binary_compressed":
+        rec = _pcd_compressed(p, body, dt, names, n_points)
+    else:
+        raise ValueError(f"{p}: PCD DATA {kind!r} unknown (ascii, binary, binary_compressed)")
+    fields = {n: rec[n] for n in names}
+    cols = None
+    ckey = next((k for k in ("rgb", "rgba") if k in fields), None)
+    if ckey is not None:
+        packed = np.ascontiguousarray(fields[ckey]).reshape(-1)
+        packed = packed.view(np.uint32) if packed.dtype.itemsize == 4 else packed.astype(np.uint32)
+        cols = np.stack([(packed >> 16) & 255, (packed >> 8) & 255, packed & 255], axis=1)
+        cols = cols.astype(np.uint8)
+    pts, _ = _xyz_colors(fields, str(p))
+    return _finish(pts, cols, str(p))
+
+
+def _pcd_packed_ascii(vals: np.ndarray, dtype: np.dtype, path: Path) -> np.ndarray:
+    if dtype.kind == "f":  # PCL writes the float whose bits are the packed colour
+        return vals.astype(np.float32)
+    if not np.isfinite(vals).all() or (vals < 0).any() or (vals > 2**32 - 1).any():
+        raise ValueError(f"{path}: PCD rgb values outside an unsigned 32-bit range")
+    return vals.astype(dtype)
+
+
+def _lzf_decompress(src: bytes, size: int, path: Path) -> bytes:
+    """LZF (liblzf, through python-neo-lzf) as PCL's binary_compressed uses; exact size."""
+    try:
+        out = lzf.decompress(src, size)
+    except ValueError:
+        out = None
+    if out is None or len(out) != size:
+        got = "more than declared" if out is None else f"{len(out)} bytes"
+        raise ValueError(f"{path}: corrupt PCD compressed body ({got}, not {size})")
+    return bytes(out)
+
+
+def _pcd_compressed(path: Path, body: bytes, dt: np.dtype, names: list[str], n: int) -> np.ndarray:
+    if len(body) < 8:
+        raise ValueError(f"{path}: truncated PCD (binary_compressed body under 8 bytes)")
+    csize, usize = (int(v) for v in np.frombuffer(body[:8], dtype="<u4"))
+    if usize != n * dt.itemsize:
+        raise ValueError(
+            f"{path}: malformed PCD (uncompressed size {usize}, {n} points need {n * dt.itemsize})"
+        )
+    if len(body) - 8 < csize:
+        raise ValueError(f"{path}: truncated PCD (compressed body {len(body) - 8} < {csize} bytes)")
+    flat = _lzf_decompress(body[8 : 8 + csize], usize, path) if usize else b""
+    rec = np.zeros(n, dtype=dt)
+    off = 0
+    for name in names:  # stored field by field (structure of arrays)
+        ft = dt[name]
+        ln = n * ft.itemsize
+        rec[name] = np.frombuffer(
+            flat[off : off + ln], dtype=ft.base, count=n * max(1, ft.itemsize // ft.base.itemsize)
+        ).reshape(rec[name].shape)
+        off += ln
+    return rec
 
 
 # -- NPZ ------------------------------------------------------------------------------------------
@@ -237,6 +413,11 @@ def read_npz(path: PathLike) -> CloudData:
             colors = z["colors"] if "colors" in keys else None
         except Exception as exc:  # object (pickled) arrays, corrupt members
             raise ValueError(f"{p}: cannot read its arrays ({type(exc).__name__}: {exc})") from exc
+    for name, arr in (("points", points), ("colors", colors)):
+        if arr is not None and not isinstance(arr, np.ndarray):  # a member that is not .npy
+            raise ValueError(f"{p}: NPZ member {name!r} is not a NumPy array")
+        if arr is not None and arr.dtype.kind not in "fiu":
+            raise ValueError(f"{p}: NPZ {name!r} must hold numbers, not dtype {arr.dtype}")
     return _finish(points, colors, str(p))
 
 
@@ -421,7 +602,7 @@ def read_depth_png(
     if not depth_scale > 0:
         raise ValueError(f"depth_scale: must be positive (metres per unit), got {depth_scale}")
     try:
-        img = iio.imread(p)
+        img = iio.imread(p, plugin="pillow")
     except Exception as exc:
         raise ValueError(f"{p}: not a readable image ({type(exc).__name__}: {exc})") from exc
     if img.ndim != 2:
@@ -433,7 +614,7 @@ def read_depth_png(
     if mask is not None and not isinstance(mask, np.ndarray):
         mp = _existing(mask)
         try:
-            mask = iio.imread(mp)
+            mask = iio.imread(mp, plugin="pillow")
         except Exception as exc:
             raise ValueError(f"{mp}: not a readable mask image ({exc})") from exc
         if mask.ndim == 3:
@@ -485,8 +666,48 @@ def load_points(path: PathLike, **kwargs) -> np.ndarray:
     return read_cloud(path, **kwargs).points
 
 
+def _write_ply(path: str, pts: np.ndarray, cols: np.ndarray | None) -> None:
+    fields = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
+    if cols is not None:
+        fields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
+    rec = np.zeros(len(pts), dtype=fields)
+    for i, k in enumerate("xyz"):
+        rec[k] = pts[:, i]
+    if cols is not None:
+        c8 = np.clip(np.rint(cols * 255.0), 0, 255).astype(np.uint8)
+        rec["red"], rec["green"], rec["blue"] = c8[:, 0], c8[:, 1], c8[:, 2]
+    plyfile.PlyData([plyfile.PlyElement.describe(rec, "vertex")], text=False).write(path)
+
+
+def _write_pcd(path: str, pts: np.ndarray, cols: np.ndarray | None) -> None:
+    fields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
+    if cols is not None:
+        fields.append(("rgb", "<u4"))
+    rec = np.zeros(len(pts), dtype=fields)
+    for i, k in enumerate("xyz"):
+        rec[k] = pts[:, i]
+    if cols is not None:
+        c8 = np.clip(np.rint(cols * 255.0), 0, 255).astype(np.uint32)
+        rec["rgb"] = (c8[:, 0] << 16) | (c8[:, 1] << 8) | c8[:, 2]
+    names = " ".join(n for n, _ in fields)
+    k = len(fields)
+    header = (
+        "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\n"
+        f"FIELDS {names}\nSIZE {' '.join(['4'] * k)}\n"
+        f"TYPE {' '.join(['F'] * 3 + (['U'] if cols is not None else []))}\n"
+        f"COUNT {' '.join(['1'] * k)}\nWIDTH {len(pts)}\nHEIGHT 1\n"
+        f"VIEWPOINT 0 0 0 1 0 0 0\nPOINTS {len(pts)}\nDATA binary\n"
+    )
+    with open(path, "wb") as f:
+        f.write(header.encode("ascii"))
+        f.write(rec.tobytes())
+
+
 def write_cloud(path: PathLike, points: np.ndarray, colors: np.ndarray | None = None) -> Path:
-    """Write .ply / .pcd (binary, via open3d) or .npz (`points`, `colors`), atomically."""
+    """Write .ply (binary, plyfile) / .pcd (binary) or .npz (`points`, `colors`), atomically.
+
+    The file gets the usual permissions of a new file (0666 less the umask), not a temp file's.
+    """
     from deformernet.geometry.validation import check_cloud
 
     p = Path(path)
@@ -509,22 +730,30 @@ def write_cloud(path: PathLike, points: np.ndarray, colors: np.ndarray | None = 
                 arrays["colors"] = cols.astype(np.float32)
             with open(tmp, "wb") as f:
                 np.savez_compressed(f, **arrays)
+        elif suffix == ".ply":
+            _write_ply(tmp, pts, cols)
         else:
-            import open3d as o3d
-
-            pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-            if cols is not None:
-                pcd.colors = o3d.utility.Vector3dVector(cols)
-            with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-                ok = o3d.io.write_point_cloud(tmp, pcd, write_ascii=False, compressed=False)
-            if not ok:
-                raise ValueError(f"{p}: open3d could not write the file")
+            _write_pcd(tmp, pts, cols)
+        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, p)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
     return p
+
+
+def _umask() -> int:
+    """The process umask (from /proc on Linux; elsewhere read by setting and restoring it)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
 
 
 __all__ = [

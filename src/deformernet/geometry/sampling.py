@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import numpy as np
-import open3d as o3d
-from scipy.spatial import cKDTree
 
 from deformernet.geometry.validation import check_cloud
+
+# open3d (with its web-viewer dependencies) and scipy take ~1.5 s to import: they load on first
+# use, so that every command's --help (which imports this module through the configs) is fast.
 
 
 def farthest_point_sample(cloud: np.ndarray, n: int, start_index: int = 0) -> np.ndarray:
@@ -24,6 +25,9 @@ def farthest_point_sample(cloud: np.ndarray, n: int, start_index: int = 0) -> np
         if m < n:
             idx = np.concatenate([idx, idx[np.arange(n - m) % m]])
         return idx
+    import open3d as o3d
+    from scipy.spatial import cKDTree
+
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     # open3d returns the sampled cloud, not indices; recover them with an exact lookup.
     sampled = np.asarray(pcd.farthest_point_down_sample(n, start_index).points)
@@ -40,5 +44,7 @@ def resample_cloud(cloud: np.ndarray, n: int = 1024, start_index: int = 0) -> np
     pts = check_cloud(cloud, "cloud")
     if n <= 0 or pts.shape[0] <= n:
         return pts[farthest_point_sample(pts, n, start_index)].astype(np.float32)
+    import open3d as o3d
+
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     return np.asarray(pcd.farthest_point_down_sample(n, start_index).points, dtype=np.float32)

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 import numpy as np
 
 
@@ -35,3 +38,72 @@ def check_vector(value: object, name: str, size: int = 3) -> np.ndarray:
     if not np.isfinite(arr).all():
         raise ValueError(f"{name}: contains NaN or infinity: {arr.tolist()}")
     return arr
+
+
+MIN_EXTENT_M = 0.005
+"""Smallest plausible object extent (metres): below it the cloud is a speck, or not in metres."""
+MAX_EXTENT_M = 2.0
+"""Largest plausible object extent (metres): above it the cloud is a room, or in millimetres."""
+
+
+def check_object_cloud(cloud: object, name: str = "cloud", min_distinct: int = 64) -> np.ndarray:
+    """`check_cloud` plus what the model needs of an object cloud: at least `min_distinct`
+    distinct points and an extent (largest bounding-box side) between 5 mm and 2 m."""
+    arr = check_cloud(cloud, name, min_points=1)
+    distinct = int(np.unique(arr, axis=0).shape[0])
+    if distinct < min_distinct:
+        raise ValueError(
+            f"{name}: has {distinct} distinct points ({arr.shape[0]} in all), at least "
+            f"{min_distinct} are needed"
+        )
+    extent = float((arr.max(axis=0) - arr.min(axis=0)).max())
+    if extent > MAX_EXTENT_M:
+        raise ValueError(
+            f"{name}: spans {extent:.4g} m, more than an object's {MAX_EXTENT_M:g} m; points must "
+            f"be in metres (a cloud in millimetres? divide by 1000), or segment the scene first"
+        )
+    if extent < MIN_EXTENT_M:
+        raise ValueError(
+            f"{name}: spans only {extent * 1000:.3g} mm, less than {MIN_EXTENT_M * 1000:g} mm; "
+            "points must be in metres (a cloud in kilometres, or a single blob?)"
+        )
+    return arr
+
+
+def _writable_ancestor(path: Path, option: str) -> None:
+    """The nearest existing folder above `path` must be a writable folder."""
+    for parent in path.absolute().parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ValueError(f"{option}: {path}: {parent} is a file, not a folder")
+            if not os.access(parent, os.W_OK | os.X_OK):
+                raise ValueError(f"{option}: {path}: {parent} is not writable")
+            return
+
+
+def check_output_dir(path: str | os.PathLike[str], option: str = "--out") -> Path:
+    """An output folder that can be created or written, checked before any work starts."""
+    p = Path(path)
+    if p.exists():
+        if not p.is_dir():
+            raise ValueError(f"{option}: {p} exists and is a file, not a folder (choose another)")
+        if not os.access(p, os.W_OK | os.X_OK):
+            raise ValueError(f"{option}: {p} is not writable")
+        return p
+    _writable_ancestor(p, option)
+    return p
+
+
+def check_output_file(
+    path: str | os.PathLike[str], option: str = "--out", suffixes: tuple[str, ...] = ()
+) -> Path:
+    """An output file whose folder can be created or written (and with one of `suffixes`)."""
+    p = Path(path)
+    if suffixes and p.suffix.lower() not in suffixes:
+        raise ValueError(f"{option}: {p} must end in {' or '.join(suffixes)}")
+    if p.is_dir():
+        raise ValueError(f"{option}: {p} is a folder, a file name is needed")
+    if p.exists() and not os.access(p, os.W_OK):
+        raise ValueError(f"{option}: {p} exists and is not writable")
+    check_output_dir(p.parent if str(p.parent) else Path("."), option)
+    return p

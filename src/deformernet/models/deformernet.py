@@ -51,6 +51,17 @@ class DeformerNet(nn.Module):
     def num_parameters(self) -> int:
         return count_parameters(self)
 
+    def enable_compile(self, enabled: bool = True, dynamic: bool | None = None) -> str | None:
+        """Run the encoder layers through torch.compile (inductor on the CPU), or back eagerly.
+
+        Weights and outputs are unchanged (float32 rounding aside); the first forward of each
+        input shape pays the compile (tens of seconds on 2 cores). Returns None when the requested
+        mode is in effect, else why compiling is not (no C++ compiler, ...): it then runs eagerly.
+        """
+        self.encoder.set_compiled(enabled, dynamic=dynamic)
+        c = self.encoder.compiled
+        return None if c is None or c.active else c.failure
+
     def compute_geometry(self, cloud: Tensor) -> CloudGeometry:
         """Coordinate-only geometry of a cloud batch (what the training cache precomputes)."""
         return self.encoder.compute_geometry(cloud)

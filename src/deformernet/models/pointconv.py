@@ -31,7 +31,11 @@ nevertheless exact, because `compute_geometry` puts every set in a canonical ord
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import os
+import shutil
+import time
+import warnings
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -340,6 +344,12 @@ _NARROW = 8  # input features up to this width are gathered raw (see forward)
 class PointConvSetAbstraction(nn.Module):
     """One PointConv density set-abstraction layer (sampled, or group-all when `group_all`)."""
 
+    fuse_norm: bool = True
+    """When gradients are on (training), fold the first GroupNorm into the first conv for narrow
+    inputs (`_first_conv_norm_relu`): measured ~1.2x more training samples/s on 2 cores. Under
+    no_grad the separate passes stay (the folded form measured ~4 % slower there), as they do
+    with False (the previous path, kept for benchmarks and tests)."""
+
     def __init__(
         self,
         in_features: int,
@@ -361,6 +371,37 @@ class PointConvSetAbstraction(nn.Module):
         self.densitynet = DensityNet(densitynet_hidden)
         self.linear = nn.Linear(weightnet_out * mlp[-1], mlp[-1])
         self.norm_linear = nn.GroupNorm(1, mlp[-1])
+
+    def _first_conv_norm_relu(self, offsets: Tensor, raw: Tensor | None) -> Tensor:
+        """First 1x1 conv + GroupNorm(1, C) + ReLU on narrow inputs, as ONE GEMM and a ReLU.
+
+        The conv input A = [offset, raw feature] has only 3-6 columns, so the norm statistics
+        of h = A W^T + b follow from A's first and second moments (a few KB, in float64):
+        per cloud, mean(h_c) = m_A . W_c + b_c and E[h_c^2] = W_c M_A W_c^T + 2 b_c m_A . W_c
+        + b_c^2. The norm's scale and shift then fold into the GEMM's weights and bias, so the
+        [S*K, C] tensor is written once and rectified in place instead of passing through a
+        bias copy, the GEMM, the norm's statistics and normalisation, and the ReLU.
+        Same function as `_first_conv` then `_norm_act` (float rounding aside).
+        """
+        first, norm = self.mlp[0], self.mlp_norms[0]
+        b, s, k = offsets.shape[:3]
+        cols = [offsets.reshape(b, s * k, 3)]
+        if raw is not None:
+            cols.append(raw.reshape(b, s * k, -1).to(offsets.dtype))
+        a = torch.cat([*cols, offsets.new_ones(b, s * k, 1)], 2)  # [B, R, D + 1]
+        w1 = torch.cat([first.weight, first.bias.unsqueeze(1)], 1)  # [C, D + 1]
+        a64, w64 = a.double(), w1.double()
+        moments = a64.transpose(1, 2) @ a64 / (s * k)  # [B, D+1, D+1]; last row: means
+        means = moments[:, -1] @ w64.t()  # [B, C]: mean of every channel of h
+        second = ((w64 @ moments) * w64).sum(-1)  # [B, C]: E[h_c^2]
+        mu = means.mean(1, keepdim=True)
+        var = (second.mean(1, keepdim=True) - mu * mu).clamp_min(0.0)
+        scale = norm.weight.double() * (var + norm.eps).rsqrt()  # [B, C]
+        shift = norm.bias.double() - mu * scale
+        w_eff = w64.unsqueeze(0) * scale.unsqueeze(2)  # [B, C, D+1]
+        w_eff[:, :, -1] += shift
+        h = torch.bmm(a, w_eff.to(a.dtype).transpose(1, 2))  # [B, R, C]
+        return h.relu_().view(b, s, k, -1)
 
     def _first_conv(
         self,
@@ -413,12 +454,17 @@ class PointConvSetAbstraction(nn.Module):
     ) -> tuple[Tensor, Tensor]:
         """xyz [B, N, 3], features [B, N, C] -> (new_xyz [B, S, 3], new_features [B, S, C'])."""
         b = xyz.shape[0]
+        fold = self.fuse_norm and torch.is_grad_enabled()
         inv_density = (1.0 / density.to(xyz.dtype)).unsqueeze(-1)  # [B, N, 1]
         if self.group_all:
             new_xyz = xyz.mean(dim=1, keepdim=True)  # the original centres group-all on the mean
             offsets = (xyz - new_xyz).unsqueeze(1)  # [B, 1, N, 3]
             grouped_inv = inv_density.unsqueeze(1)  # [B, 1, N, 1]
-            h = self._first_conv(offsets, features, None, None)
+            if fold and (features is None or self.in_features <= _NARROW):
+                raw = None if features is None else features.unsqueeze(1)
+                h = self._first_conv_norm_relu(offsets, raw)
+            else:
+                h = self._first_conv(offsets, features, None, None)
         else:
             if centers is None or neighbors is None:
                 raise ValueError("a sampled layer needs centers and neighbors")
@@ -426,11 +472,18 @@ class PointConvSetAbstraction(nn.Module):
             grouped_xyz = _gather(xyz, neighbors).view(*neighbors.shape, 3)
             offsets = grouped_xyz - new_xyz.unsqueeze(2)  # [B, S, K, 3]
             grouped_inv = _gather(inv_density, neighbors).view(*neighbors.shape, 1)
-            h = self._first_conv(
-                offsets, features, neighbors, grouped_xyz if features is xyz else None
-            )
+            if fold and (features is None or self.in_features <= _NARROW):
+                raw = None
+                if features is not None:
+                    raw = grouped_xyz if features is xyz else _gather(features, neighbors)
+                h = self._first_conv_norm_relu(offsets, raw)
+            else:
+                h = self._first_conv(
+                    offsets, features, neighbors, grouped_xyz if features is xyz else None
+                )
         s, k = offsets.shape[1], offsets.shape[2]
-        h = _norm_act(h.view(b, s, k, -1), self.mlp_norms[0])
+        if h.dim() == 2:  # the unfolded path: the norm as its own pass
+            h = _norm_act(h.view(b, s, k, -1), self.mlp_norms[0])
         for lin, norm in zip(self.mlp[1:], self.mlp_norms[1:], strict=True):
             h = _norm_act(lin(h), norm)
         # Density scale: inverse density relative to the neighbourhood's maximum (constants of
@@ -481,6 +534,8 @@ class PointConvEncoder(nn.Module):
             in_features = mlp[-1]
         self.layers = nn.ModuleList(layers)
 
+        self._compiled: CompiledFunction | None = None
+
     def compute_geometry(self, xyz: Tensor) -> CloudGeometry:
         """On-the-fly geometry for new clouds (inference); training precomputes it."""
         return compute_geometry(xyz, self.cfg)
@@ -490,6 +545,22 @@ class PointConvEncoder(nn.Module):
             raise ValueError(f"xyz: expected [B, N, 3], got {tuple(xyz.shape)}")
         if geometry is None:
             geometry = self.compute_geometry(xyz)
+        if self._compiled is not None:
+            return self._compiled(xyz, geometry)
+        return self.encode_features(xyz, geometry)
+
+    def set_compiled(self, enabled: bool, dynamic: bool | None = None) -> None:
+        """Run `encode_features` through torch.compile (see `CompiledFunction`) or eagerly."""
+        self._compiled = (
+            CompiledFunction(self.encode_features, dynamic=dynamic) if enabled else None
+        )
+
+    @property
+    def compiled(self) -> CompiledFunction | None:
+        return self._compiled
+
+    def encode_features(self, xyz: Tensor, geometry: CloudGeometry) -> Tensor:
+        """The layers on a cloud with its geometry: tensor maths only (what torch.compile sees)."""
         features = xyz if self.cfg.xyz_as_features else None
         n_sampled = len(self.cfg.npoints)
         for i, layer in enumerate(self.layers):
@@ -500,6 +571,60 @@ class PointConvEncoder(nn.Module):
             else:
                 xyz, features = layer(xyz, features, geometry.densities[i])
         return features.reshape(features.shape[0], -1)
+
+
+def compile_unavailable_reason() -> str | None:
+    """Why torch.compile's CPU backend (inductor, it emits C++) cannot run here; None if it can."""
+    if not hasattr(torch, "compile"):
+        return "this torch build has no torch.compile"
+    cxx = os.environ.get("CXX")
+    if cxx and shutil.which(cxx):
+        return None
+    if any(shutil.which(c) for c in ("g++", "c++", "clang++")):
+        return None
+    return "no C++ compiler found (inductor needs g++/clang++ on PATH, or CXX)"
+
+
+class CompiledFunction:
+    """`torch.compile(fn)` that falls back to `fn` for good if compiling fails.
+
+    Compilation happens on the first call of each new input shape (the cost is paid there, see
+    `compile_seconds`); a failure (no compiler, an unsupported op) is reported once as a warning
+    and the eager function is used from then on, so callers never depend on a compiler.
+    """
+
+    def __init__(self, fn: Callable[..., Tensor], dynamic: bool | None = None) -> None:
+        self.eager = fn
+        self.failure: str | None = compile_unavailable_reason()
+        self.compile_seconds = 0.0
+        self._fn = None if self.failure else torch.compile(fn, dynamic=dynamic)
+        self._seen: set[tuple] = set()
+        if self.failure:
+            warnings.warn(
+                f"torch.compile unavailable, running eagerly: {self.failure}", stacklevel=2
+            )
+
+    @property
+    def active(self) -> bool:
+        return self._fn is not None
+
+    def __call__(self, *args: object) -> Tensor:
+        if self._fn is None:
+            return self.eager(*args)
+        key = tuple(tuple(a.shape) for a in args if isinstance(a, Tensor))
+        first = key not in self._seen
+        t0 = time.perf_counter()
+        try:
+            out = self._fn(*args)
+        except Exception as exc:  # compile/codegen failure: run eagerly from now on
+            self.failure = f"{type(exc).__name__}: {str(exc).strip().splitlines()[0][:300]}"
+            self._fn = None
+            warnings.warn(f"torch.compile failed, running eagerly: {self.failure}", stacklevel=2)
+            return self.eager(*args)
+        if first:
+            self._seen.add(key)
+            self.compile_seconds += time.perf_counter() - t0
+        return out
 
 
 def xavier_init_(module: nn.Module) -> None:
@@ -518,6 +643,8 @@ def count_parameters(module: nn.Module) -> int:
 
 __all__ = [
     "CloudGeometry",
+    "CompiledFunction",
+    "compile_unavailable_reason",
     "DensityNet",
     "EncoderConfig",
     "PointConvEncoder",

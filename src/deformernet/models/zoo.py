@@ -5,6 +5,8 @@ from __future__ import annotations
 from importlib import resources
 from pathlib import Path
 
+from deformernet.sim.objects import check_shape
+
 
 def assets_dir() -> Path:
     return Path(str(resources.files("deformernet") / "assets"))
@@ -22,11 +24,14 @@ def shipped_checkpoint(shape: str, stiffness_kpa: int, kind: str = "models") -> 
 
 
 def resolve_checkpoint(checkpoint: Path | None, shape: str, stiffness_kpa: int) -> Path:
-    """`--checkpoint` when given, else the shipped model; a clear error when neither exists."""
+    """`--checkpoint` when given, else the shipped model; a clear error when neither exists.
+
+    Without a checkpoint, an unknown object type is named as such (not "no model ships")."""
     if checkpoint is not None:
         if not Path(checkpoint).exists():
             raise FileNotFoundError(f"{checkpoint}: no such checkpoint")
         return Path(checkpoint)
+    check_shape(shape)
     shipped = shipped_checkpoint(shape, stiffness_kpa)
     if shipped is None:
         raise FileNotFoundError(

@@ -1,5 +1,10 @@
 """TEMPLATE: where a real arm's and sensor's calls go. Copy this file, fill in the bodies.
 
+A dVRK PSM and an Azure Kinect or RealSense need no code at all: `--robot dvrk` (rosbridge,
+`robots/dvrk_ros.py`), `--camera kinect|realsense|recorded` (`robots/cameras.py`) and
+`--calibration` (`deformernet calibrate`); see docs/real_robot.md. This template is for
+everything else.
+
 This is the one module of the package that raises `NotImplementedError` on purpose: it is a
 template, not a driver. Every method below says what the servo loop expects from it; replace
 each `raise NotImplementedError("connect your arm here: ...")` with your system's calls (dVRK

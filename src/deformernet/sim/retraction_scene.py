@@ -7,7 +7,7 @@ Layout, in the world frame of the other scenes (table z = 0, PSM remote centre o
   with a hilum dent and one pole slightly larger), shipped as `assets/kidney.obj`. Its long axis
   runs along x, centred at `KIDNEY_POSITION`; the lower part is hidden below the table top. MuJoCo
   collides mesh geoms by their convex hull, so the hilum dent is filled for contact.
-- **Tissue**: a box flex (`ObjectParams.shape == "box"`, default 0.15 x 0.20 x 0.015 m: width
+- **Tissue**: a box flex (`ObjectSpec.family == "box"`, default 0.15 x 0.20 x 0.015 m: width
   along x, length along y, thickness), centred at `TISSUE_CENTER_XY`. Its **fixed edge (the hinge)
   is the +y end face**, towards the PSM; the robot grasps the free part and folds it up and back
   over the hinge (+y and +z), which is also the direction the training offsets dy ~ U(0, m),
@@ -16,7 +16,7 @@ Layout, in the world frame of the other scenes (table z = 0, PSM remote centre o
   kidney from the start instead of falling onto it.
 
 `WorldConfig(scene_builder=SCENE_BUILDER)` makes `SimWorld` (and so `deformernet generate`) build
-this scene for any box `ObjectParams`; `tissue_params` / `sample_tissue` give the tissue's.
+this scene for any box `ObjectSpec`; `tissue_params` / `sample_tissue` give the tissue's.
 """
 
 from __future__ import annotations
@@ -28,25 +28,27 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from deformernet.geometry.mesh import MeshError
+from deformernet.geometry.mesh_io import load_surface
 from deformernet.sim.objects import (
+    ASSETS,
+    KIDNEY_FILE,
+    TISSUE_DENSITY,
+    TISSUE_DIMS,
     ObjectParams,
+    ObjectSpec,
     TetMesh,
     box_mesh,
     check_stiffness_class,
     sample_young,
+    tissue_spec,
 )
 from deformernet.sim.scene import BuiltScene, SceneConfig, build_scene
 from deformernet.sim.world import WorldConfig
 
-ASSETS = Path(__file__).resolve().parent.parent / "assets"
-KIDNEY_FILE = ASSETS / "kidney.obj"
 KIDNEY_GEOM = "kidney"
 SCENE_BUILDER = "deformernet.sim.retraction_scene:build_retraction_scene"
 
-TISSUE_DIMS = {"width": 0.15, "length": 0.20, "thickness": 0.015}
-"""The tissue layer (m): width along x, length along y (hinge to free edge), thickness."""
-TISSUE_DENSITY = 1000.0
-"""Tissue-like density (kg/m^3), DESIGN.md 3."""
 TISSUE_CENTER_XY = (0.0, 0.02)
 """Centre of the tissue's footprint: free edge at y = -0.08 (inside the PSM's reach at table
 height), hinge at y = +0.12."""
@@ -123,7 +125,8 @@ def write_kidney_obj(path: str | Path = KIDNEY_FILE, shape: KidneyShape | None =
 
 
 def load_kidney(path: str | Path = KIDNEY_FILE) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices and faces of an OBJ triangle mesh (only `v` and triangular `f` lines)."""
+    """Vertices and faces of the kidney surface, read through the mesh-file path
+    (`geometry.mesh_io.load_surface`: trimesh, watertight and self-intersection checks)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(
@@ -131,22 +134,10 @@ def load_kidney(path: str | Path = KIDNEY_FILE) -> tuple[np.ndarray, np.ndarray]
             "`python -c 'from deformernet.sim.retraction_scene import write_kidney_obj; "
             "write_kidney_obj()'`"
         )
-    verts, faces = [], []
-    for n, line in enumerate(path.read_text().splitlines(), 1):
-        parts = line.split()
-        if not parts or parts[0].startswith("#"):
-            continue
-        if parts[0] == "v":
-            verts.append([float(p) for p in parts[1:4]])
-        elif parts[0] == "f":
-            idx = [int(p.split("/")[0]) - 1 for p in parts[1:]]
-            if len(idx) != 3:
-                raise ValueError(f"{path}:{n}: only triangles are supported, got {len(idx)}")
-            faces.append(idx)
-    v, f = np.asarray(verts, dtype=np.float64), np.asarray(faces, dtype=np.int64)
-    if len(v) < 4 or len(f) < 4 or f.min() < 0 or f.max() >= len(v):
-        raise ValueError(f"{path}: not a valid triangle mesh ({len(v)} vertices, {len(f)} faces)")
-    return v, f
+    try:
+        return load_surface(path)
+    except MeshError as exc:
+        raise ValueError(str(exc)) from None
 
 
 def kidney_world_mesh(path: str | Path = KIDNEY_FILE) -> tuple[np.ndarray, np.ndarray]:
@@ -162,27 +153,19 @@ def kidney_world_mesh(path: str | Path = KIDNEY_FILE) -> tuple[np.ndarray, np.nd
 
 def tissue_params(
     young: float = 5000.0, target_vertices: int = 500, dims: dict[str, float] | None = None
-) -> ObjectParams:
-    """The retraction tissue as ObjectParams: a box flex of tissue density."""
-    return ObjectParams(
-        shape="box",
-        dims=dict(dims or TISSUE_DIMS),
-        young=float(young),
-        density=TISSUE_DENSITY,
-        target_vertices=int(target_vertices),
-        stiffness_class_kpa=None,
-        inside=None,
-    )
+) -> ObjectSpec:
+    """The retraction tissue as an ObjectSpec: a box flex of tissue density, named 'tissue'."""
+    return tissue_spec(young, target_vertices, dims)
 
 
 def sample_tissue(
     rng: np.random.Generator, stiffness_kpa: int = 5, target_vertices: int = 500
-) -> ObjectParams:
+) -> ObjectSpec:
     """A tissue layer with Young's modulus drawn from a stiffness class (inside, within 2 sd)."""
     p = tissue_params(
         sample_young(check_stiffness_class(stiffness_kpa), True, rng), target_vertices
     )
-    p.stiffness_class_kpa = int(stiffness_kpa)
+    p.stiffness_kpa = int(stiffness_kpa)
     p.inside = True
     return p
 
@@ -217,12 +200,12 @@ def _support_height(xy: np.ndarray, kidney: tuple[np.ndarray, np.ndarray]) -> np
     return np.maximum(0.0, (h[None, :] - DRAPE_SLOPE * dist).max(axis=1))
 
 
-def tissue_mesh(params: ObjectParams, kidney: tuple[np.ndarray, np.ndarray]) -> TetMesh:
+def tissue_mesh(params: ObjectSpec, kidney: tuple[np.ndarray, np.ndarray]) -> TetMesh:
     """The box mesh turned so its fixed face is the +y end, centred at `TISSUE_CENTER_XY`, and
     sheared up onto the kidney (z += support height at the vertex's x, y)."""
-    if params.shape != "box":
+    if params.family != "box":
         raise ValueError(
-            f"retraction scene: the tissue layer is a box flex, got shape {params.shape!r}"
+            f"retraction scene: the tissue layer is a box flex, got family {params.family!r}"
         )
     d = params.dims
     base = box_mesh(d["width"], d["length"], d["thickness"], params.target_vertices)
@@ -254,7 +237,7 @@ def _add_kidney(spec: mujoco.MjSpec, kidney: tuple[np.ndarray, np.ndarray], fric
     geom.conaffinity = 1
 
 
-def build_retraction_scene(params: ObjectParams, config: SceneConfig | None = None) -> BuiltScene:
+def build_retraction_scene(params: ObjectSpec, config: SceneConfig | None = None) -> BuiltScene:
     """The scene builder for `WorldConfig.scene_builder`: kidney + draped tissue + PSM + camera."""
     cfg = config or SceneConfig()
     kidney = kidney_world_mesh()
@@ -415,9 +398,12 @@ def plane_overlay(world, normal: np.ndarray, d: float, box: tuple | None = None)
 
 
 __all__ = [
+    "ASSETS",
     "KIDNEY_FILE",
+    "ObjectParams",
     "KidneyShape",
     "SCENE_BUILDER",
+    "TISSUE_DENSITY",
     "TISSUE_DIMS",
     "build_retraction_scene",
     "kidney_exposure",

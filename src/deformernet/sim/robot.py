@@ -7,6 +7,7 @@ of motion (RCM); the published dVRK modified-DH table (Craig's convention) is us
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -63,6 +64,10 @@ class PSMConfig:
     max_tool_speed: float = 0.1
     """Commanded tool speed limit (m/s)."""
     home: tuple[float, float, float, float, float, float] = (0.0, 0.0, 0.12, 0.0, 0.0, 0.0)
+    legacy_kinematics: bool = False
+    """Use the generic 4x4 DH products for the tip and the controller (the pre-speed-up path,
+    kept for benchmarks); False uses the closed form for the yaw/pitch/insertion joints, which
+    gives the same values to float64 rounding."""
 
 
 def rpy_matrix(rpy: tuple[float, float, float]) -> np.ndarray:
@@ -90,8 +95,71 @@ class PSM:
         self.lower = JOINT_LOWER.copy()
         self.upper = JOINT_UPPER.copy()
         self.vel_max = JOINT_VEL_MAX.copy()
+        self._rot = tuple(tuple(float(v) for v in row) for row in self.base[:3, :3])
+        self._origin = tuple(float(v) for v in self.base[:3, 3])
+        self._wrist_key: tuple[float, float, float] | None = None
+        self._wrist_u = (0.0, 0.0, 0.0)
+
+    def _wrist_point(self, q3: float, q4: float, q5: float) -> tuple[float, float, float]:
+        """Tip position in the insertion frame (joint 3's) for these wrist joints (cached)."""
+        key = (q3, q4, q5)
+        if key != self._wrist_key:
+            t = np.eye(4)
+            for qi, (alpha, a, theta0, d0, _) in zip(key, DH_TABLE[3:], strict=True):
+                t = t @ _mdh(alpha, a, theta0 + qi, d0)
+            u = t[:3, 3] + t[:3, 2] * L_TIP
+            self._wrist_key, self._wrist_u = key, (float(u[0]), float(u[1]), float(u[2]))
+        return self._wrist_u
+
+    def tip_and_jacobian_base(
+        self, q: np.ndarray
+    ) -> tuple[tuple[float, float, float], tuple[tuple[float, float, float], ...]]:
+        """Closed-form tip position and Jacobian columns of joints 0-2, in the base (RCM) frame.
+
+        The first three DH rows fix the structure: yaw and pitch axes through the RCM, then the
+        insertion along the shaft; the wrist only sets a constant point in the shaft frame.
+        `q` must already be a checked 6-vector.
+        """
+        q0, q1, q2, q3, q4, q5 = q.tolist()
+        ux, uy, uz = self._wrist_point(q3, q4, q5)
+        s0, c0, s1, c1 = math.sin(q0), math.cos(q0), math.sin(q1), math.cos(q1)
+        r = L_RCC - q2
+        px = -ux * s0 * s1 - uy * c0 + uz * s0 * c1 - r * s0 * c1
+        py = -ux * c1 - uz * s1 + r * s1
+        pz = ux * s1 * c0 - uy * s0 - uz * c0 * c1 + r * c0 * c1
+        # Revolute columns z_i x (p - o_i) with o_0 = o_1 = RCM; the prismatic column is z_2.
+        j0 = (-pz, 0.0, px)
+        j1 = (s0 * py, c0 * pz - s0 * px, -c0 * py)
+        j2 = (s0 * c1, -s1, -c0 * c1)
+        return (px, py, pz), (j0, j1, j2)
+
+    def base_to_world(self, p: tuple[float, float, float]) -> tuple[float, float, float]:
+        (a, b, c), (d, e, f), (g, h, i) = self._rot
+        o = self._origin
+        x, y, z = p
+        return (
+            a * x + b * y + c * z + o[0],
+            d * x + e * y + f * z + o[1],
+            g * x + h * y + i * z + o[2],
+        )
+
+    def world_to_base(self, p: np.ndarray) -> tuple[float, float, float]:
+        (a, b, c), (d, e, f), (g, h, i) = self._rot
+        x, y, z = (
+            float(p[0]) - self._origin[0],
+            float(p[1]) - self._origin[1],
+            float(p[2]) - self._origin[2],
+        )
+        return (a * x + d * y + g * z, b * x + e * y + h * z, c * x + f * y + i * z)
 
     def check_joints(self, q: np.ndarray) -> np.ndarray:
+        if (
+            type(q) is np.ndarray
+            and q.dtype == np.float64
+            and q.shape == (6,)
+            and math.isfinite(sum(q.tolist()))
+        ):
+            return q  # the per-step fast path; anything else gets the full check below
         q = np.asarray(q, dtype=np.float64).reshape(-1)
         if q.shape != (6,):
             raise ValueError(f"joint vector: expected 6 values, got {q.size}")
@@ -120,10 +188,23 @@ class PSM:
         return self.link_frames(q)[-1]
 
     def tip_position(self, q: np.ndarray) -> np.ndarray:
-        return self.forward(q)[:3, 3]
+        if self.config.legacy_kinematics:
+            return self.forward(q)[:3, 3]
+        q = self.check_joints(q)
+        return np.array(self.base_to_world(self.tip_and_jacobian_base(q)[0]))
 
     def position_jacobian(self, q: np.ndarray) -> np.ndarray:
         """Analytic 3x6 Jacobian of the tip position with respect to the joints."""
+        if self.config.legacy_kinematics:
+            return self.position_jacobian_legacy(q)
+        jac = self.position_jacobian_legacy(q)
+        q = self.check_joints(q)
+        _, cols = self.tip_and_jacobian_base(q)
+        jac[:, :3] = self.base[:3, :3] @ np.array(cols).T
+        return jac
+
+    def position_jacobian_legacy(self, q: np.ndarray) -> np.ndarray:
+        """The Jacobian from the generic frame products (all six columns)."""
         frames = self.link_frames(q)
         p = frames[-1][:3, 3]
         jac = np.zeros((3, 6))
@@ -147,9 +228,69 @@ class ResolvedRateController:
 
     psm: PSM
 
-    def joint_velocity(self, q: np.ndarray, target: np.ndarray) -> np.ndarray:
+    def _fast(self) -> bool:
         cfg = self.psm.config
+        return not cfg.legacy_kinematics and tuple(cfg.controlled_joints) == (0, 1, 2)
+
+    def joint_velocity(self, q: np.ndarray, target: np.ndarray) -> np.ndarray:
         q = self.psm.check_joints(q)
+        if self._fast():
+            qdot = self._joint_velocity_closed_form(q, target)
+            if qdot is not None:
+                return np.array([qdot[0], qdot[1], qdot[2], 0.0, 0.0, 0.0])
+        return self._joint_velocity_generic(q, target)
+
+    def _joint_velocity_closed_form(
+        self, q: np.ndarray, target: np.ndarray
+    ) -> tuple[float, float, float] | None:
+        """The same damped least squares in the base frame with scalar maths (3 x 3 system).
+
+        DLS is invariant to the base rotation R (J = R J0 gives J^T (J J^T + l^2 I)^-1 v =
+        J0^T (J0 J0^T + l^2 I)^-1 R^T v). Returns None when a joint sits at a limit and is
+        pushed outward: the generic path then re-solves without it.
+        """
+        psm, cfg = self.psm, self.psm.config
+        p, (j0, j1, j2) = psm.tip_and_jacobian_base(q)
+        tx, ty, tz = psm.world_to_base(target)
+        vx, vy, vz = cfg.gain * (tx - p[0]), cfg.gain * (ty - p[1]), cfg.gain * (tz - p[2])
+        speed = math.sqrt(vx * vx + vy * vy + vz * vz)
+        if speed == 0.0:
+            return (0.0, 0.0, 0.0)
+        if speed > cfg.max_tool_speed:
+            k = cfg.max_tool_speed / speed
+            vx, vy, vz = vx * k, vy * k, vz * k
+        lam2 = cfg.damping**2
+        # A = J J^T + lam2 I (symmetric), solved by its adjugate.
+        a00 = j0[0] * j0[0] + j1[0] * j1[0] + j2[0] * j2[0] + lam2
+        a11 = j0[1] * j0[1] + j1[1] * j1[1] + j2[1] * j2[1] + lam2
+        a22 = j0[2] * j0[2] + j1[2] * j1[2] + j2[2] * j2[2] + lam2
+        a01 = j0[0] * j0[1] + j1[0] * j1[1] + j2[0] * j2[1]
+        a02 = j0[0] * j0[2] + j1[0] * j1[2] + j2[0] * j2[2]
+        a12 = j0[1] * j0[2] + j1[1] * j1[2] + j2[1] * j2[2]
+        c00 = a11 * a22 - a12 * a12
+        c01 = a02 * a12 - a01 * a22
+        c02 = a01 * a12 - a02 * a11
+        c11 = a00 * a22 - a02 * a02
+        c12 = a01 * a02 - a00 * a12
+        c22 = a00 * a11 - a01 * a01
+        det = a00 * c00 + a01 * c01 + a02 * c02
+        yx = (c00 * vx + c01 * vy + c02 * vz) / det
+        yy = (c01 * vx + c11 * vy + c12 * vz) / det
+        yz = (c02 * vx + c12 * vy + c22 * vz) / det
+        qd = [j[0] * yx + j[1] * yy + j[2] * yz for j in (j0, j1, j2)]
+        lo, hi, ql = psm.lower.tolist(), psm.upper.tolist(), q.tolist()
+        for i in range(3):
+            if (ql[i] <= lo[i] + 1e-9 and qd[i] < 0) or (ql[i] >= hi[i] - 1e-9 and qd[i] > 0):
+                return None
+        vm = psm.vel_max.tolist()
+        ratio = max(abs(qd[0]) / vm[0], abs(qd[1]) / vm[1], abs(qd[2]) / vm[2])
+        if ratio > 1.0:
+            qd = [v / ratio for v in qd]
+        return (qd[0], qd[1], qd[2])
+
+    def _joint_velocity_generic(self, q: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """Any set of controlled joints, with the re-solve around joints at their limits."""
+        cfg = self.psm.config
         err = np.asarray(target, dtype=np.float64) - self.psm.tip_position(q)
         v = cfg.gain * err
         speed = np.linalg.norm(v)
@@ -183,6 +324,15 @@ class ResolvedRateController:
 
     def step(self, q: np.ndarray, target: np.ndarray, dt: float) -> np.ndarray:
         """One control period: new joint positions, always inside the limits."""
+        if self._fast():
+            q = self.psm.check_joints(q)
+            qd = self._joint_velocity_closed_form(q, target)
+            if qd is not None:
+                out = q.tolist()
+                lo, hi = self.psm.lower.tolist(), self.psm.upper.tolist()
+                for i in range(3):
+                    out[i] = min(max(out[i] + qd[i] * dt, lo[i]), hi[i])
+                return np.array(out)
         qdot = self.joint_velocity(q, target)
         return np.clip(q + qdot * dt, self.psm.lower, self.psm.upper)
 
@@ -192,11 +342,19 @@ class ResolvedRateController:
         """Joints that put the tip at `target` (within the limits), by iterating the controller."""
         q = np.array(self.psm.config.home if q0 is None else q0, dtype=np.float64)
         target = np.asarray(target, dtype=np.float64)
+        fast = self._fast()
         for _ in range(iters):
-            err = target - self.psm.tip_position(q)
-            if np.linalg.norm(err) < tol:
-                break
-            j = self.psm.position_jacobian(q)[:, list(self.psm.config.controlled_joints)]
+            if fast:
+                p, cols = self.psm.tip_and_jacobian_base(self.psm.check_joints(q))
+                err = target - np.array(self.psm.base_to_world(p))
+                if np.linalg.norm(err) < tol:
+                    break
+                j = self.psm.base[:3, :3] @ np.array(cols).T
+            else:
+                err = target - self.psm.tip_position(q)
+                if np.linalg.norm(err) < tol:
+                    break
+                j = self.psm.position_jacobian(q)[:, list(self.psm.config.controlled_joints)]
             dq = j.T @ np.linalg.solve(j @ j.T + 1e-6 * np.eye(3), err)
             q[list(self.psm.config.controlled_joints)] += dq
             q = np.clip(q, self.psm.lower, self.psm.upper)

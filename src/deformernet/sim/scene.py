@@ -5,14 +5,19 @@ This and the other `sim` modules are the only places that import mujoco.
 
 from __future__ import annotations
 
+import json
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Literal
 
 import mujoco
 import numpy as np
+import tyro
 
 from deformernet.sim.noise import DepthNoiseConfig
-from deformernet.sim.objects import ObjectParams, TetMesh, build_mesh
+from deformernet.sim.objects import ObjectSpec, TetMesh, build_mesh
 
 OBJECT_NAME = "object"
 TOOL_BODY = "tool"
@@ -41,9 +46,25 @@ class SimConfig:
     friction: float = 0.5
 
 
+CAMERA_PRESETS: dict[str, dict[str, float]] = {
+    # Nominal pinhole intrinsics from the vendors' published depth fields of view and
+    # resolutions (fx = w / 2 / tan(hfov / 2), fy = h / 2 / tan(vfov / 2), principal point at the
+    # image centre); a calibrated device differs by a few pixels. Sources in docs/objects.md.
+    "azure-kinect-nfov": {"width": 640, "height": 576, "hfov": 75.0, "vfov": 65.0},
+    "realsense-d435": {"width": 1280, "height": 720, "hfov": 87.0, "vfov": 58.0},
+    "realsense-d405": {"width": 1280, "height": 720, "hfov": 87.0, "vfov": 58.0},
+}
+"""Depth-camera presets: resolution and fields of view (degrees)."""
+
+
 @dataclass
 class CameraConfig:
-    """Depth camera: pose as a look-at, vertical field of view, resolution."""
+    """Depth camera: pose (look-at, quaternion or 4x4 matrix), pinhole intrinsics, resolution.
+
+    Pose: `position` + `target` (+ `up`, `roll_deg`) by default; `quaternion` (with `position`)
+    or `matrix` / `pose_file` (camera-to-world) replace the look-at. Intrinsics: `fovy` (square
+    pixels, centred principal point) unless `fx` (and `fy`, `cx`, `cy`) or a `preset` are given.
+    """
 
     position: tuple[float, float, float] = (0.24, -0.27, 0.27)
     target: tuple[float, float, float] = (0.0, 0.03, 0.03)
@@ -54,6 +75,161 @@ class CameraConfig:
     """Points closer than this to the table top are dropped (the original's 5 mm)."""
     noise: DepthNoiseConfig | None = None
     """Sensor noise on the depth image before unprojection (sim/noise.py); None = clean."""
+    up: tuple[float, float, float] | None = None
+    """Look-at up vector (default +z)."""
+    roll_deg: float | None = None
+    """Look-at roll about the viewing axis (degrees, positive turns the image clockwise)."""
+    quaternion: tuple[float, float, float, float] | None = None
+    """Orientation (w, x, y, z) of the camera frame in the world, with `position`."""
+    matrix: tuple[float, ...] | None = None
+    """16 numbers, row-major 4x4 camera-to-world transform (replaces position and target)."""
+    pose_file: Path | None = None
+    """Calibration file with the camera-to-world 4x4 matrix: JSON (a 4x4 list, or under key
+    'matrix' / 'T_world_camera'), .npy, or 16 numbers in a text file."""
+    frame: Literal["opengl", "opencv"] | None = None
+    """Axes of `quaternion` / `matrix` / `pose_file`: 'opengl' (MuJoCo: x right, y up, looking
+    along -z; the default) or 'opencv' (x right, y down, looking along +z)."""
+    preset: str | None = None
+    """A depth camera's intrinsics and resolution: azure-kinect-nfov, realsense-d435,
+    realsense-d405 (fills width, height, fx, fy, cx, cy)."""
+    preset_scale: float | None = None
+    """Scales a preset's resolution and intrinsics (0.25 renders a D435 at 320 x 180)."""
+    fx: float | None = None
+    """Focal length in pixels (horizontal); None uses `fovy`."""
+    fy: float | None = None
+    cx: float | None = None
+    """Principal point (pixels from the left edge; default the image centre)."""
+    cy: float | None = None
+    """Principal point (pixels from the top edge)."""
+    jitter_mm: Annotated[float | None, tyro.conf.arg(aliases=("--camera-jitter-mm",))] = None
+    """Per-episode random camera offset: each axis U(-j, j) mm, seeded by the episode seed."""
+    jitter_deg: Annotated[float | None, tyro.conf.arg(aliases=("--camera-jitter-deg",))] = None
+    """Per-episode random rotation about a random axis, U(-j, j) degrees, seeded."""
+
+    def __post_init__(self) -> None:
+        if self.preset is not None:
+            if self.preset not in CAMERA_PRESETS:
+                raise ValueError(
+                    f"camera.preset: unknown {self.preset!r}; choose one of "
+                    f"{', '.join(CAMERA_PRESETS)}"
+                )
+            p = CAMERA_PRESETS[self.preset]
+            s = 1.0 if self.preset_scale is None else float(self.preset_scale)
+            if not (s > 0):
+                raise ValueError(f"camera.preset_scale: must be positive, got {s}")
+            self.width, self.height = int(round(p["width"] * s)), int(round(p["height"] * s))
+            if self.fx is None:
+                self.fx = self.width / 2 / math.tan(math.radians(p["hfov"]) / 2)
+            if self.fy is None:
+                self.fy = self.height / 2 / math.tan(math.radians(p["vfov"]) / 2)
+
+    def validate(self) -> None:
+        """One-line errors naming the camera option."""
+        for name in ("width", "height"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or not (8 <= v <= 4096):
+                raise ValueError(f"camera.{name}: must be an integer in [8, 4096], got {v!r}")
+        if not (0.0 < self.fovy < 180.0):
+            raise ValueError(f"camera.fovy: must be in (0, 180) degrees, got {self.fovy}")
+        for name in ("fx", "fy"):
+            v = getattr(self, name)
+            if v is not None and not (math.isfinite(v) and v > 0):
+                raise ValueError(f"camera.{name}: focal length must be positive pixels, got {v}")
+        if self.fx is None and any(getattr(self, k) is not None for k in ("fy", "cx", "cy")):
+            raise ValueError("camera.fx: give fx (focal length in pixels) with fy/cx/cy")
+        for name in ("jitter_mm", "jitter_deg"):
+            v = getattr(self, name)
+            if v is not None and not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"camera.{name}: must be >= 0, got {v}")
+        given = [k for k in ("quaternion", "matrix", "pose_file") if getattr(self, k) is not None]
+        if len(given) > 1:
+            raise ValueError(f"camera: give one of quaternion, matrix, pose_file, not {given}")
+        if given and (self.up is not None or self.roll_deg is not None):
+            raise ValueError(f"camera: up/roll_deg belong to the look-at pose, not to {given[0]}")
+        camera_pose(self)
+
+    def intrinsics(self) -> tuple[float, float, float, float]:
+        """(fx, fy, cx, cy) in pixels; from `fovy` when no focal length is given."""
+        w, h = self.width, self.height
+        if self.fx is None:
+            f = 0.5 * h / np.tan(np.deg2rad(self.fovy) / 2)
+            return f, f, w / 2, h / 2
+        fy = self.fx if self.fy is None else self.fy
+        cx = w / 2 if self.cx is None else self.cx
+        cy = h / 2 if self.cy is None else self.cy
+        return float(self.fx), float(fy), float(cx), float(cy)
+
+
+_OPENCV_TO_GL = np.diag([1.0, -1.0, -1.0])
+
+
+def read_pose_file(path: Path) -> np.ndarray:
+    """The 4x4 camera-to-world matrix in a calibration file (JSON, .npy or 16 numbers)."""
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"camera.pose_file: {p} does not exist")
+    try:
+        if p.suffix.lower() == ".npy":
+            m = np.load(p, allow_pickle=False)
+        elif p.suffix.lower() == ".json":
+            data = json.loads(p.read_text())
+            if isinstance(data, dict):
+                key = next((k for k in ("matrix", "T_world_camera") if k in data), None)
+                if key is None:
+                    raise ValueError("no 'matrix' or 'T_world_camera' key")
+                data = data[key]
+            m = np.asarray(data, dtype=np.float64)
+        else:
+            m = np.array(p.read_text().replace(",", " ").split(), dtype=np.float64)
+        m = np.asarray(m, dtype=np.float64).reshape(4, 4)
+    except (ValueError, OSError) as exc:
+        raise ValueError(f"camera.pose_file: {p} holds no 4x4 matrix ({exc})") from None
+    return m
+
+
+def _check_rotation(rot: np.ndarray, what: str) -> np.ndarray:
+    if not np.isfinite(rot).all() or not np.allclose(rot.T @ rot, np.eye(3), atol=1e-4):
+        raise ValueError(f"camera.{what}: the rotation part is not orthonormal")
+    if np.linalg.det(rot) < 0:
+        raise ValueError(f"camera.{what}: the rotation part is a reflection (det < 0)")
+    return rot
+
+
+def quat_to_rot(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def camera_pose(cam: CameraConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(position, rotation) of the camera in the world; the rotation's columns are MuJoCo's
+    camera axes (x right, y up, looking along -z)."""
+    flip = _OPENCV_TO_GL if cam.frame == "opencv" else np.eye(3)
+    if cam.matrix is not None or cam.pose_file is not None:
+        what = "matrix" if cam.matrix is not None else "pose_file"
+        if cam.matrix is not None:
+            if len(cam.matrix) != 16:
+                raise ValueError(f"camera.matrix: needs 16 numbers, got {len(cam.matrix)}")
+            m = np.asarray(cam.matrix, dtype=np.float64).reshape(4, 4)
+        else:
+            m = read_pose_file(cam.pose_file)
+        if not np.allclose(m[3], [0, 0, 0, 1]):
+            raise ValueError(f"camera.{what}: the last row must be 0 0 0 1")
+        return m[:3, 3].copy(), _check_rotation(m[:3, :3], what) @ flip
+    pos = np.asarray(cam.position, dtype=np.float64)
+    if cam.quaternion is not None:
+        q = np.asarray(cam.quaternion, dtype=np.float64)
+        if q.shape != (4,) or not np.isfinite(q).all() or np.linalg.norm(q) < 1e-9:
+            raise ValueError(f"camera.quaternion: need 4 finite numbers (w x y z), got {q}")
+        return pos, quat_to_rot(q) @ flip
+    xy = look_at_xyaxes(pos, np.asarray(cam.target), cam.up, cam.roll_deg)
+    x, y = xy[:3], xy[3:]
+    return pos, np.stack([x, y, np.cross(x, y)], axis=1)
 
 
 @dataclass
@@ -62,16 +238,60 @@ class SceneConfig:
     camera: CameraConfig = field(default_factory=CameraConfig)
 
 
-def look_at_xyaxes(position: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """MuJoCo camera x and y axes for a camera at `position` looking at `target` (z up)."""
+def look_at_xyaxes(
+    position: np.ndarray,
+    target: np.ndarray,
+    up: tuple[float, float, float] | None = None,
+    roll_deg: float | None = None,
+) -> np.ndarray:
+    """MuJoCo camera x and y axes for a camera at `position` looking at `target` (z up unless
+    `up` is given), turned by `roll_deg` about the viewing axis."""
     f = np.asarray(target, float) - np.asarray(position, float)
+    if not np.isfinite(f).all() or np.linalg.norm(f) < 1e-9:
+        raise ValueError("camera.target: must differ from camera.position")
     f /= np.linalg.norm(f)
-    x = np.cross(f, [0.0, 0.0, 1.0])
+    upv = np.array([0.0, 0.0, 1.0]) if up is None else np.asarray(up, dtype=np.float64)
+    if up is not None and (not np.isfinite(upv).all() or np.linalg.norm(upv) < 1e-9):
+        raise ValueError(f"camera.up: must be a non-zero vector, got {up}")
+    x = np.cross(f, upv)
     if np.linalg.norm(x) < 1e-9:
         x = np.array([1.0, 0.0, 0.0])
     x /= np.linalg.norm(x)
     y = np.cross(-f, x)
+    if roll_deg:
+        a = math.radians(roll_deg)
+        x, y = math.cos(a) * x + math.sin(a) * y, -math.sin(a) * x + math.cos(a) * y
     return np.concatenate([x, y])
+
+
+def _camera_xml(cam: CameraConfig) -> str:
+    """The camera element: the original look-at string for the default pose and intrinsics."""
+    plain = all(
+        getattr(cam, k) is None
+        for k in ("up", "roll_deg", "quaternion", "matrix", "pose_file", "fx")
+    )
+    if plain:
+        xy = look_at_xyaxes(np.array(cam.position), np.array(cam.target))
+        return (
+            f'<camera name="{CAMERA_NAME}" pos="{" ".join(map(str, cam.position))}"\n'
+            f'            xyaxes="{" ".join(f"{v:.6f}" for v in xy)}" fovy="{cam.fovy}"/>'
+        )
+    pos, rot = camera_pose(cam)
+    xy = np.concatenate([rot[:, 0], rot[:, 1]])
+    attrs = (
+        f'name="{CAMERA_NAME}" pos="{" ".join(f"{v:.9g}" for v in pos)}" '
+        f'xyaxes="{" ".join(f"{v:.9f}" for v in xy)}"'
+    )
+    if cam.fx is None:
+        return f'<camera {attrs} fovy="{cam.fovy}"/>'
+    fx, fy, cx, cy = cam.intrinsics()
+    w, h = cam.width, cam.height
+    # MuJoCo's principal offset moves the image content the other way (measured): u = w/2 -
+    # px + fx X/Z, so px = w/2 - cx, py = h/2 - cy. Sensor size is arbitrary (10 um pixels).
+    return (
+        f'<camera {attrs} resolution="{w} {h}" sensorsize="{w * 1e-5:.9g} {h * 1e-5:.9g}" '
+        f'focalpixel="{fx:.9g} {fy:.9g}" principalpixel="{w / 2 - cx:.9g} {h / 2 - cy:.9g}"/>'
+    )
 
 
 @dataclass
@@ -80,7 +300,7 @@ class BuiltScene:
 
     model: mujoco.MjModel
     mesh: TetMesh
-    params: ObjectParams
+    params: ObjectSpec
     surface: np.ndarray
     """Indices of the object's surface vertices."""
     grasp_eq: dict[int, int]
@@ -92,7 +312,7 @@ class BuiltScene:
     table_geom: int
 
 
-def _flexcomp_xml(mesh: TetMesh, params: ObjectParams, sim: SimConfig) -> str:
+def _flexcomp_xml(mesh: TetMesh, params: ObjectSpec, sim: SimConfig) -> str:
     pts = " ".join(f"{v:.7f}" for v in mesh.vertices.ravel())
     els = " ".join(str(int(v)) for v in mesh.tets.ravel())
     pins = " ".join(str(int(i)) for i in mesh.fixed)
@@ -107,7 +327,7 @@ def _flexcomp_xml(mesh: TetMesh, params: ObjectParams, sim: SimConfig) -> str:
 
 
 def build_scene(
-    params: ObjectParams,
+    params: ObjectSpec,
     config: SceneConfig | None = None,
     mesh: TetMesh | None = None,
     edit_spec: Callable[[mujoco.MjSpec], None] | None = None,
@@ -121,7 +341,7 @@ def build_scene(
     cfg = config or SceneConfig()
     sim, cam = cfg.sim, cfg.camera
     mesh = build_mesh(params) if mesh is None else mesh
-    xy = look_at_xyaxes(np.array(cam.position), np.array(cam.target))
+    cam.validate()
     g = " ".join(str(v) for v in sim.gravity)
     xml = f"""
 <mujoco model="deformernet">
@@ -138,8 +358,7 @@ def build_scene(
     <light pos="0.3 -0.3 1.0" dir="-0.3 0.3 -1" diffuse="0.8 0.8 0.8"/>
     <light pos="-0.4 0.4 0.8" dir="0.4 -0.4 -1" diffuse="0.3 0.3 0.3" castshadow="false"/>
     <geom name="table" type="plane" size="0.6 0.6 0.01" material="table" friction="{sim.friction}"/>
-    <camera name="{CAMERA_NAME}" pos="{" ".join(map(str, cam.position))}"
-            xyaxes="{" ".join(f"{v:.6f}" for v in xy)}" fovy="{cam.fovy}"/>
+    {_camera_xml(cam)}
     <body name="{TOOL_BODY}" mocap="true" pos="0 0 0.3">
       <geom name="tool_shaft" type="capsule" fromto="0 0 0.012 0 0 0.35" size="0.0042"
             rgba="0.25 0.25 0.28 1" contype="0" conaffinity="0"/>

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import importlib
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -14,7 +15,7 @@ import numpy as np
 from deformernet.geometry import resample_cloud
 from deformernet.geometry.validation import check_vector
 from deformernet.sim.camera import DepthCamera
-from deformernet.sim.objects import ObjectParams
+from deformernet.sim.objects import ObjectSpec
 from deformernet.sim.robot import PSM, PSMConfig, ResolvedRateController
 from deformernet.sim.scene import BuiltScene, SceneConfig, build_scene
 
@@ -42,6 +43,13 @@ class WorldConfig:
     move_time_limit: float = 3.0
     hold_time: float = 0.5
     """Time the tool holds still after reaching a target, so the object settles."""
+    hold_until_still: bool = False
+    """End the hold early once no vertex moves faster than `settle_speed` (checked every 10
+    steps, `hold_time` stays the longest hold); False holds the full `hold_time` (legacy)."""
+    control_period: float | None = None
+    """Resolved-rate update period (s, a multiple of the physics step); between updates the tool
+    moves on the commanded joint velocity, interpolated per step. None updates at every physics
+    step (legacy)."""
     max_vertex_speed: float = 20.0
     """Any vertex faster than this (m/s) is treated as a diverged simulation."""
     cloud_points: int = 1024
@@ -54,8 +62,6 @@ class WorldConfig:
 
 @dataclass
 class Observation:
-    cloud: np.ndarray
-    """Object-only partial-view cloud, FPS'd to `cloud_points` (float32, world frame)."""
     organized: np.ndarray
     """H x W x 3 world coordinates, zero off the object."""
     mask: np.ndarray
@@ -65,6 +71,21 @@ class Observation:
     """True positions of every surface vertex of the object mesh."""
     raw_cloud: np.ndarray
     """Every object pixel's point before sampling."""
+    cloud_points: int = 1024
+    _raw: np.ndarray | None = field(default=None, repr=False, compare=False)
+    _cloud: np.ndarray | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def cloud(self) -> np.ndarray:
+        """Object-only partial-view cloud, FPS'd to `cloud_points` (float32, world frame).
+
+        Sampled on first use (from the float64 pixels): callers that only need `raw_cloud`,
+        like the servo loop whose policy resamples it itself, skip the FPS.
+        """
+        if self._cloud is None:
+            raw = self.raw_cloud if self._raw is None else self._raw
+            self._cloud = resample_cloud(raw, self.cloud_points)
+        return self._cloud
 
 
 @dataclass
@@ -75,7 +96,7 @@ class MoveResult:
     checkpoints: list[dict]
 
 
-def resolve_scene_builder(name: str | None) -> Callable[[ObjectParams, SceneConfig], BuiltScene]:
+def resolve_scene_builder(name: str | None) -> Callable[[ObjectSpec, SceneConfig], BuiltScene]:
     """The scene-building function named by `WorldConfig.scene_builder` ('module:function')."""
     if name is None:
         return build_scene
@@ -93,6 +114,9 @@ class SimWorld:
 
     def __init__(self, config: WorldConfig | None = None) -> None:
         self.config = config or WorldConfig()
+        cp = self.config.control_period
+        if cp is not None and not (isinstance(cp, int | float) and math.isfinite(cp) and cp > 0):
+            raise ValueError(f"control_period: must be positive seconds or None, got {cp!r}")
         self.psm = PSM(self.config.robot)
         self.controller = ResolvedRateController(self.psm)
         self.scene: BuiltScene | None = None
@@ -104,17 +128,30 @@ class SimWorld:
         self.seed = 0
         self.timing = {"controller_s": 0.0, "physics_s": 0.0}
         """Accumulated wall time of the controller and of physics steps (for benchmarks)."""
+        self._placed_q: np.ndarray | None = None
+        """Joints the mocap tool was last placed for (a step that leaves q unchanged skips it)."""
+        self._plan: list[np.ndarray] = []
+        """Joint positions of the remaining physics steps of the current control period."""
+        self._plan_target: np.ndarray | None = None
+        self._rot_buf = np.empty(9)
+        self._quat_buf = np.empty(4)
 
     # -- lifecycle ------------------------------------------------------------------------------
-    def reset(self, params: ObjectParams, seed: int = 0) -> Observation:
-        """Build the scene for `params`, park the tool, and let the object settle under gravity."""
-        if not isinstance(params, ObjectParams):
-            raise TypeError(f"params: expected ObjectParams, got {type(params).__name__}")
+    def reset(self, params: ObjectSpec, seed: int = 0) -> Observation:
+        """Build the scene for `params`, park the tool, and let the object settle under gravity.
+
+        With camera jitter configured, the camera pose is perturbed from `seed` (per episode).
+        """
+        if not isinstance(params, ObjectSpec):
+            raise TypeError(
+                f"params: expected ObjectSpec (or ObjectParams), got {type(params).__name__}"
+            )
         params.validate()
         self.close()
         self.seed = int(seed)
         self.scene = resolve_scene_builder(self.config.scene_builder)(params, self.config.scene)
         self.data = mujoco.MjData(self.scene.model)
+        self._jitter_camera()
         self.camera = DepthCamera(self.scene, self.config.scene.camera, seed=self.seed)
         self.grasped = []
         self.grasp_point = None
@@ -124,6 +161,22 @@ class SimWorld:
         mujoco.mj_forward(self.scene.model, self.data)
         self.settle(self.config.settle_time)
         return self.observe()
+
+    def _jitter_camera(self) -> None:
+        """Per-episode camera pose noise (`CameraConfig.jitter_mm` / `jitter_deg`), seeded."""
+        cam = self.config.scene.camera
+        if not cam.jitter_mm and not cam.jitter_deg:
+            return
+        m, cid = self.scene.model, self.scene.camera_id
+        rng = np.random.default_rng(np.random.SeedSequence(self.seed, spawn_key=(0xCA3,)))
+        m.cam_pos[cid] += rng.uniform(-1.0, 1.0, 3) * (cam.jitter_mm or 0.0) / 1000.0
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        angle = np.deg2rad(rng.uniform(-1.0, 1.0) * (cam.jitter_deg or 0.0))
+        dq = np.concatenate([[np.cos(angle / 2)], np.sin(angle / 2) * axis])
+        q = np.empty(4)
+        mujoco.mju_mulQuat(q, dq, m.cam_quat[cid].copy())  # rotate about a world axis
+        m.cam_quat[cid] = q
 
     def _park_tool(self) -> None:
         """Start the tool high above the free end, out of the object."""
@@ -196,6 +249,11 @@ class SimWorld:
     def _place_tool(self) -> None:
         """Put the mocap tool at the PSM tip, its z-axis along the shaft (away from the RCM)."""
         m, d = self._require()
+        self._placed_q = self.q.copy()
+        self._plan = []
+        if not self.psm.config.legacy_kinematics:
+            self._place_tool_closed_form(d)
+            return
         tip = self.psm.forward(self.q)
         mid = self.scene.tool_mocap
         d.mocap_pos[mid] = tip[:3, 3]
@@ -213,6 +271,28 @@ class SimWorld:
         quat = np.empty(4)
         mujoco.mju_mat2Quat(quat, rot.ravel())
         d.mocap_quat[mid] = quat
+
+    def _place_tool_closed_form(self, d: mujoco.MjData) -> None:
+        """`_place_tool`'s pose from the closed-form tip, in scalar maths (runs every step)."""
+        psm = self.psm
+        tx, ty, tz = psm.base_to_world(psm.tip_and_jacobian_base(self.q)[0])
+        mid = self.scene.tool_mocap
+        d.mocap_pos[mid] = (tx, ty, tz)
+        ox, oy, oz = psm._origin
+        ax, ay, az = tx - ox, ty - oy, tz - oz
+        n = math.sqrt(ax * ax + ay * ay + az * az) + 1e-12
+        zx, zy, zz = -ax / n, -ay / n, -az / n
+        # x = (0, 1, 0) x z, or (1, 0, 0) x z when the shaft is vertical in y.
+        xx, xy, xz = zz, 0.0, -zx
+        if math.sqrt(xx * xx + xz * xz) < 1e-6:
+            xx, xy, xz = 0.0, -zz, zy
+        nx = math.sqrt(xx * xx + xy * xy + xz * xz)
+        xx, xy, xz = xx / nx, xy / nx, xz / nx
+        yx, yy, yz = zy * xz - zz * xy, zz * xx - zx * xz, zx * xy - zy * xx
+        rot = self._rot_buf
+        rot[:] = (xx, yx, zx, xy, yy, zy, xz, yz, zz)
+        mujoco.mju_mat2Quat(self._quat_buf, rot)
+        d.mocap_quat[mid] = self._quat_buf
 
     def grasp(self, point: np.ndarray) -> list[int]:
         """Move the tool to `point` and hold every surface vertex within the grasp radius."""
@@ -321,13 +401,39 @@ class SimWorld:
         m, d = self._require()
         t0 = time.perf_counter()
         if target is not None:
-            self.q = self.controller.step(self.q, target, m.opt.timestep)
-            self._place_tool()
+            if self.config.control_period is None:
+                self.q = self.controller.step(self.q, target, m.opt.timestep)
+            else:
+                self.q = self._planned_step(target, m.opt.timestep)
+            if self._placed_q is None or self.q.tolist() != self._placed_q.tolist():
+                plan = self._plan
+                self._place_tool()  # (clears the plan: restore it)
+                self._plan = plan
         t1 = time.perf_counter()
         mujoco.mj_step(m, d)
         self._check_divergence()
         self.timing["controller_s"] += t1 - t0
         self.timing["physics_s"] += time.perf_counter() - t1
+
+    def _planned_step(self, target: np.ndarray, dt: float) -> np.ndarray:
+        """Joints for the next physics step at the control rate: one controller update per
+        `control_period`, whose joint velocity is held (clipped to the limits) until the next."""
+        target = np.asarray(target, dtype=np.float64)
+        if (
+            not self._plan
+            or self._plan_target is None
+            or not np.array_equal(target, self._plan_target)
+        ):
+            n = max(1, int(round(float(self.config.control_period) / dt)))
+            qdot = self.controller.joint_velocity(self.q, target)
+            if not qdot.any():
+                self._plan = []
+                return self.q
+            steps = np.arange(1, n + 1, dtype=np.float64)[:, None] * dt
+            plan = np.clip(self.q + steps * qdot, self.psm.lower, self.psm.upper)
+            self._plan = list(plan[::-1])
+            self._plan_target = target.copy()
+        return self._plan.pop()
 
     def _check_divergence(self) -> None:
         m, d = self.scene.model, self.data
@@ -414,8 +520,13 @@ class SimWorld:
         if hold and self.config.hold_time > 0:
             hold_target = self.tool_position()
             t1 = d.time
+            still = self.config.settle_speed
+            n = 0
             while d.time - t1 < self.config.hold_time:
                 self.step(hold_target)
+                n += 1
+                if self.config.hold_until_still and n % 10 == 0 and np.abs(d.qvel).max() < still:
+                    break
         return MoveResult(reached, float(d.time - t0), target - self.tool_position(), checkpoints)
 
     # -- sensing --------------------------------------------------------------------------------
@@ -440,15 +551,15 @@ class SimWorld:
             raise RuntimeError(
                 f"camera sees only {raw.shape[0]} object points; check the camera pose"
             )
-        cloud = resample_cloud(raw, self.config.cloud_points)
         return Observation(
-            cloud=cloud,
             organized=frame.points.astype(np.float32),
             mask=frame.mask,
             tool_position=self.tool_position(),
             joint_positions=self.q.copy(),
             surface_vertices=self.surface_positions(),
             raw_cloud=raw.astype(np.float32),
+            cloud_points=self.config.cloud_points,
+            _raw=raw,
         )
 
     def project_to_image(self, points: np.ndarray) -> np.ndarray:

@@ -37,6 +37,49 @@ CONFIG_FILE = "config.json"
 OPTIMIZER_FILE = "optimizer.safetensors"
 STATE_FILE = "training_state.json"
 
+ROLES: dict[str, str] = {
+    "deformernet": "a DeformerNet shape-servo model (`deformernet train`)",
+    "mp_regressor": "a manipulation-point regressor (`deformernet train-mp-regressor`)",
+    "keypoints": "a keypoint network (`deformernet train-keypoints`)",
+    "fpfh": "an FPFH + MLP baseline (`deformernet train-fpfh`)",
+    "rl": "a PPO + HER baseline (`deformernet train-rl`)",
+}
+"""What a checkpoint folder is for: config.json's `role`, checked by every loader."""
+
+FORMAT_ROLES: dict[str, str] = {
+    "deformernet-keypoints": "keypoints",
+    "deformernet-fpfh-mlp": "fpfh",
+    "deformernet-ppo-her": "rl",
+}
+_LEGACY_ROLES = {"manipulation-point-regressor": "mp_regressor", "displacement": "deformernet"}
+
+
+def folder_role(config: Mapping[str, Any]) -> str | None:
+    """A checkpoint config's role: its `role` field, or for folders written before the field
+    existed, inferred from the format tag (a DeformerNet checkpoint without one: 'deformernet')."""
+    role = config.get("role")
+    if isinstance(role, str) and role:
+        return _LEGACY_ROLES.get(role, role)
+    fmt = config.get("format")
+    if fmt == FORMAT:
+        return "deformernet"
+    return FORMAT_ROLES.get(fmt) if isinstance(fmt, str) else None
+
+
+def check_role(config: Mapping[str, Any], expected: str, where: str | os.PathLike[str]) -> None:
+    """Raise ValueError naming both roles when a folder made for one job is given to another.
+
+    A config with no role at all (not a folder this package writes) passes: the caller's format
+    check names what is wrong with it."""
+    role = folder_role(config)
+    if role == expected or role is None:
+        return
+    what = ROLES.get(role, "not a role this package knows")
+    raise ValueError(
+        f"{where}: this folder's role is {role!r} ({what}), but a {expected!r} folder "
+        f"({ROLES[expected]}) is needed here"
+    )
+
 
 def _save_tensors(path: Path, tensors: Mapping[str, torch.Tensor], meta: dict[str, str]) -> None:
     save_file(
@@ -105,7 +148,7 @@ def load_init_model(source: str | os.PathLike[str]) -> DeformerNet:
     text = str(source)
     if text.startswith("shipped:"):
         text = str(assets_dir() / "models" / text.removeprefix("shipped:"))
-    model, _ = load_checkpoint(resolve_run_dir(text))
+    model, _ = load_checkpoint(resolve_run_dir(text), role=None)
     return model
 
 
@@ -144,6 +187,9 @@ def save_checkpoint(
             "dtype": str(dtype).removeprefix("torch."),
             **dict(info or {}),
         }
+        config["role"] = folder_role(config) or "deformernet"
+        if config["role"] not in ROLES:
+            raise ValueError(f"{target}: unknown checkpoint role {config['role']!r}")
         atomic_write_text(tmp / CONFIG_FILE, json.dumps(to_dict(config), indent=2) + "\n")
         if optimizer is not None:
             tensors, opt_meta = _optimizer_to_safetensors(optimizer)
@@ -161,11 +207,14 @@ def save_checkpoint(
     return target
 
 
-def read_checkpoint_config(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """config.json of a checkpoint, checked to be ours (a clear error names the file if not)."""
+def read_checkpoint_config(path: str | os.PathLike[str], role: str | None = None) -> dict[str, Any]:
+    """config.json of a checkpoint, checked to be ours (a clear error names the file if not);
+    a keypoint, FPFH or RL folder is named by its role (and `role`, the one wanted)."""
     directory = resolve_checkpoint_dir(path)
     cfg_path = directory / CONFIG_FILE
     config = load_json(cfg_path)
+    if isinstance(config, dict) and config.get("format") != FORMAT:
+        check_role(config, role or "deformernet", directory)
     if not isinstance(config, dict) or config.get("format") != FORMAT:
         raise ValueError(f"{cfg_path}: not a DeformerNet checkpoint config (no format '{FORMAT}')")
     if int(config.get("format_version", -1)) > FORMAT_VERSION:
@@ -177,14 +226,20 @@ def read_checkpoint_config(path: str | os.PathLike[str]) -> dict[str, Any]:
 
 
 def load_checkpoint(
-    path: str | os.PathLike[str], device: str | torch.device = "cpu"
+    path: str | os.PathLike[str],
+    device: str | torch.device = "cpu",
+    role: str | None = "deformernet",
 ) -> tuple[DeformerNet, dict[str, Any]]:
     """Rebuild the model from config.json and load its weights (cast to float32).
 
-    Truncated, foreign or mismatched files raise ValueError naming the file.
+    Truncated, foreign or mismatched files raise ValueError naming the file; a folder whose
+    role is not `role` (e.g. a manipulation-point regressor given as a servo model) too.
+    `role=None` accepts both DeformerNet-architecture roles (export, fine-tuning).
     """
     directory = resolve_checkpoint_dir(path)
-    config = read_checkpoint_config(directory)
+    config = read_checkpoint_config(directory, role)
+    if role is not None:
+        check_role(config, role, directory)
     try:
         arch = from_dict(DeformerNetConfig, config["architecture"])
     except (KeyError, TypeError, ValueError) as exc:
@@ -221,7 +276,7 @@ def export_checkpoint(
 
     For shipping: float16 halves the file; `load_checkpoint` casts it back to float32.
     """
-    model, config = load_checkpoint(src)
+    model, config = load_checkpoint(src, role=None)
     skip = {"format", "format_version", "model", "architecture", "parameters", "dtype"}
     info = {k: v for k, v in config.items() if k not in skip}
     info["exported_from"] = str(resolve_checkpoint_dir(src))
@@ -274,8 +329,12 @@ def load_training_state(
 
 __all__ = [
     "CONFIG_FILE",
+    "ROLES",
+    "check_role",
     "export_checkpoint",
+    "folder_role",
     "FORMAT",
+    "FORMAT_ROLES",
     "FORMAT_VERSION",
     "MODEL_FILE",
     "load_checkpoint",

@@ -37,7 +37,11 @@ class TrainConfig:
     device: str = "cpu"
     """`cpu`, `cuda` or `cuda:N`; under torchrun `cuda` means each process's local GPU"""
     bf16: bool = False
-    """bfloat16 autocast for the forward pass (CPU or GPU); slower than fp32 on our test CPU"""
+    """bfloat16 autocast for the forward pass (CPU or GPU); on a CPU without native bf16
+    (AVX512-BF16/AMX, see `lscpu`) it is emulated, slower than fp32, and the run warns so"""
+    compile: bool = False
+    """torch.compile (inductor) the encoder layers: faster steps after a one-off compile of
+    about a minute per input shape on 2 cores; without a C++ compiler it warns and runs eagerly"""
     micro_batch: int | None = None
     """pairs per forward/backward chunk (gradients are accumulated, so the update is the same);
     default: 8 on the CPU (measured fastest of 2/4/8/16/32 there, and it bounds activation

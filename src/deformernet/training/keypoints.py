@@ -51,7 +51,7 @@ from deformernet.models.keypoints import (
     normalisation_from_images,
     sample_at,
 )
-from deformernet.training.checkpoint import resolve_run_dir
+from deformernet.training.checkpoint import check_role, resolve_run_dir
 
 FORMAT = "deformernet-keypoints"
 FORMAT_VERSION = 1
@@ -156,6 +156,7 @@ def save_keypoint_checkpoint(
             "architecture": to_dict(model.cfg),
             "parameters": model.num_parameters,
             **dict(info or {}),
+            "role": "keypoints",
         }
         atomic_write_text(tmp / CONFIG_FILE, json.dumps(to_dict(config), indent=2) + "\n")
         for f in tmp.iterdir():
@@ -178,6 +179,8 @@ def load_keypoint_model(
     directory = resolve_run_dir(path)
     cfg_path = directory / CONFIG_FILE
     config = load_json(cfg_path)
+    if isinstance(config, dict):
+        check_role(config, "keypoints", directory)
     if not isinstance(config, dict) or config.get("format") != FORMAT:
         raise ValueError(f"{cfg_path}: not a keypoint-model config (no format '{FORMAT}')")
     try:

@@ -111,6 +111,15 @@ def tune_malloc() -> bool:
     return ok
 
 
+def cpu_has_native_bf16() -> bool:
+    """Whether this CPU computes bfloat16 natively (AVX512-BF16 or AMX); Linux /proc only."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return True  # cannot tell: let the user decide
+    return any(f in flags for f in ("avx512_bf16", "amx_bf16"))
+
+
 def _open_data(cfg: TrainConfig) -> tuple[Dataset, Dataset, dict[str, Any]]:
     """The train/val split: `synthetic:N` (smoke tests) or a dataset folder via deformernet.data."""
     if cfg.data.startswith("synthetic:"):
@@ -344,6 +353,15 @@ def _run(cfg: TrainConfig, ctx: _Dist) -> Path:
         global_step = int(state["global_step"])
         best = dict(state.get("best", {}))
     model.to(ctx.device)
+    if cfg.bf16 and ctx.device.type == "cpu" and not cpu_has_native_bf16() and ctx.main:
+        print(
+            "deformernet train: warning: bf16 on a CPU without native bfloat16 (no avx512_bf16 "
+            "or amx_bf16 in /proc/cpuinfo) is emulated and slower than float32"
+        )
+    if cfg.compile:
+        reason = model.enable_compile()
+        if reason is not None and ctx.main:
+            print(f"deformernet train: compile unavailable, training eagerly: {reason}")
     for group_state in optimizer.state.values():  # moments follow the model's device
         for k, v in group_state.items():
             if isinstance(v, torch.Tensor) and k != "step":
