@@ -1,3 +1,4 @@
+import importlib
 import json
 import subprocess
 import sys
@@ -6,7 +7,7 @@ import time
 import numpy as np
 import pytest
 
-from deformernet.cli import main
+from deformernet.cli import COMMANDS, config_class, main
 from deformernet.evaluation.video import check_animation_path, write_animation
 
 
@@ -168,3 +169,66 @@ def test_help_of_these_commands_loads_no_heavy_library(module):
     code = f"import sys, {module}; print(sorted(set(sys.modules) & {heavy}))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+# -- --help from the config class alone ---------------------------------------------------------
+LIGHT_HELP = [name for name, cmd in COMMANDS.items() if cmd.config is not None]
+
+
+def _help_text(call, capsys) -> str:
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as stop:
+        call()
+    assert stop.value.code == 0
+    return capsys.readouterr().out
+
+
+def test_the_torch_commands_have_light_help():
+    assert {"train", "train-rl", "train-fpfh", "evaluate mp", "data show"} <= set(LIGHT_HELP)
+
+
+@pytest.mark.parametrize("name", LIGHT_HELP)
+def test_light_help_is_the_commands_own_help(name, capsys):
+    """The CLI's --help (config class only) is byte for byte what the command's main prints."""
+    cmd = COMMANDS[name]
+    cls = config_class(name)
+    light = _help_text(lambda: main([*name.split(), "--help"]), capsys)
+    module = importlib.import_module(cmd.module)
+    assert getattr(module, cls.__name__) is cls  # the old name still imports, the same class
+    own = _help_text(lambda: getattr(module, cmd.func)(["--help"]), capsys)
+    assert light == own
+    assert light.startswith(f"usage: deformernet {name} ")
+    assert cls.__doc__.splitlines()[0] in light
+
+
+def test_light_help_loads_no_heavy_library():
+    """`deformernet CMD --help` of the torch-backed commands imports neither torch nor open3d,
+    scipy or matplotlib, and not the module that runs the command."""
+    code = (
+        "import contextlib, io, sys\n"
+        "from deformernet.cli import COMMANDS, main\n"
+        "for name in COMMANDS:\n"
+        "    if COMMANDS[name].config is not None:\n"
+        "        with contextlib.redirect_stdout(io.StringIO()):\n"
+        "            try:\n"
+        "                main([*name.split(), '--help'])\n"
+        "            except SystemExit:\n"
+        "                pass\n"
+        "heavy = {'torch', 'open3d', 'scipy', 'matplotlib'}\n"
+        "heavy |= {COMMANDS[n].module for n in COMMANDS if COMMANDS[n].config is not None}\n"
+        "print(sorted(set(sys.modules) & heavy))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+
+
+def test_top_level_help_imports_no_command():
+    code = (
+        "import contextlib, io, sys\n"
+        "from deformernet.cli import main\n"
+        "with contextlib.redirect_stdout(io.StringIO()):\n"
+        "    assert main(['--help']) == 0\n"
+        "print(sorted(m for m in sys.modules if m.startswith(('deformernet.', 'tyro', 'numpy'))))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "['deformernet.cli']"

@@ -1,127 +1,158 @@
 """The `deformernet` command: one subcommand per stage, each generated from its config dataclass.
 
 Subcommands are imported lazily so that `deformernet --help` is instant and a stage's heavy
-dependencies load only when it runs.
+dependencies load only when it runs. A command whose config dataclass lives in a light module
+names it (`Command.config`): its `--help` is printed from that class alone, the very parser the
+command's `main` builds (`deformernet.config.parse_command`), without importing the code that
+runs the command (torch, open3d, matplotlib).
 """
 
 from __future__ import annotations
 
 import importlib
 import sys
+from typing import NamedTuple
 
-# name -> (module, function, one-line help)
-COMMANDS: dict[str, tuple[str, str, str]] = {
-    "demo": (
+
+class Command(NamedTuple):
+    """One subcommand: where its entry point is, its one-line help and its config class."""
+
+    module: str
+    func: str
+    """called with the remaining arguments"""
+    help: str
+    config: str | None = None
+    """`module:Class` of the config dataclass `func` parses with `parse_command`, in a module
+    that does not import the command's heavy dependencies; None: `--help` imports `module`"""
+
+
+COMMANDS: dict[str, Command] = {
+    "demo": Command(
         "deformernet.evaluation.demo",
         "main",
         "the main job: servo an object to unseen goal shapes with a shipped model",
     ),
-    "show-object": (
+    "show-object": Command(
         "deformernet.evaluation.show_object",
         "main",
         "render an object: RGB view, depth image and extracted cloud (PNG)",
     ),
-    "generate": (
+    "generate": Command(
         "deformernet.data.generate",
         "main_generate",
         "record random manipulation trajectories as a training dataset (resumable, parallel)",
     ),
-    "data show": (
+    "data show": Command(
         "deformernet.data.show",
         "main_data_show",
         "picture of a few training pairs and a histogram of label magnitudes (PNG)",
+        "deformernet.data.config:ShowConfig",
     ),
-    "train": (
+    "train": Command(
         "deformernet.training.train",
         "main_train",
         "train DeformerNet on a generated dataset (CPU, GPU, torchrun); safetensors checkpoints",
+        "deformernet.training.config:TrainConfig",
     ),
-    "evaluate model": (
+    "evaluate model": Command(
         "deformernet.evaluation.model_error",
         "main",
         "a checkpoint's displacement error on held-out data vs predicting the mean",
+        "deformernet.evaluation.config:ModelErrorConfig",
     ),
-    "train-keypoints": (
+    "train-keypoints": Command(
         "deformernet.training.keypoints",
         "main",
         "train the Transporter keypoint network (manipulation-point selection)",
+        "deformernet.training.config:KeypointTrainConfig",
     ),
-    "train-mp-regressor": (
+    "train-mp-regressor": Command(
         "deformernet.training.mp_regressor",
         "main",
         "train the (initial, goal) -> manipulation point regressor baseline",
+        "deformernet.training.config:MPRegressorTrainConfig",
     ),
-    "select-mp": (
+    "train-mp-predictor": Command(
+        "deformernet.training.mp_predictor",
+        "main",
+        "train the dense manipulation-point predictor (a score per initial point, given the goal)",
+        "deformernet.training.config:MPPredictorTrainConfig",
+    ),
+    "select-mp": Command(
         "deformernet.evaluation.manipulation_point",
         "main_select",
         "where to grasp, from an initial and a goal cloud file (JSON + PNG)",
+        "deformernet.evaluation.config:SelectMPConfig",
     ),
-    "evaluate mp": (
+    "evaluate mp": Command(
         "deformernet.evaluation.manipulation_point",
         "main_evaluate",
         "oracle vs keypoint vs regression vs random grasp selection on the same goals",
+        "deformernet.evaluation.config:MPEvalConfig",
     ),
-    "train-fpfh": (
+    "train-fpfh": Command(
         "deformernet.baselines.fpfh",
         "main_train_fpfh",
         "train the Hu et al. 2019 FPFH + PCA + MLP baseline on a DeformerNet dataset",
+        "deformernet.baselines.config:FpfhTrainConfig",
     ),
-    "train-rl": (
+    "train-rl": Command(
         "deformernet.baselines.rl",
         "main_train_rl",
         "train the PPO + hindsight-relabelling baseline (DeformerNet-encoder actor/critic)",
+        "deformernet.baselines.config:TrainRLConfig",
     ),
-    "evaluate baselines": (
+    "evaluate baselines": Command(
         "deformernet.baselines.evaluate",
         "main",
         "DeformerNet vs RRT vs PPO+HER vs FPFH on the same goals: success vs tolerance, compute",
     ),
-    "evaluate generalization": (
+    "evaluate generalization": Command(
         "deformernet.evaluation.generalization",
         "main",
         "servo to unseen goals inside/outside the training range; results, box plot, curve",
     ),
-    "servo": (
+    "servo": Command(
         "deformernet.evaluation.realworld",
         "main_servo",
         "servo to a goal cloud file: simulator (--robot sim) or your arm (--robot module:Class)",
     ),
-    "predict": (
+    "predict": Command(
         "deformernet.evaluation.realworld",
         "main_predict",
         "one tool displacement from a current and a goal cloud file, printed as JSON",
     ),
-    "calibrate": (
+    "calibrate": Command(
         "deformernet.robots.calibration",
         "main_calibrate",
         "camera-to-robot transform from tool-tip pairs + the table plane -> calibration JSON",
     ),
-    "capture": (
+    "capture": Command(
         "deformernet.robots.cameras",
         "main_capture",
         "one scene cloud from a Kinect/RealSense/recording (robot frame): a goal or a table",
     ),
-    "evaluate robustness": (
+    "evaluate robustness": Command(
         "deformernet.evaluation.robustness",
         "main",
         "success and final Chamfer vs simulated depth-sensor noise (noisy vs clean goals)",
     ),
-    "export-model": (
+    "export-model": Command(
         "deformernet.evaluation.export_model",
         "main",
         "ship a trained run (float16) as a package asset with its model card",
     ),
-    "retract": (
+    "retract": Command(
         "deformernet.evaluation.retraction",
         "main_retract",
         "retract the tissue past a plane over the kidney; GIF/MP4 with the plane drawn",
     ),
-    "evaluate retraction": (
+    "evaluate retraction": Command(
         "deformernet.evaluation.retraction",
         "main_evaluate",
         "surgical retraction on random planes: success, tissue beyond, kidney exposure",
     ),
-    "servo-video": (
+    "servo-video": Command(
         "deformernet.evaluation.video",
         "main",
         "GIF/MP4 of one servo episode with the goal cloud in red over the camera view",
@@ -133,8 +164,8 @@ def usage() -> str:
     lines = ["usage: deformernet COMMAND [options]   (deformernet COMMAND --help for options)", ""]
     lines.append("commands:")
     width = max(len(k) for k in COMMANDS)
-    for name, (_, _, help_) in COMMANDS.items():
-        lines.append(f"  {name.ljust(width)}  {help_}")
+    for name, cmd in COMMANDS.items():
+        lines.append(f"  {name.ljust(width)}  {cmd.help}")
     return "\n".join(lines)
 
 
@@ -143,7 +174,7 @@ def _group_usage(group: str) -> str:
     subs = {k: v for k, v in COMMANDS.items() if k.startswith(group + " ")}
     width = max(len(k) for k in subs)
     lines = [f"usage: deformernet {group} SUBCOMMAND [options]", "", f"{group} subcommands:"]
-    lines += [f"  {k.ljust(width)}  {h}" for k, (_, _, h) in subs.items()]
+    lines += [f"  {k.ljust(width)}  {cmd.help}" for k, cmd in subs.items()]
     return "\n".join(lines)
 
 
@@ -173,12 +204,14 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         print(f"deformernet: unknown command {name!r}\n\n{usage()}", file=sys.stderr)
         return 2
-    module, func, _ = COMMANDS[name]
+    cmd = COMMANDS[name]
     prog = f"deformernet {name}"
     saved = sys.argv[0]
     sys.argv[0] = prog  # argparse/tyro name the program after argv[0] in usage lines
     try:
-        getattr(importlib.import_module(module), func)(rest)
+        if cmd.config is not None and _asks_help(rest):
+            command_help(name, rest)  # prints the help and exits, as the command's main would
+        getattr(importlib.import_module(cmd.module), cmd.func)(rest)
     except (ValueError, OSError, RuntimeError) as exc:
         # OSError covers FileNotFoundError, FileExistsError, PermissionError, disk full ...
         print(f"{prog}: error: {_one_line(exc)}", file=sys.stderr)
@@ -192,6 +225,30 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         sys.argv[0] = saved
     return 0
+
+
+def _asks_help(argv: list[str]) -> bool:
+    """Whether -h/--help is among the options (not after a `--`)."""
+    options = argv[: argv.index("--")] if "--" in argv else argv
+    return "-h" in options or "--help" in options
+
+
+def config_class(name: str) -> type:
+    """The config dataclass of command `name`, imported from its (light) module."""
+    spec = COMMANDS[name].config
+    if spec is None:
+        raise KeyError(f"{name}: its config class is not listed (it is parsed by its module)")
+    module, _, cls = spec.partition(":")
+    return getattr(importlib.import_module(module), cls)
+
+
+def command_help(name: str, argv: list[str]) -> None:
+    """Parse `argv` for command `name` from its config class alone: with --help, tyro prints
+    the help and exits (SystemExit 0) exactly as the command's own main does, since both go
+    through `parse_command` with the same class and name."""
+    from deformernet.config import parse_command  # on use: `deformernet --help` stays instant
+
+    parse_command(config_class(name), argv, name)
 
 
 _RESUME_HINT = {

@@ -1,8 +1,10 @@
 """Typed dataclass configs: JSON round-trip and the resolved-config file every run folder keeps.
 
-Each stage defines its own config dataclass next to its code (e.g. `sim.objects.ObjectParams`,
-`training.config.TrainConfig`); the CLI is generated from those dataclasses with tyro. This module
-holds only the shared machinery, so configs stay the single source of truth.
+Each stage defines its own config dataclass next to its code (e.g. `sim.objects.ObjectParams`);
+where that code needs torch, the config lives in a torch-free `config` module of its package
+(`models.config`, `training.config`, `evaluation.config`, `baselines.config`), so a command's
+`--help` is instant. The CLI is generated from those dataclasses with tyro (`parse_command`).
+This module holds only the shared machinery, so configs stay the single source of truth.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import os
 import tempfile
 import types
 import typing
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -82,6 +85,23 @@ def from_dict(cls: type[T], data: dict[str, Any]) -> T:
         raise ValueError(f"{cls.__name__}: unknown field(s) {sorted(unknown)}")
     kwargs = {k: _build(hints[k], v) for k, v in data.items()}
     return cls(**kwargs)
+
+
+def parse_command(cls: type[T], argv: Sequence[str] | None, name: str) -> T:
+    """Parse `deformernet NAME`'s config dataclass from `argv` (None: sys.argv[1:]) with tyro.
+
+    The one place a command's parser is built: its usage line says `deformernet NAME` and its
+    description is the class docstring, whether the command's own `main` parses (to run it) or
+    the CLI does (for `--help`, without importing the code that runs the command).
+    """
+    import tyro  # ~0.1 s: paid by the commands, not by modules that only need the JSON helpers
+
+    return tyro.cli(
+        cls,
+        args=None if argv is None else list(argv),
+        prog=f"deformernet {name}",
+        description=cls.__doc__,
+    )
 
 
 def fsync_dir(path: str | os.PathLike[str]) -> None:

@@ -27,7 +27,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -37,38 +37,20 @@ from scipy.spatial import cKDTree
 from torch import nn
 
 from deformernet.baselines._io import read_folder, write_folder
-from deformernet.config import atomic_write_text, from_dict, save_resolved_config, to_dict
+from deformernet.baselines.config import FPFH_BINS, DescriptorConfig, FpfhTrainConfig
+from deformernet.config import (
+    atomic_write_text,
+    from_dict,
+    parse_command,
+    save_resolved_config,
+    to_dict,
+)
 from deformernet.geometry import check_cloud, resample_cloud
 
 FORMAT = "deformernet-fpfh-mlp"
-FPFH_BINS = 33
 SUBHIST = 11
 FPFH_TOTAL = 200.0
 """Sum of each 11-bin sub-histogram of one point's FPFH in open3d (weighted part + own SPFH)."""
-
-
-@dataclass(frozen=True)
-class DescriptorConfig:
-    """How the per-point FPFH is computed and aggregated into one vector per cloud.
-
-    Radii suit the ~4-5 mm point spacing of a 1024-point partial view of a box (open3d's usual
-    rule of thumb: normals at ~2x, features at ~5x the spacing).
-    """
-
-    normal_radius: float = 0.01
-    normal_max_nn: int = 30
-    feature_radius: float = 0.025
-    feature_max_nn: int = 100
-    value_bins: int = 5
-    """per FPFH bin, a histogram of its value over the points with this many bins"""
-    viewpoint: tuple[float, float, float] = (0.24, -0.27, 0.27)
-    """normals are turned towards this point (the simulated camera's position by default)"""
-    num_points: int = 1024
-    """larger clouds are FPS-resampled to this first (FPFH depends on density)"""
-
-    @property
-    def dim(self) -> int:
-        return FPFH_BINS * (1 + self.value_bins)
 
 
 # -- per-point features -------------------------------------------------------------------------
@@ -341,34 +323,6 @@ def load_fpfh_policy(path: str | Path) -> FpfhPolicy:
 
 
 # -- training -----------------------------------------------------------------------------------
-@dataclass
-class FpfhTrainConfig:
-    """Train the Hu et al. 2019 FPFH baseline on a DeformerNet dataset (same pairs and split)."""
-
-    data: str
-    """dataset folder written by `deformernet generate` (the one DeformerNet trained on), or
-    `synthetic:N` for N generated smoke-test pairs (as `deformernet train`)"""
-    out: Path
-    """run folder: model/ (checkpoint), metrics.json, resolved_config.json"""
-    val_fraction: float = 0.1
-    seed: int = 0
-    """split and initialisation seed (the split matches `deformernet train` with the same seed)"""
-    pca_dim: int = 30
-    hidden: tuple[int, ...] = (128, 64)
-    epochs: int = 150
-    batch_size: int = 64
-    lr: float = 1e-3
-    lr_step_epochs: int = 50
-    lr_gamma: float = 0.1
-    label_scale: float = 1000.0
-    """labels (metres) times this for the loss: millimetres, as DeformerNet"""
-    max_pairs: int | None = None
-    """use only the first N training pairs (quick runs); None = all"""
-    descriptor: DescriptorConfig = field(default_factory=DescriptorConfig)
-    threads: int = 1
-    progress: bool = True
-
-
 def _pair_clouds(ds: Any, limit: int | None) -> tuple[list, list, np.ndarray, dict]:
     """(current keys, goal keys, labels, key -> cloud) with clouds read once per stored row."""
     from deformernet.data.dataset import PairDataset
@@ -522,9 +476,7 @@ def _no_history(m: dict[str, Any]) -> dict[str, Any]:
 
 
 def main_train_fpfh(argv: list[str] | None = None) -> None:
-    import tyro
-
-    cfg = tyro.cli(FpfhTrainConfig, args=argv, description=FpfhTrainConfig.__doc__)
+    cfg = parse_command(FpfhTrainConfig, argv, "train-fpfh")
     m = train_fpfh(cfg)
     print(
         f"FPFH baseline: {m['train_pairs']} train / {m['val_pairs']} val pairs, "

@@ -32,7 +32,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -41,30 +41,20 @@ from gymnasium import spaces
 from torch import Tensor, nn
 
 from deformernet.baselines._io import read_folder, write_folder
-from deformernet.baselines.task import BaselineTask
-from deformernet.config import atomic_write_text, from_dict, save_resolved_config, to_dict
+from deformernet.baselines.config import ActorCriticConfig, PPOConfig, TrainRLConfig
+from deformernet.baselines.config import small_encoder as small_encoder  # re-exported
+from deformernet.config import (
+    atomic_write_text,
+    from_dict,
+    parse_command,
+    save_resolved_config,
+    to_dict,
+)
 from deformernet.geometry import chamfer_paper, check_cloud, resample_cloud
 from deformernet.models.deformernet import DeformerNet, DeformerNetConfig
-from deformernet.models.pointconv import CloudGeometry, EncoderConfig, stack_geometry
+from deformernet.models.pointconv import CloudGeometry, stack_geometry
 
 FORMAT = "deformernet-ppo-her"
-
-
-def small_encoder() -> EncoderConfig:
-    """A small DeformerNet encoder (256 points, widths 32/64/128): ~0.37 M parameters per net."""
-    return EncoderConfig(
-        num_points=256, npoints=(128, 32), nsamples=(16, 16), mlps=((32,), (64,), (128,))
-    )
-
-
-@dataclass(frozen=True)
-class ActorCriticConfig:
-    encoder: EncoderConfig = field(default_factory=small_encoder)
-    head: tuple[int, ...] = (64, 32)
-    shared_encoder: bool = False
-    """one encoder for actor and critic (half the compute) instead of two separate nets"""
-    init_log_std: float = -0.7
-    """initial log std of the Gaussian policy, in [-1, 1] action units"""
 
 
 class ActorCritic(nn.Module):
@@ -190,27 +180,6 @@ def gae(
 
 
 # -- training -----------------------------------------------------------------------------------
-@dataclass
-class PPOConfig:
-    total_steps: int = 400
-    """environment steps to train for (relabelled copies do not count: they cost no simulation)"""
-    steps_per_update: int = 200
-    epochs: int = 4
-    minibatch: int = 64
-    lr: float = 3e-4
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    clip: float = 0.2
-    value_coef: float = 0.5
-    entropy_coef: float = 1e-3
-    max_grad_norm: float = 0.5
-    her_copies: int = 1
-    """hindsight copies added per episode (0 = plain PPO)"""
-    success_chamfer_paper: float = 0.2
-    """threshold for relabelled terminations (the env's own for real episodes)"""
-    seed: int = 0
-
-
 @dataclass
 class TrainLog:
     updates: list[dict[str, float]] = field(default_factory=list)
@@ -521,29 +490,6 @@ def rollout_returns(
 
 
 # -- the command ----------------------------------------------------------------------------------
-@dataclass
-class TrainRLConfig:
-    """Train the PPO + hindsight-relabelling baseline (see the README, "Baselines")."""
-
-    out: Path
-    """run folder: model/ (checkpoint), metrics.json, resolved_config.json"""
-    env: Literal["task", "shape-servo"] = "task"
-    """task: the baselines' fixed box and grasp, new goal each episode; shape-servo: the
-    registered deformernet/ShapeServo-v0 (a new object every episode)"""
-    task: BaselineTask = field(default_factory=BaselineTask)
-    episode_steps: int = 20
-    max_action: float = 0.02
-    """per-axis action limit (m)"""
-    reference_data: Path | None = None
-    """if given, train for `multiplier` x the training pairs DeformerNet gets from this dataset
-    (its default split: validation 0.1, seed 0); overrides --ppo.total-steps"""
-    multiplier: float = 10.0
-    ppo: PPOConfig = field(default_factory=PPOConfig)
-    model: ActorCriticConfig = field(default_factory=ActorCriticConfig)
-    threads: int = 1
-    progress: bool = True
-
-
 def _reference_pairs(path: Path) -> int:
     """Training pairs DeformerNet gets from this dataset (`deformernet train`'s default split)."""
     from deformernet.data.dataset import open_pair_datasets
@@ -614,9 +560,7 @@ def train_rl(cfg: TrainRLConfig, env: gym.Env | None = None) -> dict[str, Any]:
 
 
 def main_train_rl(argv: list[str] | None = None) -> None:
-    import tyro
-
-    cfg = tyro.cli(TrainRLConfig, args=argv, description=TrainRLConfig.__doc__)
+    cfg = parse_command(TrainRLConfig, argv, "train-rl")
     m = train_rl(cfg)
     print(
         f"PPO+HER: {m['env_steps']} env steps, {m['episodes']} episodes, {m['seconds']:.0f} s; "

@@ -9,17 +9,16 @@ and grasp with goals from its own seed (the env below), so its test goals are un
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
+from deformernet.baselines.config import BaselineTask
 from deformernet.envs.shape_servo import ShapeServoConfig, ShapeServoEnv
 from deformernet.evaluation.episodes import GoalEpisode
 from deformernet.sim.objects import (
-    ObjectArgs,
-    ObjectOptions,
     ObjectSpec,
     check_shape,
     check_stiffness_class,
@@ -27,21 +26,6 @@ from deformernet.sim.objects import (
     target_offset_range,
 )
 from deformernet.sim.world import SimWorld
-
-
-@dataclass
-class BaselineTask:
-    """Which object and grasp the baselines share."""
-
-    shape: str = "box"
-    stiffness_kpa: int = 5
-    inside: bool = True
-    object_seed: int = 2022
-    """the object and its manipulation point come from this seed (not a training-data seed)"""
-    target_vertices: int = 500
-    """mesh size; 500 matches the documented training data"""
-    obj: ObjectArgs = field(default_factory=ObjectOptions)
-    """`--object`: another family or a mesh file instead of the `shape` primitive"""
 
 
 @dataclass

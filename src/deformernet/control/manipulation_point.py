@@ -1,6 +1,6 @@
 """Where to grasp: choose the manipulation point from the initial and the goal cloud only.
 
-Four methods, one interface (`select(MPInputs) -> MPSelection`):
+Five methods, one interface (`select(MPInputs) -> MPSelection`):
 
 * `KeypointSelector` (the paper's heuristic): detect K Transporter keypoints in the initial and
   the goal organized clouds, match keypoint j to keypoint j, take the M with the largest 3D
@@ -8,6 +8,9 @@ Four methods, one interface (`select(MPInputs) -> MPSelection`):
 * `RegressionSelector`: a DeformerNet-style network (shared PointConv encoder on both clouds,
   head on the feature difference, 3 outputs) regressing the point directly, the original's
   `DeformerNetManiPoint` idea; it predicts the offset from the initial cloud's centroid;
+* `PredictorSelector`: the dense predictor of the later DeformerNet work (arXiv 2305.04449),
+  `models.mp_predictor`: a score for every point of the initial cloud given the goal; the
+  best-scoring graspable point wins;
 * `RandomSelector`: a uniformly random candidate (the floor);
 * `OracleSelector`: the point that generated the goal (simulation only; the ceiling).
 
@@ -37,8 +40,9 @@ from deformernet.models.keypoints import (
     organize_cloud,
 )
 
-METHODS = ("oracle", "keypoint", "regression", "random")
+METHODS = ("oracle", "keypoint", "regression", "predictor", "random")
 REGRESSOR_ROLE = "mp_regressor"
+PREDICTOR_ROLE = "mp_predictor"
 
 
 @dataclass
@@ -280,6 +284,60 @@ class RegressionSelector:
         return MPSelection(point, idx, raw, self.method)
 
 
+class PredictorSelector:
+    """Dense predictor: a logit per point of the (resampled) initial cloud, given the goal.
+
+    Candidate rule: every candidate belongs to its nearest scored point, and only scored points
+    that some candidate belongs to may win (the others, e.g. on the fixed side, are masked). The
+    answer is the winning point's nearest candidate among those that belong to it, so it is
+    always a candidate, exactly as for the other methods.
+    """
+
+    method = "predictor"
+
+    def __init__(self, model: torch.nn.Module) -> None:
+        self.model = model.eval()
+        self.num_points = int(model.cfg.encoder.num_points)
+
+    @torch.no_grad()
+    def scores(
+        self, initial_cloud: np.ndarray, goal_cloud: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(scored points (P, 3): the initial cloud FPS-resampled, float64; their logits (P,))."""
+        a = prepare_cloud(initial_cloud, self.num_points, "initial cloud")
+        b = prepare_cloud(goal_cloud, self.num_points, "goal cloud")
+        dev = next(self.model.parameters()).device
+        logits = self.model(
+            torch.from_numpy(a).unsqueeze(0).to(dev), torch.from_numpy(b).unsqueeze(0).to(dev)
+        )[0]
+        out = logits.double().cpu().numpy()
+        if not np.isfinite(out).all():
+            raise FloatingPointError("predictor output is not finite")
+        return a.astype(np.float64), out
+
+    def select(self, inputs: MPInputs) -> MPSelection:
+        from scipy.spatial import cKDTree
+
+        cand = check_candidates(inputs.candidates)
+        pts, logits = self.scores(inputs.initial_cloud, inputs.goal_cloud)
+        owner = cKDTree(pts).query(cand)[1]  # each candidate's nearest scored point
+        graspable = np.zeros(len(pts), dtype=bool)
+        graspable[owner] = True
+        best = int(np.argmax(np.where(graspable, logits, -np.inf)))
+        mine = np.flatnonzero(owner == best)
+        idx = int(mine[np.argmin(((cand[mine] - pts[best]) ** 2).sum(axis=1))])
+        prob = np.exp(logits - logits.max())
+        prob /= prob.sum()
+        details = {
+            "score": float(logits[best]),
+            "probability": float(prob[best]),
+            "scored_points": int(len(pts)),
+            "graspable_points": int(graspable.sum()),
+            "best_point_unmasked": pts[int(np.argmax(logits))].tolist(),
+        }
+        return MPSelection(cand[idx].copy(), idx, pts[best].copy(), self.method, details)
+
+
 class RandomSelector:
     """A uniformly random candidate; seeded, so a run is reproducible."""
 
@@ -326,6 +384,14 @@ def shipped_regressor_checkpoint(shape: str, stiffness_kpa: int) -> Path | None:
     return shipped_checkpoint(shape, stiffness_kpa, "mp_regressor")
 
 
+def shipped_predictor_checkpoint(shape: str, stiffness_kpa: int) -> Path | None:
+    """The dense predictor shipped for an object type (assets/mp_predictor/<shape>_<k>kpa), if
+    any (none ships yet)."""
+    from deformernet.models.zoo import shipped_checkpoint
+
+    return shipped_checkpoint(shape, stiffness_kpa, "mp_predictor")
+
+
 def load_keypoint_selector(
     path: str | os.PathLike[str], top_m: int | None = None, device: str = "cpu"
 ) -> KeypointSelector:
@@ -348,6 +414,14 @@ def load_regression_selector(
     return RegressionSelector(model, scale)
 
 
+def load_predictor_selector(path: str | os.PathLike[str], device: str = "cpu") -> PredictorSelector:
+    """A PredictorSelector from a `train-mp-predictor` run or checkpoint folder."""
+    from deformernet.training.mp_predictor import load_mp_predictor
+
+    model, _ = load_mp_predictor(path, device)
+    return PredictorSelector(model)
+
+
 ORACLE_NOTE = "oracle: the manipulation point that generated the goal"
 
 
@@ -359,12 +433,14 @@ def resolve_selector(
     regressor_checkpoint: str | os.PathLike[str] | None = None,
     top_m: int | None = None,
     seed: int = 0,
+    predictor_checkpoint: str | os.PathLike[str] | None = None,
 ) -> tuple[Selector | None, str, str]:
     """(selector or None for the oracle, the method used, a one-line note for results files).
 
     `method="auto"`: the keypoint heuristic when a keypoint model is available (the given
     checkpoint, else the one shipped for the object type); else the regressor when one is
-    (given or shipped); otherwise the oracle, and the note says so.
+    (given or shipped); otherwise the oracle, and the note says so. `predictor` (the dense
+    predictor, given or shipped) is only used when named.
     """
     if method not in ("auto", *METHODS):
         raise ValueError(f"mp_method: {method!r}; choose auto or one of {METHODS}")
@@ -404,6 +480,15 @@ def resolve_selector(
             f"graspable surface (model {kp})"
         )
         return sel, "keypoint", note
+    if method == "predictor":
+        pc = predictor_checkpoint or shipped_predictor_checkpoint(shape, stiffness_kpa)
+        if pc is None:
+            raise FileNotFoundError(
+                f"mp_method predictor: no dense predictor for {shape} {stiffness_kpa} kPa; pass "
+                "--mp-predictor RUN (from `deformernet train-mp-predictor`)"
+            )
+        note = f"predictor: dense per-point grasp scores, best graspable point (model {pc})"
+        return load_predictor_selector(pc), "predictor", note
     regressor_checkpoint = regressor_checkpoint or shipped_regressor_checkpoint(
         shape, stiffness_kpa
     )
@@ -424,6 +509,8 @@ __all__ = [
     "MPInputs",
     "MPSelection",
     "OracleSelector",
+    "PREDICTOR_ROLE",
+    "PredictorSelector",
     "RandomSelector",
     "RegressionSelector",
     "candidates_from_cloud",
@@ -432,9 +519,11 @@ __all__ = [
     "fixed_side_mask",
     "keypoint_heuristic",
     "load_keypoint_selector",
+    "load_predictor_selector",
     "load_regression_selector",
     "resolve_selector",
     "shipped_keypoint_checkpoint",
+    "shipped_predictor_checkpoint",
     "shipped_regressor_checkpoint",
     "snap_to_candidates",
 ]

@@ -1,5 +1,8 @@
 """GenerateConfig: the single source of truth for a data-generation run (CLI, run folder, resume).
 
+Also `ShowConfig`, the flags of `deformernet data show` (here, not in `data.show`, so that its
+`--help` loads neither torch nor matplotlib).
+
 Reading of DESIGN.md 6 used here (documented in docs/data.md):
 
 - Target offsets are drawn per trajectory as dx ~ U(-m, m), dy ~ U(0, m), dz ~ U(0, m) and
@@ -21,9 +24,10 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
+import tyro
 
 from deformernet.config import to_dict
 from deformernet.sim.objects import (
@@ -351,3 +355,17 @@ def displacement_bound(params: ObjectSpec, cfg: GenerateConfig) -> np.ndarray:
     else:
         m = np.full(3, target_offset_range(params))
     return m * cfg.displacement_scale
+
+
+@dataclass
+class ShowConfig:
+    """Plot a few pairs of a generated dataset and a histogram of label magnitudes."""
+
+    path: Annotated[Path, tyro.conf.Positional]
+    """Dataset folder written by `deformernet generate`."""
+    out: Path = Path("data_show.png")
+    """PNG to write."""
+    pairs: int = 4
+    """How many pairs to draw."""
+    seed: int = 0
+    """Which pairs: a seeded random choice."""

@@ -8,29 +8,14 @@ a histogram of the label magnitudes |dx| over every pair, in millimetres.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
 
 import numpy as np
-import tyro
 
+from deformernet.config import parse_command
+from deformernet.data.config import ShowConfig
 from deformernet.data.dataset import TrajectoryStore
 from deformernet.data.format import CorruptChunkError
-
-
-@dataclass
-class ShowConfig:
-    """Plot a few pairs of a generated dataset and a histogram of label magnitudes."""
-
-    path: Annotated[Path, tyro.conf.Positional]
-    """Dataset folder written by `deformernet generate`."""
-    out: Path = Path("data_show.png")
-    """PNG to write."""
-    pairs: int = 4
-    """How many pairs to draw."""
-    seed: int = 0
-    """Which pairs: a seeded random choice."""
 
 
 def show_dataset(cfg: ShowConfig) -> Path:
@@ -104,12 +89,14 @@ def show_dataset(cfg: ShowConfig) -> Path:
 
 def main_data_show(argv: list[str] | None = None) -> Path:
     """CLI entry (`deformernet data show PATH --out PNG`)."""
-    cfg = tyro.cli(ShowConfig, args=argv, description=__doc__.splitlines()[0])
+    cfg = parse_command(ShowConfig, argv, "data show")
     try:
         return show_dataset(cfg)
     except (ValueError, FileNotFoundError, CorruptChunkError) as exc:
         raise SystemExit(f"deformernet data show: error: {exc}") from exc
 
+
+__all__ = ["ShowConfig", "main_data_show", "show_dataset"]
 
 if __name__ == "__main__":
     main_data_show()

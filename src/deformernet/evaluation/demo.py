@@ -38,7 +38,7 @@ class DemoConfig(ViewOptions):
     target_vertices: int = 500
     obj: ObjectArgs = field(default_factory=ObjectOptions)
     """`--object`: another family or a mesh file to servo with the `--shape` model."""
-    mp_method: Literal["auto", "oracle", "keypoint", "regression", "random"] = "auto"
+    mp_method: Literal["auto", "oracle", "keypoint", "regression", "predictor", "random"] = "auto"
     """Where to grasp. auto: chosen from the initial and goal views by the shipped keypoint
     model, else by the shipped regressor, when one ships for the object type; else the point
     that generated the goal (oracle)."""
@@ -46,6 +46,8 @@ class DemoConfig(ViewOptions):
     """Keypoint model for mp_method auto/keypoint; default: the shipped one."""
     mp_regressor: Path | None = None
     """Regressor (`train-mp-regressor` run) for mp_method auto/regression; default: shipped."""
+    mp_predictor: Path | None = None
+    """Dense predictor (`train-mp-predictor` run) for mp_method auto/predictor; default: shipped."""
     servo: ServoConfig = field(default_factory=lambda: ServoConfig(max_steps=10))
     world: WorldConfig = field(default_factory=WorldConfig)
 
@@ -74,6 +76,7 @@ def run_demo(cfg: DemoConfig, policy: object | None = None) -> dict:
         cfg.keypoint_checkpoint,
         cfg.mp_regressor,
         seed=cfg.seed,
+        predictor_checkpoint=cfg.mp_predictor,
     )
     cfg.out.mkdir(parents=True, exist_ok=True)
     save_resolved_config(cfg.out, cfg)

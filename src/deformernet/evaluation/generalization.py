@@ -85,7 +85,7 @@ class GeneralizationConfig(ViewOptions):
     target_vertices: int = 500
     obj: ObjectArgs = field(default_factory=ObjectOptions)
     """`--object ellipsoid` (or a mesh file ...) servoes that object with the `--shape` model."""
-    mp_method: Literal["auto", "oracle", "keypoint", "regression", "random"] = "auto"
+    mp_method: Literal["auto", "oracle", "keypoint", "regression", "predictor", "random"] = "auto"
     """How the grasp is chosen. auto: the keypoint heuristic when a keypoint model is available
     (--keypoint-checkpoint, or shipped under assets/keypoints/<shape>_<k>kpa), else the
     regressor when one is (--mp-regressor, or assets/mp_regressor/<shape>_<k>kpa), else the
@@ -97,6 +97,9 @@ class GeneralizationConfig(ViewOptions):
     the shipped one."""
     mp_top_m: int | None = None
     """Keypoints averaged by the heuristic (default 5 % of K, at least 3)."""
+    mp_predictor: Path | None = None
+    """Dense predictor (`deformernet train-mp-predictor` run) for mp_method auto/predictor;
+    default: the shipped one."""
     tolerances: tuple[float, ...] = TOLERANCES
     """chamfer_paper tolerances the summary reports success at (from each final chamfer)."""
     servo: ServoConfig = field(default_factory=ServoConfig)
@@ -193,6 +196,7 @@ def run_generalization(
             cfg.mp_regressor,
             cfg.mp_top_m,
             cfg.seed,
+            predictor_checkpoint=cfg.mp_predictor,
         )
     world = SimWorld(cfg.world)
     viewer = make_viewer(cfg, "generalization")

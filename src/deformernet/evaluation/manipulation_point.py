@@ -19,32 +19,28 @@ import io
 import json
 import sys
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
-from deformernet.config import atomic_write_text, save_resolved_config
+from deformernet.config import atomic_write_text, parse_command, save_resolved_config
 from deformernet.control.manipulation_point import (
     METHODS,
     MPInputs,
     MPSelection,
     candidates_from_cloud,
     load_keypoint_selector,
+    load_predictor_selector,
     load_regression_selector,
     resolve_selector,
     shipped_keypoint_checkpoint,
+    shipped_predictor_checkpoint,
     shipped_regressor_checkpoint,
 )
-from deformernet.control.servo import ServoConfig
+from deformernet.evaluation.config import SCALES, MPEvalConfig, SelectMPConfig
 from deformernet.geometry.validation import check_output_dir
 from deformernet.models.keypoints import PinholeView
-from deformernet.sim.objects import ObjectArgs, ObjectOptions
-from deformernet.sim.world import WorldConfig
-
-SCALES = {"default": (2, 2), "paper": (10, 10)}
-"""(objects, goals per object)."""
 
 EPISODE_FIELDS = (
     "method",
@@ -72,45 +68,6 @@ def _plt():
 
 
 # -- evaluate mp ---------------------------------------------------------------------------------
-
-
-@dataclass
-class MPEvalConfig:
-    """Compare grasp selection methods: servo from each method's grasp to the same goals."""
-
-    shape: str = "box"
-    stiffness: int = 5
-    checkpoint: Path | None = None
-    """DeformerNet policy (`deformernet train` run); default: the shipped model."""
-    oracle_policy: bool = False
-    """Instead of DeformerNet, a scripted policy that moves the tool by the goal's own tool
-    displacement from wherever it grasped (ignores the clouds): isolates the grasp's effect."""
-    oracle_max_step: float = 0.03
-    """Per-axis step (m) of the scripted policy."""
-    keypoint_checkpoint: Path | None = None
-    """Keypoint model (`deformernet train-keypoints` run); default: the shipped one."""
-    mp_regressor: Path | None = None
-    """Regressor (`deformernet train-mp-regressor` run) for the regression method; default: the
-    shipped one."""
-    methods: tuple[Literal["oracle", "keypoint", "regression", "random"], ...] | None = None
-    """Methods to compare (oracle keypoint regression random); default: every method that has a
-    model (the given or shipped one); the results say which were left out and why."""
-    top_m: int | None = None
-    """Keypoints the heuristic averages (default 5 % of K, at least 3)."""
-    out: Path = Path("eval_mp")
-    scale: Literal["default", "paper"] = "default"
-    """default: 2 objects x 2 goals; paper: 10 x 10."""
-    objects: int | None = None
-    goals_per_object: int | None = None
-    inside: bool = True
-    """Objects from the training distribution (False: outside it)."""
-    seed: int = 424242
-    target_vertices: int = 500
-    obj: ObjectArgs = field(default_factory=ObjectOptions)
-    """`--object`: another family or a mesh file instead of the `--shape` primitive."""
-    servo: ServoConfig = field(default_factory=ServoConfig)
-    world: WorldConfig = field(default_factory=WorldConfig)
-    progress: bool = True
 
 
 class DisplacementOracle:
@@ -170,6 +127,13 @@ def unavailable_methods(cfg: MPEvalConfig, selectors: dict[str, Any]) -> dict[st
             f"no regressor for {kind}: train one (`deformernet train-mp-regressor`) and pass "
             f"--mp-regressor RUN, or ship it as assets/mp_regressor/{folder}"
         )
+    if "predictor" not in selectors and (
+        cfg.mp_predictor is None and shipped_predictor_checkpoint(cfg.shape, cfg.stiffness) is None
+    ):
+        out["predictor"] = (
+            f"no dense predictor for {kind}: train one (`deformernet train-mp-predictor`) and "
+            f"pass --mp-predictor RUN, or ship it as assets/mp_predictor/{folder}"
+        )
     return out
 
 
@@ -224,6 +188,7 @@ def run_mp_evaluation(
                 cfg.mp_regressor,
                 cfg.top_m,
                 cfg.seed,
+                predictor_checkpoint=cfg.mp_predictor,
             )
             selectors[m] = sel
     world = SimWorld(cfg.world)
@@ -353,11 +318,7 @@ def run_mp_evaluation(
 
 def main_evaluate(argv: list[str] | None = None) -> dict[str, Any]:
     """CLI entry (`deformernet evaluate mp ...`)."""
-    import tyro
-
-    cfg = tyro.cli(
-        MPEvalConfig, args=argv, prog="deformernet evaluate mp", description=MPEvalConfig.__doc__
-    )
+    cfg = parse_command(MPEvalConfig, argv, "evaluate mp")
     res = run_mp_evaluation(cfg)
     for m, why in res["methods_left_out"].items():
         print(f"left out {m}: {why}", file=sys.stderr)
@@ -379,36 +340,6 @@ def main_evaluate(argv: list[str] | None = None) -> dict[str, Any]:
 
 
 # -- select-mp -----------------------------------------------------------------------------------
-
-
-@dataclass
-class SelectMPConfig:
-    """Choose where to grasp from an initial and a goal cloud file; print JSON, draw a PNG."""
-
-    initial: Path
-    """Initial (un-deformed) object cloud file (.ply .pcd .npz .bag ...), world frame."""
-    goal: Path
-    """Goal cloud file, same frame."""
-    checkpoint: Path | None = None
-    """Keypoint model (train-keypoints run), or with --method regression a train-mp-regressor
-    run; default: the keypoint model shipped for --shape/--stiffness."""
-    method: Literal["keypoint", "regression"] = "keypoint"
-    fixed_side: str | None = None
-    """Region of the initial cloud that must not be grasped: 'y<-0.05', 'x>0.1' (metres) or
-    'ymin:25%' (that share of the extent at the low end of y); comma-separated for several."""
-    shape: str = "box"
-    stiffness: int = 5
-    top_m: int | None = None
-    picture: Path | None = Path("select_mp.png")
-    """PNG of both clouds, the keypoints, their displacements and the chosen point (None: none)."""
-    camera_position: tuple[float, float, float] | None = None
-    """Camera used to organize the clouds for the keypoint model (default: the training camera
-    recorded in the checkpoint)."""
-    camera_target: tuple[float, float, float] | None = None
-    camera_fovy: float | None = None
-    topic: str | None = None
-    """PointCloud2 topic when a file is a ROS bag."""
-    index: int = 0
 
 
 def _read(path: Path, name: str, cfg: SelectMPConfig) -> np.ndarray:
@@ -434,6 +365,14 @@ def select_from_files(cfg: SelectMPConfig) -> tuple[MPSelection, MPInputs]:
                 "pass --checkpoint REGRESSOR_RUN (from `deformernet train-mp-regressor`)"
             )
         return load_regression_selector(reg).select(inputs), inputs
+    if cfg.method == "predictor":
+        pred = cfg.checkpoint or shipped_predictor_checkpoint(cfg.shape, cfg.stiffness)
+        if pred is None:
+            raise FileNotFoundError(
+                f"--method predictor: no dense predictor ships for {cfg.shape} {cfg.stiffness} "
+                "kPa; pass --checkpoint PREDICTOR_RUN (from `deformernet train-mp-predictor`)"
+            )
+        return load_predictor_selector(pred).select(inputs), inputs
     ckpt = cfg.checkpoint or shipped_keypoint_checkpoint(cfg.shape, cfg.stiffness)
     if ckpt is None:
         raise FileNotFoundError(
@@ -528,11 +467,7 @@ def plot_selection(path: Path, inputs: MPInputs, selection: MPSelection) -> Path
 
 def main_select(argv: list[str] | None = None) -> dict[str, Any]:
     """CLI entry (`deformernet select-mp ...`): the point as JSON on stdout."""
-    import tyro
-
-    cfg = tyro.cli(
-        SelectMPConfig, args=argv, prog="deformernet select-mp", description=SelectMPConfig.__doc__
-    )
+    cfg = parse_command(SelectMPConfig, argv, "select-mp")
     selection, inputs = select_from_files(cfg)
     out = selection.to_dict()
     out["manipulation_point_mm"] = [1000 * float(x) for x in selection.point]

@@ -8,33 +8,14 @@ check bounds. Use a dataset generated with a seed the training data did not use.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import torch
 from torch.utils.data import DataLoader
 
-from deformernet.config import save_json, save_resolved_config
-
-
-@dataclass
-class ModelErrorConfig:
-    """Displacement error (mm) of a DeformerNet checkpoint on every pair of a dataset."""
-
-    data: Path
-    """a dataset folder from `deformernet generate` (all of its pairs are used)"""
-    checkpoint: Path | None = None
-    """checkpoint folder; default: the shipped model for --shape/--stiffness"""
-    shape: str = "box"
-    stiffness: int = 5
-    split: Literal["all", "val"] = "all"
-    """all: every pair (a held-out dataset); val: only the trajectories of the checkpoint's own
-    validation split (the dataset it trained on, or a regeneration of its first pairs with the
-    same seed: generation is a pure function of the seed and the pair index)"""
-    out: Path | None = None
-    """folder for model_error.json and the resolved config; default: print only"""
-    batch_size: int = 32
+from deformernet.config import parse_command, save_json, save_resolved_config
+from deformernet.evaluation.config import ModelErrorConfig
 
 
 def heldout_error(
@@ -92,12 +73,9 @@ def heldout_error(
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    import tyro
-
     from deformernet.models.zoo import resolve_checkpoint
 
-    cfg = tyro.cli(ModelErrorConfig, args=argv, prog="deformernet evaluate model",
-                   description=ModelErrorConfig.__doc__)  # fmt: skip
+    cfg = parse_command(ModelErrorConfig, argv, "evaluate model")
     checkpoint = resolve_checkpoint(cfg.checkpoint, cfg.shape, cfg.stiffness)
     result = heldout_error(checkpoint, cfg.data, cfg.batch_size, cfg.split)
     same_seed = result["data_seed"] is not None and result["data_seed"] == result["train_data_seed"]

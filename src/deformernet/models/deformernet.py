@@ -7,29 +7,16 @@ per step. Plain `nn.Module`, no global state, no simulator imports.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from deformernet.models.config import DeformerNetConfig
 from deformernet.models.pointconv import (
     CloudGeometry,
-    EncoderConfig,
     PointConvEncoder,
     count_parameters,
     xavier_init_,
 )
-
-
-@dataclass(frozen=True)
-class DeformerNetConfig:
-    """Architecture; saved in every checkpoint's config.json and rebuilt from it."""
-
-    encoder: EncoderConfig = field(default_factory=EncoderConfig)
-    head: tuple[int, ...] = (128, 64, 32)
-    """hidden widths of the MLP on (goal - current); each Linear + GroupNorm(1, C) + ReLU"""
-    out_dim: int = 3
-    """output: the tool displacement (in the label units, millimetres by default)"""
 
 
 class DeformerNet(nn.Module):

@@ -24,7 +24,6 @@ Pure torch + numpy: no simulator import (DESIGN.md 1).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -32,52 +31,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-
-@dataclass(frozen=True)
-class KeypointConfig:
-    """Architecture and input normalisation; saved in config.json and rebuilt from it.
-
-    The paper uses K = 200 keypoints; the CPU default is 32 (4 x faster heatmap head, and on
-    our 64 x 64 views the object covers only ~300 pixels, so 200 blobs mostly overlap).
-    """
-
-    num_keypoints: int = 32
-    image_size: int = 64
-    """side of the (square) organized image the network sees; larger inputs are area-pooled"""
-    widths: tuple[int, ...] = (32, 64)
-    """encoder channels per stage; every stage after the first halves the resolution"""
-    gaussian_std: float = 0.05
-    """std of each keypoint's Gaussian blob in normalised image coordinates ([-1, 1] across)"""
-    center: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    """input normalisation: xyz -> (xyz - center) / scale (metres; set from the training data)"""
-    scale: float = 0.1
-
-    def __post_init__(self) -> None:
-        if self.num_keypoints < 1:
-            raise ValueError(f"num_keypoints: must be >= 1, got {self.num_keypoints}")
-        if not self.widths or min(self.widths) < 1:
-            raise ValueError(f"widths: need at least one positive width, got {self.widths}")
-        stride = 2 ** (len(self.widths) - 1)
-        if self.image_size < 4 or self.image_size % stride:
-            raise ValueError(
-                f"image_size {self.image_size}: must be >= 4 and divisible by the feature stride "
-                f"{stride} (2 ** (len(widths) - 1))"
-            )
-        if not self.gaussian_std > 0:
-            raise ValueError(f"gaussian_std: must be positive, got {self.gaussian_std}")
-        if not (self.scale > 0 and math.isfinite(self.scale)):
-            raise ValueError(f"scale: must be a positive number, got {self.scale}")
-        if len(self.center) != 3 or not all(math.isfinite(c) for c in self.center):
-            raise ValueError(f"center: expected 3 finite numbers, got {self.center}")
-
-    @property
-    def stride(self) -> int:
-        return 2 ** (len(self.widths) - 1)
-
-    @property
-    def feature_size(self) -> int:
-        return self.image_size // self.stride
-
+from deformernet.models.config import KeypointConfig
 
 # -- organized images (numpy) --------------------------------------------------------------------
 

@@ -36,7 +36,6 @@ import shutil
 import time
 import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
@@ -45,59 +44,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from deformernet.geometry import farthest_point_sample
-
-
-@dataclass(frozen=True)
-class EncoderConfig:
-    """Architecture of the shared PointConv encoder; defaults are the original ICRA code's.
-
-    The paper's text gives the shapes as (64, 512), (128, 256), 256, i.e. `npoints=(512, 256)`;
-    we default to the released code (`npoints=(512, 128)`), the one whose results were reported
-    and whose parameter count (1,466,836) we reproduce exactly.
-    """
-
-    num_points: int = 1024
-    """points per input cloud (clouds are FPS-resampled to this size)"""
-    npoints: tuple[int, ...] = (512, 128)
-    """FPS centres of each sampled layer; one group-all layer follows them"""
-    nsamples: tuple[int, ...] = (32, 64)
-    """kNN neighbourhood size of each sampled layer"""
-    mlps: tuple[tuple[int, ...], ...] = ((64,), (128,), (256,))
-    """per-point MLP widths of every layer (sampled layers, then the group-all layer)"""
-    bandwidths: tuple[float, ...] = (0.1, 0.2, 0.4)
-    """Gaussian KDE bandwidth (metres) of every layer"""
-    weightnet_hidden: tuple[int, ...] = (8, 8)
-    weightnet_out: int = 16
-    densitynet_hidden: tuple[int, ...] = (16, 8)
-    xyz_as_features: bool = True
-    """first layer sees absolute xyz as point features (the original: in_channel 6)"""
-
-    def __post_init__(self) -> None:
-        n_sampled = len(self.npoints)
-        if len(self.nsamples) != n_sampled:
-            raise ValueError("EncoderConfig: npoints and nsamples must have the same length")
-        if len(self.mlps) != n_sampled + 1 or len(self.bandwidths) != n_sampled + 1:
-            raise ValueError(
-                "EncoderConfig: mlps and bandwidths need one entry per sampled layer plus one "
-                f"for the group-all layer ({n_sampled + 1}), got {len(self.mlps)} and "
-                f"{len(self.bandwidths)}"
-            )
-        prev = self.num_points
-        for s, k in zip(self.npoints, self.nsamples, strict=True):
-            if not 0 < s <= prev:
-                raise ValueError(f"EncoderConfig: npoint {s} must be in 1..{prev}")
-            if not 0 < k <= prev:
-                raise ValueError(f"EncoderConfig: nsample {k} must be in 1..{prev} (layer input)")
-            prev = s
-        if any(len(m) == 0 or min(m) <= 0 for m in self.mlps):
-            raise ValueError("EncoderConfig: every mlp needs at least one positive width")
-        if any(not b > 0 for b in self.bandwidths):
-            raise ValueError("EncoderConfig: bandwidths must be positive")
-
-    @property
-    def out_dim(self) -> int:
-        """Width of the global feature the encoder returns."""
-        return self.mlps[-1][-1]
+from deformernet.models.config import EncoderConfig
 
 
 class CloudGeometry(NamedTuple):
@@ -571,6 +518,31 @@ class PointConvEncoder(nn.Module):
             else:
                 xyz, features = layer(xyz, features, geometry.densities[i])
         return features.reshape(features.shape[0], -1)
+
+    def layer_outputs(
+        self, xyz: Tensor, geometry: CloudGeometry | None = None
+    ) -> list[tuple[Tensor, Tensor]]:
+        """(points [B, S_l, 3], features [B, S_l, C_l]) after every layer, for dense heads.
+
+        The same layers as `encode_features` (always eager); the last entry is the group-all
+        layer's (one point, the cloud's mean, with the global feature `forward` returns).
+        """
+        if xyz.dim() != 3 or xyz.shape[-1] != 3:
+            raise ValueError(f"xyz: expected [B, N, 3], got {tuple(xyz.shape)}")
+        if geometry is None:
+            geometry = self.compute_geometry(xyz)
+        features = xyz if self.cfg.xyz_as_features else None
+        n_sampled = len(self.cfg.npoints)
+        out: list[tuple[Tensor, Tensor]] = []
+        for i, layer in enumerate(self.layers):
+            if i < n_sampled:
+                xyz, features = layer(
+                    xyz, features, geometry.densities[i], geometry.centers[i], geometry.neighbors[i]
+                )
+            else:
+                xyz, features = layer(xyz, features, geometry.densities[i])
+            out.append((xyz, features))
+        return out
 
 
 def compile_unavailable_reason() -> str | None:

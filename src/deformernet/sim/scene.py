@@ -16,6 +16,7 @@ import mujoco
 import numpy as np
 import tyro
 
+from deformernet.geometry.mesh_io import quat_to_matrix
 from deformernet.sim.noise import DepthNoiseConfig
 from deformernet.sim.objects import ObjectSpec, TetMesh, build_mesh
 
@@ -195,17 +196,6 @@ def _check_rotation(rot: np.ndarray, what: str) -> np.ndarray:
     return rot
 
 
-def quat_to_rot(q: np.ndarray) -> np.ndarray:
-    w, x, y, z = np.asarray(q, dtype=np.float64) / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
 def camera_pose(cam: CameraConfig) -> tuple[np.ndarray, np.ndarray]:
     """(position, rotation) of the camera in the world; the rotation's columns are MuJoCo's
     camera axes (x right, y up, looking along -z)."""
@@ -226,7 +216,7 @@ def camera_pose(cam: CameraConfig) -> tuple[np.ndarray, np.ndarray]:
         q = np.asarray(cam.quaternion, dtype=np.float64)
         if q.shape != (4,) or not np.isfinite(q).all() or np.linalg.norm(q) < 1e-9:
             raise ValueError(f"camera.quaternion: need 4 finite numbers (w x y z), got {q}")
-        return pos, quat_to_rot(q) @ flip
+        return pos, quat_to_matrix(q) @ flip
     xy = look_at_xyaxes(pos, np.asarray(cam.target), cam.up, cam.roll_deg)
     x, y = xy[:3], xy[3:]
     return pos, np.stack([x, y, np.cross(x, y)], axis=1)

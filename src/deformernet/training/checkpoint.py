@@ -40,6 +40,7 @@ STATE_FILE = "training_state.json"
 ROLES: dict[str, str] = {
     "deformernet": "a DeformerNet shape-servo model (`deformernet train`)",
     "mp_regressor": "a manipulation-point regressor (`deformernet train-mp-regressor`)",
+    "mp_predictor": "a dense manipulation-point predictor (`deformernet train-mp-predictor`)",
     "keypoints": "a keypoint network (`deformernet train-keypoints`)",
     "fpfh": "an FPFH + MLP baseline (`deformernet train-fpfh`)",
     "rl": "a PPO + HER baseline (`deformernet train-rl`)",
@@ -240,12 +241,24 @@ def load_checkpoint(
     config = read_checkpoint_config(directory, role)
     if role is not None:
         check_role(config, role, directory)
+    elif folder_role(config) == "mp_predictor":  # same file format, not a DeformerNet
+        check_role(config, "deformernet", directory)
     try:
         arch = from_dict(DeformerNetConfig, config["architecture"])
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"{directory / CONFIG_FILE}: bad architecture entry ({exc})") from exc
     model = DeformerNet(arch)
-    weights_path = directory / MODEL_FILE
+    load_model_weights(directory, model)
+    return model.to(device), config
+
+
+def load_model_weights(directory: str | os.PathLike[str], model: torch.nn.Module) -> None:
+    """Load a checkpoint folder's model.safetensors into `model` (cast to its dtypes).
+
+    Foreign files, missing or unexpected tensors, wrong shapes and non-finite values raise a
+    ValueError naming the file.
+    """
+    weights_path = Path(directory) / MODEL_FILE
     tensors, meta = _load_tensors(weights_path)
     if meta.get("format") != FORMAT:
         raise ValueError(f"{weights_path}: safetensors file is not a DeformerNet checkpoint")
@@ -266,7 +279,6 @@ def load_checkpoint(
         if not torch.isfinite(tensors[key].float()).all():
             raise ValueError(f"{weights_path}: {key} contains NaN or infinity")
     model.load_state_dict({k: v.to(expected[k].dtype) for k, v in tensors.items()})
-    return model.to(device), config
 
 
 def export_checkpoint(
@@ -338,6 +350,7 @@ __all__ = [
     "FORMAT_VERSION",
     "MODEL_FILE",
     "load_checkpoint",
+    "load_model_weights",
     "load_training_state",
     "read_checkpoint_config",
     "resolve_checkpoint_dir",

@@ -1,11 +1,20 @@
-"""`TrainConfig`: the single source of truth for `deformernet train` (CLI flags come from it)."""
+"""The training commands' configs, the single source of truth for their CLI flags: no torch.
+
+`TrainConfig` (`deformernet train`), `KeypointTrainConfig` (`deformernet train-keypoints`),
+`MPRegressorTrainConfig` (`deformernet train-mp-regressor`) and `MPPredictorTrainConfig`
+(`deformernet train-mp-predictor`). They live apart from the training code so that `--help` and
+reading a run's resolved config need no torch; `training.train`, `training.keypoints`,
+`training.mp_regressor` and `training.mp_predictor` re-export them.
+"""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
-from deformernet.models.deformernet import DeformerNetConfig
+from deformernet.models.config import DeformerNetConfig, KeypointConfig, MPPredictorConfig
 
 
 @dataclass
@@ -83,4 +92,152 @@ class TrainConfig:
             raise ValueError(f"label_scale: must be positive, got {self.label_scale}")
 
 
-__all__ = ["TrainConfig"]
+@dataclass
+class KeypointTrainConfig:
+    """Train the unsupervised keypoint (Transporter) network on organized-cloud pairs."""
+
+    data: Path
+    """dataset folder written by `deformernet generate` (with organized clouds)"""
+    out: Path
+    """run folder: best/, last/, metrics.csv, resolved_config.json"""
+    model: KeypointConfig = field(default_factory=KeypointConfig)
+    """architecture; `center`/`scale` are replaced by statistics of the training images"""
+    epochs: int = 30
+    batch_size: int = 16
+    lr: float = 1e-3
+    lr_step_epochs: int = 20
+    lr_gamma: float = 0.1
+    val_fraction: float = 0.1
+    """share of the (object, manipulation point) pairs held out for validation"""
+    swap: float = 0.5
+    """probability of swapping source and target of a training pair"""
+    seed: int = 0
+    threads: int | None = None
+    """torch CPU threads; default: torch's choice"""
+    device: str = "cpu"
+    max_steps_per_epoch: int | None = None
+    """cap on optimizer steps per epoch (quick experiments)"""
+    max_val_pairs: int | None = 512
+    """validation uses at most this many pairs (evenly spaced; None = all)"""
+    normalisation_images: int = 256
+    """training images used for the xyz normalisation statistics"""
+    fixed_fraction: float = 0.25
+    """for the validation grasp error: the share of the initial cloud's y extent at the fixed
+    (-y) end that is not graspable (the data's `grasp_free_fraction`)"""
+    max_val_goals: int = 64
+    """validation (initial, goal) views on which the heuristic's grasp error is measured"""
+    correspondence_weight: float = 0.0
+    """weight of the material-correspondence term (needs data generated with --material);
+    0: the plain Transporter loss"""
+    init: str | None = None
+    """fine-tune from this keypoint run or model folder (its architecture and normalisation)"""
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.epochs < 1 or self.batch_size < 1:
+            raise ValueError("epochs and batch_size must be >= 1")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction: must be in [0, 1), got {self.val_fraction}")
+        if not 0.0 <= self.swap <= 1.0:
+            raise ValueError(f"swap: must be in [0, 1], got {self.swap}")
+        if self.lr <= 0 or self.lr_gamma <= 0 or self.lr_step_epochs < 1:
+            raise ValueError("lr and lr_gamma must be positive and lr_step_epochs >= 1")
+        if not (self.correspondence_weight >= 0 and math.isfinite(self.correspondence_weight)):
+            raise ValueError(
+                f"correspondence_weight: must be finite and >= 0, got {self.correspondence_weight}"
+            )
+
+
+@dataclass
+class MPRegressorTrainConfig:
+    """Train the manipulation-point regressor on (initial cloud, goal cloud) -> point."""
+
+    data: Path
+    """dataset folder written by `deformernet generate`"""
+    out: Path
+    """run folder: best/, last/, metrics.csv, resolved_config.json"""
+    goals: Literal["all", "final"] = "all"
+    """goal clouds: every later checkpoint of the pair, or only trajectory-final shapes"""
+    model: DeformerNetConfig = field(default_factory=DeformerNetConfig)
+    init: str | None = None
+    """start from these DeformerNet weights (a run folder, its best/ or last/, or
+    `shipped:box_5kpa`), whose encoder already responds to deformation (the shipped regressor
+    was fine-tuned from the box model); the architecture comes from it"""
+    epochs: int = 60
+    batch_size: int = 32
+    lr: float = 1e-3
+    lr_step_epochs: int = 25
+    lr_gamma: float = 0.1
+    val_fraction: float = 0.1
+    """share of the (object, manipulation point) pairs held out"""
+    seed: int = 0
+    label_scale: float = 1000.0
+    """metres -> loss units (1000: millimetres)"""
+    threads: int | None = None
+    device: str = "cpu"
+    max_steps_per_epoch: int | None = None
+    max_val_examples: int | None = 512
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.epochs < 1 or self.batch_size < 1:
+            raise ValueError("epochs and batch_size must be >= 1")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction: must be in [0, 1), got {self.val_fraction}")
+        if self.model.out_dim != 3:
+            raise ValueError("model.out_dim: the regressor outputs a 3D point (out_dim 3)")
+        if self.lr <= 0 or self.label_scale <= 0:
+            raise ValueError("lr and label_scale must be positive")
+
+
+@dataclass
+class MPPredictorTrainConfig:
+    """Train the dense manipulation-point predictor: a score per initial point, given the goal."""
+
+    data: Path
+    """dataset folder written by `deformernet generate` (the regressor's examples)"""
+    out: Path
+    """run folder: best/, last/, metrics.csv, resolved_config.json"""
+    goals: Literal["all", "final"] = "all"
+    """goal clouds: every later checkpoint of the pair, or only trajectory-final shapes"""
+    model: MPPredictorConfig = field(default_factory=MPPredictorConfig)
+    init: str | None = None
+    """start the encoder from these DeformerNet weights (a run folder, its best/ or last/, or
+    `shipped:box_5kpa`); the encoder architecture comes from it"""
+    sigma: float = 0.01
+    """width (m) of the soft target: softmax over the points of -d^2 / (2 sigma^2), d the
+    distance to the labelled manipulation point"""
+    epochs: int = 60
+    batch_size: int = 16
+    lr: float = 1e-3
+    lr_step_epochs: int = 25
+    lr_gamma: float = 0.1
+    val_fraction: float = 0.1
+    """share of the (object, manipulation point) pairs held out"""
+    seed: int = 0
+    threads: int | None = None
+    device: str = "cpu"
+    max_steps_per_epoch: int | None = None
+    max_val_examples: int | None = 512
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.epochs < 1:
+            raise ValueError(f"epochs: must be >= 1, got {self.epochs}")
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size: must be >= 1, got {self.batch_size}")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction: must be in [0, 1), got {self.val_fraction}")
+        if not (self.sigma > 0 and math.isfinite(self.sigma)):
+            raise ValueError(f"sigma: must be a positive length in metres, got {self.sigma}")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise ValueError(f"lr: must be positive, got {self.lr}")
+        if self.lr_step_epochs < 1:
+            raise ValueError(f"lr_step_epochs: must be >= 1, got {self.lr_step_epochs}")
+        if self.max_steps_per_epoch is not None and self.max_steps_per_epoch < 1:
+            raise ValueError(f"max_steps_per_epoch: must be >= 1, got {self.max_steps_per_epoch}")
+        if self.max_val_examples is not None and self.max_val_examples < 1:
+            raise ValueError(f"max_val_examples: must be >= 1, got {self.max_val_examples}")
+
+
+__all__ = ["KeypointTrainConfig", "MPPredictorTrainConfig", "MPRegressorTrainConfig", "TrainConfig"]

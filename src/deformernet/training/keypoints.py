@@ -33,7 +33,7 @@ import shutil
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -42,7 +42,13 @@ import torch
 from torch import Tensor
 from torch.utils.data import DataLoader, Dataset
 
-from deformernet.config import atomic_write_text, from_dict, save_resolved_config, to_dict
+from deformernet.config import (
+    atomic_write_text,
+    from_dict,
+    parse_command,
+    save_resolved_config,
+    to_dict,
+)
 from deformernet.models.keypoints import (
     KeypointConfig,
     KeypointNet,
@@ -52,6 +58,7 @@ from deformernet.models.keypoints import (
     sample_at,
 )
 from deformernet.training.checkpoint import check_role, resolve_run_dir
+from deformernet.training.config import KeypointTrainConfig
 
 FORMAT = "deformernet-keypoints"
 FORMAT_VERSION = 1
@@ -70,62 +77,6 @@ CSV_FIELDS = (
     "val_correspondence_mm",
     "epoch_time_s",
 )
-
-
-@dataclass
-class KeypointTrainConfig:
-    """Train the unsupervised keypoint (Transporter) network on organized-cloud pairs."""
-
-    data: Path
-    """dataset folder written by `deformernet generate` (with organized clouds)"""
-    out: Path
-    """run folder: best/, last/, metrics.csv, resolved_config.json"""
-    model: KeypointConfig = field(default_factory=KeypointConfig)
-    """architecture; `center`/`scale` are replaced by statistics of the training images"""
-    epochs: int = 30
-    batch_size: int = 16
-    lr: float = 1e-3
-    lr_step_epochs: int = 20
-    lr_gamma: float = 0.1
-    val_fraction: float = 0.1
-    """share of the (object, manipulation point) pairs held out for validation"""
-    swap: float = 0.5
-    """probability of swapping source and target of a training pair"""
-    seed: int = 0
-    threads: int | None = None
-    """torch CPU threads; default: torch's choice"""
-    device: str = "cpu"
-    max_steps_per_epoch: int | None = None
-    """cap on optimizer steps per epoch (quick experiments)"""
-    max_val_pairs: int | None = 512
-    """validation uses at most this many pairs (evenly spaced; None = all)"""
-    normalisation_images: int = 256
-    """training images used for the xyz normalisation statistics"""
-    fixed_fraction: float = 0.25
-    """for the validation grasp error: the share of the initial cloud's y extent at the fixed
-    (-y) end that is not graspable (the data's `grasp_free_fraction`)"""
-    max_val_goals: int = 64
-    """validation (initial, goal) views on which the heuristic's grasp error is measured"""
-    correspondence_weight: float = 0.0
-    """weight of the material-correspondence term (needs data generated with --material);
-    0: the plain Transporter loss"""
-    init: str | None = None
-    """fine-tune from this keypoint run or model folder (its architecture and normalisation)"""
-    progress: bool = True
-
-    def __post_init__(self) -> None:
-        if self.epochs < 1 or self.batch_size < 1:
-            raise ValueError("epochs and batch_size must be >= 1")
-        if not 0.0 <= self.val_fraction < 1.0:
-            raise ValueError(f"val_fraction: must be in [0, 1), got {self.val_fraction}")
-        if not 0.0 <= self.swap <= 1.0:
-            raise ValueError(f"swap: must be in [0, 1], got {self.swap}")
-        if self.lr <= 0 or self.lr_gamma <= 0 or self.lr_step_epochs < 1:
-            raise ValueError("lr and lr_gamma must be positive and lr_step_epochs >= 1")
-        if not (self.correspondence_weight >= 0 and math.isfinite(self.correspondence_weight)):
-            raise ValueError(
-                f"correspondence_weight: must be finite and >= 0, got {self.correspondence_weight}"
-            )
 
 
 # -- checkpoint folders ------------------------------------------------------------------------
@@ -506,14 +457,7 @@ def train_keypoints(cfg: KeypointTrainConfig) -> Path:
 
 def main(argv: Sequence[str] | None = None) -> Path:
     """CLI entry (`deformernet train-keypoints ...`)."""
-    import tyro
-
-    cfg = tyro.cli(
-        KeypointTrainConfig,
-        args=list(argv) if argv is not None else None,
-        prog="deformernet train-keypoints",
-        description=KeypointTrainConfig.__doc__,
-    )
+    cfg = parse_command(KeypointTrainConfig, argv, "train-keypoints")
     run = train_keypoints(cfg)
     print(f"wrote {run}/best, {run}/last, {run}/metrics.csv")
     return run

@@ -26,18 +26,18 @@ import os
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import h5py
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from deformernet.config import save_resolved_config, to_dict
+from deformernet.config import parse_command, save_resolved_config, to_dict
 from deformernet.control.manipulation_point import REGRESSOR_ROLE
-from deformernet.models.deformernet import DeformerNet, DeformerNetConfig
+from deformernet.models.deformernet import DeformerNet
+from deformernet.training.config import MPRegressorTrainConfig
 
 CSV_FIELDS = (
     "epoch",
@@ -48,48 +48,6 @@ CSV_FIELDS = (
     "val_mean_offset_baseline_mm",
     "epoch_time_s",
 )
-
-
-@dataclass
-class MPRegressorTrainConfig:
-    """Train the manipulation-point regressor on (initial cloud, goal cloud) -> point."""
-
-    data: Path
-    """dataset folder written by `deformernet generate`"""
-    out: Path
-    """run folder: best/, last/, metrics.csv, resolved_config.json"""
-    goals: Literal["all", "final"] = "all"
-    """goal clouds: every later checkpoint of the pair, or only trajectory-final shapes"""
-    model: DeformerNetConfig = field(default_factory=DeformerNetConfig)
-    init: str | None = None
-    """start from these DeformerNet weights (a run folder, its best/ or last/, or
-    `shipped:box_5kpa`), whose encoder already responds to deformation (the shipped regressor
-    was fine-tuned from the box model); the architecture comes from it"""
-    epochs: int = 60
-    batch_size: int = 32
-    lr: float = 1e-3
-    lr_step_epochs: int = 25
-    lr_gamma: float = 0.1
-    val_fraction: float = 0.1
-    """share of the (object, manipulation point) pairs held out"""
-    seed: int = 0
-    label_scale: float = 1000.0
-    """metres -> loss units (1000: millimetres)"""
-    threads: int | None = None
-    device: str = "cpu"
-    max_steps_per_epoch: int | None = None
-    max_val_examples: int | None = 512
-    progress: bool = True
-
-    def __post_init__(self) -> None:
-        if self.epochs < 1 or self.batch_size < 1:
-            raise ValueError("epochs and batch_size must be >= 1")
-        if not 0.0 <= self.val_fraction < 1.0:
-            raise ValueError(f"val_fraction: must be in [0, 1), got {self.val_fraction}")
-        if self.model.out_dim != 3:
-            raise ValueError("model.out_dim: the regressor outputs a 3D point (out_dim 3)")
-        if self.lr <= 0 or self.label_scale <= 0:
-            raise ValueError("lr and label_scale must be positive")
 
 
 def read_manipulation_point(path: str | os.PathLike[str]) -> np.ndarray:
@@ -330,14 +288,7 @@ def train_mp_regressor(cfg: MPRegressorTrainConfig) -> Path:
 
 def main(argv: Sequence[str] | None = None) -> Path:
     """CLI entry (`deformernet train-mp-regressor ...`)."""
-    import tyro
-
-    cfg = tyro.cli(
-        MPRegressorTrainConfig,
-        args=list(argv) if argv is not None else None,
-        prog="deformernet train-mp-regressor",
-        description=MPRegressorTrainConfig.__doc__,
-    )
+    cfg = parse_command(MPRegressorTrainConfig, argv, "train-mp-regressor")
     run = train_mp_regressor(cfg)
     print(f"wrote {run}/best, {run}/last, {run}/metrics.csv")
     return run

@@ -27,7 +27,7 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Subset
 
-from deformernet.config import save_json, save_resolved_config, to_dict
+from deformernet.config import parse_command, save_json, save_resolved_config, to_dict
 from deformernet.models.deformernet import DeformerNet
 from deformernet.models.pointconv import CloudGeometry
 from deformernet.training.checkpoint import (
@@ -543,15 +543,7 @@ def _run(cfg: TrainConfig, ctx: _Dist) -> Path:
 
 def main_train(argv: Sequence[str] | None = None) -> Path:
     """CLI entry (`deformernet train ...`): parse `TrainConfig` with tyro and train."""
-    import tyro
-
-    cfg = tyro.cli(
-        TrainConfig,
-        args=list(argv) if argv is not None else None,
-        prog="deformernet train",
-        description=TrainConfig.__doc__,
-    )
-    return run_training(cfg)
+    return run_training(parse_command(TrainConfig, argv, "train"))
 
 
 __all__ = [

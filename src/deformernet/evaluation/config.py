@@ -1,0 +1,118 @@
+"""The evaluation commands' configs, apart from the code that runs them: no torch import.
+
+`ModelErrorConfig` (`deformernet evaluate model`), `MPEvalConfig` (`deformernet evaluate mp`) and
+`SelectMPConfig` (`deformernet select-mp`) are the commands' CLI flags, so `--help` needs none
+of torch, open3d or matplotlib. `evaluation.model_error` and `evaluation.manipulation_point`
+re-export them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from deformernet.control.servo import ServoConfig
+from deformernet.sim.objects import ObjectArgs, ObjectOptions
+from deformernet.sim.world import WorldConfig
+
+
+@dataclass
+class ModelErrorConfig:
+    """Displacement error (mm) of a DeformerNet checkpoint on every pair of a dataset."""
+
+    data: Path
+    """a dataset folder from `deformernet generate` (all of its pairs are used)"""
+    checkpoint: Path | None = None
+    """checkpoint folder; default: the shipped model for --shape/--stiffness"""
+    shape: str = "box"
+    stiffness: int = 5
+    split: Literal["all", "val"] = "all"
+    """all: every pair (a held-out dataset); val: only the trajectories of the checkpoint's own
+    validation split (the dataset it trained on, or a regeneration of its first pairs with the
+    same seed: generation is a pure function of the seed and the pair index)"""
+    out: Path | None = None
+    """folder for model_error.json and the resolved config; default: print only"""
+    batch_size: int = 32
+
+
+SCALES = {"default": (2, 2), "paper": (10, 10)}
+"""(objects, goals per object)."""
+
+
+@dataclass
+class MPEvalConfig:
+    """Compare grasp selection methods: servo from each method's grasp to the same goals."""
+
+    shape: str = "box"
+    stiffness: int = 5
+    checkpoint: Path | None = None
+    """DeformerNet policy (`deformernet train` run); default: the shipped model."""
+    oracle_policy: bool = False
+    """Instead of DeformerNet, a scripted policy that moves the tool by the goal's own tool
+    displacement from wherever it grasped (ignores the clouds): isolates the grasp's effect."""
+    oracle_max_step: float = 0.03
+    """Per-axis step (m) of the scripted policy."""
+    keypoint_checkpoint: Path | None = None
+    """Keypoint model (`deformernet train-keypoints` run); default: the shipped one."""
+    mp_regressor: Path | None = None
+    """Regressor (`deformernet train-mp-regressor` run) for the regression method; default: the
+    shipped one."""
+    mp_predictor: Path | None = None
+    """Dense predictor (`deformernet train-mp-predictor` run) for the predictor method; default:
+    the shipped one (none ships yet)."""
+    methods: (
+        tuple[Literal["oracle", "keypoint", "regression", "predictor", "random"], ...] | None
+    ) = None
+    """Methods to compare (oracle keypoint regression predictor random); default: every method
+    that has a model (the given or shipped one); the results say which were left out and why."""
+    top_m: int | None = None
+    """Keypoints the heuristic averages (default 5 % of K, at least 3)."""
+    out: Path = Path("eval_mp")
+    scale: Literal["default", "paper"] = "default"
+    """default: 2 objects x 2 goals; paper: 10 x 10."""
+    objects: int | None = None
+    goals_per_object: int | None = None
+    inside: bool = True
+    """Objects from the training distribution (False: outside it)."""
+    seed: int = 424242
+    target_vertices: int = 500
+    obj: ObjectArgs = field(default_factory=ObjectOptions)
+    """`--object`: another family or a mesh file instead of the `--shape` primitive."""
+    servo: ServoConfig = field(default_factory=ServoConfig)
+    world: WorldConfig = field(default_factory=WorldConfig)
+    progress: bool = True
+
+
+@dataclass
+class SelectMPConfig:
+    """Choose where to grasp from an initial and a goal cloud file; print JSON, draw a PNG."""
+
+    initial: Path
+    """Initial (un-deformed) object cloud file (.ply .pcd .npz .bag ...), world frame."""
+    goal: Path
+    """Goal cloud file, same frame."""
+    checkpoint: Path | None = None
+    """Keypoint model (train-keypoints run), with --method regression a train-mp-regressor run,
+    with --method predictor a train-mp-predictor run; default: the model of that method shipped
+    for --shape/--stiffness."""
+    method: Literal["keypoint", "regression", "predictor"] = "keypoint"
+    fixed_side: str | None = None
+    """Region of the initial cloud that must not be grasped: 'y<-0.05', 'x>0.1' (metres) or
+    'ymin:25%' (that share of the extent at the low end of y); comma-separated for several."""
+    shape: str = "box"
+    stiffness: int = 5
+    top_m: int | None = None
+    picture: Path | None = Path("select_mp.png")
+    """PNG of both clouds, the keypoints, their displacements and the chosen point (None: none)."""
+    camera_position: tuple[float, float, float] | None = None
+    """Camera used to organize the clouds for the keypoint model (default: the training camera
+    recorded in the checkpoint)."""
+    camera_target: tuple[float, float, float] | None = None
+    camera_fovy: float | None = None
+    topic: str | None = None
+    """PointCloud2 topic when a file is a ROS bag."""
+    index: int = 0
+
+
+__all__ = ["MPEvalConfig", "ModelErrorConfig", "SCALES", "SelectMPConfig"]
