@@ -24,7 +24,6 @@ from deformernet.control.manipulation_point import (
     load_keypoint_selector,
     load_regression_selector,
     resolve_selector,
-    shipped_keypoint_checkpoint,
     shipped_regressor_checkpoint,
     snap_to_candidates,
 )
@@ -215,21 +214,28 @@ def test_bad_inputs_fail_clearly(tmp_path: Path) -> None:
         resolve_selector("regression", "hemisphere", 5)  # none given, none ships
 
 
-def test_auto_uses_keypoints_only_when_a_model_exists(tmp_path: Path) -> None:
+def test_auto_uses_a_model_and_never_the_oracle(tmp_path: Path, monkeypatch) -> None:
+    import deformernet.control.manipulation_point as mp_module
+
     kp = tiny_keypoint_model(tmp_path)
     sel, method, note = resolve_selector("auto", "box", 5, keypoint_checkpoint=kp)
     assert method == "keypoint" and isinstance(sel, KeypointSelector) and "keypoint" in note
-    assert shipped_keypoint_checkpoint("cylinder", 5) is None  # none ships for cylinders
-    sel, method, note = resolve_selector("auto", "cylinder", 5)
-    assert sel is None and method == "oracle"
-    assert "oracle" in note and "no keypoint model or regressor" in note
-    # Without a keypoint model, auto falls to a regressor when there is one.
-    assert shipped_regressor_checkpoint("cylinder", 5) is None
+    # With nothing shipped and nothing given, auto refuses and names the oracle as an option.
+    for name in (
+        "shipped_predictor_checkpoint",
+        "shipped_keypoint_checkpoint",
+        "shipped_regressor_checkpoint",
+    ):
+        monkeypatch.setattr(mp_module, name, lambda shape, stiffness_kpa: None)
+    with pytest.raises(FileNotFoundError, match="no grasp model for cylinder 5 kPa.*--mp-method"):
+        resolve_selector("auto", "cylinder", 5)
     reg = tiny_regressor(tmp_path)
     sel, method, note = resolve_selector("auto", "cylinder", 5, regressor_checkpoint=reg)
     assert method == "regression" and isinstance(sel, RegressionSelector) and str(reg) in note
     sel, method, _ = resolve_selector("auto", "cylinder", 5, kp, reg)  # keypoints come first
     assert method == "keypoint"
+    sel, method, _ = resolve_selector("oracle", "cylinder", 5)  # only when named
+    assert sel is None and method == "oracle"
     with pytest.raises(FileNotFoundError, match="no regressor for cylinder 5 kPa"):
         resolve_selector("regression", "cylinder", 5)
 
@@ -312,10 +318,10 @@ def test_train_regressor_then_select_mp_from_files(ds: Path, tmp_path: Path, cap
     kp = tiny_keypoint_model(tmp_path)
     base = ["--initial", str(tmp_path / "a.ply"), "--goal", str(tmp_path / "b.ply")]
     for extra in (
-        ["--checkpoint", str(kp)],
+        ["--method", "keypoint", "--checkpoint", str(kp)],
         ["--method", "regression", "--checkpoint", str(run)],
     ):
-        pic = tmp_path / f"sel_{len(extra)}.png"
+        pic = tmp_path / f"sel_{extra[1]}.png"
         main_select(base + extra + ["--fixed-side", "ymin:30%", "--picture", str(pic)])
         out = json.loads(capsys.readouterr().out)
         p = np.array(out["manipulation_point"])

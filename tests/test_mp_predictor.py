@@ -92,7 +92,9 @@ def _train_cfg(ds: Path, out: Path, **kw) -> MPPredictorTrainConfig:
     return MPPredictorTrainConfig(data=ds, out=out, **{**base, **kw})
 
 
-def test_train_writes_a_predictor_checkpoint_the_selector_loads(ds: Path, tmp_path: Path) -> None:
+def test_train_writes_a_predictor_checkpoint_the_selector_loads(
+    ds: Path, tmp_path: Path, monkeypatch
+) -> None:
     from deformernet.data.dataset import TrajectoryStore
     from deformernet.evaluation.manipulation_point import main_select
     from deformernet.geometry.io import write_cloud
@@ -142,10 +144,26 @@ def test_train_writes_a_predictor_checkpoint_the_selector_loads(ds: Path, tmp_pa
     assert out["method"] == "predictor" and out["manipulation_point"][1] > y_cut
     sel, method, note = resolve_selector("predictor", "box", 5, predictor_checkpoint=run)
     assert method == "predictor" and isinstance(sel, PredictorSelector) and str(run) in note
-    # auto never picks the predictor (the lead decides): with no keypoint model it is the
-    # regressor or the oracle, as before.
+    # auto takes a given predictor first, for any object type.
     _, method, _ = resolve_selector("auto", "cylinder", 5, predictor_checkpoint=run)
-    assert method == "oracle"
+    assert method == "predictor"
+
+    # Exported as the generalist (float16), it is what every object type finds shipped.
+    from deformernet.evaluation.export_model import ExportConfig, export_model
+    from deformernet.models import zoo
+
+    assets = tmp_path / "assets"
+    monkeypatch.setattr(zoo, "assets_dir", lambda: assets)
+    dest = export_model(ExportConfig(run=run, object_type="generalist"))
+    assert dest == assets / "mp_predictor" / "generalist"
+    exported = json.loads((dest / "config.json").read_text())
+    assert exported["role"] == "mp_predictor" and exported["model"] == "MPPredictor"
+    assert exported["model_card"]["object_type"] == "generalist"
+    assert shipped_predictor_checkpoint("hemisphere", 10) == dest
+    sel, method, note = resolve_selector("auto", "hemisphere", 10)
+    assert method == "predictor" and str(dest) in note
+    half = sel.select(MPInputs(initial_cloud=initial, goal_cloud=goal, candidates=candidates))
+    assert np.linalg.norm(half.point - res.point) < 0.05  # float16 copy of the same model
 
 
 def test_overfitting_a_handful_of_examples_halves_the_loss(ds: Path, tmp_path: Path) -> None:
@@ -158,7 +176,7 @@ def test_overfitting_a_handful_of_examples_halves_the_loss(ds: Path, tmp_path: P
     assert kl[-1] < 0.5 * kl[0], kl
 
 
-def test_other_roles_are_refused(ds: Path, tmp_path: Path) -> None:
+def test_other_roles_are_refused(ds: Path, tmp_path: Path, monkeypatch) -> None:
     from deformernet.models.policy import load_policy
     from deformernet.training.checkpoint import load_init_model, save_checkpoint
 
@@ -172,7 +190,10 @@ def test_other_roles_are_refused(ds: Path, tmp_path: Path) -> None:
         load_policy(pred)
     with pytest.raises(ValueError, match="role is 'mp_predictor'"):
         load_init_model(pred)
-    assert shipped_predictor_checkpoint("box", 5) is None  # none ships yet
+    from deformernet.models import zoo
+
+    monkeypatch.setattr(zoo, "assets_dir", lambda: tmp_path / "no_assets")
+    assert shipped_predictor_checkpoint("box", 5) is None  # nothing shipped there
     with pytest.raises(FileNotFoundError, match="--mp-predictor"):
         resolve_selector("predictor", "box", 5)
     with pytest.raises(FileNotFoundError, match="no such checkpoint"):

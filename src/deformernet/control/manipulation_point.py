@@ -385,11 +385,13 @@ def shipped_regressor_checkpoint(shape: str, stiffness_kpa: int) -> Path | None:
 
 
 def shipped_predictor_checkpoint(shape: str, stiffness_kpa: int) -> Path | None:
-    """The dense predictor shipped for an object type (assets/mp_predictor/<shape>_<k>kpa), if
-    any (none ships yet)."""
-    from deformernet.models.zoo import shipped_checkpoint
+    """The dense predictor shipped for an object type (assets/mp_predictor/<shape>_<k>kpa), else
+    the generalist one (assets/mp_predictor/generalist), else None."""
+    from deformernet.models.zoo import shipped_checkpoint, shipped_generalist
 
-    return shipped_checkpoint(shape, stiffness_kpa, "mp_predictor")
+    return shipped_checkpoint(shape, stiffness_kpa, "mp_predictor") or shipped_generalist(
+        "mp_predictor"
+    )
 
 
 def load_keypoint_selector(
@@ -437,31 +439,38 @@ def resolve_selector(
 ) -> tuple[Selector | None, str, str]:
     """(selector or None for the oracle, the method used, a one-line note for results files).
 
-    `method="auto"`: the keypoint heuristic when a keypoint model is available (the given
-    checkpoint, else the one shipped for the object type); else the regressor when one is
-    (given or shipped); otherwise the oracle, and the note says so. `predictor` (the dense
-    predictor, given or shipped) is only used when named.
+    `method="auto"` never uses the oracle: a model given by the caller (dense predictor, then
+    keypoint model, then regressor), else a shipped one in the same order (the predictor for the
+    object type or the generalist predictor, the type's keypoint model, the type's regressor);
+    with none of them it is an error that says how to add one or to name the oracle.
     """
     if method not in ("auto", *METHODS):
         raise ValueError(f"mp_method: {method!r}; choose auto or one of {METHODS}")
     if method == "auto":
-        kp = keypoint_checkpoint or shipped_keypoint_checkpoint(shape, stiffness_kpa)
-        reg = regressor_checkpoint or shipped_regressor_checkpoint(shape, stiffness_kpa)
-        if kp is not None:
-            keypoint_checkpoint, method = kp, "keypoint"
-        elif reg is not None:
-            regressor_checkpoint, method = reg, "regression"
-        else:
-            return (
-                None,
-                "oracle",
-                (
-                    f"{ORACLE_NOTE} (no keypoint model or regressor for {shape} "
-                    f"{stiffness_kpa} kPa: pass --keypoint-checkpoint / --mp-regressor or ship "
-                    f"one under assets/keypoints/ or assets/mp_regressor/{shape}_"
-                    f"{stiffness_kpa}kpa)"
-                ),
+        given = [
+            ("predictor", predictor_checkpoint),
+            ("keypoint", keypoint_checkpoint),
+            ("regression", regressor_checkpoint),
+        ]
+        shipped = [
+            ("predictor", shipped_predictor_checkpoint(shape, stiffness_kpa)),
+            ("keypoint", shipped_keypoint_checkpoint(shape, stiffness_kpa)),
+            ("regression", shipped_regressor_checkpoint(shape, stiffness_kpa)),
+        ]
+        found = next(((m, c) for m, c in given + shipped if c is not None), None)
+        if found is None:
+            raise FileNotFoundError(
+                f"mp_method auto: no grasp model for {shape} {stiffness_kpa} kPa (no dense "
+                "predictor, keypoint model or regressor given or shipped); pass --mp-predictor "
+                "RUN, or name --mp-method oracle to grasp where the simulator made the goal"
             )
+        method = found[0]
+        if method == "predictor":
+            predictor_checkpoint = found[1]
+        elif method == "keypoint":
+            keypoint_checkpoint = found[1]
+        else:
+            regressor_checkpoint = found[1]
     if method == "oracle":
         return None, "oracle", ORACLE_NOTE
     if method == "random":

@@ -95,8 +95,9 @@ class SelectMPConfig:
     checkpoint: Path | None = None
     """Keypoint model (train-keypoints run), with --method regression a train-mp-regressor run,
     with --method predictor a train-mp-predictor run; default: the model of that method shipped
-    for --shape/--stiffness."""
-    method: Literal["keypoint", "regression", "predictor"] = "keypoint"
+    for --shape/--stiffness (the predictor: the generalist one, for every object type)."""
+    method: Literal["keypoint", "regression", "predictor"] = "predictor"
+    """predictor: the dense manipulation-point predictor (default); regression; keypoint."""
     fixed_side: str | None = None
     """Region of the initial cloud that must not be grasped: 'y<-0.05', 'x>0.1' (metres) or
     'ymin:25%' (that share of the extent at the low end of y); comma-separated for several."""

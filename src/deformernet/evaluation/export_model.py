@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from deformernet.config import load_json
+from deformernet.models.zoo import GENERALIST
 
 
 @dataclass
@@ -29,10 +30,11 @@ class ExportConfig:
     data_command: str = ""
     train_command: str = ""
     dest: Path | None = None
-    """Default: src/deformernet/assets/models/<shape>_<kpa>kpa in this package, or
-    assets/mp_regressor/<shape>_<kpa>kpa for a `train-mp-regressor` run."""
+    """Default: src/deformernet/assets/models/<name> in this package, or assets/mp_regressor/<name>
+    for a `train-mp-regressor` run, assets/mp_predictor/<name> for a `train-mp-predictor` run."""
     object_type: str | None = None
-    """Name in the card; default <shape>_<kpa>kpa (e.g. `tissue` for the retraction model)."""
+    """The name: default <shape>_<kpa>kpa; `generalist` for a model over every object type,
+    `tissue` for the retraction model."""
 
 
 def model_card(cfg: ExportConfig) -> dict:
@@ -80,10 +82,16 @@ def _evaluation_card(res: dict, name: str) -> dict:
     if "summary" in res:
         notes = str(res.get("manipulation_point", "")).split("; ")
         own = [n.removeprefix(f"{name}: ") for n in notes if n.startswith(f"{name}: ")]
+        if name == GENERALIST:  # one model for every type: the whole evaluation is its own
+            own = ["; ".join(notes)]
         return {
             "command": "deformernet evaluate generalization (see README)",
             "manipulation_point": own[0] if own else "; ".join(notes),
-            "summary": {k: v for k, v in res["summary"].items() if k.startswith(f"{name}/")},
+            "summary": {
+                k: v
+                for k, v in res["summary"].items()
+                if name == GENERALIST or k.startswith(f"{name}/")
+            },
         }
     if "success_rate" in res and "planes" in res:
         return {
@@ -109,13 +117,26 @@ def _evaluation_card(res: dict, name: str) -> dict:
 def export_model(cfg: ExportConfig) -> Path:
     import torch
 
-    from deformernet.control.manipulation_point import REGRESSOR_ROLE
+    from deformernet.control.manipulation_point import PREDICTOR_ROLE, REGRESSOR_ROLE
     from deformernet.models.zoo import asset_path
-    from deformernet.training.checkpoint import folder_role, load_checkpoint, save_checkpoint
+    from deformernet.training.checkpoint import (
+        folder_role,
+        load_checkpoint,
+        read_checkpoint_config,
+        resolve_run_dir,
+        save_checkpoint,
+    )
+    from deformernet.training.mp_predictor import load_mp_predictor
 
-    model, config = load_checkpoint(cfg.run / "best", role=None)
-    kind = "mp_regressor" if folder_role(config) == REGRESSOR_ROLE else "models"
-    dest = cfg.dest or asset_path(kind, cfg.shape, cfg.stiffness)
+    role = folder_role(read_checkpoint_config(resolve_run_dir(cfg.run / "best"), None))
+    if role == PREDICTOR_ROLE:
+        model, config = load_mp_predictor(cfg.run / "best")
+        kind = "mp_predictor"
+    else:
+        model, config = load_checkpoint(cfg.run / "best", role=None)
+        kind = "mp_regressor" if folder_role(config) == REGRESSOR_ROLE else "models"
+    name = cfg.object_type or f"{cfg.shape}_{cfg.stiffness}kpa"
+    dest = cfg.dest or asset_path(kind, name)
     skip = {"format", "format_version", "model", "architecture", "parameters", "dtype"}
     info = {k: v for k, v in config.items() if k not in skip}
     info["exported_from"] = cfg.run.name

@@ -12,14 +12,30 @@ def assets_dir() -> Path:
     return Path(str(resources.files("deformernet") / "assets"))
 
 
-def asset_path(kind: str, shape: str, stiffness_kpa: int) -> Path:
-    """Where an object type's shipped model of `kind` (models, keypoints, mp_regressor) lives."""
-    return assets_dir() / kind / f"{shape}_{int(stiffness_kpa)}kpa"
+GENERALIST = "generalist"
+"""Asset name of a model trained over every object type (`assets/<kind>/generalist`)."""
+
+
+def type_name(shape: str, stiffness_kpa: int) -> str:
+    """An object type's asset name, e.g. `box_5kpa`."""
+    return f"{shape}_{int(stiffness_kpa)}kpa"
+
+
+def asset_path(kind: str, name: str) -> Path:
+    """Where the shipped model `name` (a type name or `generalist`) of `kind` (models,
+    keypoints, mp_regressor, mp_predictor) lives."""
+    return assets_dir() / kind / name
 
 
 def shipped_checkpoint(shape: str, stiffness_kpa: int, kind: str = "models") -> Path | None:
     """The shipped folder of `kind` for an object type, or None when none ships."""
-    path = asset_path(kind, shape, stiffness_kpa)
+    path = asset_path(kind, type_name(shape, stiffness_kpa))
+    return path if (path / "model.safetensors").is_file() else None
+
+
+def shipped_generalist(kind: str = "models") -> Path | None:
+    """The shipped generalist of `kind` (one model for every object type), or None."""
+    path = asset_path(kind, GENERALIST)
     return path if (path / "model.safetensors").is_file() else None
 
 

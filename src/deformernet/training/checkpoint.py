@@ -182,7 +182,7 @@ def save_checkpoint(
         config = {
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
-            "model": "DeformerNet",
+            "model": type(model).__name__,
             "architecture": to_dict(model.cfg),
             "parameters": model.num_parameters,
             "dtype": str(dtype).removeprefix("torch."),
