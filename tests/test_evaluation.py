@@ -76,7 +76,7 @@ def test_several_object_types_each_get_their_own_model(tmp_path):
     import pytest
 
     from deformernet.evaluation.generalization import _checkpoints
-    from deformernet.models.zoo import shipped_checkpoint
+    from deformernet.models.zoo import resolve_checkpoint
 
     calls = []
 
@@ -105,10 +105,15 @@ def test_several_object_types_each_get_their_own_model(tmp_path):
         GeneralizationConfig(shape=("box",), stiffness=(1, 5), models_dir=tmp_path / "models"),
         [("box", 1), ("box", 5)],
     )
-    assert paths == {"box_1kpa": run, "box_5kpa": shipped_checkpoint("box", 5)}
+    assert paths == {"box_1kpa": run, "box_5kpa": resolve_checkpoint(None, "box", 5)}
+    one = _checkpoints(
+        GeneralizationConfig(stiffness=(1, 5), checkpoint=(run,)), [("box", 1), ("box", 5)]
+    )
+    assert one == {"box_1kpa": run, "box_5kpa": run}  # one checkpoint serves every type
     with pytest.raises(ValueError, match="one per object type"):
         _checkpoints(
-            GeneralizationConfig(stiffness=(1, 5), checkpoint=(run,)), [("box", 1), ("box", 5)]
+            GeneralizationConfig(stiffness=(1, 5, 10), checkpoint=(run, run)),
+            [("box", 1), ("box", 5), ("box", 10)],
         )
     with pytest.raises(ValueError, match="stiffness"):
         run_generalization(GeneralizationConfig(out=tmp_path / "x", stiffness=(7,)))

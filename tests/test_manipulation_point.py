@@ -415,7 +415,7 @@ def test_evaluate_mp_at_tiny_scale_writes_the_results(tmp_path: Path) -> None:
     )
     res = run_mp_evaluation(cfg, selectors={"keypoint": kp})
     data = json.loads((tmp_path / "ev" / "results.json").read_text())
-    assert set(data["methods"]) == {"oracle", "keypoint", "regression", "random"}
+    assert set(data["methods"]) == {"oracle", "keypoint", "regression", "predictor", "random"}
     for m, v in data["methods"].items():
         for key in ("success_rate", "median_final_chamfer_mm", "median_mp_error_mm"):
             assert v[key] is not None and np.isfinite(v[key]), (m, key)
@@ -471,6 +471,7 @@ def test_evaluate_mp_defaults_leave_out_methods_without_a_model(tmp_path: Path) 
         progress=False,
     )
     res = run_mp_evaluation(cfg)
-    assert list(res["methods"]) == ["oracle", "regression", "random"]  # a regressor ships
+    # a box regressor and the generalist predictor ship
+    assert list(res["methods"]) == ["oracle", "regression", "predictor", "random"]
     assert "train-keypoints" in res["methods_left_out"]["keypoint"]
     assert "--keypoint-checkpoint" in res["methods_left_out"]["keypoint"]

@@ -200,7 +200,7 @@ def test_other_roles_are_refused(ds: Path, tmp_path: Path, monkeypatch) -> None:
         train_mp_predictor(_train_cfg(ds, tmp_path / "r", init="nowhere"))
 
 
-def test_evaluate_mp_runs_the_predictor_method(tmp_path: Path) -> None:
+def test_evaluate_mp_runs_the_predictor_method(tmp_path: Path, monkeypatch) -> None:
     from deformernet.control.servo import ServoConfig
     from deformernet.evaluation.manipulation_point import (
         MPEvalConfig,
@@ -229,6 +229,9 @@ def test_evaluate_mp_runs_the_predictor_method(tmp_path: Path) -> None:
     ep = next(e for e in res["episodes"] if e["method"] == "predictor")
     assert np.isfinite(ep["mp_error_mm"])
     # Without a model the default method list leaves the predictor out and says how to add one.
+    from deformernet.models import zoo
+
+    monkeypatch.setattr(zoo, "assets_dir", lambda: tmp_path / "no_assets")
     left = unavailable_methods(dataclasses.replace(cfg, mp_predictor=None, methods=None), {})
     assert "train-mp-predictor" in left["predictor"] and "--mp-predictor" in left["predictor"]
 

@@ -1,4 +1,4 @@
-"""Baselines of the paper's comparison (DESIGN.md 6), on one box and one manipulation point.
+"""Baselines of the paper's comparison (docs/design.md 6), on one box and one manipulation point.
 
 * `rrt`: RRT in the PSM's joint space with the simulator as the forward model;
 * `rl`: PPO with hindsight goal relabelling, actor and critic from the DeformerNet encoder;

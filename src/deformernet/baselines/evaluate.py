@@ -1,6 +1,6 @@
 """`deformernet evaluate baselines`: DeformerNet, RRT, PPO+HER and the FPFH model on the same goals.
 
-The paper's comparison (DESIGN.md 6): one box, one manipulation point (`baselines.task`), goals
+The paper's comparison (docs/design.md 6): one box, one manipulation point (`baselines.task`), goals
 from a held-out seed. DeformerNet, PPO and the FPFH model run in the same closed servo loop
 (`control.servo.ShapeServo`, its stop rules); RRT plans with the simulator as its forward model
 and is scored on the shape at the end of its returned path. For every method: the success rate

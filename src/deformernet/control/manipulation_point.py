@@ -39,6 +39,7 @@ from deformernet.models.keypoints import (
     check_organized,
     organize_cloud,
 )
+from deformernet.models.zoo import shipped_checkpoint, shipped_generalist
 
 METHODS = ("oracle", "keypoint", "regression", "predictor", "random")
 REGRESSOR_ROLE = "mp_regressor"
@@ -372,23 +373,17 @@ class OracleSelector:
 
 def shipped_keypoint_checkpoint(shape: str, stiffness_kpa: int) -> Path | None:
     """The keypoint model shipped for an object type (assets/keypoints/<shape>_<k>kpa), if any."""
-    from deformernet.models.zoo import shipped_checkpoint
-
     return shipped_checkpoint(shape, stiffness_kpa, "keypoints")
 
 
 def shipped_regressor_checkpoint(shape: str, stiffness_kpa: int) -> Path | None:
     """The regressor shipped for an object type (assets/mp_regressor/<shape>_<k>kpa), if any."""
-    from deformernet.models.zoo import shipped_checkpoint
-
     return shipped_checkpoint(shape, stiffness_kpa, "mp_regressor")
 
 
 def shipped_predictor_checkpoint(shape: str, stiffness_kpa: int) -> Path | None:
     """The dense predictor shipped for an object type (assets/mp_predictor/<shape>_<k>kpa), else
     the generalist one (assets/mp_predictor/generalist), else None."""
-    from deformernet.models.zoo import shipped_checkpoint, shipped_generalist
-
     return shipped_checkpoint(shape, stiffness_kpa, "mp_predictor") or shipped_generalist(
         "mp_predictor"
     )
@@ -440,9 +435,10 @@ def resolve_selector(
     """(selector or None for the oracle, the method used, a one-line note for results files).
 
     `method="auto"` never uses the oracle: a model given by the caller (dense predictor, then
-    keypoint model, then regressor), else a shipped one in the same order (the predictor for the
-    object type or the generalist predictor, the type's keypoint model, the type's regressor);
-    with none of them it is an error that says how to add one or to name the oracle.
+    keypoint model, then regressor), else one shipped for the object type (predictor, keypoint
+    model, regressor: box 5 kPa has a regressor, measured closer to the oracle there than the
+    generalist), else the shipped generalist predictor, which covers every object; with none of
+    them it is an error that says how to add one or to name the oracle.
     """
     if method not in ("auto", *METHODS):
         raise ValueError(f"mp_method: {method!r}; choose auto or one of {METHODS}")
@@ -452,10 +448,11 @@ def resolve_selector(
             ("keypoint", keypoint_checkpoint),
             ("regression", regressor_checkpoint),
         ]
-        shipped = [
-            ("predictor", shipped_predictor_checkpoint(shape, stiffness_kpa)),
+        shipped = [  # the object type's own models first, then the generalist predictor
+            ("predictor", shipped_checkpoint(shape, stiffness_kpa, "mp_predictor")),
             ("keypoint", shipped_keypoint_checkpoint(shape, stiffness_kpa)),
             ("regression", shipped_regressor_checkpoint(shape, stiffness_kpa)),
+            ("predictor", shipped_predictor_checkpoint(shape, stiffness_kpa)),
         ]
         found = next(((m, c) for m, c in given + shipped if c is not None), None)
         if found is None:

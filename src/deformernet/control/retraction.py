@@ -1,4 +1,4 @@
-"""Surgical retraction: a goal cloud inferred from a plane, then shape servoing (DESIGN.md 6).
+"""Surgical retraction: a goal cloud inferred from a plane, then shape servoing (docs/design.md 6).
 
 Sign convention (used everywhere in this package): a plane is (n, d) with unit normal n, and a
 point x is on its **goal side** when n.x + d > 0. Points with n.x + d <= 0 are on the wrong side:

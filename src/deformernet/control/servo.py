@@ -19,7 +19,7 @@ from deformernet.robots.interface import Camera, Robot
 
 @dataclass
 class ServoConfig:
-    """Stop rules and execution limits (the original's values by default, DESIGN.md 6)."""
+    """Stop rules and execution limits (the original's values by default, docs/design.md 6)."""
 
     success_chamfer_paper: float = 0.2
     """Stop with success once chamfer_paper(goal, current) falls below this."""

@@ -3,7 +3,7 @@
 Also `ShowConfig`, the flags of `deformernet data show` (here, not in `data.show`, so that its
 `--help` loads neither torch nor matplotlib).
 
-Reading of DESIGN.md 6 used here (documented in docs/data.md):
+Reading of docs/design.md 6 used here (documented in docs/data.md):
 
 - Target offsets are drawn per trajectory as dx ~ U(-m, m), dy ~ U(0, m), dz ~ U(0, m) and
   added to the *initial* grasp position (not to the previous target), so the G targets of a
@@ -173,7 +173,7 @@ class GenerateConfig:
     inside: bool = True
     """Sample objects from the type's training (inside) distribution, else from outside it."""
     target_vertices: int = 500
-    """Mesh resolution (vertices); DESIGN.md 3 measured ~500 as the speed/accuracy default."""
+    """Mesh resolution (vertices); docs/design.md 4 measured ~500 as the speed/accuracy default."""
     density: float = 100.0
     """kg/m^3 (the original's 100; tissue-like is 1000)."""
     dims: dict[str, float] | None = None
@@ -349,7 +349,7 @@ def _is_off(value: Any) -> bool:
 
 
 def displacement_bound(params: ObjectSpec, cfg: GenerateConfig) -> np.ndarray:
-    """Per-axis bound m (metres) of the target offsets for this object (DESIGN.md 6)."""
+    """Per-axis bound m (metres) of the target offsets for this object (docs/design.md 6)."""
     if cfg.max_displacement is not None:
         m = np.asarray(cfg.max_displacement, dtype=float)
     else:

@@ -25,7 +25,8 @@ class GoalConfig:
     """How goal shapes are made: the grasped point moved to a random target, as in training."""
 
     scale: float | None = None
-    """Half-range m of the target offsets (m); None uses the primitive's default (DESIGN.md 6)."""
+    """Half-range m of the target offsets (m); None uses the primitive's default
+    (docs/design.md 6)."""
 
 
 @dataclass

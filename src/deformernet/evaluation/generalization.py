@@ -1,5 +1,5 @@
 """`deformernet evaluate generalization`: servo to unseen goals, inside and outside the training
-distribution, with the paper's protocol (DESIGN.md 5-6); writes results, a box plot and a
+distribution, with the paper's protocol (docs/design.md 3 and 6); writes results, a box plot and a
 success-rate curve.
 
 Success at a tolerance t is final chamfer_paper < t (the loop's own test), over the episodes
@@ -69,8 +69,10 @@ class GeneralizationConfig(ViewOptions):
     stiffness: tuple[int, ...] = (5,)
     """One or more stiffness classes (kPa: 1, 5, 10); object types are shape x stiffness."""
     checkpoint: tuple[Path, ...] = ()
-    """Model folder per object type, in shape-major order (box 1, box 5, ..., cylinder 1, ...);
-    empty: --models-dir, else the shipped models."""
+    """One model folder for every type (e.g. a generalist), or one per object type in
+    shape-major order (box 1, box 5, ..., cylinder 1, ...); `shipped:<name>` names a shipped
+    model (`shipped:box_5kpa`); empty: --models-dir, else the shipped generalist, else the
+    type's shipped model."""
     models_dir: Path | None = None
     """Folder holding one `<shape>_<k>kpa` model or run folder per object type (types missing
     there use the shipped model)."""
@@ -136,20 +138,21 @@ def _type_name(shape: str, stiffness: int) -> str:
 
 
 def _checkpoints(cfg: GeneralizationConfig, types: list[tuple[str, int]]) -> dict[str, Path]:
-    """Model folder per object type: --checkpoint (in order), else --models-dir, else shipped."""
+    """Model folder per object type: --checkpoint (one for every type, or one per type in
+    order), else --models-dir, else shipped (the generalist when it ships)."""
     from deformernet.models.zoo import resolve_checkpoint
     from deformernet.training.checkpoint import resolve_run_dir
 
-    if cfg.checkpoint and len(cfg.checkpoint) != len(types):
+    if cfg.checkpoint and len(cfg.checkpoint) not in (1, len(types)):
         raise ValueError(
-            f"checkpoint: give one per object type ({len(types)}: "
+            f"checkpoint: give one for every type or one per object type ({len(types)}: "
             f"{', '.join(_type_name(*t) for t in types)}), got {len(cfg.checkpoint)}"
         )
     if cfg.models_dir is not None and not Path(cfg.models_dir).is_dir():
         raise FileNotFoundError(f"--models-dir {cfg.models_dir}: no such folder")
     paths = {}
     for i, (s, k) in enumerate(types):
-        given = cfg.checkpoint[i] if cfg.checkpoint else None
+        given = cfg.checkpoint[i if len(cfg.checkpoint) > 1 else 0] if cfg.checkpoint else None
         if given is None and cfg.models_dir is not None:
             candidate = Path(cfg.models_dir) / _type_name(s, k)
             given = candidate if candidate.exists() else None

@@ -1,5 +1,6 @@
 """`deformernet retract` (one plane, with a video) and `deformernet evaluate retraction` (many
-random planes, results.json): surgical retraction of a tissue layer over a kidney (DESIGN.md 6).
+random planes, results.json): surgical retraction of a tissue layer over a kidney
+(docs/design.md 6).
 
 Policies: `model` (a DeformerNet tissue checkpoint: `--checkpoint`, else the shipped
 `assets/tissue/`), `oracle` (scripted: moves the tool towards the grasped point's position in the

@@ -1,4 +1,4 @@
-"""The two Chamfer metrics of DESIGN.md section 5; every figure says which one it shows."""
+"""The two Chamfer metrics of docs/design.md section 3; every figure says which one it shows."""
 
 from __future__ import annotations
 

@@ -19,7 +19,7 @@ the surrounding object pixels, or the nearest object pixel when none of the four
 object. `organize_cloud` rebuilds an organized image from an unorganized cloud through the
 training camera's pinhole model, for clouds read from files.
 
-Pure torch + numpy: no simulator import (DESIGN.md 1).
+Pure torch + numpy: no simulator import (docs/design.md 1).
 """
 
 from __future__ import annotations

@@ -39,16 +39,24 @@ def shipped_generalist(kind: str = "models") -> Path | None:
     return path if (path / "model.safetensors").is_file() else None
 
 
-def resolve_checkpoint(checkpoint: Path | None, shape: str, stiffness_kpa: int) -> Path:
-    """`--checkpoint` when given, else the shipped model; a clear error when neither exists.
+def resolve_checkpoint(checkpoint: Path | str | None, shape: str, stiffness_kpa: int) -> Path:
+    """`--checkpoint` when given (a folder, or `shipped:<name>` such as `shipped:box_5kpa` for
+    a per-type model), else the shipped generalist, else the model shipped for the object type;
+    a clear error when none exists.
 
     Without a checkpoint, an unknown object type is named as such (not "no model ships")."""
     if checkpoint is not None:
+        text = str(checkpoint)
+        if text.startswith("shipped:"):
+            path = asset_path("models", text.removeprefix("shipped:"))
+            if not (path / "model.safetensors").is_file():
+                raise FileNotFoundError(f"{text}: no such shipped model (looked in {path})")
+            return path
         if not Path(checkpoint).exists():
             raise FileNotFoundError(f"{checkpoint}: no such checkpoint")
         return Path(checkpoint)
     check_shape(shape)
-    shipped = shipped_checkpoint(shape, stiffness_kpa)
+    shipped = shipped_generalist("models") or shipped_checkpoint(shape, stiffness_kpa)
     if shipped is None:
         raise FileNotFoundError(
             f"no model ships for {shape} {stiffness_kpa} kPa; train one (`deformernet generate` "

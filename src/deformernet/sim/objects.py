@@ -48,7 +48,7 @@ NAMED_OBJECTS = ("tissue", "kidney")
 MESH_FAMILY = "mesh"
 """An object read from a mesh file (`ObjectSpec.mesh`)."""
 STIFFNESS_CLASSES_KPA = {1: (1.0, 0.2), 5: (5.0, 1.0), 10: (10.0, 1.0)}
-"""Young's modulus classes: mean and standard deviation in kPa (DESIGN.md 6)."""
+"""Young's modulus classes: mean and standard deviation in kPa (docs/design.md 6)."""
 
 # Training ("inside") ranges in metres. Box length is U(width, 0.21): its range depends on width.
 INSIDE_RANGES: dict[str, dict[str, tuple[float, float]]] = {
@@ -371,7 +371,7 @@ def kidney_spec(young: float = 5000.0, target_vertices: int = 500) -> ObjectSpec
 
 
 def target_offset_range(params: ObjectSpec) -> float:
-    """The half-range m of random target offsets for this object (DESIGN.md 6).
+    """The half-range m of random target offsets for this object (docs/design.md 6).
 
     "box m = 0.8 x 0.7 x min(length, 0.3)" is read as the product 0.56 min(length, 0.3). New
     families: ellipsoid and blob 0.35 length (4.2 cm for the 12 cm organ), capsule 0.4 length

@@ -1,4 +1,4 @@
-"""The surgical-retraction scene: a thin tissue layer draped over a rigid kidney (DESIGN.md 6).
+"""The surgical-retraction scene: a thin tissue layer draped over a rigid kidney (docs/design.md 6).
 
 Layout, in the world frame of the other scenes (table z = 0, PSM remote centre of motion at
 (0, 0.05, 0.20), the standard camera):

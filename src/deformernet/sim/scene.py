@@ -27,7 +27,7 @@ CAMERA_NAME = "depth_cam"
 
 @dataclass
 class SimConfig:
-    """Physics settings measured in DESIGN.md 3 (discrete integrator, CG, 5 ms)."""
+    """Physics settings measured in docs/design.md 4 (discrete integrator, CG, 5 ms)."""
 
     timestep: float = 0.005
     solver: str = "CG"
