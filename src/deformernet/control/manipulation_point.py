@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from deformernet.geometry import check_cloud, resample_cloud
+from deformernet.models.config import PREDICTOR_ROLE, REGRESSOR_ROLE
 from deformernet.models.keypoints import (
     KeypointNet,
     PinholeView,
@@ -42,8 +43,6 @@ from deformernet.models.keypoints import (
 from deformernet.models.zoo import shipped_checkpoint, shipped_generalist
 
 METHODS = ("oracle", "keypoint", "regression", "predictor", "random")
-REGRESSOR_ROLE = "mp_regressor"
-PREDICTOR_ROLE = "mp_predictor"
 
 
 @dataclass

@@ -117,7 +117,7 @@ def _evaluation_card(res: dict, name: str) -> dict:
 def export_model(cfg: ExportConfig) -> Path:
     import torch
 
-    from deformernet.control.manipulation_point import PREDICTOR_ROLE, REGRESSOR_ROLE
+    from deformernet.models.config import PREDICTOR_ROLE, REGRESSOR_ROLE
     from deformernet.models.zoo import asset_path
     from deformernet.training.checkpoint import (
         folder_role,

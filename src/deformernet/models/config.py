@@ -12,6 +12,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+REGRESSOR_ROLE = "mp_regressor"
+"""config.json `role` of a manipulation-point regressor (`deformernet train-mp-regressor`)."""
+PREDICTOR_ROLE = "mp_predictor"
+"""config.json `role` of a dense manipulation-point predictor (`deformernet train-mp-predictor`)."""
+
 
 @dataclass(frozen=True)
 class EncoderConfig:

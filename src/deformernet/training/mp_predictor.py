@@ -37,7 +37,7 @@ from torch import Tensor
 from torch.utils.data import DataLoader
 
 from deformernet.config import from_dict, parse_command, save_resolved_config, to_dict
-from deformernet.control.manipulation_point import PREDICTOR_ROLE
+from deformernet.models.config import PREDICTOR_ROLE
 from deformernet.models.mp_predictor import MPPredictor, MPPredictorConfig
 from deformernet.training.config import MPPredictorTrainConfig
 from deformernet.training.mp_regressor import open_mp_datasets

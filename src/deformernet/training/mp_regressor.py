@@ -35,7 +35,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from deformernet.config import parse_command, save_resolved_config, to_dict
-from deformernet.control.manipulation_point import REGRESSOR_ROLE
+from deformernet.models.config import REGRESSOR_ROLE
 from deformernet.models.deformernet import DeformerNet
 from deformernet.training.config import MPRegressorTrainConfig
 
