@@ -81,14 +81,21 @@ def graspable_points(world: SimWorld) -> np.ndarray:
 def grasp_from_rest(
     world: SimWorld, ep: GoalEpisode, point: np.ndarray, tries: int = 10
 ) -> tuple[np.ndarray, dict]:
-    """Restore the rest state and grasp `point`, or the nearest of the candidates that the PSM
-    reaches (a snapped point can lie outside its workspace); returns (point, start state)."""
+    """`grasp_nearest` from the episode's rest state and candidates."""
     if ep.rest_state is None or ep.candidates is None:
         raise RuntimeError("episode: made without its rest state and candidates")
-    order = np.argsort(((ep.candidates - np.asarray(point)) ** 2).sum(axis=1), kind="stable")
+    return grasp_nearest(world, ep.rest_state, ep.candidates, point, tries)
+
+
+def grasp_nearest(
+    world: SimWorld, rest_state: dict, candidates: np.ndarray, point: np.ndarray, tries: int = 10
+) -> tuple[np.ndarray, dict]:
+    """Restore `rest_state` and grasp `point`, or the nearest of the candidates that the PSM
+    reaches (a snapped point can lie outside its workspace); returns (point, start state)."""
+    order = np.argsort(((candidates - np.asarray(point)) ** 2).sum(axis=1), kind="stable")
     last = ""
-    for p in [np.asarray(point, dtype=np.float64), *ep.candidates[order[:tries]]]:
-        world.set_state(ep.rest_state)
+    for p in [np.asarray(point, dtype=np.float64), *candidates[order[:tries]]]:
+        world.set_state(rest_state)
         try:
             world.grasp(p)
         except ValueError as exc:

@@ -20,12 +20,13 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
 from deformernet.config import atomic_write_text, save_resolved_config
 from deformernet.control.servo import EpisodeRecord, ServoConfig, ShapeServo
+from deformernet.evaluation.episodes import grasp_nearest, graspable_points
 from deformernet.evaluation.view import ViewOptions, check_view_options, make_viewer
 from deformernet.geometry.io import CloudData, Intrinsics, read_cloud, write_cloud
 from deformernet.geometry.validation import check_object_cloud, check_output_dir
@@ -251,6 +252,14 @@ class ServoCommandConfig(ViewOptions):
     target_vertices: int = 500
     obj: ObjectArgs = field(default_factory=ObjectOptions)
     """`--object` (--robot sim): another family or a mesh file instead of the primitive."""
+    mp_method: Literal["auto", "oracle", "keypoint", "regression", "predictor", "random"] = "auto"
+    """--robot sim: where the tool grasps, chosen from the initial and goal clouds (auto: the
+    type's own grasp model, else the generalist predictor); oracle: the point that made the
+    generated goal, only when named."""
+    mp_regressor: Path | None = None
+    """Regressor run for mp_method regression/auto; default: the shipped one."""
+    mp_predictor: Path | None = None
+    """Dense predictor run for mp_method predictor/auto; default: the shipped one."""
     servo: ServoConfig = field(default_factory=ServoConfig)
     world: WorldConfig = field(default_factory=WorldConfig)
     """Simulator settings (--robot sim)."""
@@ -267,15 +276,47 @@ def _sim_setup(cfg: ServoCommandConfig):
     world = SimWorld(cfg.world)
     cfg.obj.validate()
     params = cfg.obj.sample(cfg.shape, cfg.stiffness, cfg.inside, rng, cfg.target_vertices)
-    world.reset(params, seed=int(rng.integers(2**31)))
-    world.grasp(world.sample_manipulation_point(rng))
+    initial = world.reset(params, seed=int(rng.integers(2**31)))
+    rest = world.get_state()
+    candidates = graspable_points(world)
+    goal_point = world.sample_manipulation_point(rng)
+    world.grasp(goal_point)
     camera = SimSceneCamera(world) if cfg.segment else SimCamera(world)
     offset = sample_target_offset(target_offset_range(params), rng)
     start = world.get_state()
     world.move_tool(offset)
     goal_cloud, goal_tool = camera.object_cloud(), world.tool_position()
+    goal_view = world.observe()
     world.set_state(start)
-    return world, SimRobot(world), camera, goal_cloud, goal_tool, params
+    from deformernet.control.manipulation_point import MPInputs, resolve_selector  # torch: lazy
+
+    selector, method, note = resolve_selector(
+        cfg.mp_method,
+        cfg.shape,
+        cfg.stiffness,
+        regressor_checkpoint=cfg.mp_regressor,
+        seed=cfg.seed,
+        predictor_checkpoint=cfg.mp_predictor,
+    )
+    grasp = goal_point
+    if selector is not None:  # re-grasp where the selector chose, from the rest state
+        selection = selector.select(
+            MPInputs(
+                initial_cloud=initial.cloud,
+                goal_cloud=goal_view.cloud,
+                candidates=candidates,
+                initial_organized=initial.organized,
+                goal_organized=goal_view.organized,
+            )
+        )
+        grasp, _ = grasp_nearest(world, rest, candidates, selection.point)
+    grasp_info = {
+        "mp_method": method,
+        "note": note,
+        "grasp_point": grasp.tolist(),
+        "mp_error_mm": float(np.linalg.norm(grasp - goal_point) * 1e3),
+    }
+    return world, SimRobot(world), camera, goal_cloud, goal_tool, params, grasp_info
 
 
 def run_servo(cfg: ServoCommandConfig, policy: Any | None = None) -> dict[str, Any]:
@@ -297,8 +338,9 @@ def run_servo(cfg: ServoCommandConfig, policy: Any | None = None) -> dict[str, A
     info: dict[str, Any] = {"robot": cfg.robot, "checkpoint": source}
     goal_seg = None
     if cfg.robot == "sim":
-        world, robot, camera, goal_cloud, goal_tool, params = _sim_setup(cfg)
+        world, robot, camera, goal_cloud, goal_tool, params, grasp_info = _sim_setup(cfg)
         info["object"] = params.to_dict()
+        info["manipulation_point"] = grasp_info
         info["goal_tool_position"] = goal_tool.tolist()
         if cfg.goal is not None:
             goal_cloud, goal_seg = load_input_cloud(cfg.goal, "goal", cfg.input, seg_cfg)
