@@ -251,3 +251,32 @@ def test_init_takes_the_encoder_of_a_displacement_model(ds: Path, tmp_path: Path
     assert model.cfg.encoder == enc and config["architecture"]["encoder"]["mlps"][2] == [40]
     for name, value in source.encoder.state_dict().items():  # lr 1e-12: one step leaves them
         torch.testing.assert_close(model.encoder.state_dict()[name], value, rtol=0, atol=1e-6)
+
+
+def test_init_from_a_predictor_fine_tunes_the_whole_model(ds: Path, tmp_path: Path) -> None:
+    from deformernet.training.mp_predictor import load_mp_predictor
+
+    first = train_mp_predictor(_train_cfg(ds, tmp_path / "first", epochs=1, max_steps_per_epoch=1))
+    source, _ = load_mp_predictor(first / "last")
+    cfg = _train_cfg(ds, tmp_path / "tuned", init=str(first), epochs=1, lr=1e-12)
+    run = train_mp_predictor(dataclasses.replace(cfg, max_steps_per_epoch=1))
+    model, _ = load_mp_predictor(run / "last")
+    assert model.cfg == source.cfg
+    for name, value in source.state_dict().items():  # lr 1e-12: one step leaves every weight
+        torch.testing.assert_close(model.state_dict()[name], value, rtol=0, atol=1e-6)
+
+
+def test_several_datasets_are_read_as_one(ds: Path, tmp_path: Path) -> None:
+    from deformernet.training.mp_regressor import open_mp_datasets
+
+    one_train, one_val, _ = open_mp_datasets(ds, 0.5, 0)
+    train, val, summary = open_mp_datasets([ds, ds], 0.5, 0)
+    assert len(train) == 2 * len(one_train) and len(val) == 2 * len(one_val)
+    assert summary["examples"] == {"train": len(train), "val": len(val)}
+    assert len(summary["datasets"]) == 2
+    torch.testing.assert_close(train[len(one_train)]["goal"], one_train[0]["goal"])
+    cfg = _train_cfg(ds, tmp_path / "two")
+    assert MPPredictorTrainConfig(data=(ds, ds), out=tmp_path / "x").data == (ds, ds)
+    assert cfg.data == (ds,)
+    with pytest.raises(ValueError, match="data"):
+        MPPredictorTrainConfig(data=(), out=tmp_path / "x")

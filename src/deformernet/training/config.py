@@ -194,16 +194,18 @@ class MPRegressorTrainConfig:
 class MPPredictorTrainConfig:
     """Train the dense manipulation-point predictor: a score per initial point, given the goal."""
 
-    data: Path
-    """dataset folder written by `deformernet generate` (the regressor's examples)"""
+    data: tuple[Path, ...]
+    """dataset folder(s) written by `deformernet generate` (the regressor's examples); several
+    are read as one, each split by pair with the same seed"""
     out: Path
     """run folder: best/, last/, metrics.csv, resolved_config.json"""
     goals: Literal["all", "final"] = "all"
     """goal clouds: every later checkpoint of the pair, or only trajectory-final shapes"""
     model: MPPredictorConfig = field(default_factory=MPPredictorConfig)
     init: str | None = None
-    """start the encoder from these DeformerNet weights (a run folder, its best/ or last/, or
-    `shipped:box_5kpa`); the encoder architecture comes from it"""
+    """start from these weights (a run folder, its best/ or last/, or `shipped:<name>`): a
+    DeformerNet gives the encoder (its architecture is adopted), a predictor the whole model
+    (fine-tuning, its architecture is adopted)"""
     sigma: float = 0.01
     """width (m) of the soft target: softmax over the points of -d^2 / (2 sigma^2), d the
     distance to the labelled manipulation point"""
@@ -222,6 +224,11 @@ class MPPredictorTrainConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
+        if isinstance(self.data, (str, Path)):
+            self.data = (Path(self.data),)
+        self.data = tuple(Path(d) for d in self.data)
+        if not self.data:
+            raise ValueError("data: give at least one dataset folder")
         if self.epochs < 1:
             raise ValueError(f"epochs: must be >= 1, got {self.epochs}")
         if self.batch_size < 1:

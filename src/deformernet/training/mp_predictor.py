@@ -39,6 +39,7 @@ from torch.utils.data import DataLoader
 from deformernet.config import from_dict, parse_command, save_resolved_config, to_dict
 from deformernet.models.config import PREDICTOR_ROLE
 from deformernet.models.mp_predictor import MPPredictor, MPPredictorConfig
+from deformernet.models.zoo import asset_path
 from deformernet.training.config import MPPredictorTrainConfig
 from deformernet.training.mp_regressor import open_mp_datasets
 
@@ -136,6 +137,24 @@ def _init_encoder(model_cfg: MPPredictorConfig, source: str) -> tuple[MPPredicto
     return dataclasses.replace(model_cfg, encoder=enc), init.encoder.state_dict()
 
 
+def _shipped_path(source: str, kind: str) -> str:
+    """`shipped:<name>` -> the package's assets/<kind>/<name>; anything else unchanged."""
+    if source.startswith("shipped:"):
+        return str(asset_path(kind, source.removeprefix("shipped:")))
+    return source
+
+
+def _is_predictor(source: str) -> bool:
+    """Whether --init names a predictor checkpoint (a shipped one, a run or a folder)."""
+    from deformernet.training.checkpoint import read_checkpoint_config, resolve_run_dir
+
+    if source.startswith("shipped:"):
+        name = source.removeprefix("shipped:")
+        return (asset_path("mp_predictor", name) / "config.json").is_file()
+    config = read_checkpoint_config(resolve_run_dir(source), None)
+    return config.get("role") == PREDICTOR_ROLE
+
+
 def train_mp_predictor(cfg: MPPredictorTrainConfig) -> Path:
     """Train per `cfg`; returns the run folder (best/ and last/ inside)."""
     from torch.utils.data import Subset
@@ -153,12 +172,17 @@ def train_mp_predictor(cfg: MPPredictorTrainConfig) -> Path:
         raise ValueError(f"--data {cfg.data}: the training split has no examples")
     torch.manual_seed(cfg.seed)
     device = torch.device(cfg.device)
-    encoder_state = None
-    if cfg.init is not None:
+    encoder_state, full_state = None, None
+    if cfg.init is not None and _is_predictor(cfg.init):
+        init_model, _ = load_mp_predictor(_shipped_path(cfg.init, "mp_predictor"))
+        cfg.model, full_state = init_model.cfg, init_model.state_dict()
+    elif cfg.init is not None:
         cfg.model, encoder_state = _init_encoder(cfg.model, cfg.init)
     model = MPPredictor(cfg.model)
     if encoder_state is not None:
         model.encoder.load_state_dict(encoder_state)
+    if full_state is not None:
+        model.load_state_dict(full_state)
     n_points = train_set[0]["cloud"].shape[0]
     if n_points != cfg.model.encoder.num_points:
         raise ValueError(

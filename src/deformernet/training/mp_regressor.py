@@ -32,7 +32,7 @@ from typing import Any
 import h5py
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import ConcatDataset, DataLoader, Dataset
 
 from deformernet.config import parse_command, save_resolved_config, to_dict
 from deformernet.models.config import REGRESSOR_ROLE
@@ -107,29 +107,55 @@ class ManipulationPointPairs(Dataset):
 
 
 def open_mp_datasets(
-    path: str | os.PathLike[str], val_fraction: float, seed: int, goals: str = "all"
-) -> tuple[ManipulationPointPairs, ManipulationPointPairs, dict[str, Any]]:
-    """(train, val, summary), split by pair with the dataset layer's seeded shuffle."""
+    path: str | os.PathLike[str] | Sequence[str | os.PathLike[str]],
+    val_fraction: float,
+    seed: int,
+    goals: str = "all",
+) -> tuple[Dataset, Dataset, dict[str, Any]]:
+    """(train, val, summary), split by pair with the dataset layer's seeded shuffle.
+
+    Several folders are read as one: each is split with the same seed and the splits are
+    concatenated, so a folder's examples are the same whichever others it is read with.
+    """
     from deformernet.data.dataset import TrajectoryStore, split_trajectories
 
-    store = TrajectoryStore(path)
-    pairs = np.array(sorted(c.pair_index for c in store.chunks), dtype=np.int64)
-    train_p, val_p = split_trajectories(pairs, val_fraction, seed)
-    train = ManipulationPointPairs(store, train_p.tolist(), goals)
-    val = ManipulationPointPairs(store, val_p.tolist(), goals)
+    paths = [path] if isinstance(path, (str, os.PathLike)) else list(path)
+    if not paths:
+        raise ValueError("data: give at least one dataset folder")
+    trains, vals, summaries = [], [], []
+    for p in paths:
+        store = TrajectoryStore(p)
+        pairs = np.array(sorted(c.pair_index for c in store.chunks), dtype=np.int64)
+        train_p, val_p = split_trajectories(pairs, val_fraction, seed)
+        train = ManipulationPointPairs(store, train_p.tolist(), goals)
+        val = ManipulationPointPairs(store, val_p.tolist(), goals)
+        trains.append(train)
+        vals.append(val)
+        summaries.append(
+            {
+                "path": str(store.root),
+                "goals": goals,
+                "initial": "first checkpoint of each pair's first trajectory "
+                "(un-deformed, grasped)",
+                "label": "grasp/manipulation_point - centroid(initial cloud), metres",
+                "pairs": {"train": len(train_p), "val": len(val_p)},
+                "examples": {"train": len(train), "val": len(val)},
+                "val_pairs": val_p.tolist(),
+                "seed": int(seed),
+                "shape": store.meta.get("config", {}).get("shape"),
+                "stiffness_kpa": store.meta.get("config", {}).get("stiffness"),
+            }
+        )
+    if len(paths) == 1:
+        return trains[0], vals[0], summaries[0]
     summary = {
-        "path": str(store.root),
+        "datasets": summaries,
+        "pairs": {k: sum(s["pairs"][k] for s in summaries) for k in ("train", "val")},
+        "examples": {k: sum(s["examples"][k] for s in summaries) for k in ("train", "val")},
         "goals": goals,
-        "initial": "first checkpoint of each pair's first trajectory (un-deformed, grasped)",
-        "label": "grasp/manipulation_point - centroid(initial cloud), metres",
-        "pairs": {"train": len(train_p), "val": len(val_p)},
-        "examples": {"train": len(train), "val": len(val)},
-        "val_pairs": val_p.tolist(),
         "seed": int(seed),
-        "shape": store.meta.get("config", {}).get("shape"),
-        "stiffness_kpa": store.meta.get("config", {}).get("stiffness"),
     }
-    return train, val, summary
+    return ConcatDataset(trains), ConcatDataset(vals), summary
 
 
 @torch.no_grad()
