@@ -19,6 +19,13 @@
   seconds and the compiled figures (adds a few minutes on 2 cores; the inductor cache in
   /tmp makes a second run much faster). Without a C++ compiler it reports why and skips.
 * cpu_model / native_bf16: from /proc/cpuinfo (bf16 autocast only pays with native bf16).
+* onnx: the same cached-goal servo step with the encoder in ONNX Runtime (CPU EP, all graph
+  optimisations; `models.onnx_runtime`), geometry and head as in eager. Eager and ONNX (1 and 2
+  intra-op threads) alternate call by call at torch's 1 and current thread count, so every
+  figure sees the same load; `*_vs_eager` = eager ms / ONNX ms of the same round-robin,
+  thread_cpu_ms the calling thread's CPU time (with one torch and one ORT thread all the work
+  runs there: the cost without the waits a loaded machine adds), max_abs_diff_mm the largest
+  output difference. Skipped (with the reason) without onnxruntime; --no-onnx skips it.
 """
 
 from __future__ import annotations
@@ -37,6 +44,10 @@ import time  # noqa: E402
 import torch  # noqa: E402
 
 from deformernet.models.deformernet import DeformerNet  # noqa: E402
+from deformernet.models.onnx_runtime import (  # noqa: E402
+    OnnxDeformerNetPolicy,
+    onnxruntime_unavailable_reason,
+)
 from deformernet.models.pointconv import PointConvSetAbstraction  # noqa: E402
 from deformernet.models.policy import DeformerNetPolicy  # noqa: E402
 from deformernet.training.config import TrainConfig  # noqa: E402
@@ -81,6 +92,50 @@ def _median_ms(fn, repeats: int, warmup: int = 3) -> float:  # type: ignore[no-u
     return 1e3 * statistics.median(times)
 
 
+def _onnx_ab(model, cur, goal, repeats: int) -> dict[str, object]:  # type: ignore[no-untyped-def]
+    """Cached-goal step, eager vs ONNX Runtime, interleaved call by call (see the docstring)."""
+    reason = onnxruntime_unavailable_reason()
+    if reason is not None:
+        return {"unavailable": reason}
+    eager = DeformerNetPolicy(model)
+    t0 = time.perf_counter()
+    onnx = {th: OnnxDeformerNetPolicy(model, threads=th) for th in (1, 2)}
+    out: dict[str, object] = {"export_and_session_s": round((time.perf_counter() - t0) / 2, 2)}
+    for p in (eager, *onnx.values()):
+        p.set_goal(goal)
+    ref = eager.predict(cur)
+    out["max_abs_diff_mm"] = float(max(abs(onnx[th].predict(cur) - ref).max() for th in onnx) * 1e3)
+    out["output_mm"] = [round(float(v) * 1e3, 4) for v in ref]
+    threads = torch.get_num_threads()
+    for torch_threads in sorted({1, threads}):
+        torch.set_num_threads(torch_threads)
+        fns = {"eager": eager.predict, **{f"onnx_{th}thread": onnx[th].predict for th in onnx}}
+        times: dict[str, list[float]] = {k: [] for k in fns}
+        cpu: dict[str, list[float]] = {k: [] for k in fns}
+        for _ in range(3):
+            for fn in fns.values():
+                fn(cur)
+        for _ in range(repeats):
+            for k, fn in fns.items():
+                t, c = time.perf_counter(), time.thread_time()
+                fn(cur)
+                cpu[k].append(time.thread_time() - c)
+                times[k].append(time.perf_counter() - t)
+        med = {k: 1e3 * statistics.median(v) for k, v in times.items()}
+        tag = f"torch_{torch_threads}thread"
+        out[tag] = {f"{k}_ms": round(v, 2) for k, v in med.items()}
+        if torch_threads == 1:  # all work on this thread: its CPU time is the load-free cost
+            cpu_ms = {k: 1e3 * statistics.median(cpu[k]) for k in ("eager", "onnx_1thread")}
+            out[tag]["thread_cpu_ms"] = {k: round(v, 2) for k, v in cpu_ms.items()}
+            out[tag]["thread_cpu_onnx_1thread_vs_eager"] = round(
+                cpu_ms["eager"] / cpu_ms["onnx_1thread"], 3
+            )
+        for k in onnx:
+            out[tag][f"onnx_{k}thread_vs_eager"] = round(med["eager"] / med[f"onnx_{k}thread"], 3)
+    torch.set_num_threads(threads)
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=None)
@@ -88,6 +143,7 @@ def main() -> None:
     parser.add_argument("--train-steps", type=int, default=4)
     parser.add_argument("--micro-batch", type=int, default=8)
     parser.add_argument("--compile", action="store_true", help="also measure torch.compile")
+    parser.add_argument("--no-onnx", action="store_true", help="skip the ONNX Runtime A/B")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -119,6 +175,9 @@ def main() -> None:
             _median_ms(lambda: policy.predict(cur), args.repeats), 2
         )
         torch.set_num_threads(threads)
+
+    if not args.no_onnx:
+        result["onnx"] = _onnx_ab(model, cur, goal, args.repeats)
 
     cache = GeometryCache(data, model.cfg.encoder)
     batch = collate_pairs([cache[i] for i in range(32)])

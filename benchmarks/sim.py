@@ -5,6 +5,11 @@ Prints one JSON object. Targets on a 2-core machine: <= 3 s per trajectory, <= 1
 observation (render + segment + cloud + FPS). `observation_ms_previous` is the same observation
 with the previous two-render capture, measured in this run (`observation_vs_previous` = the
 ratio).
+`observation_parts_ms.fps_ms` is the repo's FPS (the exact blocked kernel when numba is
+installed, see `geometry.sampling`), `fps_ms_open3d` open3d's own FPS on the same clouds,
+alternated call by call with it; `observation_ms_open3d_fps` = the observation with open3d's
+FPS in its place, `fps_vs_open3d` their ratio, `fps_equals_open3d` whether every sample was
+identical (points and order).
 """
 
 from __future__ import annotations
@@ -20,6 +25,14 @@ import numpy as np  # noqa: E402
 from deformernet.geometry import resample_cloud  # noqa: E402
 from deformernet.sim.objects import NEW_FAMILIES, SHAPES, sample_object  # noqa: E402
 from deformernet.sim.world import SimWorld  # noqa: E402
+
+
+def _open3d_resample(cloud: np.ndarray, n: int) -> np.ndarray:
+    """open3d's FPS itself (what `resample_cloud` reproduces), for the same-run comparison."""
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud))
+    return np.asarray(pcd.farthest_point_down_sample(n, 0).points, dtype=np.float32)
 
 
 def family_trajectories(world: SimWorld) -> tuple[dict[str, float], dict[str, int]]:
@@ -40,7 +53,8 @@ def family_trajectories(world: SimWorld) -> tuple[dict[str, float], dict[str, in
 
 def main() -> None:
     world = SimWorld()
-    traj, verts, obs_ms, parts = {}, {}, [], {"render_ms": [], "fps_ms": []}
+    traj, verts, obs_ms, parts = {}, {}, [], {"render_ms": [], "fps_ms": [], "fps_ms_open3d": []}
+    fps_equal = True
     previous = []  # the same observation with the two-render capture (the previous path)
     for shape in SHAPES:
         rng = np.random.default_rng(0)
@@ -68,10 +82,20 @@ def main() -> None:
             world.camera.capture(world.data, single_pass=False)
         two_pass = (time.perf_counter() - t) / n * 1000
         previous.append(obs_ms[-1] - parts["render_ms"][-1] + two_pass)
-        t = time.perf_counter()
-        for _ in range(n):
-            resample_cloud(frame.cloud, 1024)
-        parts["fps_ms"].append((time.perf_counter() - t) / n * 1000)
+        cloud = frame.cloud
+        fps_equal &= bool(
+            np.array_equal(resample_cloud(cloud, 1024), _open3d_resample(cloud, 1024))
+        )
+        new_s, o3d_s = [], []
+        for _ in range(n):  # alternated, so both see the same load
+            t = time.perf_counter()
+            resample_cloud(cloud, 1024)
+            new_s.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            _open3d_resample(cloud, 1024)
+            o3d_s.append(time.perf_counter() - t)
+        parts["fps_ms"].append(float(np.mean(new_s)) * 1000)
+        parts["fps_ms_open3d"].append(float(np.mean(o3d_s)) * 1000)
     family_traj, family_verts = family_trajectories(world)
     world.close()
     print(
@@ -82,6 +106,16 @@ def main() -> None:
                 "observation_parts_ms": {k: round(float(np.mean(v)), 2) for k, v in parts.items()},
                 "observation_ms_previous": round(float(np.mean(previous)), 2),
                 "observation_vs_previous": round(float(np.mean(previous) / np.mean(obs_ms)), 3),
+                "observation_ms_open3d_fps": round(
+                    float(
+                        np.mean(obs_ms) - np.mean(parts["fps_ms"]) + np.mean(parts["fps_ms_open3d"])
+                    ),
+                    2,
+                ),
+                "fps_vs_open3d": round(
+                    float(np.mean(parts["fps_ms_open3d"]) / np.mean(parts["fps_ms"])), 3
+                ),
+                "fps_equals_open3d": fps_equal,
                 "load_average": [round(x, 2) for x in os.getloadavg()],
                 "vertices": {**verts, **family_verts},
                 "move": "8 cm at <= 0.1 m/s through the resolved-rate controller, then 0.5 s hold",

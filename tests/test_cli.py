@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from deformernet.cli import COMMANDS, config_class, main
-from deformernet.evaluation.video import check_animation_path, write_animation
+from deformernet.commands.video import check_animation_path, write_animation
 
 
 def test_show_object_writes_picture_and_params(tmp_path, capsys):
@@ -113,7 +113,7 @@ def test_mp4_is_written_or_refused_up_front(tmp_path, monkeypatch):
 
 
 def test_oserror_is_one_line(tmp_path, capsys, monkeypatch):
-    import deformernet.evaluation.show_object as show
+    import deformernet.commands.show_object as show
 
     def boom(cfg):
         raise PermissionError(13, "Permission denied", str(tmp_path / "x"))
@@ -155,11 +155,11 @@ def test_ctrl_c_on_generate_is_one_line_and_resumable(tmp_path, capsys, monkeypa
 @pytest.mark.parametrize(
     "module",
     [
-        "deformernet.evaluation.realworld",  # predict, servo
+        "deformernet.commands.realworld",  # predict, servo
         "deformernet.data.generate",
-        "deformernet.evaluation.show_object",
+        "deformernet.commands.show_object",
         "deformernet.evaluation.robustness",
-        "deformernet.evaluation.video",  # servo-video
+        "deformernet.commands.video",  # servo-video
     ],
 )
 def test_help_of_these_commands_loads_no_heavy_library(module):

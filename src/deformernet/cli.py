@@ -28,12 +28,12 @@ class Command(NamedTuple):
 
 COMMANDS: dict[str, Command] = {
     "demo": Command(
-        "deformernet.evaluation.demo",
+        "deformernet.commands.demo",
         "main",
         "the main job: servo an object to unseen goal shapes with a shipped model",
     ),
     "show-object": Command(
-        "deformernet.evaluation.show_object",
+        "deformernet.commands.show_object",
         "main",
         "render an object: RGB view, depth image and extracted cloud (PNG)",
     ),
@@ -103,7 +103,7 @@ COMMANDS: dict[str, Command] = {
         "deformernet.baselines.config:TrainRLConfig",
     ),
     "evaluate baselines": Command(
-        "deformernet.baselines.evaluate",
+        "deformernet.evaluation.baselines",
         "main",
         "DeformerNet vs RRT vs PPO+HER vs FPFH on the same goals: success vs tolerance, compute",
     ),
@@ -113,12 +113,12 @@ COMMANDS: dict[str, Command] = {
         "servo to unseen goals inside/outside the training range; results, box plot, curve",
     ),
     "servo": Command(
-        "deformernet.evaluation.realworld",
+        "deformernet.commands.realworld",
         "main_servo",
         "servo to a goal cloud file: simulator (--robot sim) or your arm (--robot module:Class)",
     ),
     "predict": Command(
-        "deformernet.evaluation.realworld",
+        "deformernet.commands.realworld",
         "main_predict",
         "one tool displacement from a current and a goal cloud file, printed as JSON",
     ),
@@ -138,7 +138,7 @@ COMMANDS: dict[str, Command] = {
         "success and final Chamfer vs simulated depth-sensor noise (noisy vs clean goals)",
     ),
     "export-model": Command(
-        "deformernet.evaluation.export_model",
+        "deformernet.commands.export_model",
         "main",
         "ship a trained run (float16) as a package asset with its model card",
     ),
@@ -153,7 +153,7 @@ COMMANDS: dict[str, Command] = {
         "surgical retraction on random planes: success, tissue beyond, kidney exposure",
     ),
     "servo-video": Command(
-        "deformernet.evaluation.video",
+        "deformernet.commands.video",
         "main",
         "GIF/MP4 of one servo episode with the goal cloud in red over the camera view",
     ),

@@ -136,6 +136,24 @@ def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
         raise
 
 
+def write_csv(
+    path: str | os.PathLike[str], rows: Sequence[dict[str, Any]], fields: Sequence[str]
+) -> None:
+    """Atomically write `rows` as a CSV with the header `fields` (other keys are left out).
+
+    The one CSV writer of the package: training metrics and evaluation results alike, so a
+    reader never sees a half-written table.
+    """
+    import csv
+    import io
+
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(fields), extrasaction="ignore")
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write_text(path, buf.getvalue())
+
+
 def save_json(path: str | os.PathLike[str], obj: Any) -> None:
     """Atomically write `obj` (a dataclass or JSON-ready value) as indented JSON."""
     data = to_dict(obj)
@@ -153,8 +171,97 @@ def load_json(path: str | os.PathLike[str]) -> Any:
         raise ValueError(f"{path}: not valid JSON ({exc})") from exc
 
 
-def save_resolved_config(run_dir: str | os.PathLike[str], cfg: Any) -> Path:
-    """Every run folder keeps the exact config it ran with, as `resolved_config.json`."""
+def save_resolved_config(
+    run_dir: str | os.PathLike[str], cfg: Any, provenance: dict[str, Any] | None = None
+) -> Path:
+    """Every run folder keeps the exact config it ran with, as `resolved_config.json`.
+
+    `provenance` (see `run_provenance`): how the run was started and on what hardware.
+    """
     out = Path(run_dir) / "resolved_config.json"
-    save_json(out, {"type": type(cfg).__name__, "config": to_dict(cfg)})
+    data: dict[str, Any] = {"type": type(cfg).__name__, "config": to_dict(cfg)}
+    if provenance is not None:
+        data["provenance"] = provenance
+    save_json(out, data)
     return out
+
+
+# -- provenance: what a run records about how and where it ran -------------------------------
+
+
+def utc_now() -> str:
+    """The current UTC time, ISO 8601 to the second."""
+    import datetime as _dt
+
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+
+
+def command_line(name: str, argv: Sequence[str] | None) -> str:
+    """The command that started this process, as a shell line (for provenance records).
+
+    `argv` is what the `deformernet NAME` entry received (the CLI passes its own arguments).
+    With None it comes from sys.argv: `deformernet ...` when the CLI runs (it sets argv[0] to
+    `deformernet NAME`), `torchrun ...` under torchrun, else sys.argv as it is (`python -m`,
+    a script, pytest).
+    """
+    import shlex
+    import sys
+
+    if argv is not None:
+        return shlex.join(["deformernet", *name.split(), *argv])
+    prog = sys.argv[0] if sys.argv else ""
+    if prog == f"deformernet {name}" or os.path.basename(prog) == "deformernet":
+        return shlex.join(["deformernet", *sys.argv[1:]])  # the CLI (it renames argv[0])
+    world = os.environ.get("WORLD_SIZE")
+    if world is not None and "LOCAL_RANK" in os.environ:
+        nproc = os.environ.get("LOCAL_WORLD_SIZE", world)
+        return f"torchrun --nproc_per_node {nproc} " + shlex.join(sys.argv)
+    return shlex.join(sys.argv)
+
+
+def _cpu_model() -> str:
+    import platform
+
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown CPU"
+
+
+def hardware_description(with_torch: bool = True) -> dict[str, Any]:
+    """The machine a run used, without its host name: CPU model and cores, and with
+    `with_torch` torch's version, its CPU threads and the CUDA devices (or "none")."""
+    import platform
+
+    hw: dict[str, Any] = {
+        "cpu": _cpu_model(),
+        "machine": platform.machine(),
+        "cpu_cores": os.cpu_count(),
+        "python": platform.python_version(),
+    }
+    if with_torch:
+        import torch
+
+        hw["torch"] = torch.__version__
+        hw["torch_threads"] = torch.get_num_threads()
+        n = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        hw["cuda_device_count"] = n
+        hw["cuda_devices"] = [torch.cuda.get_device_name(i) for i in range(n)] or "none"
+    return hw
+
+
+def hardware_summary(hw: dict[str, Any]) -> str:
+    """One line for a model card: `CPU (arch), N CPU cores, torch V with T threads, GPU: ...`."""
+    parts = [f"{hw.get('cpu', '?')} ({hw.get('machine', '?')}), {hw.get('cpu_cores')} CPU cores"]
+    if "torch" in hw:
+        parts.append(f"torch {hw['torch']} with {hw.get('torch_threads')} CPU threads")
+        devices = hw.get("cuda_devices", "none")
+        if isinstance(devices, list) and devices:
+            names = sorted(set(devices))
+            parts.append("GPU: " + ", ".join(f"{devices.count(d)} x {d}" for d in names))
+        else:
+            parts.append("GPU: none")
+    return ", ".join(parts)

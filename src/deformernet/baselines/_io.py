@@ -1,8 +1,8 @@
 """Checkpoint folders of the baseline models: `model.safetensors` + `config.json`, no pickle.
 
-The DeformerNet checkpoint code (`training.checkpoint`) is specific to that one architecture;
-the baselines store other tensors (PCA bases, actor and critic) under their own format tags, so
-a DeformerNet folder given to `--fpfh-checkpoint` (or the other way round) fails clearly.
+The folders use the tensor I/O and role check of `models.checkpoint`; the baselines store other
+tensors (PCA bases, actor and critic) under their own format tags, so a DeformerNet folder given
+to `--fpfh-checkpoint` (or the other way round) fails clearly.
 """
 
 from __future__ import annotations
@@ -15,11 +15,15 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors import SafetensorError, safe_open
-from safetensors.torch import save_file
 
 from deformernet.config import load_json, to_dict
-from deformernet.training.checkpoint import FORMAT_ROLES, check_role, replace_dir
+from deformernet.models.checkpoint import (
+    FORMAT_ROLES,
+    check_role,
+    load_tensors,
+    replace_dir,
+    save_tensors,
+)
 
 MODEL_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
@@ -39,11 +43,7 @@ def write_folder(
         shutil.rmtree(tmp)
     tmp.mkdir()
     try:
-        save_file(
-            {k: v.detach().cpu().contiguous() for k, v in tensors.items()},
-            str(tmp / MODEL_FILE),
-            metadata={"format": fmt},
-        )
+        save_tensors(tmp / MODEL_FILE, tensors, {"format": fmt})
         payload = {"format": fmt, "role": FORMAT_ROLES[fmt], **dict(config)}
         (tmp / CONFIG_FILE).write_text(json.dumps(to_dict(payload), indent=2) + "\n")
         for f in tmp.iterdir():
@@ -81,14 +81,7 @@ def read_folder(
         got = config.get("format") if isinstance(config, dict) else None
         raise ValueError(f"{p / CONFIG_FILE}: not a {fmt} folder (format {got!r})")
     path = p / MODEL_FILE
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such file")
-    try:
-        with safe_open(str(path), framework="pt") as f:
-            meta = f.metadata() or {}
-            tensors = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118
-    except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
-        raise ValueError(f"{path}: not a readable safetensors file ({exc})") from exc
+    tensors, meta = load_tensors(path)
     if meta.get("format") != fmt:
         raise ValueError(f"{path}: safetensors file is not a {fmt} file")
     for k, v in tensors.items():

@@ -46,6 +46,7 @@ from deformernet.config import (
     to_dict,
 )
 from deformernet.geometry import check_cloud, resample_cloud
+from deformernet.geometry.sampling import centroid_farthest_index
 
 FORMAT = "deformernet-fpfh-mlp"
 SUBHIST = 11
@@ -175,8 +176,7 @@ def _prepare(cloud: object, cfg: DescriptorConfig, name: str = "cloud") -> np.nd
     if len(pts) > cfg.num_points:
         # Start FPS at the point farthest from the centroid, so the sample is order-free.
         # Smaller clouds are used as they are: padding by repeats would add zero-distance pairs.
-        start = int(np.argmax(((pts - pts.mean(0)) ** 2).sum(1)))
-        pts = resample_cloud(pts, cfg.num_points, start_index=start)
+        pts = resample_cloud(pts, cfg.num_points, start_index=centroid_farthest_index(pts))
     return np.asarray(pts, np.float64)
 
 

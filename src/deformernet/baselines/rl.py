@@ -50,7 +50,8 @@ from deformernet.config import (
     save_resolved_config,
     to_dict,
 )
-from deformernet.geometry import chamfer_paper, check_cloud, resample_cloud
+from deformernet.geometry import chamfer_paper
+from deformernet.geometry.sampling import resample_order_free
 from deformernet.models.deformernet import DeformerNet, DeformerNetConfig
 from deformernet.models.pointconv import CloudGeometry, stack_geometry
 
@@ -78,9 +79,7 @@ class ActorCritic(nn.Module):
 
     def prepare(self, cloud: object) -> Tensor:
         """One cloud as the network's input [P, 3]: FPS with an order-free start, float32."""
-        pts = check_cloud(cloud, "cloud", min_points=16)
-        start = int(np.argmax(((pts - pts.mean(0)) ** 2).sum(1)))
-        return torch.from_numpy(resample_cloud(pts, self.num_points, start_index=start))
+        return torch.from_numpy(resample_order_free(cloud, self.num_points))
 
     def geometry(self, cloud: Tensor) -> CloudGeometry:
         return self.actor.compute_geometry(cloud)
@@ -425,54 +424,6 @@ def load_rl_policy(directory: str | Path) -> RLPolicy:
     return RLPolicy(model, float(config["max_action"]))
 
 
-# -- a toy task for tests -----------------------------------------------------------------------
-class ToyShiftEnv(gym.Env):
-    """A rigid point set translated by the tool; goal = the set at a random offset.
-
-    Same observation, action and reward as ShapeServo-v0, but no physics: a quick check that
-    the learner learns (tests: PPO must beat random actions on 2-step goals).
-    """
-
-    metadata = {"render_modes": []}
-
-    def __init__(
-        self, points: int = 64, max_steps: int = 2, max_action: float = 0.02, goal_range=0.03
-    ) -> None:
-        rng = np.random.default_rng(12345)
-        self.template = rng.uniform([-0.03, -0.04, 0.0], [0.03, 0.04, 0.01], size=(points, 3))
-        self.max_steps, self.goal_range = max_steps, goal_range
-        self.threshold = 0.2 * np.sqrt(points / 1024)  # same RMS distance as 0.2 on 1024 points
-        box = spaces.Box(-2.0, 2.0, shape=(points, 3), dtype=np.float32)
-        self.observation_space = spaces.Dict(
-            {"cloud": box, "goal": box, "tool_position": spaces.Box(-2, 2, (3,), np.float32)}
-        )
-        self.action_space = spaces.Box(-max_action, max_action, (3,), np.float32)
-        self.max_action = max_action
-
-    def _obs(self) -> dict[str, np.ndarray]:
-        return {
-            "cloud": (self.template + self.pos).astype(np.float32),
-            "goal": (self.template + self.goal).astype(np.float32),
-            "tool_position": self.pos.astype(np.float32),
-        }
-
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
-        self.pos = np.zeros(3)
-        self.goal = self.np_random.uniform(-self.goal_range, self.goal_range, 3)
-        self.steps = 0
-        return self._obs(), {}
-
-    def step(self, action):
-        a = np.clip(np.asarray(action, np.float64), -self.max_action, self.max_action)
-        self.pos = self.pos + a
-        self.steps += 1
-        o = self._obs()
-        cp = chamfer_paper(o["goal"], o["cloud"])
-        terminated = cp < self.threshold
-        return o, -cp, bool(terminated), bool(self.steps >= self.max_steps), {"chamfer_paper": cp}
-
-
 def rollout_returns(
     env: gym.Env, act: Callable[[dict[str, np.ndarray]], np.ndarray], seeds: list[int]
 ) -> np.ndarray:
@@ -510,11 +461,9 @@ def make_env(cfg: TrainRLConfig) -> gym.Env:
         from deformernet.baselines.task import TaskServoEnv
 
         return TaskServoEnv(cfg.task, sc)
-    import deformernet.envs  # noqa: F401  (registers the envs)
-
     sc.shape, sc.stiffness_kpa, sc.inside = cfg.task.shape, cfg.task.stiffness_kpa, cfg.task.inside
     sc.target_vertices = cfg.task.target_vertices
-    return gym.make("deformernet/ShapeServo-v0", config=sc)
+    return gym.make("deformernet/ShapeServo-v0", config=sc, max_episode_steps=sc.max_steps)
 
 
 def train_rl(cfg: TrainRLConfig, env: gym.Env | None = None) -> dict[str, Any]:

@@ -2,9 +2,9 @@
 
 The paper compares the methods on a single object and grasp, because RRT plans from scratch for
 every goal. The object and the manipulation point come from `object_seed`; goals are made as in
-training (the grasped point moved by `sample_target_offset`, the shape observed, the start
-restored), from `goal_seed`. Evaluation uses a held-out goal seed; PPO trains on the same object
-and grasp with goals from its own seed (the env below), so its test goals are unseen too.
+training (`deformernet.sim.goals.build_goal` from the grasped start), from `goal_seed`.
+Evaluation (`deformernet.evaluation.baselines`) uses a held-out goal seed; PPO trains on the same
+object and grasp with goals from its own seed (the env below), so its test goals are unseen too.
 """
 
 from __future__ import annotations
@@ -17,12 +17,11 @@ import numpy as np
 
 from deformernet.baselines.config import BaselineTask
 from deformernet.envs.shape_servo import ShapeServoConfig, ShapeServoEnv
-from deformernet.evaluation.episodes import GoalEpisode
+from deformernet.sim.goals import Goal, build_goal
 from deformernet.sim.objects import (
     ObjectSpec,
     check_shape,
     check_stiffness_class,
-    sample_target_offset,
     target_offset_range,
 )
 from deformernet.sim.world import SimWorld
@@ -53,28 +52,9 @@ def setup_task(world: SimWorld, task: BaselineTask) -> TaskState:
     return TaskState(params, mp, world.get_state(), float(target_offset_range(params)))
 
 
-def make_goal(world: SimWorld, ts: TaskState, rng: np.random.Generator) -> tuple[Any, Any]:
-    """(goal cloud, goal tool position) for a random target; the world is back at the start."""
-    world.set_state(ts.start_state)
-    world.move_tool(sample_target_offset(ts.offset_range, rng))
-    obs = world.observe()
-    world.set_state(ts.start_state)
-    return obs.cloud, obs.tool_position
-
-
-def task_episodes(
-    world: SimWorld, task: BaselineTask, n_goals: int, goal_seed: int
-) -> list[GoalEpisode]:
-    """The evaluation goals (same for every method); the world is left at the start state."""
-    ts = setup_task(world, task)
-    episodes = []
-    for g in range(int(n_goals)):
-        rng = np.random.default_rng(np.random.SeedSequence(int(goal_seed), spawn_key=(g,)))
-        cloud, tool = make_goal(world, ts, rng)
-        episodes.append(
-            GoalEpisode(0, g, ts.params, ts.manipulation_point.copy(), cloud, tool, ts.start_state)
-        )
-    return episodes
+def make_goal(world: SimWorld, ts: TaskState, rng: np.random.Generator) -> Goal:
+    """A goal for a random target from the task's grasped start; the world is back at the start."""
+    return build_goal(world, ts.offset_range, rng, start_state=ts.start_state)
 
 
 class TaskServoEnv(ShapeServoEnv):
@@ -97,13 +77,16 @@ class TaskServoEnv(ShapeServoEnv):
         super().__init__(cfg)
         self._task_state: TaskState | None = None
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
+    def reset(
+        self, *, seed: int | None = None, options: dict | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         gym.Env.reset(self, seed=seed)
         if self._task_state is None:
             self._task_state = setup_task(self.world, self.task)
         ts = self._task_state
         self.manipulation_point = ts.manipulation_point.copy()
-        self.goal_cloud, self.goal_tool = make_goal(self.world, ts, self.np_random)
+        goal = make_goal(self.world, ts, self.np_random)
+        self.goal_cloud, self.goal_tool = goal.cloud, goal.tool_position
         self._steps = 0
         cloud = self.world.observe().cloud
         self._obs = self._make_obs(cloud)

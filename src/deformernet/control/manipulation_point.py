@@ -1,6 +1,8 @@
 """Where to grasp: choose the manipulation point from the initial and the goal cloud only.
 
-Five methods, one interface (`select(MPInputs) -> MPSelection`):
+Five methods, one interface (`select(MPInputs) -> MPSelection`), registered by name in
+`SELECTORS` (the `--mp-method` values; `auto` is a rule over the model-based ones, never the
+oracle):
 
 * `KeypointSelector` (the paper's heuristic): detect K Transporter keypoints in the initial and
   the goal organized clouds, match keypoint j to keypoint j, take the M with the largest 3D
@@ -23,8 +25,8 @@ point is always on the object surface and never on the fixed side.
 
 from __future__ import annotations
 
+import dataclasses
 import os
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -32,17 +34,30 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from deformernet.geometry import check_cloud, resample_cloud
-from deformernet.models.config import PREDICTOR_ROLE, REGRESSOR_ROLE
+from deformernet.control.config import GraspModels
+from deformernet.geometry import check_cloud
+from deformernet.geometry.sampling import resample_order_free
+from deformernet.models.checkpoint import load_mp_regressor
+from deformernet.models.config import PREDICTOR_ROLE
+from deformernet.models.grasp import (
+    candidates_from_cloud,
+    check_candidates,
+    default_top_m,
+    fixed_side_mask,
+    keypoint_choice,
+    keypoint_heuristic,
+    snap_to_candidates,
+)
 from deformernet.models.keypoints import (
     KeypointNet,
     PinholeView,
+    camera_view,
     check_organized,
+    load_keypoint_model,
     organize_cloud,
 )
+from deformernet.models.mp_predictor import load_mp_predictor
 from deformernet.models.zoo import shipped_checkpoint, shipped_generalist
-
-METHODS = ("oracle", "keypoint", "regression", "predictor", "random")
 
 
 @dataclass
@@ -83,106 +98,29 @@ class MPSelection:
 
 
 class Selector(Protocol):
+    """A manipulation-point method: the initial and goal clouds in, one candidate out."""
+
     method: str
 
     def select(self, inputs: MPInputs) -> MPSelection: ...
 
 
+@dataclass(frozen=True)
+class SelectorRequest:
+    """What `--mp-method` resolution knows: the object type and the models the caller gave."""
+
+    shape: str
+    stiffness_kpa: int
+    keypoint_checkpoint: str | os.PathLike[str] | None = None
+    regressor_checkpoint: str | os.PathLike[str] | None = None
+    predictor_checkpoint: str | os.PathLike[str] | None = None
+    top_m: int | None = None
+    seed: int = 0
+
+
 # -- shared pieces -----------------------------------------------------------------------------
-
-
-def check_candidates(candidates: object) -> np.ndarray:
-    """(C, 3) finite candidates, at least one; else a ValueError that says so."""
-    return check_cloud(candidates, "candidates (graspable points)", min_points=1)
-
-
-def snap_to_candidates(point: np.ndarray, candidates: np.ndarray) -> tuple[np.ndarray, int]:
-    """The nearest candidate (a copy) and its row."""
-    c = check_candidates(candidates)
-    p = np.asarray(point, dtype=np.float64).reshape(3)
-    if not np.isfinite(p).all():
-        raise ValueError(f"manipulation point: not finite {p.tolist()}")
-    i = int(np.argmin(((c - p) ** 2).sum(axis=1)))
-    return c[i].copy(), i
-
-
-def default_top_m(num_keypoints: int) -> int:
-    """M = 5 % of the keypoints, at least 3 (K = 200 -> 10), never more than K."""
-    return int(min(num_keypoints, max(3, round(0.05 * num_keypoints))))
-
-
-def keypoint_heuristic(
-    initial_keypoints: np.ndarray, goal_keypoints: np.ndarray, top_m: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(point, chosen keypoint indices, displacements (K, 3)) of matched 3D keypoints.
-
-    The point is the mean initial position of the `top_m` keypoints that moved most, weighted
-    by how far each moved (a plain mean when none moved).
-    """
-    a = check_cloud(initial_keypoints, "initial keypoints")
-    b = check_cloud(goal_keypoints, "goal keypoints")
-    if a.shape != b.shape:
-        raise ValueError(f"keypoints: initial {a.shape} and goal {b.shape} must match row by row")
-    if not 1 <= top_m <= len(a):
-        raise ValueError(f"top_m: must be in 1..{len(a)} (the keypoints), got {top_m}")
-    disp = b - a
-    mag = np.linalg.norm(disp, axis=1)
-    chosen = np.argsort(-mag, kind="stable")[:top_m]
-    w = mag[chosen]
-    if w.sum() <= 1e-12:
-        point = a[chosen].mean(axis=0)
-    else:
-        point = (w[:, None] * a[chosen]).sum(axis=0) / w.sum()
-    return point, chosen, disp
-
-
-_HALF_SPACE = re.compile(r"^\s*([xyz])\s*([<>])=?\s*([-+]?[0-9.]+(?:e[-+]?\d+)?)\s*$", re.I)
-_END_SLAB = re.compile(r"^\s*([xyz])\s*(min|max)\s*:\s*([0-9.]+)\s*%\s*$", re.I)
-
-
-def fixed_side_mask(cloud: np.ndarray, spec: str) -> np.ndarray:
-    """Rows of `cloud` inside the fixed-side region `spec` (True = fixed, not graspable).
-
-    Region forms, comma-separated for a union:
-    `y<-0.05` / `x>0.1` (a half-space, metres, the cloud's frame) and
-    `ymin:25%` / `xmax:10%` (that share of the cloud's extent at the low / high end of an axis).
-    """
-    pts = check_cloud(cloud, "cloud")
-    if not isinstance(spec, str) or not spec.strip():
-        raise ValueError("fixed side: empty specification")
-    fixed = np.zeros(len(pts), dtype=bool)
-    for part in spec.split(","):
-        axis_of = {"x": 0, "y": 1, "z": 2}
-        m = _HALF_SPACE.match(part)
-        if m:
-            ax, op, val = axis_of[m.group(1).lower()], m.group(2), float(m.group(3))
-            fixed |= pts[:, ax] < val if op == "<" else pts[:, ax] > val
-            continue
-        m = _END_SLAB.match(part)
-        if m:
-            ax, end, pct = axis_of[m.group(1).lower()], m.group(2).lower(), float(m.group(3))
-            if not 0 <= pct <= 100:
-                raise ValueError(f"fixed side {part!r}: the share must be 0-100 %")
-            lo, hi = pts[:, ax].min(), pts[:, ax].max()
-            cut = (hi - lo) * pct / 100
-            fixed |= pts[:, ax] < lo + cut if end == "min" else pts[:, ax] > hi - cut
-            continue
-        raise ValueError(
-            f"fixed side {part!r}: expected e.g. 'y<-0.05', 'x>0.1' (metres) or 'ymin:25%' "
-            "(that share of the extent at the low end of y)"
-        )
-    return fixed
-
-
-def candidates_from_cloud(cloud: np.ndarray, fixed_side: str | None) -> np.ndarray:
-    """Graspable points of a real initial cloud: every point outside the fixed-side region."""
-    pts = check_cloud(cloud, "initial cloud", min_points=1)
-    if fixed_side is None:
-        return pts.copy()
-    keep = ~fixed_side_mask(pts, fixed_side)
-    if not keep.any():
-        raise ValueError(f"fixed side {fixed_side!r}: covers the whole initial cloud")
-    return pts[keep]
+# check_candidates, snap_to_candidates, default_top_m, keypoint_heuristic, fixed_side_mask and
+# candidates_from_cloud live in models.grasp (training validates with them too); re-exported.
 
 
 def _organized(
@@ -223,34 +161,41 @@ class KeypointSelector:
         size = self.model.cfg.image_size
         org_a = _organized(inputs.initial_organized, init_c, self.view, size, "initial")
         org_b = _organized(inputs.goal_organized, goal_c, self.view, size, "goal")
-        uv_a, kp_a = self.model.detect(org_a)
-        uv_b, kp_b = self.model.detect(org_b)
-        raw, chosen, disp = keypoint_heuristic(kp_a, kp_b, self.top_m)
-        point, idx = snap_to_candidates(raw, cand)
+        c = keypoint_choice(self.model, org_a, org_b, self.top_m)
+        point, idx = snap_to_candidates(c.point, cand)
         details = {
-            "num_keypoints": int(len(kp_a)),
+            "num_keypoints": int(len(c.initial_keypoints)),
             "top_m": self.top_m,
-            "keypoints_initial": kp_a.tolist(),
-            "keypoints_goal": kp_b.tolist(),
-            "keypoints_initial_uv": uv_a.tolist(),
-            "keypoints_goal_uv": uv_b.tolist(),
-            "displacement_mm": (np.linalg.norm(disp, axis=1) * 1000).tolist(),
-            "selected_keypoints": chosen.tolist(),
+            "keypoints_initial": c.initial_keypoints.tolist(),
+            "keypoints_goal": c.goal_keypoints.tolist(),
+            "keypoints_initial_uv": c.initial_uv.tolist(),
+            "keypoints_goal_uv": c.goal_uv.tolist(),
+            "displacement_mm": (np.linalg.norm(c.displacement, axis=1) * 1000).tolist(),
+            "selected_keypoints": c.chosen.tolist(),
         }
-        return MPSelection(point, idx, raw, self.method, details)
+        return MPSelection(point, idx, c.point, self.method, details)
 
-
-def _start_index(points: np.ndarray) -> int:
-    """Order-independent FPS start: the point farthest from the centroid (as models.policy)."""
-    return int(np.argmax(((points - points.mean(axis=0)) ** 2).sum(axis=1)))
+    @classmethod
+    def from_request(cls, req: SelectorRequest) -> tuple[KeypointSelector, str]:
+        """The given keypoint model, else the one shipped for the object type."""
+        kp = req.keypoint_checkpoint or shipped_keypoint_checkpoint(req.shape, req.stiffness_kpa)
+        if kp is None:
+            raise FileNotFoundError(
+                f"mp_method keypoint: no keypoint model for {req.shape} {req.stiffness_kpa} kPa; "
+                "train one with `deformernet train-keypoints` and pass --keypoint-checkpoint RUN"
+            )
+        sel = load_keypoint_selector(kp, req.top_m)
+        note = (
+            f"keypoint: {sel.model.cfg.num_keypoints} Transporter keypoints on the initial and "
+            f"goal views, displacement-weighted mean of the top {sel.top_m}, snapped to the "
+            f"graspable surface (model {kp})"
+        )
+        return sel, note
 
 
 def prepare_cloud(cloud: object, num_points: int, name: str) -> np.ndarray:
-    """Validated, FPS-resampled float32 (num_points, 3) cloud."""
-    pts = check_cloud(cloud, name, min_points=16)
-    if len(pts) != num_points:
-        pts = resample_cloud(pts, num_points, start_index=_start_index(pts))
-    return np.ascontiguousarray(pts, dtype=np.float32)
+    """Validated, FPS-resampled float32 (num_points, 3) cloud (order-free start, >= 16 points)."""
+    return resample_order_free(cloud, num_points, name=name)
 
 
 class RegressionSelector:
@@ -282,6 +227,18 @@ class RegressionSelector:
         raw = self.predict(inputs.initial_cloud, inputs.goal_cloud)
         point, idx = snap_to_candidates(raw, cand)
         return MPSelection(point, idx, raw, self.method)
+
+    @classmethod
+    def from_request(cls, req: SelectorRequest) -> tuple[RegressionSelector, str]:
+        """The given regressor, else the one shipped for the object type."""
+        reg = req.regressor_checkpoint or shipped_regressor_checkpoint(req.shape, req.stiffness_kpa)
+        if reg is None:
+            raise FileNotFoundError(
+                f"mp_method regression: no regressor for {req.shape} {req.stiffness_kpa} kPa; "
+                "pass --mp-regressor RUN (from `deformernet train-mp-regressor`)"
+            )
+        note = f"regression: DeformerNet-encoder regressor (model {reg}), snapped"
+        return load_regression_selector(reg), note
 
 
 class PredictorSelector:
@@ -337,6 +294,18 @@ class PredictorSelector:
         }
         return MPSelection(cand[idx].copy(), idx, pts[best].copy(), self.method, details)
 
+    @classmethod
+    def from_request(cls, req: SelectorRequest) -> tuple[PredictorSelector, str]:
+        """The given predictor, else the type's shipped one, else the shipped generalist."""
+        pc = req.predictor_checkpoint or shipped_predictor_checkpoint(req.shape, req.stiffness_kpa)
+        if pc is None:
+            raise FileNotFoundError(
+                f"mp_method predictor: no dense predictor for {req.shape} {req.stiffness_kpa} "
+                "kPa; pass --mp-predictor RUN (from `deformernet train-mp-predictor`)"
+            )
+        note = f"predictor: dense per-point grasp scores, best graspable point (model {pc})"
+        return load_predictor_selector(pc), note
+
 
 class RandomSelector:
     """A uniformly random candidate; seeded, so a run is reproducible."""
@@ -351,9 +320,17 @@ class RandomSelector:
         idx = int(self.rng.integers(len(cand)))
         return MPSelection(cand[idx].copy(), idx, cand[idx].copy(), self.method)
 
+    @classmethod
+    def from_request(cls, req: SelectorRequest) -> tuple[RandomSelector, str]:
+        return cls(req.seed), "random: a uniformly random graspable point"
+
 
 class OracleSelector:
-    """The point that generated the goal (known in simulation only), snapped like the others."""
+    """The point that generated the goal (known in simulation only), snapped like the others.
+
+    Chosen only by name (`--mp-method oracle`), never by `auto`. Without a point it stands for
+    "keep the grasp that made the goal": `resolve_selector` then hands its callers None.
+    """
 
     method = "oracle"
 
@@ -365,6 +342,10 @@ class OracleSelector:
             raise RuntimeError("OracleSelector: the true manipulation point is not set")
         point, idx = snap_to_candidates(self.point, inputs.candidates)
         return MPSelection(point, idx, self.point.copy(), self.method)
+
+    @classmethod
+    def from_request(cls, req: SelectorRequest) -> tuple[OracleSelector, str]:
+        return cls(), ORACLE_NOTE
 
 
 # -- loading ---------------------------------------------------------------------------------------
@@ -392,8 +373,6 @@ def load_keypoint_selector(
     path: str | os.PathLike[str], top_m: int | None = None, device: str = "cpu"
 ) -> KeypointSelector:
     """A KeypointSelector from a `train-keypoints` run or model folder (with its camera)."""
-    from deformernet.training.keypoints import camera_view, load_keypoint_model
-
     model, config = load_keypoint_model(path, device)
     return KeypointSelector(model, top_m, camera_view(config))
 
@@ -402,23 +381,85 @@ def load_regression_selector(
     path: str | os.PathLike[str], device: str = "cpu"
 ) -> RegressionSelector:
     """A RegressionSelector from a `train-mp-regressor` run or model folder."""
-    from deformernet.training.checkpoint import load_checkpoint, resolve_run_dir
-
-    directory = resolve_run_dir(path)
-    model, config = load_checkpoint(directory, device, role=REGRESSOR_ROLE)
+    model, config = load_mp_regressor(path, device)
     scale = float(config.get("labels", {}).get("scale_from_metres", 1000.0))
     return RegressionSelector(model, scale)
 
 
 def load_predictor_selector(path: str | os.PathLike[str], device: str = "cpu") -> PredictorSelector:
     """A PredictorSelector from a `train-mp-predictor` run or checkpoint folder."""
-    from deformernet.training.mp_predictor import load_mp_predictor
-
     model, _ = load_mp_predictor(path, device)
     return PredictorSelector(model)
 
 
 ORACLE_NOTE = "oracle: the manipulation point that generated the goal"
+
+SELECTORS: dict[str, type[Any]] = {
+    "oracle": OracleSelector,
+    "keypoint": KeypointSelector,
+    "regression": RegressionSelector,
+    "predictor": PredictorSelector,
+    "random": RandomSelector,
+}
+"""`--mp-method` name -> selector class; each builds itself with `from_request(request)`."""
+METHODS = tuple(SELECTORS)
+AUTO = "auto"
+"""Not a selector: the rule of `auto_method` over the model-based selectors."""
+
+
+def check_method(method: str) -> str:
+    """`method` if it is `auto` or a registered selector, else one ValueError line naming them."""
+    if method != AUTO and method not in SELECTORS:
+        raise ValueError(f"mp_method: {method!r}; choose auto or one of {METHODS}")
+    return method
+
+
+def auto_method(req: SelectorRequest) -> tuple[str, SelectorRequest]:
+    """What `auto` picks: (method, the request with the chosen model filled in); never the
+    oracle, which is chosen only by name.
+
+    A model given by the caller (dense predictor, then keypoint model, then regressor), else
+    one shipped for the object type (predictor, keypoint model, regressor: box 5 kPa has a
+    regressor, measured closer to the oracle there than the generalist), else the shipped
+    generalist predictor, which covers every object; with none of them it is an error that says
+    how to add one or to name the oracle.
+    """
+    shape, k = req.shape, req.stiffness_kpa
+    given = [
+        ("predictor", req.predictor_checkpoint),
+        ("keypoint", req.keypoint_checkpoint),
+        ("regression", req.regressor_checkpoint),
+    ]
+    shipped = [  # the object type's own models first, then the generalist predictor
+        ("predictor", shipped_checkpoint(shape, k, "mp_predictor")),
+        ("keypoint", shipped_keypoint_checkpoint(shape, k)),
+        ("regression", shipped_regressor_checkpoint(shape, k)),
+        ("predictor", shipped_predictor_checkpoint(shape, k)),
+    ]
+    found = next(((m, c) for m, c in given + shipped if c is not None), None)
+    if found is None:
+        raise FileNotFoundError(
+            f"mp_method auto: no grasp model for {shape} {k} kPa (no dense "
+            "predictor, keypoint model or regressor given or shipped); pass --mp-predictor "
+            "RUN, or name --mp-method oracle to grasp where the simulator made the goal"
+        )
+    method, checkpoint = found
+    field_of = {
+        "predictor": "predictor_checkpoint",
+        "keypoint": "keypoint_checkpoint",
+        "regression": "regressor_checkpoint",
+    }
+    return method, dataclasses.replace(req, **{field_of[method]: checkpoint})
+
+
+def build_selector(method: str, req: SelectorRequest) -> tuple[Selector, str, str]:
+    """(selector, the method used, a one-line note for results files) from the registry; the
+    oracle is an `OracleSelector` here (without a point: keep the goal's own grasp)."""
+    check_method(method)
+    if method == AUTO:
+        method, req = auto_method(req)
+    selector, note = SELECTORS[method].from_request(req)
+    return selector, method, note
 
 
 def resolve_selector(
@@ -433,83 +474,48 @@ def resolve_selector(
 ) -> tuple[Selector | None, str, str]:
     """(selector or None for the oracle, the method used, a one-line note for results files).
 
-    `method="auto"` never uses the oracle: a model given by the caller (dense predictor, then
-    keypoint model, then regressor), else one shipped for the object type (predictor, keypoint
-    model, regressor: box 5 kPa has a regressor, measured closer to the oracle there than the
-    generalist), else the shipped generalist predictor, which covers every object; with none of
-    them it is an error that says how to add one or to name the oracle.
+    `build_selector` with the request spelled out; the oracle comes back as None because its
+    callers (the episode runners) then keep the grasp that made the goal. `method="auto"` never
+    uses the oracle (see `auto_method`).
     """
-    if method not in ("auto", *METHODS):
-        raise ValueError(f"mp_method: {method!r}; choose auto or one of {METHODS}")
-    if method == "auto":
-        given = [
-            ("predictor", predictor_checkpoint),
-            ("keypoint", keypoint_checkpoint),
-            ("regression", regressor_checkpoint),
-        ]
-        shipped = [  # the object type's own models first, then the generalist predictor
-            ("predictor", shipped_checkpoint(shape, stiffness_kpa, "mp_predictor")),
-            ("keypoint", shipped_keypoint_checkpoint(shape, stiffness_kpa)),
-            ("regression", shipped_regressor_checkpoint(shape, stiffness_kpa)),
-            ("predictor", shipped_predictor_checkpoint(shape, stiffness_kpa)),
-        ]
-        found = next(((m, c) for m, c in given + shipped if c is not None), None)
-        if found is None:
-            raise FileNotFoundError(
-                f"mp_method auto: no grasp model for {shape} {stiffness_kpa} kPa (no dense "
-                "predictor, keypoint model or regressor given or shipped); pass --mp-predictor "
-                "RUN, or name --mp-method oracle to grasp where the simulator made the goal"
-            )
-        method = found[0]
-        if method == "predictor":
-            predictor_checkpoint = found[1]
-        elif method == "keypoint":
-            keypoint_checkpoint = found[1]
-        else:
-            regressor_checkpoint = found[1]
-    if method == "oracle":
-        return None, "oracle", ORACLE_NOTE
-    if method == "random":
-        return RandomSelector(seed), "random", "random: a uniformly random graspable point"
-    if method == "keypoint":
-        kp = keypoint_checkpoint or shipped_keypoint_checkpoint(shape, stiffness_kpa)
-        if kp is None:
-            raise FileNotFoundError(
-                f"mp_method keypoint: no keypoint model for {shape} {stiffness_kpa} kPa; train "
-                "one with `deformernet train-keypoints` and pass --keypoint-checkpoint RUN"
-            )
-        sel = load_keypoint_selector(kp, top_m)
-        note = (
-            f"keypoint: {sel.model.cfg.num_keypoints} Transporter keypoints on the initial and "
-            f"goal views, displacement-weighted mean of the top {sel.top_m}, snapped to the "
-            f"graspable surface (model {kp})"
-        )
-        return sel, "keypoint", note
-    if method == "predictor":
-        pc = predictor_checkpoint or shipped_predictor_checkpoint(shape, stiffness_kpa)
-        if pc is None:
-            raise FileNotFoundError(
-                f"mp_method predictor: no dense predictor for {shape} {stiffness_kpa} kPa; pass "
-                "--mp-predictor RUN (from `deformernet train-mp-predictor`)"
-            )
-        note = f"predictor: dense per-point grasp scores, best graspable point (model {pc})"
-        return load_predictor_selector(pc), "predictor", note
-    regressor_checkpoint = regressor_checkpoint or shipped_regressor_checkpoint(
-        shape, stiffness_kpa
+    req = SelectorRequest(
+        shape,
+        stiffness_kpa,
+        keypoint_checkpoint,
+        regressor_checkpoint,
+        predictor_checkpoint,
+        top_m,
+        seed,
     )
-    if regressor_checkpoint is None:
-        raise FileNotFoundError(
-            f"mp_method regression: no regressor for {shape} {stiffness_kpa} kPa; pass "
-            "--mp-regressor RUN (from `deformernet train-mp-regressor`)"
-        )
-    sel = load_regression_selector(regressor_checkpoint)
-    note = f"regression: DeformerNet-encoder regressor (model {regressor_checkpoint}), snapped"
-    return sel, "regression", note
+    selector, method, note = build_selector(method, req)
+    if isinstance(selector, OracleSelector) and selector.point is None:
+        return None, method, note
+    return selector, method, note
+
+
+def resolve_grasp(
+    grasp: GraspModels, shape: str, stiffness_kpa: int, seed: int = 0, method: str | None = None
+) -> tuple[Selector | None, str, str]:
+    """`resolve_selector` for a command's grasp block (`--mp-method` and its models); `method`
+    overrides the block's own (a `GraspModels` block has none: `evaluate mp` names each)."""
+    return resolve_selector(
+        method if method is not None else getattr(grasp, "mp_method", AUTO),
+        shape,
+        stiffness_kpa,
+        grasp.keypoint_checkpoint,
+        grasp.mp_regressor,
+        grasp.mp_top_m,
+        seed,
+        predictor_checkpoint=grasp.mp_predictor,
+    )
 
 
 __all__ = [
+    "resolve_grasp",
+    "AUTO",
     "METHODS",
     "ORACLE_NOTE",
+    "SELECTORS",
     "KeypointSelector",
     "MPInputs",
     "MPSelection",
@@ -518,10 +524,16 @@ __all__ = [
     "PredictorSelector",
     "RandomSelector",
     "RegressionSelector",
+    "Selector",
+    "SelectorRequest",
+    "auto_method",
+    "build_selector",
     "candidates_from_cloud",
+    "check_method",
     "check_candidates",
     "default_top_m",
     "fixed_side_mask",
+    "keypoint_choice",
     "keypoint_heuristic",
     "load_keypoint_selector",
     "load_predictor_selector",

@@ -107,6 +107,32 @@ def policy_action(policy: Any, current: np.ndarray, goal: np.ndarray | None) -> 
     return policy.predict(current) if encodes_goal(policy) else policy(current, goal)
 
 
+class ToolTargetOracle:
+    """Scripted `ServoPolicy` (simulation only): step the tool towards `target`, the tool
+    position that made the goal, clipped per axis to `max_step`; the clouds are not looked at.
+
+    The `oracle` entry of `models.policy.POLICIES`: the ceiling a learned policy is compared to.
+    """
+
+    def __init__(self, robot: Robot, max_step: float = 0.03) -> None:
+        self.robot = robot
+        self.max_step = float(max_step)
+        self.target: np.ndarray | None = None
+
+    def set_goal(self, goal: object) -> None:
+        """The goal cloud is not used; set `target` (the goal's tool position) instead."""
+
+    def predict(self, current: object) -> np.ndarray:
+        """Clipped displacement (3,) in metres from the tool to `target`."""
+        if self.target is None:
+            raise RuntimeError("ToolTargetOracle: target (the goal's tool position) is not set")
+        step = np.asarray(self.target, dtype=np.float64) - self.robot.tool_position()
+        return np.clip(step, -self.max_step, self.max_step)
+
+    def __call__(self, current: object, goal: object) -> np.ndarray:
+        return self.predict(current)
+
+
 def observe_cloud(camera: Camera, points: int) -> np.ndarray:
     """The camera's object cloud, validated and FPS'd to the network's size."""
     raw = check_cloud(camera.object_cloud(), "camera cloud", min_points=16)

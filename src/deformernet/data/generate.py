@@ -392,8 +392,12 @@ def _generate_locked(root: Path, cfg: GenerateConfig) -> Path:
     done = _scan_done(root, cfg, meta)
     pending = [i for i in range(int(cfg.pairs)) if i not in done]
     g = int(cfg.targets)
+    from deformernet.config import command_line, hardware_description
+
     run: dict[str, Any] = {
         "started": _now(),
+        "command": command_line("generate", None),  # provenance: the command and the machine
+        "hardware": hardware_description(with_torch=False),
         "workers": cfg.workers,
         "ray": cfg.ray,
         "resumed_with_pairs": len(done),

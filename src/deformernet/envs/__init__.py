@@ -1,15 +1,35 @@
-"""Gymnasium environments; importing this package registers them."""
+"""Gymnasium environments, registered on `import deformernet`.
+
+`gym.make("deformernet/ShapeServo-v0")` and `gym.make("deformernet/Retraction-v0")` work once
+`deformernet` is imported. The registry holds entry-point strings, so the simulator (mujoco)
+loads only when an environment is made. Both are registered with `max_episode_steps` (their
+configs' default `max_steps`), so `gym.make` wraps them in the usual `TimeLimit`.
+"""
 
 from gymnasium.envs.registration import register, registry
 
-if "deformernet/ShapeServo-v0" not in registry:
-    register(
-        id="deformernet/ShapeServo-v0",
-        entry_point="deformernet.envs.shape_servo:ShapeServoEnv",
-    )
+SHAPE_SERVO_ID = "deformernet/ShapeServo-v0"
+RETRACTION_ID = "deformernet/Retraction-v0"
+SHAPE_SERVO_MAX_STEPS = 10
+"""Episode length of ShapeServo-v0: `ShapeServoConfig.max_steps` and the TimeLimit's."""
+RETRACTION_MAX_STEPS = 20
+"""Episode length of Retraction-v0: `RetractionEnvConfig.max_steps` and the TimeLimit's."""
 
-if "deformernet/Retraction-v0" not in registry:
-    register(
-        id="deformernet/Retraction-v0",
-        entry_point="deformernet.envs.retraction:RetractionEnv",
-    )
+
+def register_envs() -> None:
+    """Register the environments with Gymnasium (idempotent)."""
+    if SHAPE_SERVO_ID not in registry:
+        register(
+            id=SHAPE_SERVO_ID,
+            entry_point="deformernet.envs.shape_servo:ShapeServoEnv",
+            max_episode_steps=SHAPE_SERVO_MAX_STEPS,
+        )
+    if RETRACTION_ID not in registry:
+        register(
+            id=RETRACTION_ID,
+            entry_point="deformernet.envs.retraction:RetractionEnv",
+            max_episode_steps=RETRACTION_MAX_STEPS,
+        )
+
+
+register_envs()

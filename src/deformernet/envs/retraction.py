@@ -1,11 +1,6 @@
 """`deformernet/Retraction-v0`: move a grasped tissue layer past a plane, exposing the kidney.
 
-Observation: the tissue's partial-view cloud (1024 x 3), the plane [nx, ny, nz, d] (unit normal;
-goal side n.x + d > 0) and the tool position. Action: a tool displacement (m), clipped per axis to
-`max_action`. Reward: minus the share of cloud points still on the wrong side. Terminated when
-none is; truncated after `max_steps`. Each reset restores the settled tissue, draws a plane from
-the evaluation families (`control.retraction.PLANE_FAMILIES`) and grasps the tissue where it is
-farthest behind the plane.
+See `RetractionEnv` for the spaces, reward, starting state and episode end.
 """
 
 from __future__ import annotations
@@ -24,6 +19,7 @@ from deformernet.control.retraction import (
     fraction_beyond,
     sample_plane,
 )
+from deformernet.envs import RETRACTION_MAX_STEPS
 from deformernet.sim.retraction_scene import (
     kidney_exposure,
     pinned_positions,
@@ -38,10 +34,15 @@ from deformernet.sim.world import SimWorld, WorldConfig
 
 @dataclass
 class RetractionEnvConfig:
+    """Options of `RetractionEnv`; each can also be passed by name to `gym.make`."""
+
     young: float = 5000.0
     """Tissue Young's modulus (Pa)."""
     target_vertices: int = 500
-    max_steps: int = 20
+    """Tetrahedral mesh resolution of the tissue layer."""
+    max_steps: int = RETRACTION_MAX_STEPS
+    """Steps before truncation; `gym.make`'s TimeLimit uses the registered 20 (pass
+    `max_episode_steps` as well to lengthen episodes made with `gym.make`)."""
     max_action: float = 0.05
     """Per-axis clip of the tool displacement action (m)."""
     move_time_limit: float = 1.5
@@ -52,7 +53,51 @@ class RetractionEnvConfig:
 
 
 class RetractionEnv(gym.Env):
-    """Gymnasium wrapper of the retraction scene; the plane comes with every observation."""
+    """Tissue retraction: lift a grasped tissue layer past a plane, exposing the kidney below.
+
+    ## Description
+    A thin tissue layer hinged along one edge covers a kidney (`sim.retraction_scene`); the PSM
+    grasps its free part. Each episode asks to move the whole visible tissue to the goal side of
+    a plane drawn from the evaluation families (`control.retraction.PLANE_FAMILIES`), the task of
+    the paper's retraction experiment.
+
+    ## Action Space
+    `Box(-max_action, max_action, (3,), float32)`: the tool tip's displacement (m) in the world
+    frame, clipped per axis to `max_action` (0.05) and executed within `move_time_limit` sim
+    seconds. NaN or infinite actions raise ValueError.
+
+    ## Observation Space
+    `Dict` of float32 arrays:
+
+    | key | shape | meaning |
+    |-----|-------|---------|
+    | `cloud` | (cloud_points, 3) | the tissue's partial-view cloud (m), FPS'd to 1024 |
+    | `plane` | (4,) | the plane [nx, ny, nz, d]: unit normal, goal side n.x + d > 0 |
+    | `tool_position` | (3,) | the tool tip (m) |
+
+    ## Rewards
+    `-(1 - fraction_beyond)`: minus the share of cloud points still on the wrong side of the
+    plane (0 once retracted).
+
+    ## Starting State
+    The settled tissue (built on the first reset, restored on every later one), a plane from
+    `family` (or a random family) placed relative to the tissue centre, and the tissue grasped
+    where it lies farthest behind the plane (`retraction_grasp_point`). Drawn from
+    `reset(seed=...)`'s generator.
+
+    ## Episode End
+    Terminated when every cloud point is beyond the plane (`info["is_success"]`). Truncated
+    after `max_steps` steps (20); registered with `max_episode_steps=20`, so `gym.make`'s
+    TimeLimit truncates at the same step.
+
+    ## Arguments
+    `gym.make("deformernet/Retraction-v0", config=RetractionEnvConfig(...), render_mode=None,
+    **overrides)`: `overrides` set `RetractionEnvConfig` fields by name (`young`,
+    `target_vertices`, `max_steps`, `max_action`, `move_time_limit`, `family`, `world`); an
+    unknown name or plane family raises ValueError. `render_mode="rgb_array"` renders the camera
+    image with the plane drawn in. `info` carries `fraction_beyond`, `kidney_exposure`,
+    `is_success`, `manipulation_point`, and at reset the plane `family`.
+    """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
 
@@ -102,7 +147,9 @@ class RetractionEnv(gym.Env):
             "tool_position": self.world.tool_position().astype(np.float32),
         }
 
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
+    def reset(
+        self, *, seed: int | None = None, options: dict | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         super().reset(seed=seed)
         rng = self.np_random
         if self._rest is None:  # the settled tissue is built once and restored on every reset
@@ -122,16 +169,18 @@ class RetractionEnv(gym.Env):
         return self._obs, self._info(cloud, family)
 
     def _info(self, cloud: np.ndarray, family: str | None = None) -> dict[str, Any]:
+        beyond = fraction_beyond(cloud, self.plane)
         info = {
-            "fraction_beyond": fraction_beyond(cloud, self.plane),
+            "fraction_beyond": beyond,
             "kidney_exposure": kidney_exposure(self.world),
             "manipulation_point": self.manipulation_point.copy(),
+            "is_success": bool(beyond >= 1.0),
         }
         if family is not None:
             info["family"] = family
         return info
 
-    def step(self, action):
+    def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict]:
         if self._obs is None:
             raise RuntimeError("RetractionEnv: call reset() before step()")
         a = np.asarray(action, dtype=np.float64).reshape(-1)
@@ -144,12 +193,12 @@ class RetractionEnv(gym.Env):
         cloud = self.world.observe().cloud
         self._steps += 1
         info = self._info(cloud)
-        terminated = info["fraction_beyond"] >= 1.0
+        terminated = info["is_success"]
         truncated = (not terminated) and self._steps >= self.config.max_steps
         self._obs = self._obs_of(cloud)
         return self._obs, -(1.0 - info["fraction_beyond"]), bool(terminated), bool(truncated), info
 
-    def render(self):
+    def render(self) -> np.ndarray | None:
         if self.render_mode == "rgb_array" and self.plane is not None:
             return plane_overlay(self.world, self.plane.n, self.plane.d)
         return None

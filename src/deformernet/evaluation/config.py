@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+from deformernet.control.config import GraspModelArgs, GraspModels
 from deformernet.control.servo import ServoConfig
 from deformernet.sim.objects import ObjectArgs, ObjectOptions
 from deformernet.sim.world import WorldConfig
@@ -53,21 +54,13 @@ class MPEvalConfig:
     displacement from wherever it grasped (ignores the clouds): isolates the grasp's effect."""
     oracle_max_step: float = 0.03
     """Per-axis step (m) of the scripted policy."""
-    keypoint_checkpoint: Path | None = None
-    """Keypoint model (`deformernet train-keypoints` run); default: the shipped one."""
-    mp_regressor: Path | None = None
-    """Regressor (`deformernet train-mp-regressor` run) for the regression method; default: the
-    shipped one."""
-    mp_predictor: Path | None = None
-    """Dense predictor (`deformernet train-mp-predictor` run) for the predictor method; default:
-    the shipped one (none ships yet)."""
+    grasp: GraspModelArgs = field(default_factory=GraspModels)
+    """The models of the keypoint, regression and predictor methods (default: shipped)."""
     methods: (
         tuple[Literal["oracle", "keypoint", "regression", "predictor", "random"], ...] | None
     ) = None
     """Methods to compare (oracle keypoint regression predictor random); default: every method
     that has a model (the given or shipped one); the results say which were left out and why."""
-    top_m: int | None = None
-    """Keypoints the heuristic averages (default 5 % of K, at least 3)."""
     out: Path = Path("eval_mp")
     scale: Literal["default", "paper"] = "default"
     """default: 2 objects x 2 goals; paper: 10 x 10."""

@@ -1,5 +1,6 @@
 """Test episodes as the paper builds them: an object, a manipulation point and a goal shape made
-by moving the grasped point to a random target (exactly as in training), then the start restored.
+by moving the grasped point to a random target (`deformernet.sim.goals.build_goal`, exactly as
+in training), then the start restored.
 
 Shared by every evaluation command so that methods compare on identical goals. With an
 `mp_selector` the grasp is chosen from the initial and goal clouds instead (see
@@ -14,12 +15,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from deformernet.sim.objects import (
-    ObjectOptions,
-    ObjectSpec,
-    sample_target_offset,
-    target_offset_range,
-)
+from deformernet.sim.goals import build_goal
+from deformernet.sim.objects import ObjectOptions, ObjectSpec, target_offset_range
 from deformernet.sim.world import Observation, SimWorld
 
 if TYPE_CHECKING:  # the selectors pull in torch; plain goal episodes do not need it
@@ -140,25 +137,20 @@ def goal_episodes(
                 np.random.SeedSequence(seed, spawn_key=(int(inside), i, g))
             )
             world.set_state(rest)
-            mp = world.sample_manipulation_point(grng)
-            world.grasp(mp)
-            start = world.get_state()
-            world.move_tool(sample_target_offset(m, grng))
-            goal = world.observe()
-            world.set_state(start)
+            goal = build_goal(world, m, grng)
             ep = GoalEpisode(
                 i,
                 g,
                 params,
-                mp,
+                goal.manipulation_point,
                 goal.cloud,
                 goal.tool_position,
-                start,
+                goal.start_state,
                 rest_state=rest,
                 initial=initial,
                 goal_organized=goal.organized,
                 candidates=candidates,
-                grasp_point=mp.copy(),
+                grasp_point=goal.manipulation_point.copy(),
             )
             if mp_selector is not None:
                 ep.selection = mp_selector.select(ep.mp_inputs())

@@ -10,8 +10,6 @@ is flagged: the loop stopped as soon as it got below its own tolerance (docs/ser
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import time
 from dataclasses import dataclass, field
@@ -21,7 +19,8 @@ from typing import Literal
 import numpy as np
 from tqdm import tqdm
 
-from deformernet.config import atomic_write_text, save_resolved_config
+from deformernet.config import atomic_write_text, save_resolved_config, write_csv
+from deformernet.control.config import GraspArgs, GraspChoice
 from deformernet.control.servo import ServoConfig, ShapeServo
 from deformernet.evaluation.episodes import goal_episodes
 from deformernet.evaluation.plots import box_plot, success_curve
@@ -87,21 +86,8 @@ class GeneralizationConfig(ViewOptions):
     target_vertices: int = 500
     obj: ObjectArgs = field(default_factory=ObjectOptions)
     """`--object ellipsoid` (or a mesh file ...) servoes that object with the `--shape` model."""
-    mp_method: Literal["auto", "oracle", "keypoint", "regression", "predictor", "random"] = "auto"
-    """How the grasp is chosen. auto: the keypoint heuristic when a keypoint model is available
-    (--keypoint-checkpoint, or shipped under assets/keypoints/<shape>_<k>kpa), else the
-    regressor when one is (--mp-regressor, or assets/mp_regressor/<shape>_<k>kpa), else the
-    oracle (the point that generated the goal); results.json's `manipulation_point` says which."""
-    keypoint_checkpoint: Path | None = None
-    """Keypoint model (`deformernet train-keypoints` run) for mp_method auto/keypoint."""
-    mp_regressor: Path | None = None
-    """Regressor (`deformernet train-mp-regressor` run) for mp_method auto/regression; default:
-    the shipped one."""
-    mp_top_m: int | None = None
-    """Keypoints averaged by the heuristic (default 5 % of K, at least 3)."""
-    mp_predictor: Path | None = None
-    """Dense predictor (`deformernet train-mp-predictor` run) for mp_method auto/predictor;
-    default: the shipped one."""
+    grasp: GraspArgs = field(default_factory=GraspChoice)
+    """Where the tool grasps (`--mp-method`, default auto: never the oracle) and its models."""
     tolerances: tuple[float, ...] = TOLERANCES
     """chamfer_paper tolerances the summary reports success at (from each final chamfer)."""
     servo: ServoConfig = field(default_factory=ServoConfig)
@@ -140,8 +126,8 @@ def _type_name(shape: str, stiffness: int) -> str:
 def _checkpoints(cfg: GeneralizationConfig, types: list[tuple[str, int]]) -> dict[str, Path]:
     """Model folder per object type: --checkpoint (one for every type, or one per type in
     order), else --models-dir, else shipped (the generalist when it ships)."""
+    from deformernet.models.checkpoint import resolve_run_dir
     from deformernet.models.zoo import resolve_checkpoint
-    from deformernet.training.checkpoint import resolve_run_dir
 
     if cfg.checkpoint and len(cfg.checkpoint) not in (1, len(types)):
         raise ValueError(
@@ -188,18 +174,11 @@ def run_generalization(
     cfg.out.mkdir(parents=True, exist_ok=True)
     save_resolved_config(cfg.out, cfg)
     selectors, mp_notes = {}, {}
-    from deformernet.control.manipulation_point import resolve_selector  # torch: lazy
+    from deformernet.control.manipulation_point import resolve_grasp  # torch: lazy
 
     for s, k in types:
-        selectors[_type_name(s, k)], _, mp_notes[_type_name(s, k)] = resolve_selector(
-            cfg.mp_method,
-            s,
-            k,
-            cfg.keypoint_checkpoint,
-            cfg.mp_regressor,
-            cfg.mp_top_m,
-            cfg.seed,
-            predictor_checkpoint=cfg.mp_predictor,
+        selectors[_type_name(s, k)], _, mp_notes[_type_name(s, k)] = resolve_grasp(
+            cfg.grasp, s, k, cfg.seed
         )
     world = SimWorld(cfg.world)
     viewer = make_viewer(cfg, "generalization")
@@ -343,12 +322,7 @@ def summarize(
 def write_results(out: Path, results: dict) -> None:
     episodes = results["episodes"]
     atomic_write_text(out / "results.json", json.dumps(results, indent=2) + "\n")
-    s = io.StringIO()
-    w = csv.DictWriter(s, fieldnames=list(EPISODE_FIELDS), extrasaction="ignore")
-    w.writeheader()
-    for e in episodes:
-        w.writerow(e)
-    atomic_write_text(out / "results.csv", s.getvalue())
+    write_csv(out / "results.csv", episodes, EPISODE_FIELDS)
     groups = {}
     for e in episodes:
         name = f"{e['object_type']}\n{'inside' if e['inside'] else 'outside'}"

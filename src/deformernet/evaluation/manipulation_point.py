@@ -14,8 +14,6 @@ median final chamfer_mm and the median distance of the grasped point to the orac
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import sys
 import time
@@ -24,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from deformernet.config import atomic_write_text, parse_command, save_resolved_config
+from deformernet.config import atomic_write_text, parse_command, save_resolved_config, write_csv
 from deformernet.control.manipulation_point import (
     METHODS,
     MPInputs,
@@ -33,7 +31,7 @@ from deformernet.control.manipulation_point import (
     load_keypoint_selector,
     load_predictor_selector,
     load_regression_selector,
-    resolve_selector,
+    resolve_grasp,
     shipped_keypoint_checkpoint,
     shipped_predictor_checkpoint,
     shipped_regressor_checkpoint,
@@ -113,7 +111,7 @@ def unavailable_methods(cfg: MPEvalConfig, selectors: dict[str, Any]) -> dict[st
     folder = f"{cfg.shape}_{cfg.stiffness}kpa"
     out: dict[str, str] = {}
     if "keypoint" not in selectors and (
-        cfg.keypoint_checkpoint is None
+        cfg.grasp.keypoint_checkpoint is None
         and shipped_keypoint_checkpoint(cfg.shape, cfg.stiffness) is None
     ):
         out["keypoint"] = (
@@ -121,14 +119,16 @@ def unavailable_methods(cfg: MPEvalConfig, selectors: dict[str, Any]) -> dict[st
             f"--keypoint-checkpoint RUN, or ship it as assets/keypoints/{folder}"
         )
     if "regression" not in selectors and (
-        cfg.mp_regressor is None and shipped_regressor_checkpoint(cfg.shape, cfg.stiffness) is None
+        cfg.grasp.mp_regressor is None
+        and shipped_regressor_checkpoint(cfg.shape, cfg.stiffness) is None
     ):
         out["regression"] = (
             f"no regressor for {kind}: train one (`deformernet train-mp-regressor`) and pass "
             f"--mp-regressor RUN, or ship it as assets/mp_regressor/{folder}"
         )
     if "predictor" not in selectors and (
-        cfg.mp_predictor is None and shipped_predictor_checkpoint(cfg.shape, cfg.stiffness) is None
+        cfg.grasp.mp_predictor is None
+        and shipped_predictor_checkpoint(cfg.shape, cfg.stiffness) is None
     ):
         out["predictor"] = (
             f"no dense predictor for {kind}: train one (`deformernet train-mp-predictor`) and "
@@ -180,16 +180,7 @@ def run_mp_evaluation(
         elif m in selectors:
             notes[m] = f"{m}: injected selector"
         else:
-            sel, _, notes[m] = resolve_selector(
-                m,
-                cfg.shape,
-                cfg.stiffness,
-                cfg.keypoint_checkpoint,
-                cfg.mp_regressor,
-                cfg.top_m,
-                cfg.seed,
-                predictor_checkpoint=cfg.mp_predictor,
-            )
+            sel, _, notes[m] = resolve_grasp(cfg.grasp, cfg.shape, cfg.stiffness, cfg.seed, m)
             selectors[m] = sel
     world = SimWorld(cfg.world)
     robot, camera = SimRobot(world), SimCamera(world)
@@ -302,11 +293,7 @@ def run_mp_evaluation(
         "wall_seconds": time.perf_counter() - t_all,
     }
     atomic_write_text(cfg.out / "results.json", json.dumps(results, indent=2) + "\n")
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=list(EPISODE_FIELDS), extrasaction="ignore")
-    w.writeheader()
-    w.writerows(rows)
-    atomic_write_text(cfg.out / "results.csv", buf.getvalue())
+    write_csv(cfg.out / "results.csv", rows, EPISODE_FIELDS)
     for key, label, name in (
         ("final_chamfer_mm", "final chamfer_mm (symmetric, 1024 pts)", "final_chamfer_by_method"),
         ("mp_error_mm", "grasp distance to the oracle point (mm)", "mp_error_by_method"),

@@ -26,7 +26,7 @@ def heldout_error(
     import numpy as np
 
     from deformernet.data.dataset import PairDataset, TrajectoryStore
-    from deformernet.training.checkpoint import load_checkpoint
+    from deformernet.models.checkpoint import load_checkpoint
     from deformernet.training.config import TrainConfig
     from deformernet.training.precompute import GeometryCache, collate_pairs
     from deformernet.training.train import evaluate, single_process

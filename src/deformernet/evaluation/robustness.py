@@ -26,18 +26,18 @@ from typing import Any, Literal
 import numpy as np
 from tqdm import tqdm
 
-from deformernet.config import atomic_write_text, save_resolved_config
+from deformernet.config import atomic_write_text, save_resolved_config, write_csv
 from deformernet.control.servo import ServoConfig, ShapeServo
 from deformernet.geometry import chamfer_mm, chamfer_paper
 from deformernet.geometry.validation import check_output_dir
 from deformernet.robots.sim import SimCamera, SimRobot
+from deformernet.sim.goals import build_goal
 from deformernet.sim.noise import DepthNoise, DepthNoiseConfig
 from deformernet.sim.objects import (
     ObjectArgs,
     ObjectOptions,
     check_shape,
     check_stiffness_class,
-    sample_target_offset,
     target_offset_range,
 )
 from deformernet.sim.world import SimWorld, WorldConfig
@@ -212,12 +212,10 @@ def run_robustness(cfg: RobustnessConfig, policy: Any | None = None) -> dict[str
             rng = np.random.default_rng(np.random.SeedSequence(cfg.seed, spawn_key=(e,)))
             params = cfg.obj.sample(cfg.shape, cfg.stiffness, True, rng, cfg.target_vertices)
             world.reset(params, seed=int(rng.integers(2**31)))
-            mp = world.sample_manipulation_point(rng)
-            world.grasp(mp)
-            start = world.get_state()
-            world.move_tool(sample_target_offset(target_offset_range(params), rng))
-            goal_state, goal_tool = world.get_state(), world.tool_position()
-            clean_goal = _observe(world, None)
+            world.camera.noise = None  # the goal is seen through a clean camera
+            made = build_goal(world, target_offset_range(params), rng)
+            start, goal_state, goal_tool = made.start_state, made.state, made.tool_position
+            clean_goal = made.cloud
             if oracle is not None:
                 oracle.goal_tool = goal_tool
             for li, level in enumerate(levels):
@@ -339,16 +337,8 @@ CSV_FIELDS = (
 
 
 def write_results(out: Path, results: dict) -> None:
-    import csv
-    import io
-
     atomic_write_text(out / "results.json", json.dumps(results, indent=2) + "\n")
-    s = io.StringIO()
-    w = csv.DictWriter(s, fieldnames=list(CSV_FIELDS), extrasaction="ignore")
-    w.writeheader()
-    for r in results["episodes"]:
-        w.writerow(r)
-    atomic_write_text(out / "results.csv", s.getvalue())
+    write_csv(out / "results.csv", results["episodes"], CSV_FIELDS)
     plot_robustness(results["levels"], out / "robustness.png")
 
 

@@ -19,19 +19,33 @@ the surrounding object pixels, or the nearest object pixel when none of the four
 object. `organize_cloud` rebuilds an organized image from an unorganized cloud through the
 training camera's pinhole model, for clouds read from files.
 
+Checkpoint folders (`save_keypoint_checkpoint`, `load_keypoint_model`) go through the generic
+pair of `models.checkpoint` (format `deformernet-keypoints`, role `keypoints`); config.json also
+records the training camera (`camera_view`), so clouds read from files can be organized.
+
 Pure torch + numpy: no simulator import (docs/design.md 1).
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from deformernet.config import to_dict
+from deformernet.models.checkpoint import from_pretrained, resolve_run_dir, save_pretrained
 from deformernet.models.config import KeypointConfig
+
+KEYPOINT_FORMAT = "deformernet-keypoints"
+"""config.json `format` (and safetensors metadata) of a keypoint-model folder."""
+KEYPOINT_FORMAT_VERSION = 1
+KEYPOINT_ROLE = "keypoints"
 
 # -- organized images (numpy) --------------------------------------------------------------------
 
@@ -390,16 +404,67 @@ def normalisation_from_images(images: np.ndarray) -> tuple[tuple[float, float, f
     return (float(center[0]), float(center[1]), float(center[2])), scale
 
 
+# -- checkpoint folders --------------------------------------------------------------------------
+
+
+def save_keypoint_checkpoint(
+    directory: str | os.PathLike[str], model: KeypointNet, info: dict[str, Any] | None = None
+) -> Path:
+    """Write model.safetensors + config.json atomically (the DeformerNet checkpoint scheme)."""
+    config = {
+        "format": KEYPOINT_FORMAT,
+        "format_version": KEYPOINT_FORMAT_VERSION,
+        "model": "KeypointNet",
+        "architecture": to_dict(model.cfg),
+        "parameters": model.num_parameters,
+        **dict(info or {}),
+        "role": KEYPOINT_ROLE,
+    }
+    return save_pretrained(directory, model.state_dict(), config)
+
+
+def load_keypoint_model(
+    path: str | os.PathLike[str], device: str | torch.device = "cpu"
+) -> tuple[KeypointNet, dict[str, Any]]:
+    """Rebuild a KeypointNet from a run or checkpoint folder; damaged or foreign files (another
+    role: named) raise ValueError."""
+    model, config = from_pretrained(
+        KeypointNet,
+        KeypointConfig,
+        resolve_run_dir(path),
+        KEYPOINT_FORMAT,
+        KEYPOINT_ROLE,
+        "keypoint-model",
+        KEYPOINT_FORMAT_VERSION,
+    )
+    return model.to(device).eval(), config
+
+
+def camera_view(config: dict[str, Any]) -> PinholeView | None:
+    """The training camera recorded in a keypoint checkpoint's config.json (None if absent)."""
+    cam = config.get("camera")
+    if not isinstance(cam, dict):
+        return None
+    keys = ("position", "target", "fovy", "width", "height")
+    return PinholeView(**{k: (tuple(cam[k]) if k in keys[:2] else cam[k]) for k in keys})
+
+
 __all__ = [
+    "KEYPOINT_FORMAT",
+    "KEYPOINT_FORMAT_VERSION",
+    "KEYPOINT_ROLE",
     "KeypointConfig",
     "KeypointNet",
     "PinholeView",
     "TransportOutput",
+    "camera_view",
     "check_organized",
     "keypoint_positions",
+    "load_keypoint_model",
     "normalisation_from_images",
     "object_mask",
     "organize_cloud",
     "pool_to_size",
     "sample_at",
+    "save_keypoint_checkpoint",
 ]

@@ -14,19 +14,30 @@ best-scoring graspable one. Here:
 * each point's feature is joined with the global goal-minus-initial feature and a per-point MLP
   gives one logit per point ([B, N]); a softmax over the points is the predicted distribution.
 
+`load_mp_predictor` rebuilds one from a `train-mp-predictor` folder (the DeformerNet checkpoint
+format with `role: mp_predictor`, through `models.checkpoint.from_pretrained`).
+
 Plain `nn.Module`; no global state. Point-order invariant up to float rounding (the encoder is
 exactly invariant; interpolation and GroupNorm sums depend on the order at rounding level).
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from deformernet.models.config import MPPredictorConfig
+from deformernet.models.checkpoint import (
+    FORMAT,
+    FORMAT_VERSION,
+    from_pretrained,
+    resolve_run_dir,
+)
+from deformernet.models.config import PREDICTOR_ROLE, MPPredictorConfig
 from deformernet.models.pointconv import (
     CloudGeometry,
     PointConvEncoder,
@@ -142,4 +153,23 @@ class MPPredictor(nn.Module):
         return self.out(h).squeeze(-1)
 
 
-__all__ = ["MPPredictor", "MPPredictorConfig", "interpolate_features"]
+def load_mp_predictor(
+    path: str | os.PathLike[str], device: str | torch.device = "cpu"
+) -> tuple[MPPredictor, dict[str, Any]]:
+    """(model, config.json) from a `train-mp-predictor` run or checkpoint folder.
+
+    A folder with another role (a regressor, a servo model, ...) is refused by name.
+    """
+    model, config = from_pretrained(
+        MPPredictor,
+        MPPredictorConfig,
+        resolve_run_dir(path),
+        FORMAT,
+        PREDICTOR_ROLE,
+        "DeformerNet checkpoint",
+        FORMAT_VERSION,
+    )
+    return model.to(device).eval(), config
+
+
+__all__ = ["MPPredictor", "MPPredictorConfig", "interpolate_features", "load_mp_predictor"]

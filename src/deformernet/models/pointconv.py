@@ -1,7 +1,8 @@
 """PointConv set abstraction with density weighting (Wu et al. 2019), as DeformerNet uses it.
 
 Layout and maths follow the original ICRA 2022 code (`PointConvDensitySetAbstraction` with
-GroupNorm; `tests/test_pointconv.py` checks our layer against a port of it to 1e-10 in float64),
+GroupNorm; `tests/models/test_pointconv.py` checks it against an independent numpy reference written
+from the paper, to 1e-12 in float64 and 1e-5 in float32),
 with three deliberate changes:
 
 * Geometry (FPS centres, kNN neighbours, kernel densities) depends only on coordinates, so it is
@@ -44,6 +45,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from deformernet.geometry import farthest_point_sample
+from deformernet.geometry.sampling import centroid_farthest_index
 from deformernet.models.config import EncoderConfig
 
 
@@ -112,9 +114,7 @@ def _fps_indices(points: np.ndarray, n: int) -> np.ndarray:
     not change any coordinate. open3d returns the chosen set (in ascending index order), which
     is all the network needs: nothing downstream depends on the order of the centres.
     """
-    centroid = points.mean(axis=0)
-    start = int(np.argmax(((points - centroid) ** 2).sum(axis=1)))
-    return farthest_point_sample(points, n, start_index=start)
+    return farthest_point_sample(points, n, start_index=centroid_farthest_index(points))
 
 
 def _kde_(sq_dist: Tensor, bandwidth: float) -> Tensor:

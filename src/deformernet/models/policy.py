@@ -7,24 +7,29 @@
 
 Inputs are validated (N x 3, finite, >= 64 points) and FPS-resampled to the network's size.
 Weights come from safetensors + JSON only; no pickle is ever read.
+
+Every servo policy (DeformerNet, the FPFH and RL baselines, the scripted oracle) fits the
+`ServoPolicy` protocol, and `POLICIES` names them: name -> "module:callable" of its loader or
+factory, imported only when asked for (`make_policy`), so models/ never imports the layers
+above it (baselines/, control/) and the baselines need no registration step.
 """
 
 from __future__ import annotations
 
+import importlib
 import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import torch
 
-from deformernet.geometry import check_cloud, resample_cloud
+from deformernet.geometry.sampling import resample_order_free
+from deformernet.models.checkpoint import load_checkpoint
 from deformernet.models.deformernet import DeformerNet
 
 MIN_POINTS = 64
-
-
-def _start_index(points: np.ndarray) -> int:
-    """FPS start that does not depend on the point order: the point farthest from the centroid."""
-    return int(np.argmax(((points - points.mean(axis=0)) ** 2).sum(axis=1)))
 
 
 class DeformerNetPolicy:
@@ -45,14 +50,8 @@ class DeformerNetPolicy:
         self._goal_feat: torch.Tensor | None = None
 
     def _prepare(self, cloud: object, name: str) -> torch.Tensor:
-        pts = check_cloud(cloud, name, min_points=self.min_points)
-        if pts.shape[0] != self.num_points:
-            pts = resample_cloud(pts, self.num_points, start_index=_start_index(pts))
-        return (
-            torch.from_numpy(np.ascontiguousarray(pts, dtype=np.float32))
-            .unsqueeze(0)
-            .to(self.device)
-        )
+        pts = resample_order_free(cloud, self.num_points, min_points=self.min_points, name=name)
+        return torch.from_numpy(pts).unsqueeze(0).to(self.device)
 
     @torch.no_grad()
     def encode(self, cloud: object, name: str = "cloud") -> torch.Tensor:
@@ -98,12 +97,86 @@ def load_policy(
     Float16-stored weights are cast to float32. A truncated, foreign or mismatched file raises
     ValueError naming it; a missing one FileNotFoundError.
     """
-    from deformernet.training.checkpoint import load_checkpoint
-
     model, config = load_checkpoint(path, device=device)
     labels = config.get("labels", {})
     scale = float(labels.get("scale_from_metres", 1000.0)) if isinstance(labels, dict) else 1000.0
     return DeformerNetPolicy(model, label_scale=scale, device=device)
 
 
-__all__ = ["DeformerNetPolicy", "MIN_POINTS", "load_policy"]
+@runtime_checkable
+class ServoPolicy(Protocol):
+    """What the servo loop drives: the goal cloud given once, then a displacement per cloud."""
+
+    def set_goal(self, goal: object) -> None:
+        """Take (and encode, where the policy can) the goal cloud (N, 3) in metres."""
+        ...
+
+    def predict(self, current: object) -> np.ndarray:
+        """Tool displacement (3,) in metres from the current cloud towards the goal."""
+        ...
+
+
+@dataclass(frozen=True)
+class PolicyEntry:
+    """One registered policy: where its loader or factory lives and what it is given."""
+
+    target: str
+    """"package.module:callable", imported on use"""
+    takes: str
+    """what the callable's first argument is"""
+    summary: str
+
+    def resolve(self) -> Callable[..., ServoPolicy]:
+        """The loader or factory itself (imports its module)."""
+        module, _, attr = self.target.partition(":")
+        return getattr(importlib.import_module(module), attr)
+
+
+POLICIES: dict[str, PolicyEntry] = {
+    "deformernet": PolicyEntry(
+        "deformernet.models.policy:load_policy",
+        "a checkpoint folder (or its model.safetensors / config.json)",
+        "DeformerNet (`deformernet train`)",
+    ),
+    "fpfh": PolicyEntry(
+        "deformernet.baselines.fpfh:load_fpfh_policy",
+        "a `train-fpfh` run folder or its model/",
+        "FPFH descriptor + MLP baseline (Hu et al. 2019)",
+    ),
+    "rl": PolicyEntry(
+        "deformernet.baselines.rl:load_rl_policy",
+        "a `train-rl` run folder or its model/",
+        "PPO + HER baseline",
+    ),
+    "oracle": PolicyEntry(
+        "deformernet.control.servo:ToolTargetOracle",
+        "the robot (simulation only; set `.target` to the goal's tool position)",
+        "scripted: steps the tool towards the tool position that made the goal",
+    ),
+}
+"""Servo policies by name -> their loader (checkpoint in) or factory (the oracle: robot in)."""
+
+
+def policy_entry(name: str) -> PolicyEntry:
+    """The registered entry of `name`, or one ValueError line naming the known ones."""
+    try:
+        return POLICIES[name]
+    except KeyError:
+        raise ValueError(f"policy: unknown {name!r}; known: {', '.join(POLICIES)}") from None
+
+
+def make_policy(name: str, *args: Any, **kwargs: Any) -> ServoPolicy:
+    """Build the policy `name` with its loader's or factory's arguments (see `POLICIES`)."""
+    return policy_entry(name).resolve()(*args, **kwargs)
+
+
+__all__ = [
+    "DeformerNetPolicy",
+    "MIN_POINTS",
+    "POLICIES",
+    "PolicyEntry",
+    "ServoPolicy",
+    "load_policy",
+    "make_policy",
+    "policy_entry",
+]

@@ -290,7 +290,7 @@ def kidney_exposure(world) -> float:  # world: SimWorld (not imported: no cycle)
     whole camera-facing surface above the table). 0 = fully covered, 1 = fully exposed.
     """
     m, d = world._require()
-    world._update_positions()
+    world.update_positions()
     gid = kidney_geom_id(m)
     renderer = world.camera.renderer
     cam = world.scene.camera_id

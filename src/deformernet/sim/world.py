@@ -544,7 +544,7 @@ class SimWorld:
     def observe(self) -> Observation:
         """Render the camera view and extract the object's partial-view cloud."""
         m, d = self._require()
-        self._update_positions()
+        self.update_positions()
         frame = self.camera.capture(d)
         raw = frame.cloud
         if raw.shape[0] < 16:
@@ -564,19 +564,19 @@ class SimWorld:
 
     def project_to_image(self, points: np.ndarray) -> np.ndarray:
         """Pixel coordinates of world points in the camera image (for overlays)."""
-        self._update_positions()
+        self.update_positions()
         return self.camera.project(self.data, points)
 
-    def _update_positions(self) -> None:
+    def update_positions(self) -> None:
         """Body, mocap and flex-vertex positions for the current state (mj_step leaves them one
-        step stale); far cheaper than a full mj_forward."""
+        step stale); far cheaper than a full mj_forward. Call before reading `data` directly."""
         m, d = self._require()
         mujoco.mj_kinematics(m, d)
         mujoco.mj_flex(m, d)
 
     def render_rgb(self) -> np.ndarray:
         m, d = self._require()
-        self._update_positions()
+        self.update_positions()
         return self.camera.render_rgb(d)
 
     def clone_config(self) -> WorldConfig:

@@ -19,17 +19,18 @@ are unchanged: clouds only. `--init RUN` fine-tunes an earlier keypoint run.
 
 A run folder holds `best/` and `last/` (each `model.safetensors` + `config.json`, written
 atomically, no pickle), `metrics.csv` and `resolved_config.json`. config.json also records the
-camera the data was rendered with, so `select-mp` can organize clouds read from files.
+camera the data was rendered with, so `select-mp` can organize clouds read from files. The
+folder I/O (`save_keypoint_checkpoint`, `load_keypoint_model`, `camera_view`) lives in
+`models.keypoints` and is re-exported here; the grasp validation uses `models.grasp`, so this
+module never imports control/.
 """
 
 from __future__ import annotations
 
 import csv
 import dataclasses
-import json
 import math
 import os
-import shutil
 import sys
 import time
 from collections.abc import Sequence
@@ -42,28 +43,29 @@ import torch
 from torch import Tensor
 from torch.utils.data import DataLoader, Dataset
 
-from deformernet.config import (
-    atomic_write_text,
-    from_dict,
-    parse_command,
-    save_resolved_config,
-    to_dict,
+from deformernet.config import parse_command, save_resolved_config, to_dict
+from deformernet.models.checkpoint import resolve_run_dir
+from deformernet.models.grasp import (
+    candidates_from_cloud,
+    default_top_m,
+    keypoint_choice,
+    snap_to_candidates,
 )
+from deformernet.models.keypoints import KEYPOINT_FORMAT as FORMAT
+from deformernet.models.keypoints import KEYPOINT_FORMAT_VERSION as FORMAT_VERSION
 from deformernet.models.keypoints import (
-    KeypointConfig,
     KeypointNet,
-    PinholeView,
     TransportOutput,
+    camera_view,
+    check_organized,
+    load_keypoint_model,
     normalisation_from_images,
     sample_at,
+    save_keypoint_checkpoint,
 )
-from deformernet.training.checkpoint import check_role, resolve_run_dir
 from deformernet.training.config import KeypointTrainConfig
+from deformernet.training.mp_regressor import read_manipulation_point
 
-FORMAT = "deformernet-keypoints"
-FORMAT_VERSION = 1
-MODEL_FILE = "model.safetensors"
-CONFIG_FILE = "config.json"
 CSV_FIELDS = (
     "epoch",
     "lr",
@@ -77,90 +79,6 @@ CSV_FIELDS = (
     "val_correspondence_mm",
     "epoch_time_s",
 )
-
-
-# -- checkpoint folders ------------------------------------------------------------------------
-
-
-def save_keypoint_checkpoint(
-    directory: str | os.PathLike[str], model: KeypointNet, info: dict[str, Any] | None = None
-) -> Path:
-    """Write model.safetensors + config.json atomically (the DeformerNet checkpoint scheme)."""
-    from deformernet.training.checkpoint import _save_tensors, replace_dir
-
-    target = Path(directory)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.parent / f".{target.name}.tmp-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
-    try:
-        _save_tensors(
-            tmp / MODEL_FILE,
-            model.state_dict(),
-            {"format": FORMAT, "format_version": str(FORMAT_VERSION)},
-        )
-        config = {
-            "format": FORMAT,
-            "format_version": FORMAT_VERSION,
-            "model": "KeypointNet",
-            "architecture": to_dict(model.cfg),
-            "parameters": model.num_parameters,
-            **dict(info or {}),
-            "role": "keypoints",
-        }
-        atomic_write_text(tmp / CONFIG_FILE, json.dumps(to_dict(config), indent=2) + "\n")
-        for f in tmp.iterdir():
-            f.chmod(0o644)
-        tmp.chmod(0o755)
-        replace_dir(tmp, target)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return target
-
-
-def load_keypoint_model(
-    path: str | os.PathLike[str], device: str | torch.device = "cpu"
-) -> tuple[KeypointNet, dict[str, Any]]:
-    """Rebuild a KeypointNet from a checkpoint folder; damaged or foreign files raise ValueError."""
-    from deformernet.config import load_json
-    from deformernet.training.checkpoint import _load_tensors
-
-    directory = resolve_run_dir(path)
-    cfg_path = directory / CONFIG_FILE
-    config = load_json(cfg_path)
-    if isinstance(config, dict):
-        check_role(config, "keypoints", directory)
-    if not isinstance(config, dict) or config.get("format") != FORMAT:
-        raise ValueError(f"{cfg_path}: not a keypoint-model config (no format '{FORMAT}')")
-    try:
-        arch = from_dict(KeypointConfig, config["architecture"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ValueError(f"{cfg_path}: bad architecture entry ({exc})") from exc
-    model = KeypointNet(arch)
-    tensors, meta = _load_tensors(directory / MODEL_FILE)
-    if meta.get("format") != FORMAT:
-        raise ValueError(f"{directory / MODEL_FILE}: not a keypoint-model weights file")
-    expected = model.state_dict()
-    if set(expected) != set(tensors) or any(
-        tensors[k].shape != v.shape for k, v in expected.items()
-    ):
-        raise ValueError(f"{directory / MODEL_FILE}: weights do not match the architecture")
-    for k, v in tensors.items():
-        if v.is_floating_point() and not torch.isfinite(v).all():
-            raise ValueError(f"{directory / MODEL_FILE}: {k} contains NaN or infinity")
-    model.load_state_dict({k: v.to(expected[k].dtype) for k, v in tensors.items()})
-    return model.to(device).eval(), config
-
-
-def camera_view(config: dict[str, Any]) -> PinholeView | None:
-    """The training camera recorded in a keypoint checkpoint's config.json (None if absent)."""
-    cam = config.get("camera")
-    if not isinstance(cam, dict):
-        return None
-    keys = ("position", "target", "fovy", "width", "height")
-    return PinholeView(**{k: (tuple(cam[k]) if k in keys[:2] else cam[k]) for k in keys})
 
 
 # -- data --------------------------------------------------------------------------------------
@@ -261,9 +179,6 @@ class _GraspCase:
 def grasp_cases(pairs: Any, fixed_fraction: float, limit: int) -> list[_GraspCase]:
     """Validation cases for the heuristic: each held-out pair's initial view (first checkpoint
     of its first trajectory) with each trajectory's final view, and the stored grasp point."""
-    from deformernet.control.manipulation_point import candidates_from_cloud
-    from deformernet.training.mp_regressor import read_manipulation_point
-
     store = pairs.store
     chunks = sorted({int(c) for c in np.asarray(pairs.rows)[:, 0]})
     cases: list[_GraspCase] = []
@@ -287,19 +202,19 @@ def grasp_cases(pairs: Any, fixed_fraction: float, limit: int) -> list[_GraspCas
 def grasp_errors(model: KeypointNet, cases: list[_GraspCase], seed: int = 0) -> dict[str, float]:
     """Mean distance (mm) of the heuristic's snapped point, and of a random candidate, to the
     stored grasp: whether the keypoints are useful for the task, not just for reconstruction."""
-    from deformernet.control.manipulation_point import KeypointSelector, MPInputs
-
     if not cases:
         return {}
     was = model.training
-    sel = KeypointSelector(model)
+    model.eval()
+    top_m = default_top_m(model.cfg.num_keypoints)
     rng = np.random.default_rng(seed)
     err, rnd = [], []
     for c in cases:
-        inputs = MPInputs(
-            c.initial_cloud, c.goal_cloud, c.candidates, c.initial_organized, c.goal_organized
-        )
-        err.append(np.linalg.norm(sel.select(inputs).point - c.point))
+        initial = check_organized(c.initial_organized, "initial organized cloud")
+        goal = check_organized(c.goal_organized, "goal organized cloud")
+        choice = keypoint_choice(model, initial, goal, top_m)
+        point, _ = snap_to_candidates(choice.point, c.candidates)
+        err.append(np.linalg.norm(point - c.point))
         rnd.append(np.linalg.norm(c.candidates[rng.integers(len(c.candidates))] - c.point))
     model.train(was)
     return {
@@ -464,6 +379,8 @@ def main(argv: Sequence[str] | None = None) -> Path:
 
 
 __all__ = [
+    "FORMAT",
+    "FORMAT_VERSION",
     "KeypointTrainConfig",
     "camera_view",
     "load_keypoint_model",

@@ -20,11 +20,7 @@ manipulation-point-regressor` in config.json), `metrics.csv`, `resolved_config.j
 
 from __future__ import annotations
 
-import csv
-import math
 import os
-import sys
-import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -32,12 +28,15 @@ from typing import Any
 import h5py
 import numpy as np
 import torch
+from torch import Tensor
 from torch.utils.data import ConcatDataset, DataLoader, Dataset
 
-from deformernet.config import parse_command, save_resolved_config, to_dict
+from deformernet.config import command_line, parse_command, to_dict
+from deformernet.models.checkpoint import load_mp_regressor as load_mp_regressor
 from deformernet.models.config import REGRESSOR_ROLE
 from deformernet.models.deformernet import DeformerNet
 from deformernet.training.config import MPRegressorTrainConfig
+from deformernet.training.loop import TrainTask, run_task
 
 CSV_FIELDS = (
     "epoch",
@@ -193,129 +192,83 @@ def _validate(
     }
 
 
-def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=CSV_FIELDS)
-        w.writeheader()
-        w.writerows(rows)
-    os.replace(tmp, path)
+class RegressorTask(TrainTask):
+    """The regressor's label for the shared loop: point - centroid(initial) in mm, MSE."""
 
+    command = "train-mp-regressor"
+    title = "regressor"
+    csv_fields = CSV_FIELDS
+    score_key = "val_mean_error_mm"
+    fallback_key = "train_mse_mm2"
+    cfg: MPRegressorTrainConfig
 
-def train_mp_regressor(cfg: MPRegressorTrainConfig) -> Path:
-    """Train per `cfg`; returns the run folder (best/ and last/ inside)."""
-    from torch.utils.data import Subset
+    def build_model(self) -> DeformerNet:
+        cfg = self.cfg
+        if cfg.init is None:
+            return DeformerNet(cfg.model)
+        from deformernet.models.checkpoint import load_init_model
 
-    from deformernet.training.checkpoint import load_init_model, save_checkpoint
-    from deformernet.training.precompute import GeometryCache, collate_pairs
-
-    if cfg.threads is not None:
-        torch.set_num_threads(cfg.threads)
-    run = Path(cfg.out)
-    if (run / "last").exists():
-        raise FileExistsError(f"{run}: already holds a regressor run; choose another --out")
-    train_set, val_set, summary = open_mp_datasets(cfg.data, cfg.val_fraction, cfg.seed, cfg.goals)
-    if len(train_set) == 0:
-        raise ValueError(f"--data {cfg.data}: the training split has no examples")
-    torch.manual_seed(cfg.seed)
-    device = torch.device(cfg.device)
-    if cfg.init is not None:
         model = load_init_model(cfg.init)
         if model.cfg.out_dim != 3:
             raise ValueError(f"--init {cfg.init}: has {model.cfg.out_dim} outputs, need 3")
         cfg.model = model.cfg
-    else:
-        model = DeformerNet(cfg.model)
-    model = model.to(device)
-    run.mkdir(parents=True, exist_ok=True)
-    save_resolved_config(run, cfg)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    sched = torch.optim.lr_scheduler.StepLR(opt, cfg.lr_step_epochs, gamma=cfg.lr_gamma)
-    enc = cfg.model.encoder
-    train_cache = GeometryCache(train_set, enc)
-    n_val = len(val_set)
-    val_idx = list(range(n_val))
-    if cfg.max_val_examples is not None and n_val > cfg.max_val_examples:
-        val_idx = np.unique(np.linspace(0, n_val - 1, cfg.max_val_examples).round()).tolist()
-    val_cache = GeometryCache(Subset(val_set, [int(i) for i in val_idx]), enc)
-    gen = torch.Generator().manual_seed(cfg.seed)
-    loader = DataLoader(
-        train_cache,
-        batch_size=cfg.batch_size,
-        shuffle=True,
-        generator=gen,
-        collate_fn=collate_pairs,
-    )
-    val_loader = DataLoader(val_cache, batch_size=cfg.batch_size, collate_fn=collate_pairs)
-    picks = range(0, len(train_set), max(1, len(train_set) // 512))
-    mean_offset = torch.stack([train_set[i]["dx"].double() for i in picks]).mean(0)
-    mean_offset_units = (mean_offset * cfg.label_scale).float()
-    info_base = {
-        "role": REGRESSOR_ROLE,
-        "labels": {
-            "quantity": "manipulation point - centroid(initial cloud)",
-            "units": "mm",
-            "scale_from_metres": cfg.label_scale,
-        },
-        "inputs": {"units": "m", "num_points": enc.num_points, "order": "(initial, goal)"},
-        "data": summary,
-        "train_config": to_dict(cfg),
-    }
-    from tqdm import tqdm
+        return model
 
-    rows: list[dict[str, Any]] = []
-    best = math.inf
-    for epoch in range(cfg.epochs):
-        t0 = time.perf_counter()
-        lr = opt.param_groups[0]["lr"]
-        n_steps = len(loader)
-        if cfg.max_steps_per_epoch is not None:
-            n_steps = min(n_steps, cfg.max_steps_per_epoch)
-        bar = tqdm(total=n_steps, desc=f"epoch {epoch + 1}", disable=not cfg.progress, leave=False)
-        sse, seen = 0.0, 0
-        for step, batch in enumerate(loader):
-            if step >= n_steps:
-                break
-            b = {k: (v.to(device) if hasattr(v, "to") else v) for k, v in batch.items()}
-            pred = model(b["cloud"], b["goal"], b["cloud_geometry"], b["goal_geometry"])
-            loss = (pred - b["dx"] * cfg.label_scale).square().mean()
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            value = float(loss.detach())
-            if not math.isfinite(value):
-                raise FloatingPointError(f"epoch {epoch + 1} step {step}: loss is {value}")
-            sse += value * len(pred)
-            seen += len(pred)
-            bar.update(1)
-        bar.close()
-        sched.step()
-        train_mse = sse / max(seen, 1)
-        metrics = _validate(model, val_loader, cfg.label_scale, mean_offset_units, device)
-        row = {
-            "epoch": epoch + 1,
-            "lr": lr,
-            "train_mse_mm2": train_mse,
-            **{k: metrics.get(k, "") for k in CSV_FIELDS if k.startswith("val_")},
-            "epoch_time_s": round(time.perf_counter() - t0, 3),
+    def open_data(self) -> tuple[Dataset, Dataset, dict[str, Any]]:
+        cfg = self.cfg
+        return open_mp_datasets(cfg.data, cfg.val_fraction, cfg.seed, cfg.goals)
+
+    def prepare(self, train_set: Dataset, summary: dict[str, Any]) -> None:
+        picks = range(0, len(train_set), max(1, len(train_set) // 512))  # type: ignore[arg-type]
+        mean_offset = torch.stack([train_set[i]["dx"].double() for i in picks]).mean(0)
+        self.mean_offset_units = (mean_offset * self.cfg.label_scale).float()
+
+    def loss(self, out: Tensor, batch: dict[str, Any], n: int) -> tuple[Tensor, dict[str, Tensor]]:
+        sq = (out - batch["dx"] * self.cfg.label_scale).square()
+        objective = sq.mean() if len(sq) == n else sq.sum() / (n * sq.shape[-1])
+        return objective, {"loss": objective.detach()}
+
+    def step_sums(self, sums: dict[str, Tensor], n: int) -> dict[str, float]:
+        return {"train_mse_mm2": float(sums["loss"]) * n}
+
+    def validate(self, model: torch.nn.Module, loader: DataLoader, ctx: Any) -> dict[str, float]:
+        scale = self.cfg.label_scale
+        return _validate(model, loader, scale, self.mean_offset_units, ctx.device)  # type: ignore[arg-type]
+
+    def info(self, summary: dict[str, Any], ctx: Any) -> dict[str, Any]:
+        return {
+            "role": REGRESSOR_ROLE,
+            "labels": {
+                "quantity": "manipulation point - centroid(initial cloud)",
+                "units": "mm",
+                "scale_from_metres": self.cfg.label_scale,
+            },
+            "inputs": {
+                "units": "m",
+                "num_points": self.cfg.model.encoder.num_points,
+                "order": "(initial, goal)",
+            },
+            "data": summary,
+            "train_config": to_dict(self.cfg),
         }
-        info = {**info_base, "epoch": epoch + 1, "metrics": {"train_mse_mm2": train_mse, **metrics}}
-        score = metrics.get("val_mean_error_mm", train_mse)
-        if score < best:
-            best = score
-            save_checkpoint(run / "best", model, info)
-        save_checkpoint(run / "last", model, info)
-        rows.append(row)
-        _write_csv(run / "metrics.csv", rows)
+
+    def message(self, epoch: int, train: dict[str, float], metrics: dict[str, float]) -> str:
         txt = f" val error {metrics['val_mean_error_mm']:.2f} mm" if metrics else ""
-        print(f"epoch {epoch + 1}/{cfg.epochs}: train {train_mse:.4g} mm^2{txt}", file=sys.stderr)
-    return run
+        return f"train {train['train_mse_mm2']:.4g} mm^2{txt}"
+
+
+def train_mp_regressor(cfg: MPRegressorTrainConfig, command: str | None = None) -> Path:
+    """Train per `cfg` with the shared loop; returns the run folder (best/ and last/ inside).
+
+    `command`: the command line recorded in the run's provenance (default: sys.argv).
+    """
+    return run_task(RegressorTask(cfg), command)
 
 
 def main(argv: Sequence[str] | None = None) -> Path:
     """CLI entry (`deformernet train-mp-regressor ...`)."""
     cfg = parse_command(MPRegressorTrainConfig, argv, "train-mp-regressor")
-    run = train_mp_regressor(cfg)
+    run = train_mp_regressor(cfg, command_line("train-mp-regressor", argv))
     print(f"wrote {run}/best, {run}/last, {run}/metrics.csv")
     return run
 
@@ -323,6 +276,7 @@ def main(argv: Sequence[str] | None = None) -> Path:
 __all__ = [
     "ManipulationPointPairs",
     "MPRegressorTrainConfig",
+    "RegressorTask",
     "main",
     "open_mp_datasets",
     "read_manipulation_point",

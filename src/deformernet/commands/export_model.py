@@ -1,0 +1,207 @@
+"""`deformernet export-model`: ship a trained run as a package asset with its model card.
+
+The card records what a user needs to trust the file: the data it learned from (counts, seed,
+the command), how it was trained (epochs, time, hardware) and what the evaluation measured.
+The commands, times and hardware are the ones the run and its dataset recorded themselves
+(their provenance); a command given by hand is marked so, and a run that recorded none says
+"not recorded".
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from deformernet.config import hardware_summary, load_json
+from deformernet.models.zoo import GENERALIST
+
+
+@dataclass
+class ExportConfig:
+    """Export RUN's best checkpoint (float16) to the package's shipped models."""
+
+    run: Path
+    """Training run folder (holds best/, metrics.csv, resolved_config.json)."""
+    shape: str = "box"
+    stiffness: int = 5
+    evaluation: Path | None = None
+    """results.json of `deformernet evaluate generalization` for this model (its summary)."""
+    data_command: str = ""
+    """The dataset's command; default: what the dataset's meta.json recorded. Given here, the
+    card marks it "(given by hand)"."""
+    train_command: str = ""
+    """The training command; default: what the run recorded. Given here, the card marks it
+    "(given by hand)"."""
+    dest: Path | None = None
+    """Default: src/deformernet/assets/models/<name> in this package, or assets/mp_regressor/<name>
+    for a `train-mp-regressor` run, assets/mp_predictor/<name> for a `train-mp-predictor` run."""
+    object_type: str | None = None
+    """The name: default <shape>_<kpa>kpa; `generalist` for a model over every object type,
+    `tissue` for the retraction model."""
+
+
+NOT_RECORDED = "not recorded"
+
+
+def run_provenance(run: Path, best: dict[str, Any]) -> dict[str, Any]:
+    """What the run recorded about itself: resolved_config.json's final provenance, else the
+    best checkpoint's; {} for runs older than provenance records."""
+    resolved = run / "resolved_config.json"
+    if resolved.is_file():
+        prov = load_json(resolved).get("provenance")
+        if isinstance(prov, dict):
+            return prov
+    prov = best.get("provenance")
+    return prov if isinstance(prov, dict) else {}
+
+
+def _by_hand(given: str, recorded: str | None) -> str:
+    """The card's command: the one given by hand (marked so), else the recorded one."""
+    if given:
+        return f"{given} (given by hand)"
+    return recorded or NOT_RECORDED
+
+
+def _data_runs(prov: dict[str, Any], data: dict[str, Any]) -> list[dict[str, Any]]:
+    """The last generate run recorded in each data folder's meta.json (command, hardware)."""
+    paths = [d["path"] for d in prov.get("data", []) if isinstance(d, dict) and "path" in d]
+    if not paths:
+        nested = data.get("datasets", [])
+        paths = [d.get("path") for d in nested] if nested else [data.get("path")]
+    out = []
+    for path in paths:
+        meta_path = Path(str(path or "")) / "meta.json"
+        if not path or not meta_path.is_file():
+            continue
+        runs = [r for r in load_json(meta_path).get("runs") or [] if isinstance(r, dict)]
+        if runs:
+            out.append(runs[-1])
+    return out
+
+
+def model_card(cfg: ExportConfig) -> dict:
+    """The card of RUN's best checkpoint (see the module docstring)."""
+    best = load_json(cfg.run / "best" / "config.json")
+    prov = run_provenance(cfg.run, best)
+    with open(cfg.run / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    data = best.get("data", {})
+    gen = data.get("generate_config")
+    trajectories = sum(data.get("trajectories", {}).values())
+    meta_path = Path(data.get("path", "")) / "meta.json"
+    if gen is None and data.get("path") and meta_path.is_file():  # regressor runs: the dataset's
+        meta = load_json(meta_path)
+        gen, trajectories = meta.get("config", {}), meta.get("counts", {}).get("trajectories")
+    gen = gen or {}
+    name = cfg.object_type or f"{cfg.shape}_{cfg.stiffness}kpa"
+    data_runs = _data_runs(prov, data)
+    data_commands = [r["command"] for r in data_runs if r.get("command")]
+    data_hw = [hardware_summary(r["hardware"]) for r in data_runs if r.get("hardware")]
+    hardware = hardware_summary(prov["hardware"]) if prov.get("hardware") else NOT_RECORDED
+    card = {
+        "object_type": name,
+        "role": best.get("role", "displacement"),
+        "training_data": {
+            "command": _by_hand(cfg.data_command, "; ".join(data_commands)),
+            "hardware": "; ".join(dict.fromkeys(data_hw)) or NOT_RECORDED,
+            "trajectories": trajectories,
+            "pairs": data.get("pairs", {}),
+            "seed": gen.get("seed"),
+            "pairs_x_targets": [gen.get("pairs"), gen.get("targets")],
+        },
+        "training": {
+            "command": _by_hand(cfg.train_command, prov.get("command")),
+            "epochs_run": len(rows),
+            "best_epoch": best.get("epoch"),
+            "wall_seconds": round(sum(float(r["epoch_time_s"]) for r in rows), 1),
+            "started_utc": prov.get("started_utc", NOT_RECORDED),
+            "finished_utc": prov.get("finished_utc") or NOT_RECORDED,
+            "wall_hours": prov.get("wall_hours", NOT_RECORDED),
+            "hardware": hardware,
+            "world_size": prov.get("world_size", best.get("world_size")),
+            "initialised_from": best.get("train_config", {}).get("init"),
+        },
+        "validation": best.get("metrics", {}),
+        "weights": "float16 (cast to float32 on load)",
+    }
+    if cfg.evaluation is not None:
+        card["evaluation"] = _evaluation_card(load_json(cfg.evaluation), name)
+    return card
+
+
+def _evaluation_card(res: dict, name: str) -> dict:
+    """This type's part of an `evaluate generalization` or `evaluate retraction` results.json."""
+    if "summary" in res:
+        notes = str(res.get("manipulation_point", "")).split("; ")
+        own = [n.removeprefix(f"{name}: ") for n in notes if n.startswith(f"{name}: ")]
+        if name == GENERALIST:  # one model for every type: the whole evaluation is its own
+            own = ["; ".join(notes)]
+        return {
+            "command": "deformernet evaluate generalization (see README)",
+            "manipulation_point": own[0] if own else "; ".join(notes),
+            "summary": {
+                k: v
+                for k, v in res["summary"].items()
+                if name == GENERALIST or k.startswith(f"{name}/")
+            },
+        }
+    if "success_rate" in res and "planes" in res:
+        return {
+            "command": "deformernet evaluate retraction (see README)",
+            "planes": res["planes"],
+            "success_rate": res["success_rate"],
+            "mean_seconds_per_plane": res.get("mean_seconds_per_plane"),
+            "by_family": res.get("by_family"),
+        }
+    if "methods" in res and "goals_per_object" in res:
+        return {
+            "command": "deformernet evaluate mp (see README)",
+            "goals": int(res["objects"]) * int(res["goals_per_object"]),
+            "seed": res.get("seed"),
+            "success": res.get("success"),
+            "methods": res["methods"],
+        }
+    raise ValueError(
+        "evaluation: expected a results.json of evaluate generalization, retraction or mp"
+    )
+
+
+def export_model(cfg: ExportConfig) -> Path:
+    import torch
+
+    from deformernet.models.checkpoint import (
+        folder_role,
+        load_checkpoint,
+        read_checkpoint_config,
+        resolve_run_dir,
+        save_checkpoint,
+    )
+    from deformernet.models.config import PREDICTOR_ROLE, REGRESSOR_ROLE
+    from deformernet.models.zoo import asset_path
+    from deformernet.training.mp_predictor import load_mp_predictor
+
+    role = folder_role(read_checkpoint_config(resolve_run_dir(cfg.run / "best"), None))
+    if role == PREDICTOR_ROLE:
+        model, config = load_mp_predictor(cfg.run / "best")
+        kind = "mp_predictor"
+    else:
+        model, config = load_checkpoint(cfg.run / "best", role=None)
+        kind = "mp_regressor" if folder_role(config) == REGRESSOR_ROLE else "models"
+    name = cfg.object_type or f"{cfg.shape}_{cfg.stiffness}kpa"
+    dest = cfg.dest or asset_path(kind, name)
+    skip = {"format", "format_version", "model", "architecture", "parameters", "dtype"}
+    info = {k: v for k, v in config.items() if k not in skip}
+    info["exported_from"] = cfg.run.name
+    info["model_card"] = model_card(cfg)
+    return save_checkpoint(dest, model, info, dtype=torch.float16)
+
+
+def main(argv: list[str] | None = None) -> None:
+    import tyro
+
+    cfg = tyro.cli(ExportConfig, args=argv, description=ExportConfig.__doc__)
+    dest = export_model(cfg)
+    print(json.dumps({"exported": str(dest), "bytes": (dest / "model.safetensors").stat().st_size}))

@@ -1,0 +1,360 @@
+"""`deformernet evaluate baselines`: DeformerNet, RRT, PPO+HER and the FPFH model on the same goals.
+
+The paper's comparison (docs/design.md 6): one box, one manipulation point (`baselines.task`), goals
+from a held-out seed. DeformerNet, PPO and the FPFH model run in the same closed servo loop
+(`control.servo.ShapeServo`, its stop rules); RRT plans with the simulator as its forward model
+and is scored on the shape at the end of its returned path. For every method: the success rate
+against a range of tolerances on the final chamfer_paper (one figure) and the compute time per
+goal: the time spent in the policy for the learned methods (goal and current encoding or
+descriptors, network; not the robot's motion or sensing), and for RRT its planning time
+(simulation included: it is the planner's model).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from deformernet.baselines.rrt import JointSpaceRRT, RRTConfig
+from deformernet.baselines.task import BaselineTask, make_goal, setup_task
+from deformernet.config import atomic_write_text, save_resolved_config, to_dict, write_csv
+from deformernet.control.servo import ServoConfig, ShapeServo
+from deformernet.evaluation.episodes import GoalEpisode
+from deformernet.geometry import chamfer_mm
+from deformernet.geometry.validation import check_output_dir
+from deformernet.robots.sim import SimCamera, SimRobot
+from deformernet.sim.world import SimWorld, WorldConfig
+
+METHODS = ("deformernet", "rrt", "rl", "fpfh")
+Method = Literal["deformernet", "rrt", "rl", "fpfh"]
+SCALES: dict[str, dict[str, Any]] = {
+    "quick": {"goals": 2, "rrt_max_samples": 50, "rrt_time_budget_s": 20.0},
+    "default": {"goals": 3, "rrt_max_samples": 200, "rrt_time_budget_s": 120.0},
+    "paper": {"goals": 10, "rrt_max_samples": None, "rrt_time_budget_s": None},
+}
+"""quick and default cap RRT per goal (the paper's ran 3-122 min per goal); paper uses --rrt.*
+as given. quick is what a run without --scale uses: about a minute, a first look."""
+DEFAULT_TOLERANCES = tuple(round(0.05 * k, 2) for k in range(1, 21))
+
+
+@dataclass
+class BaselinesConfig:
+    """Compare DeformerNet with RRT, PPO+HER and Hu et al.'s FPFH model on one box and grasp."""
+
+    out: Path = Path("eval_baselines")
+    methods: tuple[Method, ...] | None = None
+    """methods to compare; default: every method that has a model (DeformerNet's given or
+    shipped one, RRT, and rl/fpfh when their checkpoint is given); the rest are named"""
+    checkpoint: Path | None = None
+    """DeformerNet model folder; None uses the shipped model for the task's shape/stiffness"""
+    fpfh_checkpoint: Path | None = None
+    """run folder (or its model/) of `deformernet train-fpfh`; needed for method fpfh"""
+    rl_checkpoint: Path | None = None
+    """run folder (or its model/) of `deformernet train-rl`; needed for method rl"""
+    scale: Literal["quick", "default", "paper"] = "quick"
+    """quick: 2 goals, RRT capped at 50 samples and 20 s per goal (about a minute); default: 3
+    goals, RRT capped at 200 samples and 120 s per goal (the results in docs/baselines.md, minutes);
+    paper: 10 goals and the RRT budget of the rrt options (10,000 samples, no time limit)"""
+    goals: int | None = None
+    """number of goals (overrides the scale)"""
+    seed: int = 424242
+    """goal seed, held out from DeformerNet's data (seeds 0, 1) and PPO's training goals"""
+    task: BaselineTask = field(default_factory=BaselineTask)
+    rrt: RRTConfig = field(default_factory=RRTConfig)
+    servo: ServoConfig = field(default_factory=ServoConfig)
+    world: WorldConfig = field(default_factory=WorldConfig)
+    tolerances: tuple[float, ...] = DEFAULT_TOLERANCES
+    """chamfer_paper tolerances of the success-rate curve"""
+    threads: int = 1
+    """torch CPU threads for the networks (compute times are reported for this many)"""
+    progress: bool = True
+
+
+def unavailable_methods(cfg: BaselinesConfig, given: dict[str, object]) -> dict[str, str]:
+    """Learned methods with no model given, shipped or injected: method -> how to add one."""
+    from deformernet.models.zoo import shipped_checkpoint
+
+    out: dict[str, str] = {}
+    task = cfg.task
+    if (
+        "deformernet" not in given
+        and cfg.checkpoint is None
+        and shipped_checkpoint(task.shape, task.stiffness_kpa) is None
+    ):
+        out["deformernet"] = (
+            f"no model ships for {task.shape} {task.stiffness_kpa} kPa: pass --checkpoint RUN "
+            "(from `deformernet train`)"
+        )
+    if "rl" not in given and cfg.rl_checkpoint is None:
+        out["rl"] = "pass --rl-checkpoint RUN (train one with `deformernet train-rl --out RUN`)"
+    if "fpfh" not in given and cfg.fpfh_checkpoint is None:
+        out["fpfh"] = (
+            "pass --fpfh-checkpoint RUN (train one with `deformernet train-fpfh --data DATA "
+            "--out RUN`)"
+        )
+    return out
+
+
+def chosen_methods(
+    cfg: BaselinesConfig, given: dict[str, object]
+) -> tuple[tuple[str, ...], dict[str, str]]:
+    """(methods to run, methods left out -> how to add them): --methods, else all available."""
+    if cfg.methods is not None:
+        return tuple(dict.fromkeys(cfg.methods)), {}
+    left_out = unavailable_methods(cfg, given)
+    return tuple(m for m in METHODS if m not in left_out), left_out
+
+
+def load_policies(
+    cfg: BaselinesConfig, given: dict[str, object], methods: tuple[str, ...] | None = None
+) -> dict[str, tuple[Any, str]]:
+    """(policy, source) of every learned method asked for; all load before any episode runs."""
+    out: dict[str, tuple[Any, str]] = {}
+    for m in chosen_methods(cfg, given)[0] if methods is None else methods:
+        if m == "rrt":
+            continue
+        if m in given:
+            out[m] = (given[m], "injected")
+        elif m == "deformernet":
+            from deformernet.models.policy import load_policy
+            from deformernet.models.zoo import resolve_checkpoint
+
+            path = resolve_checkpoint(cfg.checkpoint, cfg.task.shape, cfg.task.stiffness_kpa)
+            out[m] = (load_policy(path), str(path))
+        elif m == "fpfh":
+            if cfg.fpfh_checkpoint is None:
+                raise FileNotFoundError(
+                    "fpfh: pass --fpfh-checkpoint RUN (train one with "
+                    "`deformernet train-fpfh --data DATA --out RUN`) or leave fpfh out of --methods"
+                )
+            from deformernet.baselines._io import resolve_model_dir
+            from deformernet.baselines.fpfh import load_fpfh_policy
+
+            path = resolve_model_dir(cfg.fpfh_checkpoint)
+            out[m] = (load_fpfh_policy(path), str(path))
+        elif m == "rl":
+            if cfg.rl_checkpoint is None:
+                raise FileNotFoundError(
+                    "rl: pass --rl-checkpoint RUN (train one with `deformernet train-rl --out "
+                    "RUN`) or leave rl out of --methods"
+                )
+            from deformernet.baselines._io import resolve_model_dir
+            from deformernet.baselines.rl import load_rl_policy
+
+            path = resolve_model_dir(cfg.rl_checkpoint)
+            out[m] = (load_rl_policy(path), str(path))
+    return out
+
+
+def task_episodes(
+    world: SimWorld, task: BaselineTask, n_goals: int, goal_seed: int
+) -> list[GoalEpisode]:
+    """The evaluation goals (same for every method); the world is left at the start state."""
+    ts = setup_task(world, task)
+    episodes = []
+    for g in range(int(n_goals)):
+        rng = np.random.default_rng(np.random.SeedSequence(int(goal_seed), spawn_key=(g,)))
+        goal = make_goal(world, ts, rng)
+        episodes.append(
+            GoalEpisode(
+                0,
+                g,
+                ts.params,
+                ts.manipulation_point.copy(),
+                goal.cloud,
+                goal.tool_position,
+                ts.start_state,
+            )
+        )
+    return episodes
+
+
+def _stats(values: list[float]) -> dict[str, float]:
+    v = np.asarray(values, dtype=np.float64)
+    if len(v) == 0:
+        return {"mean": float("nan"), "min": float("nan"), "max": float("nan"), "std": 0.0}
+    return {
+        "mean": float(v.mean()),
+        "min": float(v.min()),
+        "max": float(v.max()),
+        "std": float(v.std()),
+    }
+
+
+def summarize(rows: list[dict], methods: tuple[str, ...], tolerances: tuple[float, ...]) -> dict:
+    out = {}
+    for m in methods:
+        sel = [r for r in rows if r["method"] == m]
+        finals = np.array([r["final_chamfer_paper"] for r in sel])
+        out[m] = {
+            "success_by_tolerance": {
+                f"{t:g}": float((finals <= t).mean()) if len(finals) else float("nan")
+                for t in tolerances
+            },
+            "compute_s": _stats([r["compute_s"] for r in sel]),
+            "episodes": len(sel),
+            "median_final_chamfer_paper": float(np.median(finals)) if len(sel) else float("nan"),
+            "median_final_chamfer_mm": float(np.median([r["final_chamfer_mm"] for r in sel]))
+            if sel
+            else float("nan"),
+            "wall_s": _stats([r["wall_s"] for r in sel]),
+        }
+    return out
+
+
+def run_baselines(cfg: BaselinesConfig, policies: dict[str, object] | None = None) -> dict:
+    """Run every method on the same goals; `policies` (method -> policy) replaces loading."""
+    methods, left_out = chosen_methods(cfg, policies or {})
+    if not methods:
+        raise ValueError("methods: choose at least one of " + ", ".join(METHODS))
+    unknown = sorted(set(methods) - set(METHODS))
+    if unknown:
+        raise ValueError(f"methods: unknown {unknown}; choose from {list(METHODS)}")
+    preset = SCALES[cfg.scale]
+    n_goals = preset["goals"] if cfg.goals is None else int(cfg.goals)
+    if n_goals < 1:
+        raise ValueError(f"goals: need at least 1, got {n_goals}")
+    rrt_cfg = dataclasses.replace(cfg.rrt)
+    if preset["rrt_max_samples"] is not None:
+        rrt_cfg.max_samples = min(rrt_cfg.max_samples, preset["rrt_max_samples"])
+    if preset["rrt_time_budget_s"] is not None:
+        cap = preset["rrt_time_budget_s"]
+        rrt_cfg.time_budget_s = (
+            cap if rrt_cfg.time_budget_s is None else min(rrt_cfg.time_budget_s, cap)
+        )
+    import torch
+
+    torch.set_num_threads(max(1, int(cfg.threads)))
+    check_output_dir(cfg.out)
+    loaded = load_policies(cfg, policies or {}, methods)
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    save_resolved_config(cfg.out, cfg)
+    world = SimWorld(cfg.world)
+    t_all = time.perf_counter()
+    episodes = task_episodes(world, cfg.task, n_goals, cfg.seed)
+    rows: list[dict] = []
+    for m in methods:
+        for ep in episodes:
+            world.set_state(ep.start_state)
+            t0 = time.perf_counter()
+            if m == "rrt":
+                res = JointSpaceRRT(world, rrt_cfg).plan(ep.goal_cloud, ep.start_state)
+                row = {
+                    **res.summary(),
+                    "compute_s": res.planning_s,
+                    "final_chamfer_mm": chamfer_mm(ep.goal_cloud, res.final_cloud),
+                    "steps": len(res.path_q) - 1,
+                    "success": res.success,
+                }
+            else:
+                servo = ShapeServo(loaded[m][0], SimRobot(world), SimCamera(world), cfg.servo)
+                rec = servo.run(ep.goal_cloud)
+                row = {
+                    **rec.summary(),
+                    "compute_s": rec.timings["policy_s"],
+                    "timings_s": rec.timings,
+                }
+            row.update(method=m, goal_index=ep.goal_index, wall_s=time.perf_counter() - t0)
+            rows.append(row)
+            if cfg.progress:
+                print(
+                    f"{m:12s} goal {ep.goal_index:3d}  chamfer_paper "
+                    f"{row['initial_chamfer_paper']:.3f} -> {row['final_chamfer_paper']:.3f}  "
+                    f"compute {row['compute_s']:.2f} s  ({row['stop_reason']})",
+                    flush=True,
+                )
+    world.close()
+    results = {
+        "methods": summarize(rows, methods, tuple(cfg.tolerances)),
+        "tolerances": [float(t) for t in cfg.tolerances],
+        "metric": "chamfer_paper",
+        "metric_note": "final chamfer_paper(goal, final cloud): goal->current nearest-neighbour "
+        "norm on 1024 FPS points (m); success at a tolerance = final <= tolerance",
+        "compute_note": "learned methods: time in the policy (goal encoding + every step's "
+        "prediction); "
+        "rrt: planning time including its simulator calls",
+        "setting": {
+            "task": to_dict(cfg.task),
+            "manipulation_point": episodes[0].manipulation_point.tolist(),
+            "object": episodes[0].params.to_dict(),
+            "goal_seed": cfg.seed,
+            "goals": n_goals,
+            "scale": cfg.scale,
+            "rrt": to_dict(rrt_cfg),
+            "servo_success_chamfer_paper": cfg.servo.success_chamfer_paper,
+            "torch_threads": int(cfg.threads),
+        },
+        "methods_left_out": left_out,
+        "sources": {m: s for m, (_, s) in loaded.items()}
+        | ({"rrt": "planner"} if "rrt" in methods else {}),
+        "episodes": rows,
+        "wall_seconds": time.perf_counter() - t_all,
+    }
+    write_outputs(cfg.out, results)
+    return results
+
+
+def compute_table(results: dict) -> str:
+    """The compute-time table (seconds per goal) as Markdown."""
+    lines = [
+        "| method | goals | mean (s) | min (s) | max (s) | std (s) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for m, v in results["methods"].items():
+        c = v["compute_s"]
+        lines.append(
+            f"| {m} | {v['episodes']} | {c['mean']:.3f} | {c['min']:.3f} | {c['max']:.3f} "
+            f"| {c['std']:.3f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def write_outputs(out: Path, results: dict) -> None:
+    from deformernet.evaluation.plots import success_curve
+
+    atomic_write_text(out / "results.json", json.dumps(to_dict(results), indent=2) + "\n")
+    atomic_write_text(out / "compute_time.md", compute_table(results))
+    fields = (
+        "method",
+        "goal_index",
+        "initial_chamfer_paper",
+        "final_chamfer_paper",
+        "final_chamfer_mm",
+        "success",
+        "compute_s",
+        "wall_s",
+        "steps",
+        "stop_reason",
+    )
+    write_csv(out / "results.csv", results["episodes"], fields)
+    curves: dict[str, list[float]] = {}
+    for r in results["episodes"]:
+        curves.setdefault(r["method"], []).append(r["final_chamfer_paper"])
+    success_curve(
+        curves,
+        np.asarray(results["tolerances"]),
+        "tolerance on final chamfer_paper (goal->current, 1024 pts)",
+        "Baselines: success rate vs tolerance (one box, one grasp)",
+        out / "success_vs_tolerance.png",
+    )
+
+
+def main(argv: list[str] | None = None) -> None:
+    import tyro
+
+    cfg = tyro.cli(BaselinesConfig, args=argv, description=BaselinesConfig.__doc__)
+    res = run_baselines(cfg)
+    for m, why in res["methods_left_out"].items():
+        print(f"left out {m}: {why}", file=sys.stderr)
+    print(compute_table(res), end="")
+    for m, v in res["methods"].items():
+        rates = ", ".join(f"{k}: {r:.0%}" for k, r in list(v["success_by_tolerance"].items())[::4])
+        print(f"{m:12s} success by chamfer_paper tolerance  {rates}")
+    print(f"wrote {cfg.out}/results.json, results.csv, compute_time.md, success_vs_tolerance.png")

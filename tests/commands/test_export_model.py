@@ -1,0 +1,145 @@
+"""`deformernet export-model`: float16 copy plus a model card that keeps only its own type."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from deformernet.commands.export_model import ExportConfig, export_model
+from deformernet.models.checkpoint import load_checkpoint
+from deformernet.models.deformernet import DeformerNetConfig
+from deformernet.models.pointconv import EncoderConfig
+from deformernet.training.config import TrainConfig
+from deformernet.training.train import run_training
+
+TINY = DeformerNetConfig(
+    encoder=EncoderConfig(
+        num_points=128, npoints=(32, 8), nsamples=(8, 8), mlps=((16,), (32,), (64,))
+    ),
+    head=(32, 16, 8),
+)
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("export") / "run"
+    cfg = TrainConfig(
+        data="synthetic:16", out=out, epochs=1, batch_size=8, model=TINY, progress=False,
+        tensorboard=False,
+    )  # fmt: skip
+    return run_training(cfg)
+
+
+def _summary() -> dict:
+    return {"episodes": 2, "median_final_chamfer_mm": 3.0}
+
+
+def test_card_keeps_only_its_own_object_type(run: Path, tmp_path: Path) -> None:
+    results = {
+        "manipulation_point": "box_5kpa: oracle: A; cylinder_5kpa: oracle: B",
+        "summary": {
+            "box_5kpa/inside": _summary(),
+            "cylinder_5kpa/inside": _summary(),
+            "cylinder_5kpa/outside": _summary(),
+        },
+    }
+    (tmp_path / "results.json").write_text(json.dumps(results))
+    dest = export_model(
+        ExportConfig(run=run, shape="cylinder", stiffness=5, evaluation=tmp_path / "results.json",
+                     data_command="gen", train_command="train", dest=tmp_path / "model")
+    )  # fmt: skip
+    card = json.loads((dest / "config.json").read_text())["model_card"]
+    assert card["object_type"] == "cylinder_5kpa"
+    assert set(card["evaluation"]["summary"]) == {"cylinder_5kpa/inside", "cylinder_5kpa/outside"}
+    assert card["evaluation"]["manipulation_point"] == "oracle: B"
+    assert card["training"]["initialised_from"] is None
+    a, _ = load_checkpoint(run / "best")
+    b, config = load_checkpoint(dest)
+    assert config["dtype"] == "float16"
+    for va, vb in zip(a.state_dict().values(), b.state_dict().values(), strict=True):
+        if va.is_floating_point():
+            assert torch.allclose(va.half().float(), vb)
+
+
+def test_retraction_results_and_bad_files(run: Path, tmp_path: Path) -> None:
+    (tmp_path / "r.json").write_text(json.dumps({"planes": 20, "success_rate": 0.95}))
+    dest = export_model(
+        ExportConfig(run=run, object_type="tissue", evaluation=tmp_path / "r.json",
+                     dest=tmp_path / "tissue")
+    )  # fmt: skip
+    card = json.loads((dest / "config.json").read_text())["model_card"]
+    assert card["object_type"] == "tissue"
+    assert card["evaluation"]["planes"] == 20 and card["evaluation"]["success_rate"] == 0.95
+    # An `evaluate mp` results.json is a card too (for a shipped regressor).
+    mp = {"methods": {"regression": {"success_rate": 0.9}}, "objects": 2, "goals_per_object": 3}
+    (tmp_path / "mp.json").write_text(json.dumps({**mp, "seed": 5}))
+    dest = export_model(ExportConfig(run=run, evaluation=tmp_path / "mp.json", dest=tmp_path / "m"))
+    card = json.loads((dest / "config.json").read_text())["model_card"]
+    assert card["evaluation"]["goals"] == 6 and card["evaluation"]["seed"] == 5
+    assert card["evaluation"]["methods"]["regression"]["success_rate"] == 0.9
+    assert card["role"] == "deformernet"
+    (tmp_path / "bad.json").write_text(json.dumps({"hello": 1}))
+    with pytest.raises(ValueError, match="evaluation"):
+        export_model(ExportConfig(run=run, evaluation=tmp_path / "bad.json", dest=tmp_path / "x"))
+
+
+def test_card_states_the_recorded_command_hardware_and_data_command(tmp_path: Path) -> None:
+    from deformernet.training.train import main_train
+
+    data = tmp_path / "ds"
+    data.mkdir()
+    gen = "deformernet generate --shape box --pairs 3 --out ds"
+    hw = {"cpu": "Test CPU", "machine": "x86_64", "cpu_cores": 4, "python": "3.11"}
+    (data / "meta.json").write_text(json.dumps({"runs": [{"command": gen, "hardware": hw}]}))
+    argv = ["--data", "synthetic:16", "--out", str(tmp_path / "run"), "--epochs", "1",
+            "--batch-size", "8", "--no-progress", "--no-tensorboard",
+            "--model.encoder.num-points", "128", "--model.encoder.npoints", "32", "8",
+            "--model.encoder.nsamples", "8", "8", "--model.head", "16", "8"]  # fmt: skip
+    run = main_train(argv)
+    resolved = json.loads((run / "resolved_config.json").read_text())
+    prov = resolved["provenance"]
+    assert prov["finished_utc"] and prov["wall_hours"] >= 0 and prov["world_size"] == 1
+    resolved["provenance"]["data"] = [{"path": str(data)}]  # as if trained on that folder
+    (run / "resolved_config.json").write_text(json.dumps(resolved))
+    dest = export_model(ExportConfig(run=run, dest=tmp_path / "model"))
+    card = json.loads((dest / "config.json").read_text())["model_card"]
+    training = card["training"]
+    assert training["command"] == "deformernet train " + " ".join(argv)
+    assert "CPU cores" in training["hardware"] and "torch " in training["hardware"]
+    assert "GPU: " in training["hardware"]
+    assert training["started_utc"] == prov["started_utc"]
+    assert card["training_data"]["command"] == gen
+    assert card["training_data"]["hardware"].startswith("Test CPU (x86_64), 4 CPU cores")
+    # A command given by hand still wins, and says so.
+    dest = export_model(
+        ExportConfig(run=run, train_command="my train", data_command="my gen", dest=tmp_path / "h")
+    )
+    card = json.loads((dest / "config.json").read_text())["model_card"]
+    assert card["training"]["command"] == "my train (given by hand)"
+    assert card["training_data"]["command"] == "my gen (given by hand)"
+
+
+def test_old_runs_without_provenance_say_not_recorded(run: Path, tmp_path: Path) -> None:
+    import shutil
+
+    old = tmp_path / "old"
+    shutil.copytree(run, old)
+    for path in (old / "resolved_config.json", old / "best" / "config.json"):
+        config = json.loads(path.read_text())
+        config.pop("provenance", None)
+        path.write_text(json.dumps(config))
+    card = json.loads(
+        (export_model(ExportConfig(run=old, dest=tmp_path / "m")) / "config.json").read_text()
+    )["model_card"]
+    assert card["training"]["command"] == "not recorded"
+    assert card["training"]["hardware"] == "not recorded"
+    assert card["training_data"]["command"] == "not recorded"
+
+
+def test_no_fixed_hardware_text_in_the_exporter() -> None:
+    import deformernet.commands.export_model as module
+
+    assert "no GPU" not in Path(module.__file__).read_text()

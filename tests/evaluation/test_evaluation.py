@@ -1,0 +1,229 @@
+import json
+
+import numpy as np
+
+from deformernet.control.config import GraspChoice
+from deformernet.control.servo import ServoConfig
+from deformernet.evaluation.generalization import GeneralizationConfig, run_generalization
+
+
+def test_generalization_protocol_with_a_scripted_policy(tmp_path, monkeypatch):
+    import deformernet.evaluation.generalization as gen
+
+    goals = []
+    real = gen.goal_episodes
+
+    def recording(*args, **kwargs):
+        for ep in real(*args, **kwargs):
+            goals.append(ep.goal_tool_position)
+            yield ep
+
+    monkeypatch.setattr(gen, "goal_episodes", recording)
+    robots = []
+    real_robot = gen.SimRobot
+
+    def robot_factory(world):
+        r = real_robot(world)
+        robots.append(r)
+        return r
+
+    monkeypatch.setattr(gen, "SimRobot", robot_factory)
+
+    def oracle(current, goal):
+        return np.clip(goals[-1] - robots[-1].tool_position(), -0.04, 0.04)
+
+    cfg = GeneralizationConfig(
+        out=tmp_path / "ev",
+        objects_inside=1,
+        objects_outside=1,
+        goals_per_object=1,
+        target_vertices=150,
+        servo=ServoConfig(max_steps=6),
+        grasp=GraspChoice(mp_method="oracle"),
+        progress=False,
+    )
+    res = run_generalization(cfg, policies={"box": oracle})
+    data = json.loads((tmp_path / "ev" / "results.json").read_text())
+    assert len(data["episodes"]) == 2 == len(res["episodes"])
+    for e in data["episodes"]:
+        for k in (
+            "object_type",
+            "inside",
+            "initial_chamfer_paper",
+            "final_chamfer_paper",
+            "initial_chamfer_mm",
+            "final_chamfer_mm",
+            "steps",
+            "seconds",
+            "stop_reason",
+        ):
+            assert k in e
+        assert e["final_chamfer_mm"] < e["initial_chamfer_mm"]
+    assert {e["inside"] for e in data["episodes"]} == {True, False}
+    for f in ("results.csv", "final_chamfer_boxplot.png", "success_vs_tolerance.png"):
+        assert (tmp_path / "ev" / f).stat().st_size > 0
+    assert "oracle" in data["manipulation_point"]
+
+
+def test_missing_model_is_a_clear_error(tmp_path):
+    import pytest
+
+    cfg = GeneralizationConfig(out=tmp_path, shape=("box",), checkpoint=(tmp_path / "nope",))
+    with pytest.raises(FileNotFoundError, match="nope: no such checkpoint"):
+        run_generalization(cfg)
+
+
+def test_several_object_types_each_get_their_own_model(tmp_path):
+    import pytest
+
+    from deformernet.evaluation.generalization import _checkpoints
+    from deformernet.models.zoo import resolve_checkpoint
+
+    calls = []
+
+    def policy_for(name):
+        def policy(current, goal):
+            calls.append(name)
+            return np.zeros(3)
+
+        return policy
+
+    cfg = GeneralizationConfig(
+        out=tmp_path / "ev", shape=("box", "cylinder"), stiffness=(1, 10), objects_inside=1,
+        objects_outside=0, goals_per_object=1, target_vertices=150,
+        servo=ServoConfig(max_steps=1), grasp=GraspChoice(mp_method="oracle"), progress=False,
+    )  # fmt: skip
+    names = ["box_1kpa", "box_10kpa", "cylinder_1kpa", "cylinder_10kpa"]
+    res = run_generalization(cfg, policies={n: policy_for(n) for n in names})
+    assert [e["object_type"] for e in res["episodes"]] == names
+    assert [e["stiffness_kpa"] for e in res["episodes"]] == [1, 10, 1, 10]
+    assert set(calls) == set(names)
+    assert set(res["summary"]) == {f"{n}/inside" for n in names}
+    # --models-dir: a run folder per type (its best/ is used), shipped models for the rest.
+    run = tmp_path / "models" / "box_1kpa" / "best"
+    run.mkdir(parents=True)
+    paths = _checkpoints(
+        GeneralizationConfig(shape=("box",), stiffness=(1, 5), models_dir=tmp_path / "models"),
+        [("box", 1), ("box", 5)],
+    )
+    assert paths == {"box_1kpa": run, "box_5kpa": resolve_checkpoint(None, "box", 5)}
+    one = _checkpoints(
+        GeneralizationConfig(stiffness=(1, 5), checkpoint=(run,)), [("box", 1), ("box", 5)]
+    )
+    assert one == {"box_1kpa": run, "box_5kpa": run}  # one checkpoint serves every type
+    with pytest.raises(ValueError, match="one per object type"):
+        _checkpoints(
+            GeneralizationConfig(stiffness=(1, 5, 10), checkpoint=(run, run)),
+            [("box", 1), ("box", 5), ("box", 10)],
+        )
+    with pytest.raises(ValueError, match="stiffness"):
+        run_generalization(GeneralizationConfig(out=tmp_path / "x", stiffness=(7,)))
+
+
+def test_servo_video_frames_show_the_goal_in_red(tmp_path):
+    from deformernet.commands.video import ServoVideoConfig, servo_video
+
+    cfg = ServoVideoConfig(out=tmp_path / "ep.gif", target_vertices=150)
+    summary = servo_video(cfg, policy=lambda c, g: np.zeros(3))
+    import imageio.v3 as iio
+
+    frames = iio.imread(tmp_path / "ep.gif", index=None)
+    assert frames.ndim == 4 and frames.shape[0] >= 1
+    red = (frames[0][..., 0] > 200) & (frames[0][..., 1] < 80) & (frames[0][..., 2] < 80)
+    assert red.sum() > 50  # goal points drawn
+    assert summary["stop_reason"] == "no_progress_small_action"
+
+
+def _row(initial: float, final: float, inside: bool = True, **kw) -> dict:
+    return {
+        "object_type": "box_5kpa", "shape": "box", "object": "box", "inside": inside,
+        "initial_chamfer_paper": initial, "final_chamfer_paper": final,
+        "initial_chamfer_mm": initial * 50, "final_chamfer_mm": final * 50,
+        "steps": 3, "seconds": 1.0, "mp_method": "oracle", **kw,
+    }  # fmt: skip
+
+
+def test_goals_starting_below_a_tolerance_are_counted_apart():
+    from deformernet.evaluation.generalization import format_table, summarize
+
+    rows = [
+        _row(0.50, 0.08),  # a success at every tolerance
+        _row(0.40, 0.12),  # below 0.15 and 0.2, not 0.1
+        _row(0.30, 0.18),  # below 0.2 only
+        _row(0.30, 0.25),  # no success
+        _row(0.18, 0.05),  # starts below 0.2: left out there, counts at 0.1 and 0.15
+        _row(0.09, 0.09),  # starts below every tolerance: never a success
+        _row(0.60, 0.30, inside=False),
+    ]
+    s = summarize(rows, loop_tol=0.2, tolerances=(0.1, 0.15, 0.2))
+    inside = s["box_5kpa/inside"]
+    assert inside["episodes"] == 6 and inside["start_below_tol"] == 2
+    got = {
+        t: (v["successes"], v["evaluated"], v["start_below"]) for t, v in inside["success"].items()
+    }
+    assert got == {"0.1": (2, 5, 1), "0.15": (3, 5, 1), "0.2": (3, 4, 2)}
+    assert inside["success"]["0.2"]["success_rate"] == 0.75 == inside["success_rate_loop_tolerance"]
+    assert [inside["success"][t]["loop_ran_to_it"] for t in ("0.1", "0.15", "0.2")] == [
+        False, False, True,
+    ]  # fmt: skip
+    assert inside["mp_methods"] == ["oracle"]
+    assert s["box_5kpa/outside"]["success"]["0.2"] == {
+        "success_rate": 0.0, "successes": 0, "evaluated": 1, "start_below": 0,
+        "loop_ran_to_it": True,
+    }  # fmt: skip
+    only_below = summarize([_row(0.05, 0.04)], 0.2)["box_5kpa/inside"]
+    assert only_below["success"]["0.2"]["success_rate"] is None  # nothing left to rate
+    table = format_table(s, (0.1, 0.15, 0.2))
+    line = next(x for x in table.splitlines() if x.startswith("box_5kpa/inside"))
+    assert "1/1/2" in line and "2/5  40%*" in line and "3/5  60%*" in line and "3/4  75% " in line
+    # Run to 0.1, every column is meaningful: no mark.
+    s01 = summarize(rows, loop_tol=0.1, tolerances=(0.1, 0.15, 0.2))["box_5kpa/inside"]
+    assert all(v["loop_ran_to_it"] for v in s01["success"].values())
+    assert "*" not in format_table({"k": s01}, (0.1, 0.15, 0.2)).splitlines()[1]
+
+
+def test_loop_to_0_1_rows_and_outputs(tmp_path):
+    import tyro
+
+    from deformernet.evaluation.generalization import write_results
+
+    cfg = tyro.cli(
+        GeneralizationConfig,
+        args=["--out", str(tmp_path / "ev"), "--servo.success-chamfer-paper", "0.1",
+              "--objects-inside", "1", "--objects-outside", "0", "--goals-per-object", "1",
+              "--target-vertices", "150", "--mp-method", "oracle", "--servo.max-steps", "1",
+              "--no-progress"],
+    )  # fmt: skip
+    assert cfg.servo.success_chamfer_paper == 0.1
+    res = run_generalization(cfg, policies={"box": lambda c, g: np.zeros(3)})
+    assert res["loop_tolerance_chamfer_paper"] == 0.1 and res["tolerances"] == [0.1, 0.15, 0.2]
+    assert (
+        "ran to chamfer_paper < 0.1" in res["tolerance_note"] and "*" not in res["tolerance_note"]
+    )
+    (e,) = res["episodes"]
+    assert e["mp_method"] == "oracle" and e["start_below_tol"] == (e["initial_chamfer_paper"] < 0.1)
+    csv_head = (tmp_path / "ev" / "results.csv").read_text().splitlines()[0].split(",")
+    assert {"mp_method", "start_below_tol", "success"} <= set(csv_head)
+    # A loop tolerance of 0.2 marks the rates below it, in results.json and the note.
+    rows = [_row(0.5, 0.15), _row(0.1, 0.05), _row(0.3, 0.25, inside=False)]
+    from deformernet.evaluation.generalization import summarize, tolerance_note
+
+    out = tmp_path / "hand"
+    out.mkdir()
+    write_results(out, {
+        "episodes": rows, "summary": summarize(rows, 0.2), "tolerances": [0.1, 0.15, 0.2],
+        "loop_tolerance_chamfer_paper": 0.2,
+        "tolerance_note": tolerance_note(0.2, (0.1, 0.15, 0.2)),
+    })  # fmt: skip
+    data = json.loads((out / "results.json").read_text())
+    assert data["summary"]["box_5kpa/inside"]["success"]["0.1"]["loop_ran_to_it"] is False
+    assert "* at 0.1, 0.15" in data["tolerance_note"]
+    assert (out / "success_vs_tolerance.png").stat().st_size > 0
+    import pytest
+
+    for bad in (["--tolerances", "0.1", "0.1"], ["--tolerances", "-1"],
+                ["--servo.success-chamfer-paper", "0"]):  # fmt: skip
+        with pytest.raises(ValueError, match="tolerances|success_chamfer_paper"):
+            run_generalization(
+                tyro.cli(GeneralizationConfig, args=["--out", str(tmp_path / "b"), *bad])
+            )

@@ -1,0 +1,96 @@
+"""Every checkpoint folder carries its role; a folder made for one job is refused by the others."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from deformernet.baselines.fpfh import load_fpfh_policy
+from deformernet.baselines.rl import load_rl_policy
+from deformernet.cli import main
+from deformernet.control.manipulation_point import load_regression_selector
+from deformernet.geometry.io import write_cloud
+from deformernet.models.checkpoint import folder_role, load_checkpoint, save_checkpoint
+from deformernet.models.deformernet import DeformerNet, DeformerNetConfig
+from deformernet.models.keypoints import load_keypoint_model
+from deformernet.models.policy import load_policy
+from deformernet.models.zoo import assets_dir
+
+SHIPPED_MODEL = assets_dir() / "models" / "box_5kpa"
+SHIPPED_REGRESSOR = assets_dir() / "mp_regressor" / "box_5kpa"
+
+
+def test_shipped_assets_declare_their_role_and_load_as_it() -> None:
+    """Every shipped servo model loads as one (`load_policy` checks the role) and predicts; the
+    shipped regressor loads as a regressor. (Every shipped folder, with its own loader:
+    tests/test_shipped_models.py.)"""
+    clouds = np.random.default_rng(0).normal(0.0, 0.03, (2, 1024, 3))
+    for folder in (assets_dir() / "models").iterdir():
+        assert json.loads((folder / "config.json").read_text())["role"] == "deformernet"
+        dx = load_policy(folder)(clouds[0], clouds[1])
+        assert dx.shape == (3,) and np.isfinite(dx).all(), folder
+    assert json.loads((SHIPPED_REGRESSOR / "config.json").read_text())["role"] == "mp_regressor"
+    load_regression_selector(SHIPPED_REGRESSOR)
+
+
+def test_a_regressor_is_not_a_servo_model_and_the_other_way_round() -> None:
+    with pytest.raises(ValueError, match=r"role is 'mp_regressor'.*'deformernet' folder") as err:
+        load_policy(SHIPPED_REGRESSOR)
+    assert str(SHIPPED_REGRESSOR) in str(err.value)
+    with pytest.raises(ValueError, match=r"role is 'deformernet'.*'mp_regressor' folder"):
+        load_regression_selector(SHIPPED_MODEL)
+
+
+@pytest.mark.parametrize(
+    "loader, wanted",
+    [(load_keypoint_model, "keypoints"), (load_fpfh_policy, "fpfh"), (load_rl_policy, "rl")],
+)
+def test_other_loaders_name_both_roles(loader, wanted) -> None:
+    with pytest.raises(ValueError, match=rf"role is 'deformernet'.*'{wanted}' folder"):
+        loader(SHIPPED_MODEL)
+
+
+def test_old_folders_without_the_field_get_their_role_inferred(tmp_path: Path) -> None:
+    for src, legacy in ((SHIPPED_MODEL, None), (SHIPPED_REGRESSOR, "manipulation-point-regressor")):
+        dst = tmp_path / src.parent.name
+        shutil.copytree(src, dst)
+        cfg = json.loads((dst / "config.json").read_text())
+        cfg.pop("role")
+        if legacy:
+            cfg["role"] = legacy  # what train-mp-regressor wrote before roles were unified
+        (dst / "config.json").write_text(json.dumps(cfg))
+    assert (
+        folder_role(json.loads((tmp_path / "models" / "config.json").read_text())) == "deformernet"
+    )
+    load_policy(tmp_path / "models")
+    load_regression_selector(tmp_path / "mp_regressor")
+    with pytest.raises(ValueError, match="role is 'mp_regressor'"):
+        load_policy(tmp_path / "mp_regressor")
+
+
+def test_save_checkpoint_writes_the_role(tmp_path: Path) -> None:
+    model = DeformerNet(DeformerNetConfig())
+    save_checkpoint(tmp_path / "a", model)
+    assert json.loads((tmp_path / "a" / "config.json").read_text())["role"] == "deformernet"
+    save_checkpoint(tmp_path / "b", model, {"role": "mp_regressor"})
+    _, cfg = load_checkpoint(tmp_path / "b", role="mp_regressor")
+    assert cfg["role"] == "mp_regressor"
+    with pytest.raises(ValueError, match="unknown checkpoint role"):
+        save_checkpoint(tmp_path / "c", model, {"role": "sphere"})
+
+
+def test_predict_with_a_regressor_checkpoint_is_one_clear_line(tmp_path: Path, capsys) -> None:
+    rng = np.random.default_rng(0)
+    cloud = rng.uniform([-0.05, -0.08, 0.0], [0.05, 0.08, 0.03], (400, 3))
+    write_cloud(tmp_path / "c.ply", cloud)
+    write_cloud(tmp_path / "g.ply", cloud + [0.0, 0.0, 0.01])
+    argv = ["predict", "--current", str(tmp_path / "c.ply"), "--goal", str(tmp_path / "g.ply")]
+    assert main([*argv, "--checkpoint", str(SHIPPED_REGRESSOR)]) == 1
+    out = capsys.readouterr()
+    assert out.out == ""
+    err = out.err.strip().splitlines()
+    assert len(err) == 1 and "role is 'mp_regressor'" in err[0] and "'deformernet'" in err[0]

@@ -1,0 +1,283 @@
+"""The dense manipulation-point predictor: model, soft target, training, selector, roles."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from deformernet.control.config import GraspModels
+from deformernet.control.manipulation_point import (
+    MPInputs,
+    PredictorSelector,
+    candidates_from_cloud,
+    fixed_side_mask,
+    load_predictor_selector,
+    load_regression_selector,
+    resolve_selector,
+    shipped_predictor_checkpoint,
+)
+from deformernet.models.mp_predictor import MPPredictor, MPPredictorConfig
+from deformernet.models.pointconv import PointConvEncoder
+from deformernet.training.config import MPPredictorTrainConfig
+from deformernet.training.mp_predictor import soft_cross_entropy, soft_target, train_mp_predictor
+from tests.control.test_manipulation_point import TINY_ENCODER, box, tiny_regressor
+from tests.control.test_manipulation_point import ds as ds  # noqa: F401 - the tiny generated dataset
+
+torch.set_num_threads(1)
+TINY = MPPredictorConfig(encoder=TINY_ENCODER, fp=((16,), (16,), (16,)), head=(16,))
+TINY_1024 = dataclasses.replace(TINY, encoder=dataclasses.replace(TINY_ENCODER, num_points=1024))
+
+
+@pytest.fixture(autouse=True)
+def _in_tmp_dir(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+
+
+def _clouds(n: int, batch: int = 2, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    rng = np.random.default_rng(seed)
+    initial = np.stack([box(rng, n=n)[rng.choice(n, n, replace=False)] for _ in range(batch)])
+    goal = np.stack([box(rng, lift=0.03, n=n)[:n] for _ in range(batch)])
+    return torch.from_numpy(initial).float(), torch.from_numpy(goal).float()
+
+
+def test_scores_one_logit_per_point_whatever_the_point_order() -> None:
+    torch.manual_seed(0)
+    model = MPPredictor(TINY).eval()
+    initial, goal = _clouds(128)
+    with torch.no_grad():
+        logits = model(initial, goal)
+        assert logits.shape == (2, 128) and torch.isfinite(logits).all()
+        perm = torch.randperm(128)
+        permuted = model(initial[:, perm], goal[:, torch.randperm(128)])
+    torch.testing.assert_close(permuted, logits[:, perm], rtol=0, atol=1e-4)
+    assert logits.std() > 1e-3  # not a constant: the points are told apart
+    # The encoder's per-layer outputs end in exactly the global feature `forward` returns.
+    enc: PointConvEncoder = model.encoder
+    with torch.no_grad():
+        outs = enc.layer_outputs(initial)
+        assert [o[1].shape[1] for o in outs] == [64, 16, 1]
+        assert torch.equal(outs[-1][1].reshape(2, -1), enc(initial))
+    with pytest.raises(ValueError, match="fp: need one MLP"):
+        MPPredictorConfig(encoder=TINY_ENCODER, fp=((16,),))
+
+
+def test_soft_target_is_a_distribution_peaked_at_the_nearest_point() -> None:
+    rng = np.random.default_rng(0)
+    cloud = torch.from_numpy(rng.uniform(-0.05, 0.05, (3, 200, 3)))
+    point = torch.from_numpy(rng.uniform(-0.05, 0.05, (3, 3)))
+    for sigma in (0.002, 0.01, 0.05):
+        t = soft_target(cloud, point, sigma)
+        assert t.shape == (3, 200) and (t >= 0).all()
+        torch.testing.assert_close(t.sum(1), torch.ones(3, dtype=t.dtype))
+        nearest = (cloud - point[:, None]).norm(dim=-1).argmin(1)
+        assert torch.equal(t.argmax(1), nearest)
+    sharp, wide = soft_target(cloud, point, 0.005), soft_target(cloud, point, 0.05)
+    assert (sharp.max(1).values > wide.max(1).values).all()
+    # Cross-entropy against itself is the entropy: KL 0.
+    ce, kl = soft_cross_entropy(torch.log(sharp), sharp)
+    torch.testing.assert_close(kl, torch.zeros(3), rtol=0, atol=1e-5)
+    assert (ce > 0).all()
+    with pytest.raises(ValueError, match="sigma"):
+        soft_target(cloud, point, 0.0)
+    with pytest.raises(ValueError, match="sigma"):
+        MPPredictorTrainConfig(data=Path("d"), out=Path("o"), sigma=-1.0)
+
+
+def _train_cfg(ds: Path, out: Path, **kw) -> MPPredictorTrainConfig:
+    base = {"model": TINY_1024, "batch_size": 4, "progress": False, "val_fraction": 0.5}
+    return MPPredictorTrainConfig(data=ds, out=out, **{**base, **kw})
+
+
+def test_train_writes_a_predictor_checkpoint_the_selector_loads(
+    ds: Path, tmp_path: Path, monkeypatch
+) -> None:
+    from deformernet.data.dataset import TrajectoryStore
+    from deformernet.evaluation.manipulation_point import main_select
+    from deformernet.geometry.io import write_cloud
+    from deformernet.training.mp_predictor import main as train_main
+
+    run = tmp_path / "pred"
+    train_main(
+        ["--data", str(ds), "--out", str(run), "--epochs", "1", "--batch-size", "4"]
+        + ["--max-steps-per-epoch", "1", "--val-fraction", "0.5", "--no-progress"]
+        + ["--model.encoder.num-points", "1024", "--model.encoder.npoints", "64", "16"]
+        + ["--model.encoder.nsamples", "8", "8", "--model.encoder.mlps.0", "16"]
+        + ["--model.encoder.mlps.1", "16", "--model.encoder.mlps.2", "32"]
+        + ["--model.fp.0", "16", "--model.fp.1", "16", "--model.fp.2", "16", "--model.head", "16"]
+    )
+    config = json.loads((run / "best" / "config.json").read_text())
+    assert config["role"] == "mp_predictor" and config["target"]["sigma_m"] == 0.01
+    m = config["metrics"]
+    for key in ("train_ce", "train_kl", "val_argmax_error_mm", "val_random_baseline_mm"):
+        assert np.isfinite(m[key]), key
+    assert m["val_nearest_point_mm"] <= m["val_argmax_error_mm"]
+    assert (run / "last" / "model.safetensors").is_file() and (run / "metrics.csv").is_file()
+    with pytest.raises(FileExistsError, match="--out"):
+        train_main(["--data", str(ds), "--out", str(run)])
+
+    sel = load_predictor_selector(run)
+    assert isinstance(sel, PredictorSelector)
+    t = TrajectoryStore(ds).trajectory(0)
+    initial, goal = t.cloud[0].astype(np.float64), t.cloud[-1].astype(np.float64)
+    candidates = candidates_from_cloud(initial, "ymin:40%")
+    y_cut = initial[fixed_side_mask(initial, "ymin:40%"), 1].max()
+    res = sel.select(MPInputs(initial_cloud=initial, goal_cloud=goal, candidates=candidates))
+    assert np.array_equal(res.point, candidates[res.candidate_index])
+    assert res.point[1] > y_cut  # never on the fixed side
+    assert 0 < res.to_dict()["probability"] <= 1 and res.method == "predictor"
+    # Sparse candidates (simulation's graspable vertices): still one of them.
+    sparse = candidates[::37]
+    res = sel.select(MPInputs(initial_cloud=initial, goal_cloud=goal, candidates=sparse))
+    assert np.array_equal(res.point, sparse[res.candidate_index])
+
+    write_cloud(tmp_path / "a.ply", initial)
+    write_cloud(tmp_path / "b.ply", goal)
+    out = main_select(
+        ["--initial", str(tmp_path / "a.ply"), "--goal", str(tmp_path / "b.ply")]
+        + ["--method", "predictor", "--checkpoint", str(run), "--fixed-side", "ymin:40%"]
+        + ["--picture", str(tmp_path / "p.png")]
+    )
+    assert out["method"] == "predictor" and out["manipulation_point"][1] > y_cut
+    sel, method, note = resolve_selector("predictor", "box", 5, predictor_checkpoint=run)
+    assert method == "predictor" and isinstance(sel, PredictorSelector) and str(run) in note
+    # auto takes a given predictor first, for any object type.
+    _, method, _ = resolve_selector("auto", "cylinder", 5, predictor_checkpoint=run)
+    assert method == "predictor"
+
+    # Exported as the generalist (float16), it is what every object type finds shipped.
+    from deformernet.commands.export_model import ExportConfig, export_model
+    from deformernet.models import zoo
+
+    assets = tmp_path / "assets"
+    monkeypatch.setattr(zoo, "assets_dir", lambda: assets)
+    dest = export_model(ExportConfig(run=run, object_type="generalist"))
+    assert dest == assets / "mp_predictor" / "generalist"
+    exported = json.loads((dest / "config.json").read_text())
+    assert exported["role"] == "mp_predictor" and exported["model"] == "MPPredictor"
+    assert exported["model_card"]["object_type"] == "generalist"
+    assert shipped_predictor_checkpoint("hemisphere", 10) == dest
+    sel, method, note = resolve_selector("auto", "hemisphere", 10)
+    assert method == "predictor" and str(dest) in note
+    half = sel.select(MPInputs(initial_cloud=initial, goal_cloud=goal, candidates=candidates))
+    assert np.linalg.norm(half.point - res.point) < 0.05  # float16 copy of the same model
+
+
+def test_overfitting_a_handful_of_examples_halves_the_loss(ds: Path, tmp_path: Path) -> None:
+    import csv
+
+    cfg = _train_cfg(ds, tmp_path / "fit", val_fraction=0.0, epochs=12, lr=3e-3)
+    run = train_mp_predictor(cfg)
+    rows = list(csv.DictReader(open(run / "metrics.csv")))
+    kl = [float(r["train_kl"]) for r in rows]
+    assert kl[-1] < 0.5 * kl[0], kl
+
+
+def test_other_roles_are_refused(ds: Path, tmp_path: Path, monkeypatch) -> None:
+    from deformernet.models.checkpoint import load_init_model, save_checkpoint
+    from deformernet.models.policy import load_policy
+
+    reg = tiny_regressor(tmp_path)
+    with pytest.raises(ValueError, match="role is 'mp_regressor'.*'mp_predictor' folder"):
+        load_predictor_selector(reg)
+    pred = save_checkpoint(tmp_path / "p", MPPredictor(TINY), {"role": "mp_predictor"})
+    with pytest.raises(ValueError, match="role is 'mp_predictor'.*'mp_regressor' folder"):
+        load_regression_selector(pred)
+    with pytest.raises(ValueError, match="role is 'mp_predictor'.*'deformernet' folder"):
+        load_policy(pred)
+    with pytest.raises(ValueError, match="role is 'mp_predictor'"):
+        load_init_model(pred)
+    from deformernet.models import zoo
+
+    monkeypatch.setattr(zoo, "assets_dir", lambda: tmp_path / "no_assets")
+    assert shipped_predictor_checkpoint("box", 5) is None  # nothing shipped there
+    with pytest.raises(FileNotFoundError, match="--mp-predictor"):
+        resolve_selector("predictor", "box", 5)
+    with pytest.raises(FileNotFoundError, match="no such checkpoint"):
+        train_mp_predictor(_train_cfg(ds, tmp_path / "r", init="nowhere"))
+
+
+def test_evaluate_mp_runs_the_predictor_method(tmp_path: Path, monkeypatch) -> None:
+    from deformernet.control.servo import ServoConfig
+    from deformernet.evaluation.manipulation_point import (
+        MPEvalConfig,
+        run_mp_evaluation,
+        unavailable_methods,
+    )
+    from deformernet.models.checkpoint import save_checkpoint
+
+    torch.manual_seed(0)
+    pred = save_checkpoint(tmp_path / "p", MPPredictor(TINY), {"role": "mp_predictor"})
+    cfg = MPEvalConfig(
+        out=tmp_path / "ev",
+        objects=1,
+        goals_per_object=1,
+        target_vertices=150,
+        oracle_policy=True,
+        grasp=GraspModels(mp_predictor=pred),
+        methods=("oracle", "predictor"),
+        servo=ServoConfig(max_steps=1),
+        progress=False,
+    )
+    res = run_mp_evaluation(cfg)
+    assert list(res["methods"]) == ["oracle", "predictor"]
+    assert res["methods"]["predictor"]["episodes"] == 1
+    assert str(pred) in res["method_notes"]["predictor"]
+    ep = next(e for e in res["episodes"] if e["method"] == "predictor")
+    assert np.isfinite(ep["mp_error_mm"])
+    # Without a model the default method list leaves the predictor out and says how to add one.
+    from deformernet.models import zoo
+
+    monkeypatch.setattr(zoo, "assets_dir", lambda: tmp_path / "no_assets")
+    left = unavailable_methods(dataclasses.replace(cfg, grasp=GraspModels(), methods=None), {})
+    assert "train-mp-predictor" in left["predictor"] and "--mp-predictor" in left["predictor"]
+
+
+def test_init_takes_the_encoder_of_a_displacement_model(ds: Path, tmp_path: Path) -> None:
+    from deformernet.models.checkpoint import save_checkpoint
+    from deformernet.models.deformernet import DeformerNet, DeformerNetConfig
+    from deformernet.training.mp_predictor import load_mp_predictor
+
+    torch.manual_seed(3)
+    enc = dataclasses.replace(TINY_ENCODER, num_points=1024, mlps=((16,), (24,), (40,)))
+    source = DeformerNet(DeformerNetConfig(encoder=enc, head=(16,)))
+    src = save_checkpoint(tmp_path / "displacement_model", source, {})
+    cfg = _train_cfg(ds, tmp_path / "init", init=str(src), epochs=1, lr=1e-12)
+    run = train_mp_predictor(dataclasses.replace(cfg, max_steps_per_epoch=1))
+    model, config = load_mp_predictor(run / "last")
+    assert model.cfg.encoder == enc and config["architecture"]["encoder"]["mlps"][2] == [40]
+    for name, value in source.encoder.state_dict().items():  # lr 1e-12: one step leaves them
+        torch.testing.assert_close(model.encoder.state_dict()[name], value, rtol=0, atol=1e-6)
+
+
+def test_init_from_a_predictor_fine_tunes_the_whole_model(ds: Path, tmp_path: Path) -> None:
+    from deformernet.training.mp_predictor import load_mp_predictor
+
+    first = train_mp_predictor(_train_cfg(ds, tmp_path / "first", epochs=1, max_steps_per_epoch=1))
+    source, _ = load_mp_predictor(first / "last")
+    cfg = _train_cfg(ds, tmp_path / "tuned", init=str(first), epochs=1, lr=1e-12)
+    run = train_mp_predictor(dataclasses.replace(cfg, max_steps_per_epoch=1))
+    model, _ = load_mp_predictor(run / "last")
+    assert model.cfg == source.cfg
+    for name, value in source.state_dict().items():  # lr 1e-12: one step leaves every weight
+        torch.testing.assert_close(model.state_dict()[name], value, rtol=0, atol=1e-6)
+
+
+def test_several_datasets_are_read_as_one(ds: Path, tmp_path: Path) -> None:
+    from deformernet.training.mp_regressor import open_mp_datasets
+
+    one_train, one_val, _ = open_mp_datasets(ds, 0.5, 0)
+    train, val, summary = open_mp_datasets([ds, ds], 0.5, 0)
+    assert len(train) == 2 * len(one_train) and len(val) == 2 * len(one_val)
+    assert summary["examples"] == {"train": len(train), "val": len(val)}
+    assert len(summary["datasets"]) == 2
+    torch.testing.assert_close(train[len(one_train)]["goal"], one_train[0]["goal"])
+    cfg = _train_cfg(ds, tmp_path / "two")
+    assert MPPredictorTrainConfig(data=(ds, ds), out=tmp_path / "x").data == (ds, ds)
+    assert cfg.data == (ds,)
+    with pytest.raises(ValueError, match="data"):
+        MPPredictorTrainConfig(data=(), out=tmp_path / "x")
