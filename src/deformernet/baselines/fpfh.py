@@ -45,8 +45,10 @@ from deformernet.config import (
     save_resolved_config,
     to_dict,
 )
+from deformernet.data.dataset import PairDataset, open_pair_datasets
 from deformernet.geometry import check_cloud, resample_cloud
 from deformernet.geometry.sampling import centroid_farthest_index
+from deformernet.training.synthetic import SyntheticPairDataset
 
 FORMAT = "deformernet-fpfh-mlp"
 SUBHIST = 11
@@ -325,7 +327,6 @@ def load_fpfh_policy(path: str | Path) -> FpfhPolicy:
 # -- training -----------------------------------------------------------------------------------
 def _pair_clouds(ds: Any, limit: int | None) -> tuple[list, list, np.ndarray, dict]:
     """(current keys, goal keys, labels, key -> cloud) with clouds read once per stored row."""
-    from deformernet.data.dataset import PairDataset
 
     n = len(ds) if limit is None else min(len(ds), int(limit))
     clouds: dict[Any, np.ndarray] = {}
@@ -367,8 +368,6 @@ def open_data(data: str, val_fraction: float, seed: int) -> tuple[Any, Any, dict
     if data.startswith("synthetic:"):
         from torch.utils.data import Subset
 
-        from deformernet.training.synthetic import SyntheticPairDataset
-
         try:
             n = int(data.split(":", 1)[1])
         except ValueError as exc:
@@ -379,7 +378,6 @@ def open_data(data: str, val_fraction: float, seed: int) -> tuple[Any, Any, dict
         if val_fraction > 0 and n > 1:
             n_val = min(max(n_val, 1), n - 1)
         return Subset(full, order[n_val:]), Subset(full, order[:n_val]), {"data": data}
-    from deformernet.data.dataset import open_pair_datasets
 
     return open_pair_datasets(data, val_fraction, seed)
 

@@ -43,6 +43,7 @@ from torch import Tensor, nn
 from deformernet.baselines._io import read_folder, write_folder
 from deformernet.baselines.config import ActorCriticConfig, PPOConfig, TrainRLConfig
 from deformernet.baselines.config import small_encoder as small_encoder  # re-exported
+from deformernet.baselines.task import TaskServoEnv
 from deformernet.config import (
     atomic_write_text,
     from_dict,
@@ -50,6 +51,8 @@ from deformernet.config import (
     save_resolved_config,
     to_dict,
 )
+from deformernet.data.dataset import open_pair_datasets
+from deformernet.envs.shape_servo import ShapeServoConfig
 from deformernet.geometry import chamfer_paper
 from deformernet.geometry.sampling import resample_order_free
 from deformernet.models.deformernet import DeformerNet, DeformerNetConfig
@@ -443,14 +446,12 @@ def rollout_returns(
 # -- the command ----------------------------------------------------------------------------------
 def _reference_pairs(path: Path) -> int:
     """Training pairs DeformerNet gets from this dataset (`deformernet train`'s default split)."""
-    from deformernet.data.dataset import open_pair_datasets
 
     train, _, _ = open_pair_datasets(path, 0.1, 0)
     return int(len(train))
 
 
 def make_env(cfg: TrainRLConfig) -> gym.Env:
-    from deformernet.envs.shape_servo import ShapeServoConfig
 
     sc = ShapeServoConfig(
         max_steps=cfg.episode_steps,
@@ -458,8 +459,6 @@ def make_env(cfg: TrainRLConfig) -> gym.Env:
         success_chamfer_paper=cfg.ppo.success_chamfer_paper,
     )
     if cfg.env == "task":
-        from deformernet.baselines.task import TaskServoEnv
-
         return TaskServoEnv(cfg.task, sc)
     sc.shape, sc.stiffness_kpa, sc.inside = cfg.task.shape, cfg.task.stiffness_kpa, cfg.task.inside
     sc.target_vertices = cfg.task.target_vertices

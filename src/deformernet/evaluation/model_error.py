@@ -15,7 +15,13 @@ import torch
 from torch.utils.data import DataLoader
 
 from deformernet.config import parse_command, save_json, save_resolved_config
+from deformernet.data.dataset import PairDataset, TrajectoryStore
 from deformernet.evaluation.config import ModelErrorConfig
+from deformernet.models.checkpoint import load_checkpoint
+from deformernet.models.zoo import resolve_checkpoint
+from deformernet.training.config import TrainConfig
+from deformernet.training.precompute import GeometryCache, collate_pairs
+from deformernet.training.train import evaluate, single_process
 
 
 def heldout_error(
@@ -24,12 +30,6 @@ def heldout_error(
     """Metrics of `training.train.evaluate` over the pairs of `data` (all, or the checkpoint's
     validation trajectories), with the checkpoint's training-label mean as the baseline."""
     import numpy as np
-
-    from deformernet.data.dataset import PairDataset, TrajectoryStore
-    from deformernet.models.checkpoint import load_checkpoint
-    from deformernet.training.config import TrainConfig
-    from deformernet.training.precompute import GeometryCache, collate_pairs
-    from deformernet.training.train import evaluate, single_process
 
     if split not in ("all", "val"):
         raise ValueError(f"split: {split!r}; choose all or val")
@@ -73,7 +73,6 @@ def heldout_error(
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
-    from deformernet.models.zoo import resolve_checkpoint
 
     cfg = parse_command(ModelErrorConfig, argv, "evaluate model")
     checkpoint = resolve_checkpoint(cfg.checkpoint, cfg.shape, cfg.stiffness)

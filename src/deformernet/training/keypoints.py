@@ -44,6 +44,7 @@ from torch import Tensor
 from torch.utils.data import DataLoader, Dataset
 
 from deformernet.config import parse_command, save_resolved_config, to_dict
+from deformernet.data.dataset import open_organized_datasets
 from deformernet.models.checkpoint import resolve_run_dir
 from deformernet.models.grasp import (
     candidates_from_cloud,
@@ -234,7 +235,6 @@ def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
 
 def train_keypoints(cfg: KeypointTrainConfig) -> Path:
     """Train per `cfg`; returns the run folder (best/ and last/ inside)."""
-    from deformernet.data.dataset import open_organized_datasets
 
     if cfg.threads is not None:
         torch.set_num_threads(cfg.threads)

@@ -31,6 +31,7 @@ from torch import Tensor
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Subset
 
 from deformernet.config import (
+    command_line,
     hardware_description,
     load_json,
     save_json,
@@ -38,7 +39,11 @@ from deformernet.config import (
     utc_now,
     write_csv,
 )
-from deformernet.models.checkpoint import resolve_checkpoint_dir, save_checkpoint
+from deformernet.models.checkpoint import (
+    load_training_state,
+    resolve_checkpoint_dir,
+    save_checkpoint,
+)
 from deformernet.models.pointconv import CloudGeometry
 from deformernet.training.precompute import GeometryCache, collate_pairs
 
@@ -410,8 +415,6 @@ def _run(task: TrainTask, ctx: Dist, command: str | None) -> Path:
     task.check_data(train_set)
 
     if command is None:
-        from deformernet.config import command_line
-
         command = command_line(task.command, None)
     previous = None
     if resume and (run_dir / "resolved_config.json").is_file():
@@ -427,8 +430,6 @@ def _run(task: TrainTask, ctx: Dist, command: str | None) -> Path:
     start_epoch, global_step = 0, 0
     best: dict[str, Any] = {}
     if resume:
-        from deformernet.models.checkpoint import load_training_state
-
         last = resolve_checkpoint_dir(last_dir)
         task.load_resume_weights(model, last)
         state = load_training_state(last, optimizer)

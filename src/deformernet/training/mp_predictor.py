@@ -31,6 +31,7 @@ from torch import Tensor
 from torch.utils.data import DataLoader, Dataset
 
 from deformernet.config import command_line, parse_command, to_dict
+from deformernet.models.checkpoint import load_init_model, read_checkpoint_config, resolve_run_dir
 from deformernet.models.config import PREDICTOR_ROLE
 from deformernet.models.mp_predictor import MPPredictor, MPPredictorConfig, load_mp_predictor
 from deformernet.models.zoo import asset_path
@@ -111,7 +112,6 @@ def _validate(
 
 def _init_encoder(model_cfg: MPPredictorConfig, source: str) -> tuple[MPPredictorConfig, dict]:
     """(the config with the source's encoder, the encoder's weights) from a DeformerNet folder."""
-    from deformernet.models.checkpoint import load_init_model
 
     init = load_init_model(source)
     enc = init.cfg.encoder
@@ -132,7 +132,6 @@ def _shipped_path(source: str, kind: str) -> str:
 
 def _is_predictor(source: str) -> bool:
     """Whether --init names a predictor checkpoint (a shipped one, a run or a folder)."""
-    from deformernet.models.checkpoint import read_checkpoint_config, resolve_run_dir
 
     if source.startswith("shipped:"):
         name = source.removeprefix("shipped:")

@@ -32,6 +32,8 @@ from torch import Tensor
 from torch.utils.data import ConcatDataset, DataLoader, Dataset
 
 from deformernet.config import command_line, parse_command, to_dict
+from deformernet.data.dataset import TrajectoryStore, split_trajectories
+from deformernet.models.checkpoint import load_init_model
 from deformernet.models.checkpoint import load_mp_regressor as load_mp_regressor
 from deformernet.models.config import REGRESSOR_ROLE
 from deformernet.models.deformernet import DeformerNet
@@ -116,7 +118,6 @@ def open_mp_datasets(
     Several folders are read as one: each is split with the same seed and the splits are
     concatenated, so a folder's examples are the same whichever others it is read with.
     """
-    from deformernet.data.dataset import TrajectoryStore, split_trajectories
 
     paths = [path] if isinstance(path, (str, os.PathLike)) else list(path)
     if not paths:
@@ -206,7 +207,6 @@ class RegressorTask(TrainTask):
         cfg = self.cfg
         if cfg.init is None:
             return DeformerNet(cfg.model)
-        from deformernet.models.checkpoint import load_init_model
 
         model = load_init_model(cfg.init)
         if model.cfg.out_dim != 3:

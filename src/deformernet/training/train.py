@@ -21,6 +21,7 @@ from torch import Tensor
 from torch.utils.data import DataLoader, Dataset, Subset
 
 from deformernet.config import command_line, parse_command, to_dict
+from deformernet.data.dataset import open_pair_datasets
 from deformernet.models.checkpoint import load_checkpoint, load_init_model
 from deformernet.models.deformernet import DeformerNet
 from deformernet.training.config import TrainConfig
@@ -35,6 +36,7 @@ from deformernet.training.loop import (
     to_device,
     tune_malloc,
 )
+from deformernet.training.synthetic import SyntheticPairDataset
 
 CSV_FIELDS = (
     "epoch",
@@ -55,8 +57,6 @@ CSV_FIELDS = (
 def _open_data(cfg: TrainConfig) -> tuple[Dataset, Dataset, dict[str, Any]]:
     """The train/val split: `synthetic:N` (smoke tests) or a dataset folder via deformernet.data."""
     if cfg.data.startswith("synthetic:"):
-        from deformernet.training.synthetic import SyntheticPairDataset
-
         try:
             n = int(cfg.data.split(":", 1)[1])
         except ValueError as exc:
@@ -69,7 +69,6 @@ def _open_data(cfg: TrainConfig) -> tuple[Dataset, Dataset, dict[str, Any]]:
         train, val = Subset(full, order[n_val:]), Subset(full, order[:n_val])
         summary = {**full.summary(), "train_pairs": len(train), "val_pairs": len(val)}
         return train, val, summary
-    from deformernet.data.dataset import open_pair_datasets  # lazy: the data layer is optional
 
     train, val, summary = open_pair_datasets(cfg.data, cfg.val_fraction, cfg.seed)
     summary = {**dict(summary), "train_pairs": len(train), "val_pairs": len(val)}
