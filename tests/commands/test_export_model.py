@@ -143,3 +143,26 @@ def test_no_fixed_hardware_text_in_the_exporter() -> None:
     import deformernet.commands.export_model as module
 
     assert "no GPU" not in Path(module.__file__).read_text()
+
+
+def test_card_takes_the_evaluation_command_from_its_results(run: Path, tmp_path: Path) -> None:
+    summary = {"box_5kpa/inside": {"episodes": 1}}
+    cmd = "deformernet evaluate generalization --seed 7"
+    (tmp_path / "r.json").write_text(json.dumps({"command": cmd, "summary": summary}))
+    dest = export_model(ExportConfig(run=run, evaluation=tmp_path / "r.json", dest=tmp_path / "m"))
+    assert (
+        json.loads((dest / "config.json").read_text())["model_card"]["evaluation"]["command"] == cmd
+    )
+    (tmp_path / "old.json").write_text(json.dumps({"summary": summary}))  # written before it
+    dest = export_model(
+        ExportConfig(run=run, evaluation=tmp_path / "old.json", dest=tmp_path / "o")
+    )
+    card = json.loads((dest / "config.json").read_text())["model_card"]
+    assert card["evaluation"]["command"] == "not recorded"
+    dest = export_model(
+        ExportConfig(
+            run=run, evaluation=tmp_path / "old.json", evaluation_command="ev", dest=tmp_path / "h"
+        )
+    )
+    card = json.loads((dest / "config.json").read_text())["model_card"]
+    assert card["evaluation"]["command"] == "ev (given by hand)"

@@ -227,3 +227,20 @@ def test_loop_to_0_1_rows_and_outputs(tmp_path):
             run_generalization(
                 tyro.cli(GeneralizationConfig, args=["--out", str(tmp_path / "b"), *bad])
             )
+
+
+def test_evaluations_record_their_command(tmp_path, monkeypatch) -> None:
+    from deformernet.control.servo import ServoConfig
+    from deformernet.evaluation.generalization import GeneralizationConfig, run_generalization
+
+    monkeypatch.setattr(
+        "sys.argv",
+        ["deformernet evaluate generalization", "evaluate", "generalization", "--seed", "3"],
+    )
+    cfg = GeneralizationConfig(
+        out=tmp_path / "ev", objects_inside=1, objects_outside=0, goals_per_object=1,
+        target_vertices=150, servo=ServoConfig(max_steps=1), progress=False,
+    )  # fmt: skip
+    run_generalization(cfg, policies={"box": lambda c, g: np.zeros(3)})
+    res = json.loads((tmp_path / "ev" / "results.json").read_text())
+    assert res["command"] == "deformernet evaluate generalization --seed 3"

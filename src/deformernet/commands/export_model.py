@@ -35,6 +35,9 @@ class ExportConfig:
     train_command: str = ""
     """The training command; default: what the run recorded. Given here, the card marks it
     "(given by hand)"."""
+    evaluation_command: str = ""
+    """The evaluation's command; default: what --evaluation's results.json recorded. Given here,
+    the card marks it "(given by hand)"."""
     dest: Path | None = None
     """Default: src/deformernet/assets/models/<name> in this package, or assets/mp_regressor/<name>
     for a `train-mp-regressor` run, assets/mp_predictor/<name> for a `train-mp-predictor` run."""
@@ -82,6 +85,11 @@ def _data_runs(prov: dict[str, Any], data: dict[str, Any]) -> list[dict[str, Any
     return out
 
 
+def _one_or_list(values: list[Any]) -> Any:
+    """One dataset's value as it is, several datasets' as a list (None without a dataset)."""
+    return values[0] if len(values) == 1 else (values or None)
+
+
 def model_card(cfg: ExportConfig) -> dict:
     """The card of RUN's best checkpoint (see the module docstring)."""
     best = load_json(cfg.run / "best" / "config.json")
@@ -89,13 +97,17 @@ def model_card(cfg: ExportConfig) -> dict:
     with open(cfg.run / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
     data = best.get("data", {})
-    gen = data.get("generate_config")
+    gens = [data["generate_config"]] if data.get("generate_config") else []
     trajectories = sum(data.get("trajectories", {}).values())
-    meta_path = Path(data.get("path", "")) / "meta.json"
-    if gen is None and data.get("path") and meta_path.is_file():  # regressor runs: the dataset's
-        meta = load_json(meta_path)
-        gen, trajectories = meta.get("config", {}), meta.get("counts", {}).get("trajectories")
-    gen = gen or {}
+    if not gens:  # regressor / predictor runs: each dataset's meta.json (several may be read)
+        paths = [d.get("path") for d in data.get("datasets", [])] or [data.get("path")]
+        metas = [
+            load_json(Path(p) / "meta.json")
+            for p in paths
+            if p and (Path(p) / "meta.json").is_file()
+        ]
+        gens = [m.get("config", {}) for m in metas]
+        trajectories = sum(int(m.get("counts", {}).get("trajectories") or 0) for m in metas)
     name = cfg.object_type or f"{cfg.shape}_{cfg.stiffness}kpa"
     data_runs = _data_runs(prov, data)
     data_commands = [r["command"] for r in data_runs if r.get("command")]
@@ -109,8 +121,8 @@ def model_card(cfg: ExportConfig) -> dict:
             "hardware": "; ".join(dict.fromkeys(data_hw)) or NOT_RECORDED,
             "trajectories": trajectories,
             "pairs": data.get("pairs", {}),
-            "seed": gen.get("seed"),
-            "pairs_x_targets": [gen.get("pairs"), gen.get("targets")],
+            "seed": _one_or_list([g.get("seed") for g in gens]),
+            "pairs_x_targets": _one_or_list([[g.get("pairs"), g.get("targets")] for g in gens]),
         },
         "training": {
             "command": _by_hand(cfg.train_command, prov.get("command")),
@@ -128,7 +140,11 @@ def model_card(cfg: ExportConfig) -> dict:
         "weights": "float16 (cast to float32 on load)",
     }
     if cfg.evaluation is not None:
-        card["evaluation"] = _evaluation_card(load_json(cfg.evaluation), name)
+        res = load_json(cfg.evaluation)
+        card["evaluation"] = {
+            "command": _by_hand(cfg.evaluation_command, res.get("command")),
+            **_evaluation_card(res, name),
+        }
     return card
 
 
@@ -140,7 +156,6 @@ def _evaluation_card(res: dict, name: str) -> dict:
         if name == GENERALIST:  # one model for every type: the whole evaluation is its own
             own = ["; ".join(notes)]
         return {
-            "command": "deformernet evaluate generalization (see README)",
             "manipulation_point": own[0] if own else "; ".join(notes),
             "summary": {
                 k: v
@@ -150,7 +165,6 @@ def _evaluation_card(res: dict, name: str) -> dict:
         }
     if "success_rate" in res and "planes" in res:
         return {
-            "command": "deformernet evaluate retraction (see README)",
             "planes": res["planes"],
             "success_rate": res["success_rate"],
             "mean_seconds_per_plane": res.get("mean_seconds_per_plane"),
@@ -158,7 +172,6 @@ def _evaluation_card(res: dict, name: str) -> dict:
         }
     if "methods" in res and "goals_per_object" in res:
         return {
-            "command": "deformernet evaluate mp (see README)",
             "goals": int(res["objects"]) * int(res["goals_per_object"]),
             "seed": res.get("seed"),
             "success": res.get("success"),

@@ -19,7 +19,7 @@ from typing import Literal
 import numpy as np
 from tqdm import tqdm
 
-from deformernet.config import atomic_write_text, save_resolved_config, write_csv
+from deformernet.config import atomic_write_text, command_line, save_resolved_config, write_csv
 from deformernet.control.config import GraspArgs, GraspChoice
 from deformernet.control.servo import ServoConfig, ShapeServo
 from deformernet.evaluation.episodes import goal_episodes
@@ -234,6 +234,7 @@ def run_generalization(
     if viewer is not None:
         viewer.close()
     results = {
+        "command": command_line("evaluate generalization", None),
         "metric_note": "chamfer_paper: goal->current norm on 1024 FPS points (m); chamfer_mm: "
         "symmetric mean, mm",
         "manipulation_point": "; ".join(

@@ -22,7 +22,13 @@ from typing import Any
 
 import numpy as np
 
-from deformernet.config import atomic_write_text, parse_command, save_resolved_config, write_csv
+from deformernet.config import (
+    atomic_write_text,
+    command_line,
+    parse_command,
+    save_resolved_config,
+    write_csv,
+)
 from deformernet.control.manipulation_point import (
     METHODS,
     MPInputs,
@@ -276,6 +282,7 @@ def run_mp_evaluation(
     bar.close()
     world.close()
     results = {
+        "command": command_line("evaluate mp", None),
         "methods": summarize_methods(rows, methods),
         "method_notes": notes,
         "methods_left_out": left_out,

@@ -18,7 +18,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from deformernet.config import atomic_write_text, save_resolved_config
+from deformernet.config import atomic_write_text, command_line, save_resolved_config
 from deformernet.control.retraction import (
     PLANE_FAMILIES,
     GoalPointOracle,
@@ -330,6 +330,7 @@ def evaluate_retraction(cfg: EvaluateRetractionConfig, policy: Any | None = None
         world.close()
     results = summarise(episodes)
     results.update(
+        command=command_line("evaluate retraction", None),
         policy=cfg.policy,
         checkpoint=None if cfg.policy != "model" else str(cfg.checkpoint or TISSUE_MODEL_DIR),
         tissue_centre=centre.tolist(),
