@@ -112,6 +112,12 @@ def chosen_methods(
     return tuple(m for m in METHODS if m not in left_out), left_out
 
 
+_TRAIN_HINT = {
+    "fpfh": "deformernet train-fpfh --data DATA --out RUN",
+    "rl": "deformernet train-rl --out RUN",
+}
+
+
 def load_policies(
     cfg: BaselinesConfig, given: dict[str, object], methods: tuple[str, ...] | None = None
 ) -> dict[str, tuple[Any, str]]:
@@ -122,34 +128,24 @@ def load_policies(
             continue
         if m in given:
             out[m] = (given[m], "injected")
-        elif m == "deformernet":
-            from deformernet.models.policy import load_policy
+            continue
+        if m == "deformernet":
             from deformernet.models.zoo import resolve_checkpoint
 
             path = resolve_checkpoint(cfg.checkpoint, cfg.task.shape, cfg.task.stiffness_kpa)
-            out[m] = (load_policy(path), str(path))
-        elif m == "fpfh":
-            if cfg.fpfh_checkpoint is None:
-                raise FileNotFoundError(
-                    "fpfh: pass --fpfh-checkpoint RUN (train one with "
-                    "`deformernet train-fpfh --data DATA --out RUN`) or leave fpfh out of --methods"
-                )
+        else:
             from deformernet.baselines._io import resolve_model_dir
-            from deformernet.baselines.fpfh import load_fpfh_policy
 
-            path = resolve_model_dir(cfg.fpfh_checkpoint)
-            out[m] = (load_fpfh_policy(path), str(path))
-        elif m == "rl":
-            if cfg.rl_checkpoint is None:
+            run = {"fpfh": cfg.fpfh_checkpoint, "rl": cfg.rl_checkpoint}[m]
+            if run is None:
                 raise FileNotFoundError(
-                    "rl: pass --rl-checkpoint RUN (train one with `deformernet train-rl --out "
-                    "RUN`) or leave rl out of --methods"
+                    f"{m}: pass --{m}-checkpoint RUN (train one with `{_TRAIN_HINT[m]}`) or "
+                    f"leave {m} out of --methods"
                 )
-            from deformernet.baselines._io import resolve_model_dir
-            from deformernet.baselines.rl import load_rl_policy
+            path = resolve_model_dir(run)
+        from deformernet.models.policy import make_policy
 
-            path = resolve_model_dir(cfg.rl_checkpoint)
-            out[m] = (load_rl_policy(path), str(path))
+        out[m] = (make_policy(m, path), str(path))
     return out
 
 

@@ -39,7 +39,6 @@ from safetensors.torch import save_file
 from deformernet.config import atomic_write_text, from_dict, fsync_dir, load_json, to_dict
 from deformernet.models.config import REGRESSOR_ROLE
 from deformernet.models.deformernet import DeformerNet, DeformerNetConfig
-from deformernet.models.zoo import assets_dir
 
 FORMAT = "deformernet-checkpoint"
 FORMAT_VERSION = 1
@@ -293,6 +292,7 @@ def load_model_weights(
 def load_init_model(source: str | os.PathLike[str]) -> DeformerNet:
     """Weights to fine-tune from: a run folder, its best/ or last/, or `shipped:<name>` (a model
     under the package's assets/models); the caller adopts the returned model's architecture."""
+    from deformernet.models.zoo import assets_dir  # zoo imports the simulator (mujoco)
 
     text = str(source)
     if text.startswith("shipped:"):

@@ -34,7 +34,6 @@ from deformernet.config import command_line, parse_command, to_dict
 from deformernet.models.checkpoint import load_init_model, read_checkpoint_config, resolve_run_dir
 from deformernet.models.config import PREDICTOR_ROLE
 from deformernet.models.mp_predictor import MPPredictor, MPPredictorConfig, load_mp_predictor
-from deformernet.models.zoo import asset_path
 from deformernet.training.config import MPPredictorTrainConfig
 from deformernet.training.loop import TrainTask, run_task
 from deformernet.training.mp_regressor import open_mp_datasets
@@ -125,6 +124,8 @@ def _init_encoder(model_cfg: MPPredictorConfig, source: str) -> tuple[MPPredicto
 
 def _shipped_path(source: str, kind: str) -> str:
     """`shipped:<name>` -> the package's assets/<kind>/<name>; anything else unchanged."""
+    from deformernet.models.zoo import asset_path  # zoo imports the simulator (mujoco)
+
     if source.startswith("shipped:"):
         return str(asset_path(kind, source.removeprefix("shipped:")))
     return source
@@ -132,6 +133,7 @@ def _shipped_path(source: str, kind: str) -> str:
 
 def _is_predictor(source: str) -> bool:
     """Whether --init names a predictor checkpoint (a shipped one, a run or a folder)."""
+    from deformernet.models.zoo import asset_path  # zoo imports the simulator (mujoco)
 
     if source.startswith("shipped:"):
         name = source.removeprefix("shipped:")
