@@ -7,22 +7,19 @@ to `--fpfh-checkpoint` (or the other way round) fails clearly.
 
 from __future__ import annotations
 
-import json
 import os
-import shutil
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from deformernet.config import load_json, to_dict
+from deformernet.config import load_json
 from deformernet.models.checkpoint import (
     FORMAT_ROLES,
     check_role,
     load_tensors,
-    replace_dir,
-    save_tensors,
+    save_pretrained,
 )
 
 MODEL_FILE = "model.safetensors"
@@ -35,24 +32,10 @@ def write_folder(
     config: Mapping[str, Any],
     fmt: str,
 ) -> Path:
-    """Write tensors and a JSON config to `directory` atomically (temp folder, then rename)."""
-    target = Path(directory)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.parent / f".{target.name}.tmp-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir()
-    try:
-        save_tensors(tmp / MODEL_FILE, tensors, {"format": fmt})
-        payload = {"format": fmt, "role": FORMAT_ROLES[fmt], **dict(config)}
-        (tmp / CONFIG_FILE).write_text(json.dumps(to_dict(payload), indent=2) + "\n")
-        for f in tmp.iterdir():
-            f.chmod(0o644)
-        replace_dir(tmp, target)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return target
+    """Write tensors and a JSON config to `directory` atomically: `models.checkpoint`'s
+    `save_pretrained` with this baseline's format tag and role."""
+    payload = {"format": fmt, "role": FORMAT_ROLES[fmt], **dict(config)}
+    return save_pretrained(directory, tensors, payload)
 
 
 def resolve_model_dir(path: str | os.PathLike[str]) -> Path:
