@@ -115,30 +115,22 @@ def unavailable_methods(cfg: MPEvalConfig, selectors: dict[str, Any]) -> dict[st
     """Model-based methods with no model (given, shipped or injected): method -> how to add one."""
     kind = f"{cfg.shape} {cfg.stiffness} kPa"
     folder = f"{cfg.shape}_{cfg.stiffness}kpa"
+    g = cfg.grasp
+    models = (  # method, given model, shipped model, what it is, training command, flag, assets/
+        ("keypoint", g.keypoint_checkpoint, shipped_keypoint_checkpoint, "keypoint model",
+         "train-keypoints", "--keypoint-checkpoint", "keypoints"),
+        ("regression", g.mp_regressor, shipped_regressor_checkpoint, "regressor",
+         "train-mp-regressor", "--mp-regressor", "mp_regressor"),
+        ("predictor", g.mp_predictor, shipped_predictor_checkpoint, "dense predictor",
+         "train-mp-predictor", "--mp-predictor", "mp_predictor"),
+    )  # fmt: skip
     out: dict[str, str] = {}
-    if "keypoint" not in selectors and (
-        cfg.grasp.keypoint_checkpoint is None
-        and shipped_keypoint_checkpoint(cfg.shape, cfg.stiffness) is None
-    ):
-        out["keypoint"] = (
-            f"no keypoint model for {kind}: train one (`deformernet train-keypoints`) and pass "
-            f"--keypoint-checkpoint RUN, or ship it as assets/keypoints/{folder}"
-        )
-    if "regression" not in selectors and (
-        cfg.grasp.mp_regressor is None
-        and shipped_regressor_checkpoint(cfg.shape, cfg.stiffness) is None
-    ):
-        out["regression"] = (
-            f"no regressor for {kind}: train one (`deformernet train-mp-regressor`) and pass "
-            f"--mp-regressor RUN, or ship it as assets/mp_regressor/{folder}"
-        )
-    if "predictor" not in selectors and (
-        cfg.grasp.mp_predictor is None
-        and shipped_predictor_checkpoint(cfg.shape, cfg.stiffness) is None
-    ):
-        out["predictor"] = (
-            f"no dense predictor for {kind}: train one (`deformernet train-mp-predictor`) and "
-            f"pass --mp-predictor RUN, or ship it as assets/mp_predictor/{folder}"
+    for method, given, shipped, what, train, flag, assets in models:
+        if method in selectors or given is not None or shipped(cfg.shape, cfg.stiffness):
+            continue
+        out[method] = (
+            f"no {what} for {kind}: train one (`deformernet {train}`) and pass {flag} RUN, "
+            f"or ship it as assets/{assets}/{folder}"
         )
     return out
 
