@@ -14,7 +14,10 @@
 * previous / vs_previous: training with the first GroupNorm as a separate pass
   (`PointConvSetAbstraction.fuse_norm = False`), alternated with the current path in this run;
   vs_previous = current / previous samples per second. (Inference is unchanged: the folded
-  norm only runs with gradients on.)
+  norm only runs with gradients on.) Also the batch-1 geometry and cached-goal step with the
+  previous geometry (the tensor path on the CPU: one exact cdist, numpy argpartition) against
+  the current CPU path (pairwise kernel + KD-tree), alternated call by call; the speedups are
+  previous ms / current ms.
 * --compile: also torch.compile (inductor) the encoder layers; reports the one-off compile
   seconds and the compiled figures (adds a few minutes on 2 cores; the inductor cache in
   /tmp makes a second run much faster). Without a C++ compiler it reports why and skips.
@@ -43,6 +46,7 @@ import time  # noqa: E402
 
 import torch  # noqa: E402
 
+from deformernet.models import pointconv  # noqa: E402
 from deformernet.models.deformernet import DeformerNet  # noqa: E402
 from deformernet.models.onnx_runtime import (  # noqa: E402
     OnnxDeformerNetPolicy,
@@ -136,6 +140,41 @@ def _onnx_ab(model, cur, goal, repeats: int) -> dict[str, object]:  # type: igno
     return out
 
 
+def _geometry_ab(model, policy, cur, x, repeats: int) -> dict[str, dict[str, float]]:  # type: ignore[no-untyped-def]
+    """Geometry and the cached-goal step, CPU path (pairwise kernel + KD-tree) vs the previous
+    one (the tensor path: one exact cdist, numpy argpartition), alternated call by call."""
+    host_path = pointconv._host_geometry
+
+    def previous(pts, host, order, cfg):  # type: ignore[no-untyped-def]
+        return pointconv._tensor_geometry(torch.from_numpy(pts), host, order, cfg)
+
+    times: dict[str, list[float]] = {k: [] for k in ("geo", "geo_prev", "step", "step_prev")}
+    for i in range(repeats + 3):
+        for key, fn, path in (
+            ("geo", lambda: model.compute_geometry(x), host_path),
+            ("geo_prev", lambda: model.compute_geometry(x), previous),
+            ("step", lambda: policy.predict(cur), host_path),
+            ("step_prev", lambda: policy.predict(cur), previous),
+        ):
+            pointconv._host_geometry = path
+            t0 = time.perf_counter()
+            fn()
+            if i >= 3:
+                times[key].append((time.perf_counter() - t0) * 1000)
+    pointconv._host_geometry = host_path
+    med = {k: statistics.median(v) for k, v in times.items()}
+    return {
+        "previous": {
+            "geometry_b1_ms": round(med["geo_prev"], 2),
+            "forward_b1_cached_goal_ms": round(med["step_prev"], 2),
+        },
+        "vs_previous": {
+            "geometry_b1_speedup": round(med["geo_prev"] / med["geo"], 3),
+            "forward_b1_cached_goal_speedup": round(med["step_prev"] / med["step"], 3),
+        },
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=None)
@@ -163,6 +202,7 @@ def main() -> None:
     )
     x = data[0]["cloud"][None]
     result["geometry_b1_ms"] = round(_median_ms(lambda: model.compute_geometry(x), args.repeats), 2)
+    ab = _geometry_ab(model, policy, cur, x, args.repeats)
     threads = torch.get_num_threads()
     if threads > 1:
         torch.set_num_threads(1)
@@ -207,9 +247,11 @@ def main() -> None:
     result["train_batch"] = 32
     result["train_micro_batch"] = args.micro_batch
     result["train_dtype"] = "float32"
+    previous.update(ab["previous"])
     result["previous"] = previous
     result["vs_previous"] = {
-        "train_samples_per_s": round(rate / previous["train_samples_per_s"], 3)
+        "train_samples_per_s": round(rate / previous["train_samples_per_s"], 3),
+        **ab["vs_previous"],
     }
 
     if args.compile:

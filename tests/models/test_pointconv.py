@@ -389,3 +389,31 @@ def test_geometry_tuple_is_a_namedtuple() -> None:
     g = compute_geometry(_cloud(96), TINY)
     assert isinstance(g, CloudGeometry)
     assert len(g.centers) == 2 and len(g.neighbors) == 2 and len(g.densities) == 3
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_cpu_geometry_equals_the_tensor_path(dtype) -> None:
+    """The CPU path (pairwise kernel + KD-tree) and the device path (one cdist, topk) give the
+    same centres and neighbours and densities equal to float rounding, batched or not."""
+    from deformernet.models.pointconv import _tensor_geometry
+
+    cfg = EncoderConfig()
+    x = torch.stack([_cloud(seed=s) for s in (11, 12)]).to(dtype)
+    got = compute_geometry(x, cfg)
+    host = x.double().numpy()
+    order = np.stack([np.lexsort(h.T[::-1]) for h in host])
+    c, n, d = _tensor_geometry(x, host, order, cfg)
+    o = torch.from_numpy(order)
+    bi = torch.arange(2).view(2, 1)
+    c[0], n[0] = o[bi, c[0]], o[bi.unsqueeze(-1), n[0]]
+    d0 = torch.empty_like(d[0])
+    d0[bi, o] = d[0]
+    d[0] = d0
+    for a, b in zip(got.centers, c, strict=True):
+        assert torch.equal(a, b)
+    for a, b in zip(got.neighbors, n, strict=True):
+        assert torch.equal(a, b)
+    rtol = 1e-6 if dtype == torch.float32 else 1e-13  # measured: 2.2e-7 and ~1e-16
+    for a, b in zip(got.densities, d, strict=True):
+        assert a.dtype == dtype
+        torch.testing.assert_close(a, b, rtol=rtol, atol=0)

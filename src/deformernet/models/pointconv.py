@@ -10,12 +10,12 @@ with three deliberate changes:
   `deformernet.training.precompute`) instead of inside every forward pass. The original ran a
   Python-loop FPS and an O(N^2) density over all points in every layer of every step.
 * Density: the same Gaussian kernel density estimate as the original (mean over all points of
-  the layer's input cloud of exp(-d^2 / 2h^2) / 2.5h), but all three layers' densities and both
-  kNN searches come from ONE bounded distance matrix per cloud (1024 x 1024, computed once; the
-  later layers use its sub-blocks). A kNN-truncated estimate was measured and rejected: the
-  bandwidths (0.1-0.4 m) are as large as the objects while 32 neighbours lie within ~14 mm, so
-  on a synthetic box view the kNN-only estimate varied by 1.4 % over the cloud against 48 % for
-  the full one: the density weighting would carry almost no information.
+  the layer's input cloud of exp(-d^2 / 2h^2) / 2.5h), computed once per cloud with the rest
+  of the geometry (see `compute_geometry` for how, on the CPU and elsewhere). A
+  kNN-truncated estimate was measured and rejected: the bandwidths (0.1-0.4 m) are as large
+  as the objects while 32 neighbours lie within ~14 mm, so on a synthetic box view the
+  kNN-only estimate varied by 1.4 % over the cloud against 48 % for the full one: the density
+  weighting would carry almost no information.
 * The DensityNet applies its final sigmoid. The original's loop tested `i == len(convs)`, which is
   never true, so it ended in a ReLU instead (unbounded density weights).
 
@@ -45,6 +45,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from deformernet.geometry import farthest_point_sample
+from deformernet.geometry.neighbors import knn_indices, pairwise_sq_distances
 from deformernet.geometry.sampling import centroid_farthest_index
 from deformernet.models.config import EncoderConfig
 
@@ -137,10 +138,11 @@ def _take_rows(x: Tensor, idx: Tensor) -> Tensor:
 def _knn(sq_rows: Tensor, k: int) -> Tensor:
     """Indices of the k smallest entries of each row [B, S, N] -> [B, S, k], ascending index.
 
-    On the CPU numpy's introselect is ~3x faster than torch.topk for these shapes. Which of
-    several exactly equal distances is kept is arbitrary, but equal distances only arise from
-    duplicate points, whose features are identical. Sorting each row makes the order of a
-    neighbourhood canonical (see `compute_geometry`).
+    Which of several exactly equal distances is kept is arbitrary, but equal distances only
+    arise from duplicate points, whose features are identical. Sorting each row makes the
+    order of a neighbourhood canonical (see `compute_geometry`). CPU tensors (the tensor path
+    run on the CPU: the benchmark's previous figure, tests) use numpy's introselect, ~3x
+    faster than topk there.
     """
     if k == sq_rows.shape[-1]:
         return torch.arange(k, device=sq_rows.device).expand(*sq_rows.shape[:-1], k)
@@ -156,8 +158,6 @@ def compute_geometry(xyz: Tensor, cfg: EncoderConfig) -> CloudGeometry:
 
     xyz: [B, N, 3] (or [N, 3] for one cloud, then the result has no batch axis).
 
-    * One exact (`donot_use_mm`) distance matrix per cloud serves every layer: its sub-blocks
-      give the later layers' distances, so no layer recomputes an all-pairs matrix.
     * Canonical order: the work is done on the cloud sorted by (x, y, z), centres and
       neighbourhoods come out in ascending order of that sort, and the first layer's indices
       are mapped back to the caller's order. Every sum in the network then runs over the
@@ -165,6 +165,13 @@ def compute_geometry(xyz: Tensor, cfg: EncoderConfig) -> CloudGeometry:
       bit-identical output. (Without this, float32 rounding differences of ~1e-7 were
       amplified to ~1e-4 by the DensityNet's final GroupNorm(1, 1), whose input has a tiny
       spread: neighbouring points have nearly equal densities.)
+    * CPU tensors (the servo loop, the training cache): per cloud, the all-pairs squared
+      distances of each layer's input from `geometry.neighbors.pairwise_sq_distances` (in the
+      input's dtype) for the density, and the kNN from a KD-tree (`knn_indices`), ~3x faster
+      than the tensor path at batch 1. Other devices: one exact (`donot_use_mm`) distance
+      matrix per cloud serves every layer (its sub-blocks give the later layers' distances)
+      and `topk` gives the kNN. Both give the same centres and neighbours, and densities equal
+      to float rounding (`tests/models/test_pointconv.py`).
     """
     single = xyz.dim() == 2
     if single:
@@ -174,11 +181,59 @@ def compute_geometry(xyz: Tensor, cfg: EncoderConfig) -> CloudGeometry:
     if xyz.shape[1] != cfg.num_points:
         raise ValueError(f"xyz: expected {cfg.num_points} points per cloud, got {xyz.shape[1]}")
     xyz = xyz.detach()
-    b, n = xyz.shape[:2]
+    if xyz.dtype not in (torch.float32, torch.float64):
+        xyz = xyz.float()
     host = xyz.to("cpu", torch.float64).numpy()
-    order_np = np.stack([np.lexsort(host[i].T[::-1]) for i in range(b)])  # by x, then y, z
+    order_np = np.stack([np.lexsort(h.T[::-1]) for h in host])  # by x, then y, z
+    if xyz.device.type == "cpu":
+        centers, neighbors, densities = _host_geometry(xyz.numpy(), host, order_np, cfg)
+    else:
+        centers, neighbors, densities = _tensor_geometry(xyz, host, order_np, cfg)
+    # Back to the caller's point order for what indexes the input cloud.
+    b = xyz.shape[0]
     order = torch.from_numpy(order_np).to(xyz.device)
-    pts = _take_rows(xyz if xyz.dtype in (torch.float32, torch.float64) else xyz.float(), order)
+    bi = torch.arange(b, device=xyz.device).view(b, 1)
+    centers[0] = order[bi, centers[0]]
+    neighbors[0] = order[bi.unsqueeze(-1), neighbors[0]]
+    dens0 = torch.empty_like(densities[0])
+    dens0[bi, order] = densities[0]
+    densities[0] = dens0
+    geom = CloudGeometry(tuple(centers), tuple(neighbors), tuple(densities))
+    return unbatch_geometry(geom, 0) if single else geom
+
+
+def _host_geometry(
+    pts: np.ndarray, host: np.ndarray, order: np.ndarray, cfg: EncoderConfig
+) -> tuple[list[Tensor], list[Tensor], list[Tensor]]:
+    """Per-layer (centres, neighbours, densities) [B, ...] in the sorted order, on the CPU."""
+    levels = len(cfg.npoints)
+    centers: list[list[np.ndarray]] = [[] for _ in range(levels)]
+    neighbors: list[list[np.ndarray]] = [[] for _ in range(levels)]
+    densities: list[list[Tensor]] = [[] for _ in range(levels + 1)]
+    for p, h, o in zip(pts, host, order, strict=True):
+        local, local_h = p[o], h[o]  # the layer's input: model dtype, and float64 for FPS/kNN
+        for i, (s, k) in enumerate(zip(cfg.npoints, cfg.nsamples, strict=True)):
+            idx = _fps_indices(local_h, s)  # ascending
+            centers[i].append(idx)
+            neighbors[i].append(knn_indices(local_h, local_h[idx], k))
+            sq = torch.from_numpy(pairwise_sq_distances(local))
+            densities[i].append(_kde_(sq, cfg.bandwidths[i]))
+            local, local_h = local[idx], local_h[idx]
+        sq = torch.from_numpy(pairwise_sq_distances(local))
+        densities[levels].append(_kde_(sq, cfg.bandwidths[levels]))  # the group-all layer's
+    return (
+        [torch.from_numpy(np.stack(c)) for c in centers],
+        [torch.from_numpy(np.stack(n)) for n in neighbors],
+        [torch.stack(d) for d in densities],
+    )
+
+
+def _tensor_geometry(
+    xyz: Tensor, host: np.ndarray, order_np: np.ndarray, cfg: EncoderConfig
+) -> tuple[list[Tensor], list[Tensor], list[Tensor]]:
+    """The same on xyz's device: one exact distance matrix per cloud, its sub-blocks after."""
+    order = torch.from_numpy(order_np).to(xyz.device)
+    pts = _take_rows(xyz, order)
     sq = torch.cdist(pts, pts, compute_mode="donot_use_mm_for_euclid_dist").square_()
     local = [h[o] for h, o in zip(host, order_np, strict=True)]  # each layer's input, per cloud
     centers, neighbors, densities = [], [], []
@@ -192,15 +247,7 @@ def compute_geometry(xyz: Tensor, cfg: EncoderConfig) -> CloudGeometry:
         sq = _take_rows(rows.transpose(1, 2), idx).transpose(1, 2)  # [B, S, S] among centres
         local = [pts_l[i] for pts_l, i in zip(local, idx_np, strict=True)]
     densities.append(_kde_(sq, cfg.bandwidths[-1]))  # the group-all layer's input
-    # Back to the caller's point order for what indexes the input cloud.
-    bi = torch.arange(b, device=xyz.device).view(b, 1)
-    centers[0] = order[bi, centers[0]]
-    neighbors[0] = order[bi.unsqueeze(-1), neighbors[0]]
-    dens0 = torch.empty_like(densities[0])
-    dens0[bi, order] = densities[0]
-    densities[0] = dens0
-    geom = CloudGeometry(tuple(centers), tuple(neighbors), tuple(densities))
-    return unbatch_geometry(geom, 0) if single else geom
+    return centers, neighbors, densities
 
 
 def _gather(x: Tensor, idx: Tensor) -> Tensor:
