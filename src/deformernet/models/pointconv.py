@@ -167,11 +167,11 @@ def compute_geometry(xyz: Tensor, cfg: EncoderConfig) -> CloudGeometry:
       spread: neighbouring points have nearly equal densities.)
     * CPU tensors (the servo loop, the training cache): per cloud, the all-pairs squared
       distances of each layer's input from `geometry.neighbors.pairwise_sq_distances` (in the
-      input's dtype) for the density, and the kNN from a KD-tree (`knn_indices`), ~3x faster
-      than the tensor path at batch 1. Other devices: one exact (`donot_use_mm`) distance
-      matrix per cloud serves every layer (its sub-blocks give the later layers' distances)
-      and `topk` gives the kNN. Both give the same centres and neighbours, and densities equal
-      to float rounding (`tests/models/test_pointconv.py`).
+      input's dtype) for the density, and the kNN from a KD-tree (`knn_indices`), 1.6-1.7x
+      faster than the tensor path at batch 1 on this project's CPU. Other devices: one exact
+      (`donot_use_mm`) distance matrix per cloud serves every layer (its sub-blocks give the
+      later layers' distances) and `topk` gives the kNN. Both give the same centres and
+      neighbours, and densities equal to float rounding (`tests/models/test_pointconv.py`).
     """
     single = xyz.dim() == 2
     if single:
