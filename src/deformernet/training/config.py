@@ -17,6 +17,28 @@ from typing import Literal
 from deformernet.models.config import DeformerNetConfig, KeypointConfig, MPPredictorConfig
 
 
+def _check_schedule(cfg: object) -> None:
+    """The checks every training config shares (one place, so every command says the same).
+
+    epochs, batch_size, lr, lr_step_epochs, lr_gamma, val_fraction, and where the config has
+    them, micro_batch, max_steps_per_epoch and max_val_examples.
+    """
+    g = cfg.__dict__
+    for name in ("epochs", "batch_size", "lr_step_epochs"):
+        if g[name] < 1:
+            raise ValueError(f"{name}: must be >= 1, got {g[name]}")
+    for name in ("lr", "lr_gamma"):
+        if not (g[name] > 0 and math.isfinite(g[name])):
+            raise ValueError(f"{name}: must be positive, got {g[name]}")
+    if not 0.0 <= g["val_fraction"] < 1.0:
+        raise ValueError(f"val_fraction: must be in [0, 1), got {g['val_fraction']}")
+    for name in ("micro_batch", "max_steps_per_epoch", "max_val_examples", "max_val_pairs"):
+        if g.get(name) is not None and g[name] < 1:
+            raise ValueError(f"{name}: must be >= 1, got {g[name]}")
+    if "label_scale" in g and not (g["label_scale"] > 0 and math.isfinite(g["label_scale"])):
+        raise ValueError(f"label_scale: must be positive, got {g['label_scale']}")
+
+
 @dataclass
 class TrainConfig:
     """Train DeformerNet on (current cloud, goal cloud) -> tool displacement pairs.
@@ -76,20 +98,9 @@ class TrainConfig:
     """cap on optimizer steps per epoch (quick experiments); None = the whole training set"""
 
     def __post_init__(self) -> None:
-        if self.epochs < 1:
-            raise ValueError(f"epochs: must be >= 1, got {self.epochs}")
-        if self.batch_size < 1:
-            raise ValueError(f"batch_size: must be >= 1, got {self.batch_size}")
-        if not 0.0 <= self.val_fraction < 1.0:
-            raise ValueError(f"val_fraction: must be in [0, 1), got {self.val_fraction}")
-        if self.lr <= 0 or self.lr_step_epochs < 1 or self.lr_gamma <= 0:
-            raise ValueError("lr and lr_gamma must be positive and lr_step_epochs >= 1")
-        if self.micro_batch is not None and self.micro_batch < 1:
-            raise ValueError(f"micro_batch: must be >= 1, got {self.micro_batch}")
+        _check_schedule(self)
         if self.init is not None and self.resume:
             raise ValueError("init and resume exclude each other: resume continues its own run")
-        if self.label_scale <= 0:
-            raise ValueError(f"label_scale: must be positive, got {self.label_scale}")
 
 
 @dataclass
@@ -134,14 +145,9 @@ class KeypointTrainConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
-        if self.epochs < 1 or self.batch_size < 1:
-            raise ValueError("epochs and batch_size must be >= 1")
-        if not 0.0 <= self.val_fraction < 1.0:
-            raise ValueError(f"val_fraction: must be in [0, 1), got {self.val_fraction}")
+        _check_schedule(self)
         if not 0.0 <= self.swap <= 1.0:
             raise ValueError(f"swap: must be in [0, 1], got {self.swap}")
-        if self.lr <= 0 or self.lr_gamma <= 0 or self.lr_step_epochs < 1:
-            raise ValueError("lr and lr_gamma must be positive and lr_step_epochs >= 1")
         if not (self.correspondence_weight >= 0 and math.isfinite(self.correspondence_weight)):
             raise ValueError(
                 f"correspondence_weight: must be finite and >= 0, got {self.correspondence_weight}"
@@ -180,14 +186,9 @@ class MPRegressorTrainConfig:
     progress: bool = True
 
     def __post_init__(self) -> None:
-        if self.epochs < 1 or self.batch_size < 1:
-            raise ValueError("epochs and batch_size must be >= 1")
-        if not 0.0 <= self.val_fraction < 1.0:
-            raise ValueError(f"val_fraction: must be in [0, 1), got {self.val_fraction}")
+        _check_schedule(self)
         if self.model.out_dim != 3:
             raise ValueError("model.out_dim: the regressor outputs a 3D point (out_dim 3)")
-        if self.lr <= 0 or self.label_scale <= 0:
-            raise ValueError("lr and label_scale must be positive")
 
 
 @dataclass
@@ -229,22 +230,9 @@ class MPPredictorTrainConfig:
         self.data = tuple(Path(d) for d in self.data)
         if not self.data:
             raise ValueError("data: give at least one dataset folder")
-        if self.epochs < 1:
-            raise ValueError(f"epochs: must be >= 1, got {self.epochs}")
-        if self.batch_size < 1:
-            raise ValueError(f"batch_size: must be >= 1, got {self.batch_size}")
-        if not 0.0 <= self.val_fraction < 1.0:
-            raise ValueError(f"val_fraction: must be in [0, 1), got {self.val_fraction}")
+        _check_schedule(self)
         if not (self.sigma > 0 and math.isfinite(self.sigma)):
             raise ValueError(f"sigma: must be a positive length in metres, got {self.sigma}")
-        if not (self.lr > 0 and math.isfinite(self.lr)):
-            raise ValueError(f"lr: must be positive, got {self.lr}")
-        if self.lr_step_epochs < 1:
-            raise ValueError(f"lr_step_epochs: must be >= 1, got {self.lr_step_epochs}")
-        if self.max_steps_per_epoch is not None and self.max_steps_per_epoch < 1:
-            raise ValueError(f"max_steps_per_epoch: must be >= 1, got {self.max_steps_per_epoch}")
-        if self.max_val_examples is not None and self.max_val_examples < 1:
-            raise ValueError(f"max_val_examples: must be >= 1, got {self.max_val_examples}")
 
 
 __all__ = ["KeypointTrainConfig", "MPPredictorTrainConfig", "MPRegressorTrainConfig", "TrainConfig"]
