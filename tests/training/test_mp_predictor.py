@@ -281,3 +281,17 @@ def test_several_datasets_are_read_as_one(ds: Path, tmp_path: Path) -> None:
     assert cfg.data == (ds,)
     with pytest.raises(ValueError, match="data"):
         MPPredictorTrainConfig(data=(), out=tmp_path / "x")
+
+
+def test_a_mixed_dataset_is_summarised_by_its_families() -> None:
+    from deformernet.training.mp_regressor import _object_summary
+
+    mixed = {"shape": "box", "stiffness": 5, "mix": {"families": ["cylinder"]}}
+    assert _object_summary(mixed) == {
+        "families": ["cylinder"],
+        "shape": None,
+        "stiffness_kpa": None,
+    }
+    one = {"shape": "hemisphere", "stiffness": 10, "mix": {"families": []}}
+    assert _object_summary(one) == {"shape": "hemisphere", "stiffness_kpa": 10}
+    assert _object_summary({"shape": "box", "stiffness": 1}) == {"shape": "box", "stiffness_kpa": 1}

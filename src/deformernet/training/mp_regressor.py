@@ -107,6 +107,18 @@ class ManipulationPointPairs(Dataset):
         }
 
 
+def _object_summary(config: dict[str, Any]) -> dict[str, Any]:
+    """What objects a dataset holds: its mixed families, else its one shape and stiffness.
+
+    A mixed dataset (`--mix.families`) still records the `--shape`/`--stiffness` defaults,
+    which it does not use, so those are not reported for it.
+    """
+    families = (config.get("mix") or {}).get("families")
+    if families:
+        return {"families": list(families), "shape": None, "stiffness_kpa": None}
+    return {"shape": config.get("shape"), "stiffness_kpa": config.get("stiffness")}
+
+
 def open_mp_datasets(
     path: str | os.PathLike[str] | Sequence[str | os.PathLike[str]],
     val_fraction: float,
@@ -142,8 +154,7 @@ def open_mp_datasets(
                 "examples": {"train": len(train), "val": len(val)},
                 "val_pairs": val_p.tolist(),
                 "seed": int(seed),
-                "shape": store.meta.get("config", {}).get("shape"),
-                "stiffness_kpa": store.meta.get("config", {}).get("stiffness"),
+                **_object_summary(store.meta.get("config", {})),
             }
         )
     if len(paths) == 1:
