@@ -21,7 +21,7 @@ def _check_schedule(cfg: object) -> None:
     """The checks every training config shares (one place, so every command says the same).
 
     epochs, batch_size, lr, lr_step_epochs, lr_gamma, val_fraction, and where the config has
-    them, micro_batch, max_steps_per_epoch and max_val_examples.
+    them, micro_batch, max_steps_per_epoch, max_val_examples, max_val_pairs and label_scale.
     """
     g = cfg.__dict__
     for name in ("epochs", "batch_size", "lr_step_epochs"):
