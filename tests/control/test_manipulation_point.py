@@ -166,6 +166,36 @@ def test_every_selector_returns_a_candidate_never_on_the_fixed_side(tmp_path: Pa
             assert np.isfinite(res.raw_point).all()
 
 
+def test_only_ranking_methods_re_grasp_elsewhere(tmp_path: Path) -> None:
+    """`exclude` (points already tried): random draws away from them; the methods with one
+    answer refuse it rather than return the same point again."""
+    from deformernet.control.manipulation_point import NoPointLeft
+
+    rng = np.random.default_rng(2)
+    initial, goal = box(rng)[::4], box(rng, lift=0.04)[::4]
+    candidates = candidates_from_cloud(initial, "ymin:40%")
+    tried = candidates[:3]
+    inputs = MPInputs(initial, goal, candidates, exclude=tried, exclude_radius=0.01)
+    random = RandomSelector(seed=0)
+    assert random.ranks
+    for _ in range(20):
+        p = random.select(inputs).point
+        assert np.linalg.norm(tried - p, axis=1).min() >= 0.01
+    with pytest.raises(NoPointLeft, match="random: every candidate lies within 500 mm"):
+        random.select(dataclasses.replace(inputs, exclude_radius=0.5))
+    with pytest.raises(ValueError, match="exclude_radius: must be positive"):
+        random.select(dataclasses.replace(inputs, exclude_radius=0.0))
+    for sel in (
+        load_regression_selector(tiny_regressor(tmp_path)),
+        load_keypoint_selector(tiny_keypoint_model(tmp_path)),
+        OracleSelector(np.array([0.0, 0.05, 0.035])),
+    ):
+        assert not sel.ranks
+        sel.select(dataclasses.replace(inputs, exclude=None))  # one point: fine
+        with pytest.raises(ValueError, match=f"mp_method {sel.method}: gives one point"):
+            sel.select(inputs)
+
+
 def test_fixed_side_specifications() -> None:
     pts = np.column_stack([np.linspace(0, 1, 11), np.linspace(-1, 1, 11), np.zeros(11)])
     assert fixed_side_mask(pts, "y<0").sum() == 5

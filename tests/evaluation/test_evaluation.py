@@ -244,3 +244,64 @@ def test_evaluations_record_their_command(tmp_path, monkeypatch) -> None:
     run_generalization(cfg, policies={"box": lambda c, g: np.zeros(3)})
     res = json.loads((tmp_path / "ev" / "results.json").read_text())
     assert res["command"] == "deformernet evaluate generalization --seed 3"
+
+
+def test_a_miss_is_re_grasped_at_the_next_best_point(tmp_path):
+    """A policy that never moves misses every goal that starts above the tolerance: each such
+    goal is grasped 1 + `regrasps` times, each point far from the others, from the rest shape
+    (same start, same first result); `--regrasps 0` and the one-point methods grasp once."""
+    import pytest
+
+    from deformernet.evaluation.generalization import format_table
+
+    def run(name: str, method: str, regrasps: int) -> dict:
+        cfg = GeneralizationConfig(
+            out=tmp_path / name, objects_inside=1, objects_outside=0, goals_per_object=2,
+            target_vertices=150, grasp=GraspChoice(mp_method=method), regrasps=regrasps,
+            regrasp_radius_mm=20.0, servo=ServoConfig(max_steps=2), progress=False,
+        )  # fmt: skip
+        return run_generalization(cfg, policies={"box": lambda c, g: np.zeros(3)})
+
+    res = run("r2", "random", 2)
+    once = run("r0", "random", 0)
+    oracle = run("or", "oracle", 2)
+    assert any(not e["start_below_tol"] for e in res["episodes"])  # something to re-grasp
+    for e, e0, eo in zip(res["episodes"], once["episodes"], oracle["episodes"], strict=True):
+        missed = not e["start_below_tol"]
+        assert e["grasp_attempts"] == (3 if missed else 1)
+        assert e0["grasp_attempts"] == eo["grasp_attempts"] == 1
+        pts = np.array(e["grasp_points"])
+        assert len(pts) == e["grasp_attempts"] and np.allclose(pts[-1], e["grasp_point"])
+        gaps = [np.linalg.norm(p - q) for i, p in enumerate(pts) for q in pts[i + 1 :]]
+        assert all(g >= 0.02 for g in gaps)
+        # every attempt starts at rest (a grasp itself moves the shape a little)
+        assert e["initial_chamfer_paper"] == pytest.approx(e0["initial_chamfer_paper"], abs=0.01)
+        assert e["final_chamfer_paper"] == pytest.approx(e["initial_chamfer_paper"], abs=0.02)
+        assert e["success"] is False and e["steps"] == 0
+    # the first goal's first attempt is the one-grasp run's (the random draws diverge after)
+    first, first0 = res["episodes"][0], once["episodes"][0]
+    assert np.allclose(first["grasp_points"][0], first0["grasp_point"])
+    assert first["first_final_chamfer_paper"] == pytest.approx(first0["final_chamfer_paper"])
+    s = res["summary"]["box_5kpa/inside"]
+    assert s["regrasped"] == sum(not e["start_below_tol"] for e in res["episodes"])
+    assert s["success_first_grasp"]["0.2"]["successes"] == 0
+    assert "1st grasp" in format_table(res["summary"], res["tolerances"])
+    for bad, match in (({"regrasps": -1}, "regrasps: must be"),
+                       ({"regrasp_radius_mm": 0.0}, "regrasp_radius_mm: must be")):  # fmt: skip
+        with pytest.raises(ValueError, match=match):
+            run_generalization(GeneralizationConfig(out=tmp_path / "bad", **bad))
+
+
+def test_the_summary_keeps_the_first_grasp_result_apart():
+    from deformernet.evaluation.generalization import summarize
+
+    rows = [
+        _row(0.5, 0.1, grasp_attempts=2, first_final_chamfer_paper=0.3),  # saved by a re-grasp
+        _row(0.5, 0.1, grasp_attempts=1, first_final_chamfer_paper=0.1),
+        _row(0.5, 0.4, grasp_attempts=2, first_final_chamfer_paper=0.25),  # missed twice
+        _row(0.5, 0.12),  # a row written before re-grasps: its final result is its first
+    ]
+    s = summarize(rows, loop_tol=0.2, tolerances=(0.1, 0.2))["box_5kpa/inside"]
+    assert s["success"]["0.2"]["successes"] == 3 and s["regrasped"] == 2
+    assert s["success_first_grasp"]["0.2"]["successes"] == 2
+    assert s["success_first_grasp"]["0.1"]["successes"] == 0

@@ -143,6 +143,17 @@ def test_train_writes_a_predictor_checkpoint_the_selector_loads(
         + ["--picture", str(tmp_path / "p.png")]
     )
     assert out["method"] == "predictor" and out["manipulation_point"][1] > y_cut
+    # After a miss there: the next-best point, 25 mm away at least (the re-grasp).
+    args = ["--initial", str(tmp_path / "a.ply"), "--goal", str(tmp_path / "b.ply"),
+            "--checkpoint", str(run), "--fixed-side", "ymin:40%", "--picture", "None"]  # fmt: skip
+    again = main_select([*args, "--exclude", *map(str, out["manipulation_point"])])
+    gap = np.linalg.norm(np.subtract(again["raw_point"], out["manipulation_point"]))
+    assert gap >= 0.025 and again["excluded"] == [out["manipulation_point"]]
+    with pytest.raises(ValueError, match="--exclude: needs finite x y z triples"):
+        main_select([*args, "--exclude", "0.1", "0.2"])
+    with pytest.raises(ValueError, match="mp_method regression: gives one point"):
+        main_select([*args, "--method", "regression", "--checkpoint", str(tiny_regressor(tmp_path)),
+                     "--exclude", *map(str, out["manipulation_point"])])  # fmt: skip
     sel, method, note = resolve_selector("predictor", "box", 5, predictor_checkpoint=run)
     assert method == "predictor" and isinstance(sel, PredictorSelector) and str(run) in note
     # auto takes a given predictor first, for any object type.
@@ -295,3 +306,38 @@ def test_a_mixed_dataset_is_summarised_by_its_families() -> None:
     one = {"shape": "hemisphere", "stiffness": 10, "mix": {"families": []}}
     assert _object_summary(one) == {"shape": "hemisphere", "stiffness_kpa": 10}
     assert _object_summary({"shape": "box", "stiffness": 1}) == {"shape": "box", "stiffness_kpa": 1}
+
+
+def test_the_predictor_names_the_next_best_point_away_from_those_tried() -> None:
+    """A re-grasp after a miss: the best-scoring graspable point at least `exclude_radius`
+    from every tried one, the scores unchanged; nothing left -> NoPointLeft, not a repeat."""
+    from deformernet.control.manipulation_point import MPInputs, NoPointLeft
+
+    torch.manual_seed(0)
+    sel = PredictorSelector(MPPredictor(TINY))
+    assert sel.ranks
+    rng = np.random.default_rng(4)
+    initial, goal = box(rng)[::8], box(rng, lift=0.04)[::8]
+    inputs = MPInputs(initial_cloud=initial, goal_cloud=goal, candidates=initial[initial[:, 1] > 0])
+    first = sel.select(inputs)
+    second = sel.select(dataclasses.replace(inputs, exclude=first.point[None], exclude_radius=0.02))
+    assert np.linalg.norm(second.raw_point - first.point) >= 0.02
+    assert second.details["excluded_points"] > 0
+    assert second.details["score"] <= first.details["score"]
+    third = sel.select(
+        dataclasses.replace(
+            inputs, exclude=np.stack([first.point, second.point]), exclude_radius=0.02
+        )
+    )
+    assert min(np.linalg.norm(third.raw_point - p) for p in (first.point, second.point)) >= 0.02
+    # The same scores: the second choice is the best graspable point outside the first's disc.
+    from scipy.spatial import cKDTree
+
+    pts, logits = sel.scores(initial, goal)
+    graspable = np.zeros(len(pts), dtype=bool)
+    graspable[cKDTree(pts).query(inputs.candidates)[1]] = True
+    far = np.linalg.norm(pts - first.point, axis=1) >= 0.02
+    assert second.details["score"] == pytest.approx(float(logits[graspable & far].max()))
+    assert first.details["score"] == pytest.approx(float(logits[graspable].max()))
+    with pytest.raises(NoPointLeft, match="within 1000 mm"):
+        sel.select(dataclasses.replace(inputs, exclude=first.point[None], exclude_radius=1.0))

@@ -72,6 +72,21 @@ class MPInputs:
     initial_organized: np.ndarray | None = None
     """H x W x 3 organized cloud of the initial view (zeros off the object), if available."""
     goal_organized: np.ndarray | None = None
+    exclude: np.ndarray | None = None
+    """(T, 3) points already tried (a re-grasp after a miss): the answer lies at least
+    `exclude_radius` from each. Only the methods that rank points (`ranks`) accept it."""
+    exclude_radius: float = 0.025
+    """Metres; the default is 2.5 times the predictor's label width (sigma 10 mm)."""
+
+    def far_from_tried(self, points: np.ndarray) -> np.ndarray:
+        """Mask over `points` (P, 3): True where at least `exclude_radius` from every tried one."""
+        if self.exclude is None or len(self.exclude) == 0:
+            return np.ones(len(points), dtype=bool)
+        if not (np.isfinite(self.exclude_radius) and self.exclude_radius > 0):
+            raise ValueError(f"exclude_radius: must be positive, got {self.exclude_radius!r}")
+        tried = check_cloud(self.exclude, "tried points", min_points=1)
+        d2 = ((points[:, None, :] - tried[None, :, :]) ** 2).sum(axis=-1).min(axis=1)
+        return d2 >= self.exclude_radius**2
 
 
 @dataclass
@@ -98,11 +113,30 @@ class MPSelection:
 
 
 class Selector(Protocol):
-    """A manipulation-point method: the initial and goal clouds in, one candidate out."""
+    """A manipulation-point method: the initial and goal clouds in, one candidate out.
+
+    `ranks`: the method orders every point, so it can name the next-best one away from the
+    points already tried (`MPInputs.exclude`, a re-grasp after a miss); the others give one
+    point and refuse `exclude`.
+    """
 
     method: str
+    ranks: bool
 
     def select(self, inputs: MPInputs) -> MPSelection: ...
+
+
+class NoPointLeft(ValueError):
+    """Every scored point lies within `exclude_radius` of a point already tried."""
+
+
+def _one_point_only(inputs: MPInputs, method: str) -> None:
+    """A method with one answer cannot honour `exclude` (it would return the same point)."""
+    if inputs.exclude is not None:
+        raise ValueError(
+            f"mp_method {method}: gives one point, not a ranking, so it cannot re-grasp "
+            "elsewhere (the predictor and random methods can)"
+        )
 
 
 @dataclass(frozen=True)
@@ -143,6 +177,7 @@ class KeypointSelector:
     """The paper's heuristic on Transporter keypoints (see the module docstring)."""
 
     method = "keypoint"
+    ranks = False
 
     def __init__(
         self, model: KeypointNet, top_m: int | None = None, view: PinholeView | None = None
@@ -155,6 +190,7 @@ class KeypointSelector:
         self.view = view
 
     def select(self, inputs: MPInputs) -> MPSelection:
+        _one_point_only(inputs, self.method)
         cand = check_candidates(inputs.candidates)
         init_c = check_cloud(inputs.initial_cloud, "initial cloud", min_points=1)
         goal_c = check_cloud(inputs.goal_cloud, "goal cloud", min_points=1)
@@ -202,6 +238,7 @@ class RegressionSelector:
     """DeformerNet encoder + 3-output head: (initial, goal) -> point - centroid(initial)."""
 
     method = "regression"
+    ranks = False
 
     def __init__(self, model: torch.nn.Module, label_scale: float = 1000.0) -> None:
         self.model = model.eval()
@@ -223,6 +260,7 @@ class RegressionSelector:
         return a.astype(np.float64).mean(axis=0) + offset
 
     def select(self, inputs: MPInputs) -> MPSelection:
+        _one_point_only(inputs, self.method)
         cand = check_candidates(inputs.candidates)
         raw = self.predict(inputs.initial_cloud, inputs.goal_cloud)
         point, idx = snap_to_candidates(raw, cand)
@@ -251,6 +289,7 @@ class PredictorSelector:
     """
 
     method = "predictor"
+    ranks = True
 
     def __init__(self, model: torch.nn.Module) -> None:
         self.model = model.eval()
@@ -280,7 +319,13 @@ class PredictorSelector:
         owner = cKDTree(pts).query(cand)[1]  # each candidate's nearest scored point
         graspable = np.zeros(len(pts), dtype=bool)
         graspable[owner] = True
-        best = int(np.argmax(np.where(graspable, logits, -np.inf)))
+        allowed = graspable & inputs.far_from_tried(pts)
+        if not allowed.any():
+            raise NoPointLeft(
+                "predictor: every graspable point lies within "
+                f"{inputs.exclude_radius * 1e3:g} mm of a point already tried"
+            )
+        best = int(np.argmax(np.where(allowed, logits, -np.inf)))
         mine = np.flatnonzero(owner == best)
         idx = int(mine[np.argmin(((cand[mine] - pts[best]) ** 2).sum(axis=1))])
         prob = np.exp(logits - logits.max())
@@ -290,6 +335,7 @@ class PredictorSelector:
             "probability": float(prob[best]),
             "scored_points": int(len(pts)),
             "graspable_points": int(graspable.sum()),
+            "excluded_points": int((graspable & ~allowed).sum()),
             "best_point_unmasked": pts[int(np.argmax(logits))].tolist(),
         }
         return MPSelection(cand[idx].copy(), idx, pts[best].copy(), self.method, details)
@@ -311,13 +357,20 @@ class RandomSelector:
     """A uniformly random candidate; seeded, so a run is reproducible."""
 
     method = "random"
+    ranks = True
 
     def __init__(self, seed: int = 0) -> None:
         self.rng = np.random.default_rng(seed)
 
     def select(self, inputs: MPInputs) -> MPSelection:
         cand = check_candidates(inputs.candidates)
-        idx = int(self.rng.integers(len(cand)))
+        allowed = np.flatnonzero(inputs.far_from_tried(cand))
+        if not len(allowed):
+            raise NoPointLeft(
+                f"random: every candidate lies within {inputs.exclude_radius * 1e3:g} mm of a "
+                "point already tried"
+            )
+        idx = int(allowed[self.rng.integers(len(allowed))])
         return MPSelection(cand[idx].copy(), idx, cand[idx].copy(), self.method)
 
     @classmethod
@@ -333,11 +386,13 @@ class OracleSelector:
     """
 
     method = "oracle"
+    ranks = False
 
     def __init__(self, point: np.ndarray | None = None) -> None:
         self.point = None if point is None else np.asarray(point, dtype=np.float64).reshape(3)
 
     def select(self, inputs: MPInputs) -> MPSelection:
+        _one_point_only(inputs, self.method)
         if self.point is None:
             raise RuntimeError("OracleSelector: the true manipulation point is not set")
         point, idx = snap_to_candidates(self.point, inputs.candidates)
@@ -519,6 +574,7 @@ __all__ = [
     "KeypointSelector",
     "MPInputs",
     "MPSelection",
+    "NoPointLeft",
     "OracleSelector",
     "PREDICTOR_ROLE",
     "PredictorSelector",

@@ -94,6 +94,11 @@ class SelectMPConfig:
     fixed_side: str | None = None
     """Region of the initial cloud that must not be grasped: 'y<-0.05', 'x>0.1' (metres) or
     'ymin:25%' (that share of the extent at the low end of y); comma-separated for several."""
+    exclude: tuple[float, ...] = ()
+    """Points already tried (x y z in metres, several one after another): after a miss, the
+    predictor's next-best point at least --exclude-radius-mm from each (the re-grasp of
+    `evaluate generalization --regrasps`). Only the predictor ranks points."""
+    exclude_radius_mm: float = 25.0
     shape: str = "box"
     stiffness: int = 5
     top_m: int | None = None

@@ -10,7 +10,7 @@ Shared by every evaluation command so that methods compare on identical goals. W
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -100,6 +100,31 @@ def grasp_nearest(
             continue
         return np.asarray(p, dtype=np.float64).copy(), world.get_state()
     raise RuntimeError(f"no candidate near the selected point can be grasped ({last})")
+
+
+def regrasp_elsewhere(
+    world: SimWorld, ep: GoalEpisode, selector: Selector, tried: list[np.ndarray], radius: float
+) -> bool:
+    """After a miss: release (restore the rest state) and grasp the selector's best point at
+    least `radius` (m) from every point in `tried`; False when the selector has none left.
+
+    Uses the clouds only, as the first choice did, so it is no oracle: on a real arm it is
+    "let go, wait for the tissue to settle, grasp the next-best point". `ep` then holds the
+    new grasp (`grasp_point`, `start_state`, `selection`).
+    """
+    from deformernet.control.manipulation_point import NoPointLeft
+
+    if not getattr(selector, "ranks", False):
+        raise ValueError(f"mp_method {selector.method}: gives one point, it cannot re-grasp")
+    inputs = replace(
+        ep.mp_inputs(), exclude=np.asarray(tried, dtype=np.float64), exclude_radius=radius
+    )
+    try:
+        ep.selection = selector.select(inputs)
+    except NoPointLeft:
+        return False
+    ep.grasp_point, ep.start_state = grasp_from_rest(world, ep, ep.selection.point)
+    return True
 
 
 def goal_episodes(

@@ -22,7 +22,7 @@ from tqdm import tqdm
 from deformernet.config import atomic_write_text, command_line, save_resolved_config, write_csv
 from deformernet.control.config import GraspArgs, GraspChoice
 from deformernet.control.servo import ServoConfig, ShapeServo
-from deformernet.evaluation.episodes import goal_episodes
+from deformernet.evaluation.episodes import goal_episodes, regrasp_elsewhere
 from deformernet.evaluation.plots import box_plot, success_curve
 from deformernet.evaluation.view import ViewOptions, check_view_options, make_viewer
 from deformernet.geometry.validation import check_output_dir
@@ -55,6 +55,8 @@ EPISODE_FIELDS = (
     "start_below_tol",
     "success",
     "mp_method",
+    "grasp_attempts",
+    "first_final_chamfer_paper",
     "object",
 )
 
@@ -88,6 +90,13 @@ class GeneralizationConfig(ViewOptions):
     """`--object ellipsoid` (or a mesh file ...) servoes that object with the `--shape` model."""
     grasp: GraspArgs = field(default_factory=GraspChoice)
     """Where the tool grasps (`--mp-method`, default auto: never the oracle) and its models."""
+    regrasps: int = 1
+    """After a miss (the loop stopped at or above its tolerance), let go and grasp the method's
+    next-best point at least --regrasp-radius-mm from those tried, up to this many times; the
+    episode's result is its last attempt. Only the methods that rank points (predictor, random)
+    re-grasp; the others have one point. 0: one grasp per goal (the paper's protocol). Every
+    row records its attempts and the first grasp's result."""
+    regrasp_radius_mm: float = 25.0
     tolerances: tuple[float, ...] = TOLERANCES
     """chamfer_paper tolerances the summary reports success at (from each final chamfer)."""
     servo: ServoConfig = field(default_factory=ServoConfig)
@@ -157,6 +166,7 @@ def run_generalization(
     cfg.obj.validate()
     loop_tol = float(cfg.servo.success_chamfer_paper)
     tolerances = check_tolerances(cfg.tolerances, loop_tol)
+    check_regrasp(cfg.regrasps, cfg.regrasp_radius_mm)
     types = [(s, k) for s in cfg.shape for k in cfg.stiffness]
     n_in, n_out, n_goals = _counts(cfg)
     check_output_dir(cfg.out)
@@ -204,8 +214,21 @@ def run_generalization(
                 mp_selector=selectors[name],
                 objects=cfg.obj,
             ):
+                selector = selectors[name]
                 rec = servo.run(ep.goal_cloud)
                 below = bool(rec.chamfer_paper[0] < loop_tol)
+                first, first_error, records = rec, ep.mp_error_mm, [rec]
+                tried = [ep.grasp_point]
+                while (
+                    not rec.success
+                    and not below
+                    and len(records) <= cfg.regrasps
+                    and getattr(selector, "ranks", False)
+                    and regrasp_elsewhere(world, ep, selector, tried, cfg.regrasp_radius_mm / 1e3)
+                ):
+                    tried.append(ep.grasp_point)
+                    rec = servo.run(ep.goal_cloud)
+                    records.append(rec)
                 row = {
                     "object_type": name,
                     "shape": shape,
@@ -214,6 +237,10 @@ def run_generalization(
                     "object_index": ep.object_index,
                     "goal_index": ep.goal_index,
                     **rec.summary(),
+                    "initial_chamfer_paper": first.chamfer_paper[0],
+                    "initial_chamfer_mm": first.chamfer_mm[0],
+                    "steps": sum(r.steps for r in records),
+                    "seconds": sum(r.seconds for r in records),
                     # a goal that starts below the loop's tolerance is no success of the loop
                     "start_below_tol": below,
                     "success": bool(rec.success and not below),
@@ -223,7 +250,14 @@ def run_generalization(
                     "mp_method": ep.mp_method,
                     "grasp_point": ep.grasp_point.tolist(),
                     "mp_error_mm": ep.mp_error_mm,
-                    "timings_s": rec.timings,
+                    "grasp_attempts": len(records),
+                    "grasp_points": [p.tolist() for p in tried],
+                    "first_final_chamfer_paper": first.chamfer_paper[-1],
+                    "first_stop_reason": first.stop_reason,
+                    "first_mp_error_mm": first_error,
+                    "timings_s": {
+                        k: sum(r.timings.get(k, 0.0) for r in records) for k in rec.timings
+                    },
                     "object": ep.params.label,
                 }
                 episodes.append(row)
@@ -252,6 +286,14 @@ def run_generalization(
     }
     write_results(cfg.out, results)
     return results
+
+
+def check_regrasp(regrasps: int, radius_mm: float) -> None:
+    """Re-grasp count and radius, each failing with one line naming its option."""
+    if isinstance(regrasps, bool) or not isinstance(regrasps, int) or regrasps < 0:
+        raise ValueError(f"regrasps: must be a whole number >= 0, got {regrasps!r}")
+    if not (isinstance(radius_mm, (int, float)) and np.isfinite(radius_mm) and radius_mm > 0):
+        raise ValueError(f"regrasp_radius_mm: must be a positive number, got {radius_mm!r}")
 
 
 def tolerance_note(loop_tol: float, tolerances: tuple[float, ...]) -> str:
@@ -303,6 +345,13 @@ def summarize(
 
             by_tol = {f"{t:g}": success_at(sel, t, loop_tol) for t in tolerances}
             loop = success_at(sel, loop_tol, loop_tol)
+            # the same goals had the first grasp been the only one (rows without re-grasps
+            # or written before them: their final result)
+            firsts = [
+                {**e, "final_chamfer_paper": e.get("first_final_chamfer_paper",
+                                                   e["final_chamfer_paper"])}
+                for e in sel
+            ]  # fmt: skip
             out[key] = {
                 "episodes": len(sel),
                 "start_below_tol": loop["start_below"],
@@ -313,6 +362,11 @@ def summarize(
                 "median_final_chamfer_mm": med("final_chamfer_mm"),
                 "success": by_tol,
                 "success_rate_loop_tolerance": loop["success_rate"],
+                "success_first_grasp": {
+                    f"{t:g}": success_at(firsts, t, loop_tol)
+                    for t in sorted({*tolerances, loop_tol})
+                },  # fmt: skip
+                "regrasped": sum(1 for e in sel if e.get("grasp_attempts", 1) > 1),
                 "mp_methods": sorted({str(e.get("mp_method")) for e in sel}),
                 "mean_steps": float(np.mean([e["steps"] for e in sel])),
                 "mean_seconds": float(np.mean([e["seconds"] for e in sel])),
@@ -353,8 +407,8 @@ def write_results(out: Path, results: dict) -> None:
     )
 
 
-def _cell(v: dict) -> str:
-    if v["success_rate"] is None:
+def _cell(v: dict | None) -> str:
+    if v is None or v["success_rate"] is None:
         return f"{'-':>13s}"
     mark = "" if v["loop_ran_to_it"] else "*"
     frac = f"{v['successes']}/{v['evaluated']}"
@@ -368,21 +422,25 @@ def format_table(summary: dict, tolerances: tuple[float, ...] | list[float]) -> 
         f"{'group':30s} {'n':>3s} {'start<tol':>9s}  {'chamfer_mm median':>17s}  "
         f"{'chamfer_paper median':>20s}  "
         + "  ".join(f"{'@' + t:>12s} " for t in tols)
-        + f"  {'steps':>5s} {'s/ep':>5s}  mp"
+        + f"  {'1st grasp @tol':>14s} {'steps':>5s} {'s/ep':>5s}  mp"
     )
     lines = [head]
     for key, v in summary.items():
         below = "/".join(str(v["success"][t]["start_below"]) for t in tols)
+        loop = f"{v['loop_tolerance_chamfer_paper']:g}"
+        firsts = v.get("success_first_grasp", v["success"]).get(loop)
         lines.append(
             f"{key:30s} {v['episodes']:3d} {below:>9s}  "
             f"{v['median_initial_chamfer_mm']:7.2f} -> {v['median_final_chamfer_mm']:6.2f}  "
             f"{v['median_initial_chamfer_paper']:9.3f} -> {v['median_final_chamfer_paper']:7.3f}  "
             + "  ".join(_cell(v["success"][t]) for t in tols)
-            + f"  {v['mean_steps']:5.1f} {v['mean_seconds']:5.1f}  {','.join(v['mp_methods'])}"
+            + f"  {_cell(firsts):>14s}"
+            + f" {v['mean_steps']:5.1f} {v['mean_seconds']:5.1f}  {','.join(v['mp_methods'])}"
         )
     lines.append(
         f"start<tol: goals starting below {' / '.join(tols)} (left out of that column's rate); "
-        "@t: successes/evaluated rate"
+        "@t: successes/evaluated rate; 1st grasp: at the loop's tolerance, had no goal been "
+        "re-grasped after a miss"
     )
     return "\n".join(lines)
 

@@ -343,6 +343,16 @@ def select_from_files(cfg: SelectMPConfig) -> tuple[MPSelection, MPInputs]:
     goal = _read(cfg.goal, "goal", cfg)
     candidates = candidates_from_cloud(initial, cfg.fixed_side)
     inputs = MPInputs(initial_cloud=initial, goal_cloud=goal, candidates=candidates)
+    if cfg.exclude:
+        values = np.asarray(cfg.exclude, dtype=np.float64)
+        if values.size % 3 or not np.isfinite(values).all():
+            raise ValueError(
+                f"--exclude: needs finite x y z triples (metres), got {len(values)} values"
+            )
+        r = cfg.exclude_radius_mm
+        if not (isinstance(r, (int, float)) and np.isfinite(r) and r > 0):
+            raise ValueError(f"--exclude-radius-mm: must be a positive number, got {r!r}")
+        inputs.exclude, inputs.exclude_radius = values.reshape(-1, 3), r / 1e3
     if cfg.method == "regression":
         reg = cfg.checkpoint or shipped_regressor_checkpoint(cfg.shape, cfg.stiffness)
         if reg is None:
@@ -459,6 +469,9 @@ def main_select(argv: list[str] | None = None) -> dict[str, Any]:
     out["manipulation_point_mm"] = [1000 * float(x) for x in selection.point]
     out["candidates"] = int(len(inputs.candidates))
     out["fixed_side"] = cfg.fixed_side
+    if inputs.exclude is not None:
+        out["excluded"] = inputs.exclude.tolist()
+        out["exclude_radius_mm"] = inputs.exclude_radius * 1e3
     if cfg.picture is not None:
         out["picture"] = str(plot_selection(cfg.picture, inputs, selection))
     print(json.dumps(out))
