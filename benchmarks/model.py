@@ -9,6 +9,9 @@
 * forward_b32_ms: 32 pairs, geometry precomputed (the validation / batch-inference case).
 * train_samples_per_s: training steps of batch 32 with precomputed geometry, fp32, Adam,
   the trainer's CPU defaults (micro-batches of 8, glibc malloc tuning).
+* train_pairs_per_goal_4: the same with batches as `--pairs-per-goal 4` makes them (each goal
+  shared by 4 consecutive pairs): encoding each shared goal once per micro-batch against
+  encoding it for every pair, the same batches alternated.
 * *_1thread: the same with torch.set_num_threads(1) (on this 2-core machine one thread
   was as fast or faster for batch 1: each op is too small to split well).
 * previous / vs_previous: training with the first GroupNorm as a separate pass
@@ -241,6 +244,25 @@ def main() -> None:
             steps = max(1, args.train_steps // 2)
             rates[fold].append(_train_rate(model, batches, cfg, args.micro_batch, steps))
     PointConvSetAbstraction.fuse_norm = True
+    # Goal-grouped batches (`--pairs-per-goal 4`): every goal shared by 4 consecutive pairs, as
+    # one trajectory's checkpoints share its final shape; the same batches with each shared goal
+    # encoded once per micro-batch (goal_key) and with every pair's goal encoded (no key).
+    shared = [{**data[i], "goal": data[(i // 4) * 4]["goal"]} for i in range(64)]
+    scache = GeometryCache(shared, model.cfg.encoder)
+    grouped = [collate_pairs([scache[i] for i in range(a, a + 32)]) for a in (0, 32)]
+    ungrouped = [{k: v for k, v in b.items() if k != "goal_key"} for b in grouped]
+    share_rates: dict[bool, list[float]] = {True: [], False: []}
+    for _ in range(2):
+        for dedup in (True, False):
+            bs = grouped if dedup else ungrouped
+            steps = max(1, args.train_steps // 2)
+            share_rates[dedup].append(_train_rate(model, bs, cfg, args.micro_batch, steps))
+    once, every = statistics.mean(share_rates[True]), statistics.mean(share_rates[False])
+    result["train_pairs_per_goal_4"] = {
+        "train_samples_per_s": round(once, 2),
+        "each_goal_encoded_per_pair": round(every, 2),
+        "vs_each_goal_encoded": round(once / every, 3),
+    }
     rate = statistics.mean(rates[True])
     previous = {"train_samples_per_s": round(statistics.mean(rates[False]), 2)}
     result["train_samples_per_s"] = round(rate, 2)

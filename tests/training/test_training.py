@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import socket
@@ -237,7 +238,8 @@ def _free_port() -> int:
 
 
 @pytest.mark.slow
-def test_torchrun_two_processes_end_with_identical_weights(tmp_path: Path) -> None:
+@pytest.mark.parametrize("extra", [[], ["--pairs-per-goal", "2"]], ids=["shuffled", "grouped"])
+def test_torchrun_two_processes_end_with_identical_weights(tmp_path: Path, extra) -> None:
     out = tmp_path / "ddp"
     torchrun = Path(sys.executable).with_name("torchrun")
     cmd = [
@@ -247,7 +249,7 @@ def test_torchrun_two_processes_end_with_identical_weights(tmp_path: Path) -> No
         "--model.encoder.num-points", "128", "--model.encoder.npoints", "32", "8",
         "--model.encoder.nsamples", "8", "8", "--model.head", "32", "16", "8",
         "--model.encoder.mlps.0", "16", "--model.encoder.mlps.1", "32",
-        "--model.encoder.mlps.2", "64",
+        "--model.encoder.mlps.2", "64", *extra,
     ]  # fmt: skip
     env = {**os.environ, "OMP_WAIT_POLICY": "PASSIVE"}
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
@@ -256,6 +258,8 @@ def test_torchrun_two_processes_end_with_identical_weights(tmp_path: Path) -> No
     assert summary["world_size"] == 2
     digests = summary["rank_param_sha256"]
     assert len(digests) == 2 and digests[0] == digests[1]
+    if extra:  # the grouped order pads the last blocks, so the losses are not compared
+        return
     # The same run in one process: DDP averages the two half-batch gradients, which is the
     # full-batch gradient, so the first epoch's training loss agrees closely.
     single = run_training(_cfg(tmp_path / "single", data="synthetic:40", epochs=2))
@@ -291,3 +295,87 @@ def test_init_fine_tunes_from_a_checkpoint_and_adopts_its_architecture(tmp_path:
         run_training(_cfg(tmp_path / "missing", init=str(tmp_path / "nope")))
     with pytest.raises(ValueError, match="exclude"):
         _cfg(tmp_path / "both", init=str(source), resume=True)
+
+
+def _shared_goal_batch(n_goals: int, per_goal: int) -> dict[str, object]:
+    """Pairs whose goals repeat, as one trajectory's checkpoints share its final shape."""
+    base = SyntheticPairDataset(n_goals * per_goal, seed=5, num_points=TINY.encoder.num_points)
+    items = [
+        {**base[i], "goal": base[(i // per_goal) * per_goal]["goal"]} for i in range(len(base))
+    ]
+    cache = GeometryCache(items, TINY.encoder)
+    return collate_pairs([cache[i] for i in range(len(items))])
+
+
+def test_a_shared_goal_is_encoded_once_with_the_same_update() -> None:
+    """`goal_key` (a hash of the goal's coordinates): the displacement task encodes each
+    distinct goal of a chunk once; loss and gradients equal those of the full batch."""
+    from deformernet.training.precompute import distinct_goals
+
+    batch = _shared_goal_batch(2, 4)
+    key = batch["goal_key"]
+    assert key.dtype == torch.int64 and len(set(key.tolist())) == 2
+    first, rows = distinct_goals(torch.tensor([7, 7, -3, 7, 5, -3]))
+    assert first.tolist() == [0, 2, 4] and rows.tolist() == [0, 0, 1, 0, 2, 1]
+    cfg = _cfg(Path("unused"))
+    results = {}
+    for name, b in (
+        ("shared", batch),
+        ("full", {k: v for k, v in batch.items() if k != "goal_key"}),
+    ):
+        for micro in (8, 3):
+            torch.manual_seed(0)
+            model = DeformerNet(TINY)
+            sizes: list[int] = []
+            real = model.encoder.forward
+
+            def counted(c, g=None, real=real, sizes=sizes):  # type: ignore[no-untyped-def]
+                sizes.append(c.shape[0])
+                return real(c, g)
+
+            model.encoder.forward = counted
+            opt = torch.optim.SGD(model.parameters(), lr=0.0)
+            loss = train_step(model, b, opt, cfg, micro, CPU)
+            grad = torch.cat([p.grad.flatten() for p in model.parameters()])
+            results[name, micro] = (loss, grad, sizes)
+    # full batch: current and goal of every pair; shared: the 2 goals once per chunk
+    assert results["full", 8][2] == [8, 8]
+    assert results["shared", 8][2] == [8, 2]
+    assert results["shared", 3][2] == [3, 1, 3, 2, 2, 1]  # chunks 0-2, 3-5, 6-7
+    for micro in (8, 3):
+        (l0, g0, _), (l1, g1, _) = results["full", micro], results["shared", micro]
+        assert l1 == pytest.approx(l0, rel=1e-5)
+        assert (g1 - g0).norm() <= 1e-4 * g0.norm()
+
+
+def test_goal_grouped_batches_keep_every_pair_once() -> None:
+    from deformernet.training.precompute import GoalGroupedSampler
+
+    keys = np.array([0] * 7 + [1] * 5 + [2] * 3 + [3])
+    s = GoalGroupedSampler(keys, pairs_per_goal=4, batch_size=8, seed=1)
+    order = list(s)
+    assert sorted(order) == list(range(16)) and len(s) == 16
+    assert list(s) == order  # the same epoch, the same order
+    s.set_epoch(1)
+    assert list(s) != order and sorted(s) == list(range(16))
+    # runs of one goal (7 -> 4 + 3, 5 -> 4 + 1, 3, 1: six runs; two of a goal may meet)
+    runs = [len(list(g)) for _, g in itertools.groupby(keys[order])]
+    assert len(runs) <= 6
+    chunks = [set(keys[order[a : a + 4]].tolist()) for a in range(0, 16, 4)]
+    assert sum(len(c) for c in chunks) <= 8  # vs ~12 distinct goals per 4 chunks shuffled freely
+    # torchrun: each process a share of whole blocks, all pairs covered, equal lengths
+    shards = [list(GoalGroupedSampler(keys, 4, 4, seed=1, rank=r, world=3)) for r in range(3)]
+    assert len({len(x) for x in shards}) == 1 and set().union(*shards) == set(range(16))
+    assert list(GoalGroupedSampler(keys, 1, 8, seed=1)) != order  # 1: a plain shuffle
+    with pytest.raises(ValueError, match="pairs_per_goal: must be at least 1"):
+        GoalGroupedSampler(keys, 0, 8)
+    for bad in (0, 9, True):
+        with pytest.raises(ValueError, match="pairs_per_goal: must be a whole number"):
+            _cfg(Path("unused"), pairs_per_goal=bad)
+
+
+def test_training_with_goal_grouped_batches_runs(tmp_path: Path) -> None:
+    out = run_training(_cfg(tmp_path / "run", pairs_per_goal=2, epochs=1))
+    assert (out / "best" / "model.safetensors").is_file()
+    resolved = json.loads((out / "resolved_config.json").read_text())
+    assert resolved["config"]["pairs_per_goal"] == 2

@@ -72,15 +72,21 @@ class DeformerNet(nn.Module):
         goal: Tensor,
         current_geometry: CloudGeometry | None = None,
         goal_geometry: CloudGeometry | None = None,
+        goal_rows: Tensor | None = None,
     ) -> Tensor:
         """Both clouds through the shared encoder, then the head on (goal - current).
 
         Two encoder passes, not one batch of 2B: measured only ~2 % slower on the CPU, and it
         keeps `forward` bit-identical to `forward_from_features(encode(c), encode(g))`.
+        `goal_rows` [B] (training): `goal` holds only distinct goals and pair i uses row
+        `goal_rows[i]`, so a goal shared by several pairs is encoded once; every norm is per
+        sample, so the outputs are those of the full batch.
         """
-        return self.forward_from_features(
-            self.encode(current, current_geometry), self.encode(goal, goal_geometry)
-        )
+        current_feat = self.encode(current, current_geometry)
+        goal_feat = self.encode(goal, goal_geometry)
+        if goal_rows is not None:
+            goal_feat = goal_feat[goal_rows]
+        return self.forward_from_features(current_feat, goal_feat)
 
 
 __all__ = ["DeformerNet", "DeformerNetConfig"]

@@ -83,6 +83,10 @@ class TrainConfig:
     """DataLoader worker processes (geometry is precomputed, so 0 is usually fastest)"""
     precompute_geometry: bool = True
     """compute every cloud's FPS/kNN/density once before training (else: lazily, cached)"""
+    pairs_per_goal: int = 1
+    """batches made of runs of up to this many pairs that share a goal cloud (one trajectory's
+    checkpoints), each shared goal encoded once per chunk: fewer encoder passes per pair, at
+    the cost of less independent pairs in a batch (docs/speed.md); 1: pairs shuffled freely"""
     init: str | None = None
     """start from this checkpoint's weights (fine-tuning: a new optimizer and schedule); a run
     folder, its best/ or last/, or `shipped:box_5kpa`; the architecture comes from it"""
@@ -99,6 +103,11 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         _check_schedule(self)
+        ppg = self.pairs_per_goal
+        if isinstance(ppg, bool) or not isinstance(ppg, int) or not 1 <= ppg <= self.batch_size:
+            raise ValueError(
+                f"pairs_per_goal: must be a whole number from 1 to batch_size, got {ppg!r}"
+            )
         if self.init is not None and self.resume:
             raise ValueError("init and resume exclude each other: resume continues its own run")
 

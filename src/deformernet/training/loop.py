@@ -45,7 +45,7 @@ from deformernet.models.checkpoint import (
     save_checkpoint,
 )
 from deformernet.models.pointconv import CloudGeometry
-from deformernet.training.precompute import GeometryCache, collate_pairs
+from deformernet.training.precompute import GeometryCache, GoalGroupedSampler, collate_pairs
 
 
 @dataclass(frozen=True)
@@ -125,8 +125,8 @@ def read_csv_rows(path: Path, max_epoch: int) -> list[dict[str, str]]:
         return [r for r in csv.DictReader(f) if r.get("epoch") and int(r["epoch"]) <= max_epoch]
 
 
-def slice_geometry(geom: CloudGeometry, sl: slice) -> CloudGeometry:
-    """Rows `sl` of a batched CloudGeometry."""
+def slice_geometry(geom: CloudGeometry, sl: slice | Tensor) -> CloudGeometry:
+    """Rows `sl` (a slice or an index tensor) of a batched CloudGeometry."""
     return CloudGeometry(*(tuple(t[sl] for t in field) for field in geom))
 
 
@@ -469,8 +469,14 @@ def _run(task: TrainTask, ctx: Dist, command: str | None) -> Path:
         "pin_memory": ctx.device.type == "cuda",
         "persistent_workers": workers > 0,
     }
-    sampler = None
-    if task.distributed:
+    sampler: GoalGroupedSampler | DistributedSampler | None = None
+    pairs_per_goal = int(getattr(cfg, "pairs_per_goal", 1))
+    if pairs_per_goal > 1:
+        sampler = GoalGroupedSampler(
+            train_cache.goal_keys(), pairs_per_goal, per_rank, cfg.seed, ctx.rank, ctx.world
+        )
+        train_loader = DataLoader(train_cache, batch_size=per_rank, sampler=sampler, **loader_kw)
+    elif task.distributed:
         sampler = DistributedSampler(
             train_cache, num_replicas=ctx.world, rank=ctx.rank, shuffle=True, seed=cfg.seed
         )

@@ -33,9 +33,11 @@ from deformernet.training.loop import (
     optimizer_step,
     run_task,
     single_process,
+    slice_geometry,
     to_device,
     tune_malloc,
 )
+from deformernet.training.precompute import distinct_goals
 from deformernet.training.synthetic import SyntheticPairDataset
 
 CSV_FIELDS = (
@@ -167,6 +169,19 @@ class DisplacementTask(TrainTask):
 
     def prepare(self, train_set: Dataset, summary: dict[str, Any]) -> None:
         self.label_mean_mm = _train_label_mean(summary, train_set) * self.cfg.label_scale
+
+    def forward(self, model: torch.nn.Module, batch: dict[str, Any]) -> Tensor:
+        """The batch's displacements; a goal cloud shared by several pairs of the chunk (see
+        `GoalGroupedSampler`) is encoded once (`goal_rows`), which leaves the outputs and
+        gradients those of the full batch."""
+        key = batch.get("goal_key")
+        if key is None or torch.unique(key).numel() == key.numel():
+            return super().forward(model, batch)
+        first, rows = distinct_goals(key)
+        goal_geometry = slice_geometry(batch["goal_geometry"], first)
+        return model(
+            batch["cloud"], batch["goal"][first], batch["cloud_geometry"], goal_geometry, rows
+        )
 
     def loss(self, out: Tensor, batch: dict[str, Any], n: int) -> tuple[Tensor, dict[str, Tensor]]:
         target = batch["dx"] * self.cfg.label_scale
