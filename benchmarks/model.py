@@ -25,6 +25,9 @@
   seconds and the compiled figures (adds a few minutes on 2 cores; the inductor cache in
   /tmp makes a second run much faster). Without a C++ compiler it reports why and skips.
 * cpu_model / native_bf16: from /proc/cpuinfo (bf16 autocast only pays with native bf16).
+* --bf16: also bf16 autocast against fp32, alternated in this run: training samples/s and the
+  cached-goal step (`train_vs_fp32` = bf16 rate / fp32 rate, `forward_vs_fp32` = fp32 ms / bf16
+  ms), and the largest difference of the predicted displacement (`max_abs_diff_mm`).
 * onnx: the same cached-goal servo step with the encoder in ONNX Runtime (CPU EP, all graph
   optimisations; `models.onnx_runtime`), geometry and head as in eager. Eager and ONNX (1 and 2
   intra-op threads) alternate call by call at torch's 1 and current thread count, so every
@@ -178,6 +181,47 @@ def _geometry_ab(model, policy, cur, x, repeats: int) -> dict[str, dict[str, flo
     }
 
 
+def _bf16_ab(model, policy, batches, cfg, cur, goal, args) -> dict[str, object]:  # type: ignore[no-untyped-def]
+    """bf16 autocast against fp32, alternated: training samples/s (`--bf16` of `train`) and the
+    cached-goal step; `emulated` says whether the CPU lacks native bf16 (then it is slower)."""
+    model.train()
+    cfg16 = TrainConfig(data="synthetic:64", out="unused", bf16=True)  # type: ignore[arg-type]
+    rates: dict[bool, list[float]] = {True: [], False: []}
+    for _ in range(2):
+        for half in (True, False):
+            c = cfg16 if half else cfg
+            steps = max(1, args.train_steps // 2)
+            rates[half].append(_train_rate(model, batches, c, args.micro_batch, steps))
+    model.eval()
+    policy.set_goal(goal)
+
+    def step16() -> object:
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            return policy.predict(cur)
+
+    times: dict[bool, list[float]] = {True: [], False: []}
+    for _ in range(3):
+        step16(), policy.predict(cur)
+    for _ in range(args.repeats):
+        for half, fn in ((True, step16), (False, lambda: policy.predict(cur))):
+            t0 = time.perf_counter()
+            fn()
+            times[half].append(1e3 * (time.perf_counter() - t0))
+    diff = float(abs(torch.as_tensor(step16()) - torch.as_tensor(policy.predict(cur))).max())
+    t16, t32 = statistics.mean(rates[True]), statistics.mean(rates[False])
+    m16, m32 = statistics.median(times[True]), statistics.median(times[False])
+    return {
+        "emulated": not cpu_has_native_bf16(),
+        "train_samples_per_s": round(t16, 2),
+        "train_samples_per_s_fp32": round(t32, 2),
+        "train_vs_fp32": round(t16 / t32, 3),
+        "forward_b1_cached_goal_ms": round(m16, 2),
+        "forward_b1_cached_goal_ms_fp32": round(m32, 2),
+        "forward_vs_fp32": round(m32 / m16, 3),
+        "max_abs_diff_mm": round(1e3 * diff, 3),
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--threads", type=int, default=None)
@@ -186,6 +230,9 @@ def main() -> None:
     parser.add_argument("--micro-batch", type=int, default=8)
     parser.add_argument("--compile", action="store_true", help="also measure torch.compile")
     parser.add_argument("--no-onnx", action="store_true", help="skip the ONNX Runtime A/B")
+    parser.add_argument(
+        "--bf16", action="store_true", help="also bf16 autocast against fp32 (training, step)"
+    )
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -301,6 +348,9 @@ def main() -> None:
             compiled["fallback"] = comp.failure
             result["compile"] = compiled
             model.enable_compile(False)
+
+    if args.bf16:
+        result["bf16"] = _bf16_ab(model, policy, batches, cfg, cur, goal, args)
 
     result["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     result["threads"] = torch.get_num_threads()
