@@ -275,6 +275,11 @@ def run_generalization(
             note if len(types) == 1 else f"{t}: {note}" for t, note in mp_notes.items()
         ),
         "checkpoints": sources,
+        "regrasps": cfg.regrasps,
+        "regrasp_radius_mm": cfg.regrasp_radius_mm,
+        "regrasp_note": "after a miss, a method that ranks points (predictor, random) grasps its "
+        "next-best point at least regrasp_radius_mm from those tried, up to regrasps times; the "
+        "row's result is its last attempt (first_final_chamfer_paper: the first grasp's)",
         "seed": cfg.seed,
         "success_chamfer_paper": loop_tol,
         "loop_tolerance_chamfer_paper": loop_tol,
