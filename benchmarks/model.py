@@ -91,6 +91,18 @@ def _train_rate(model, batches, cfg, micro: int, steps: int) -> float:  # type: 
     return 32 * steps / (time.perf_counter() - t0)
 
 
+def _alternated_rates(model, variants, args) -> dict[str, float]:  # type: ignore[no-untyped-def]
+    """Mean training samples/s of each variant, the variants alternated twice so that all see
+    the same load. `variants`: name -> (batches, TrainConfig, set-up run before its steps)."""
+    rates: dict[str, list[float]] = {name: [] for name in variants}
+    steps = max(1, args.train_steps // 2)
+    for _ in range(2):
+        for name, (batches, cfg, setup) in variants.items():
+            setup()
+            rates[name].append(_train_rate(model, batches, cfg, args.micro_batch, steps))
+    return {name: statistics.mean(r) for name, r in rates.items()}
+
+
 def _median_ms(fn, repeats: int, warmup: int = 3) -> float:  # type: ignore[no-untyped-def]
     for _ in range(warmup):
         fn()
@@ -186,12 +198,9 @@ def _bf16_ab(model, policy, batches, cfg, cur, goal, args) -> dict[str, object]:
     cached-goal step; `emulated` says whether the CPU lacks native bf16 (then it is slower)."""
     model.train()
     cfg16 = TrainConfig(data="synthetic:64", out="unused", bf16=True)  # type: ignore[arg-type]
-    rates: dict[bool, list[float]] = {True: [], False: []}
-    for _ in range(2):
-        for half in (True, False):
-            c = cfg16 if half else cfg
-            steps = max(1, args.train_steps // 2)
-            rates[half].append(_train_rate(model, batches, c, args.micro_batch, steps))
+    rates = _alternated_rates(
+        model, {"bf16": (batches, cfg16, lambda: None), "fp32": (batches, cfg, lambda: None)}, args
+    )
     model.eval()
     policy.set_goal(goal)
 
@@ -208,7 +217,7 @@ def _bf16_ab(model, policy, batches, cfg, cur, goal, args) -> dict[str, object]:
             fn()
             times[half].append(1e3 * (time.perf_counter() - t0))
     diff = float(abs(torch.as_tensor(step16()) - torch.as_tensor(policy.predict(cur))).max())
-    t16, t32 = statistics.mean(rates[True]), statistics.mean(rates[False])
+    t16, t32 = rates["bf16"], rates["fp32"]
     m16, m32 = statistics.median(times[True]), statistics.median(times[False])
     return {
         "emulated": not cpu_has_native_bf16(),
@@ -284,12 +293,15 @@ def main() -> None:
     model.train()
     cfg = TrainConfig(data="synthetic:64", out="unused")  # type: ignore[arg-type]
     batches = [collate_pairs([cache[i] for i in range(a, a + 32)]) for a in (0, 32)]
-    rates: dict[bool, list[float]] = {True: [], False: []}
-    for _ in range(2):
-        for fold in (True, False):
-            PointConvSetAbstraction.fuse_norm = fold
-            steps = max(1, args.train_steps // 2)
-            rates[fold].append(_train_rate(model, batches, cfg, args.micro_batch, steps))
+
+    def fold(on: bool):  # type: ignore[no-untyped-def]
+        return lambda: setattr(PointConvSetAbstraction, "fuse_norm", on)
+
+    rates = _alternated_rates(
+        model,
+        {"current": (batches, cfg, fold(True)), "previous": (batches, cfg, fold(False))},
+        args,
+    )
     PointConvSetAbstraction.fuse_norm = True
     # Goal-grouped batches (`--pairs-per-goal 4`): every goal shared by 4 consecutive pairs, as
     # one trajectory's checkpoints share its final shape; the same batches with each shared goal
@@ -298,20 +310,17 @@ def main() -> None:
     scache = GeometryCache(shared, model.cfg.encoder)
     grouped = [collate_pairs([scache[i] for i in range(a, a + 32)]) for a in (0, 32)]
     ungrouped = [{k: v for k, v in b.items() if k != "goal_key"} for b in grouped]
-    share_rates: dict[bool, list[float]] = {True: [], False: []}
-    for _ in range(2):
-        for dedup in (True, False):
-            bs = grouped if dedup else ungrouped
-            steps = max(1, args.train_steps // 2)
-            share_rates[dedup].append(_train_rate(model, bs, cfg, args.micro_batch, steps))
-    once, every = statistics.mean(share_rates[True]), statistics.mean(share_rates[False])
+    share = _alternated_rates(
+        model, {"once": (grouped, cfg, lambda: None), "every": (ungrouped, cfg, lambda: None)}, args
+    )
+    once, every = share["once"], share["every"]
     result["train_pairs_per_goal_4"] = {
         "train_samples_per_s": round(once, 2),
         "each_goal_encoded_per_pair": round(every, 2),
         "vs_each_goal_encoded": round(once / every, 3),
     }
-    rate = statistics.mean(rates[True])
-    previous = {"train_samples_per_s": round(statistics.mean(rates[False]), 2)}
+    rate = rates["current"]
+    previous = {"train_samples_per_s": round(rates["previous"], 2)}
     result["train_samples_per_s"] = round(rate, 2)
     result["train_batch"] = 32
     result["train_micro_batch"] = args.micro_batch
