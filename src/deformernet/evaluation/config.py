@@ -99,6 +99,8 @@ class SelectMPConfig:
     predictor's next-best point at least --exclude-radius-mm from each (the re-grasp of
     `evaluate generalization --regrasps`). Only the predictor ranks points."""
     exclude_radius_mm: float = 25.0
+    """The next point lies at least this far from each --exclude point (as `evaluate
+    generalization --regrasp-radius-mm`)."""
     shape: str = "box"
     stiffness: int = 5
     top_m: int | None = None

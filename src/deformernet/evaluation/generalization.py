@@ -97,6 +97,8 @@ class GeneralizationConfig(ViewOptions):
     re-grasp; the others have one point. 0: one grasp per goal (the paper's protocol). Every
     row records its attempts and the first grasp's result."""
     regrasp_radius_mm: float = 25.0
+    """No re-grasp lands within this distance of a point tried before (2.5 times the width
+    of the predictor's training target, sigma 10 mm)."""
     tolerances: tuple[float, ...] = TOLERANCES
     """chamfer_paper tolerances the summary reports success at (from each final chamfer)."""
     servo: ServoConfig = field(default_factory=ServoConfig)
