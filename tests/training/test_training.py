@@ -315,8 +315,10 @@ def test_a_shared_goal_is_encoded_once_with_the_same_update() -> None:
     batch = _shared_goal_batch(2, 4)
     key = batch["goal_key"]
     assert key.dtype == torch.int64 and len(set(key.tolist())) == 2
-    first, rows = distinct_goals(torch.tensor([7, 7, -3, 7, 5, -3]))
-    assert first.tolist() == [0, 2, 4] and rows.tolist() == [0, 0, 1, 0, 2, 1]
+    keys = torch.tensor([7, 7, -3, 7, 5, -3])
+    first, rows = distinct_goals(keys)
+    assert sorted(first.tolist()) == [0, 2, 4]  # the first pair of each goal
+    assert torch.equal(keys[first][rows], keys)  # every pair finds its own goal
     cfg = _cfg(Path("unused"))
     results = {}
     for name, b in (

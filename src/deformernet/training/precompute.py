@@ -127,16 +127,13 @@ def collate_pairs(batch: Sequence[dict[str, Any]]) -> dict[str, Any]:
 
 
 def distinct_goals(goal_key: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(first, rows) for a chunk's goal keys [B]: `first` [U] the first pair of each distinct
-    goal (in order of appearance), `rows` [B] the position in `first` of pair i's goal."""
-    _, inverse = torch.unique(goal_key, return_inverse=True)
+    """(first, rows) for a chunk's goal keys [B]: `first` [U] one pair of each distinct goal
+    (its first), `rows` [B] the position in `first` of pair i's goal."""
+    unique, rows = torch.unique(goal_key, return_inverse=True)
     n = goal_key.shape[0]
-    first = torch.full((int(inverse.max()) + 1,), n, dtype=torch.long, device=goal_key.device)
-    first = first.scatter_reduce(0, inverse, torch.arange(n, device=goal_key.device), "amin")
-    order = torch.argsort(first)  # keep the goals in batch order
-    rank = torch.empty_like(order)
-    rank[order] = torch.arange(len(order), device=goal_key.device)
-    return first[order], rank[inverse]
+    first = torch.full((len(unique),), n, dtype=torch.long, device=goal_key.device)
+    first = first.scatter_reduce(0, rows, torch.arange(n, device=goal_key.device), "amin")
+    return first, rows
 
 
 class GoalGroupedSampler(Sampler[int]):

@@ -175,9 +175,11 @@ class DisplacementTask(TrainTask):
         `GoalGroupedSampler`) is encoded once (`goal_rows`), which leaves the outputs and
         gradients those of the full batch."""
         key = batch.get("goal_key")
-        if key is None or torch.unique(key).numel() == key.numel():
+        if key is None:
             return super().forward(model, batch)
         first, rows = distinct_goals(key)
+        if len(first) == len(key):  # no goal shared in this chunk
+            return super().forward(model, batch)
         goal_geometry = slice_geometry(batch["goal_geometry"], first)
         return model(
             batch["cloud"], batch["goal"][first], batch["cloud_geometry"], goal_geometry, rows
