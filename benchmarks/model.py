@@ -1,6 +1,6 @@
 """DeformerNet speed on this machine; prints ONE JSON object.
 
-    OMP_WAIT_POLICY=PASSIVE python benchmarks/model.py [--threads N] [--train-steps 4]
+    python benchmarks/model.py [--threads N] [--train-steps 4] [--no-wait-policy]
 
 * forward_b1_ms: one (current, goal) pair as the policy runs it: both clouds' geometry (FPS,
   kNN, densities) computed on the fly, both encoded, head. Median over repeats.
@@ -24,6 +24,16 @@
 * --compile: also torch.compile (inductor) the encoder layers; reports the one-off compile
   seconds and the compiled figures (adds a few minutes on 2 cores; the inductor cache in
   /tmp makes a second run much faster). Without a C++ compiler it reports why and skips.
+* fused_layers: the cached-goal step with the sampled layers' fused inference kernel
+  (`models.fused`, the default with numba) against their tensor path
+  (`PointConvSetAbstraction.fused_inference = False`), alternated in blocks of 10 calls;
+  `speedup` = tensor ms / fused ms.
+* omp_wait_policy: OMP_WAIT_POLICY as this process started (torch reads it once, at import).
+  wait_policy: the cached-goal step and the training rate measured in child processes (this
+  script with --quick), alternately with OMP_WAIT_POLICY unset (libgomp's default: worker
+  threads spin briefly between parallel regions, what `deformernet` commands get unless the
+  environment says otherwise) and PASSIVE (what `make test` and data generation set), twice
+  each; medians, and default_vs_passive ratios. --no-wait-policy skips it.
 * cpu_model / native_bf16: from /proc/cpuinfo (bf16 autocast only pays with native bf16).
 * --bf16: also bf16 autocast against fp32, alternated in this run: training samples/s and the
   cached-goal step (`train_vs_fp32` = bf16 rate / fp32 rate, `forward_vs_fp32` = fp32 ms / bf16
@@ -39,35 +49,36 @@
 
 from __future__ import annotations
 
+import argparse
+import json
 import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch starts OpenMP
+import torch
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-import platform  # noqa: E402
-import resource  # noqa: E402
-import statistics  # noqa: E402
-import time  # noqa: E402
-
-import torch  # noqa: E402
-
-from deformernet.models import pointconv  # noqa: E402
-from deformernet.models.deformernet import DeformerNet  # noqa: E402
-from deformernet.models.onnx_runtime import (  # noqa: E402
+from deformernet.models import pointconv
+from deformernet.models.deformernet import DeformerNet
+from deformernet.models.onnx_runtime import (
     OnnxDeformerNetPolicy,
     onnxruntime_unavailable_reason,
 )
-from deformernet.models.pointconv import PointConvSetAbstraction  # noqa: E402
-from deformernet.models.policy import DeformerNetPolicy  # noqa: E402
-from deformernet.training.config import TrainConfig  # noqa: E402
-from deformernet.training.precompute import GeometryCache, collate_pairs  # noqa: E402
-from deformernet.training.synthetic import SyntheticPairDataset  # noqa: E402
-from deformernet.training.train import (  # noqa: E402
+from deformernet.models.pointconv import PointConvSetAbstraction
+from deformernet.models.policy import DeformerNetPolicy
+from deformernet.training.config import TrainConfig
+from deformernet.training.precompute import GeometryCache, collate_pairs
+from deformernet.training.synthetic import SyntheticPairDataset
+from deformernet.training.train import (
     cpu_has_native_bf16,
     train_step,
     tune_malloc,
 )
+
+WAIT_POLICY = os.environ.get("OMP_WAIT_POLICY") or "unset (libgomp default)"
 
 
 def _cpu_model() -> str:
@@ -193,6 +204,73 @@ def _geometry_ab(model, policy, cur, x, repeats: int) -> dict[str, dict[str, flo
     }
 
 
+def _fused_ab(policy, cur, repeats: int) -> dict[str, float]:  # type: ignore[no-untyped-def]
+    """Cached-goal step with the fused inference kernel and with the tensor path, in blocks."""
+    times: dict[bool, list[float]] = {True: [], False: []}
+    for _ in range(max(2, repeats // 10)):
+        for fused in (True, False):
+            PointConvSetAbstraction.fused_inference = fused
+            policy.predict(cur)
+            for _ in range(10):
+                t0 = time.perf_counter()
+                policy.predict(cur)
+                times[fused].append(1e3 * (time.perf_counter() - t0))
+    PointConvSetAbstraction.fused_inference = True
+    on, off = statistics.median(times[True]), statistics.median(times[False])
+    return {
+        "forward_b1_cached_goal_ms": round(on, 2),
+        "tensor_path_ms": round(off, 2),
+        "speedup": round(off / on, 3),
+    }
+
+
+def _wait_policy_ab(args) -> dict[str, object]:  # type: ignore[no-untyped-def]
+    """The --quick figures in child processes, OMP_WAIT_POLICY unset and PASSIVE alternated."""
+    runs: dict[str, list[dict[str, float]]] = {"default": [], "PASSIVE": []}
+    cmd = [sys.executable, __file__, "--quick", "--repeats", str(args.repeats)]
+    if args.threads:
+        cmd += ["--threads", str(args.threads)]
+    for _ in range(2):
+        for name in runs:
+            env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+            if name == "PASSIVE":
+                env["OMP_WAIT_POLICY"] = "PASSIVE"
+            out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
+            runs[name].append(json.loads(out.stdout))
+    med = {
+        name: {k: round(statistics.median(r[k] for r in rs), 2) for k in rs[0]}
+        for name, rs in runs.items()
+    }
+    d, p = med["default"], med["PASSIVE"]
+    return {
+        **med,
+        "default_vs_passive": {
+            "forward_b1_cached_goal_speedup": round(
+                p["forward_b1_cached_goal_ms"] / d["forward_b1_cached_goal_ms"], 3
+            ),
+            "train_samples_per_s": round(d["train_samples_per_s"] / p["train_samples_per_s"], 3),
+        },
+    }
+
+
+def _quick(args) -> dict[str, float]:  # type: ignore[no-untyped-def]
+    """The two bar figures alone (the wait-policy children): cached-goal step, training rate."""
+    torch.manual_seed(0)
+    model = DeformerNet().eval()
+    policy = DeformerNetPolicy(model)
+    data = SyntheticPairDataset(64, seed=0)
+    policy.set_goal(data[0]["goal"].numpy())
+    cur = data[0]["cloud"].numpy()
+    step = _median_ms(lambda: policy.predict(cur), args.repeats)
+    tune_malloc()
+    model.train()
+    cache = GeometryCache(data, model.cfg.encoder)
+    batches = [collate_pairs([cache[i] for i in range(a, a + 32)]) for a in (0, 32)]
+    cfg = TrainConfig(data="synthetic:64", out="unused")  # type: ignore[arg-type]
+    rate = _train_rate(model, batches, cfg, args.micro_batch, args.train_steps)
+    return {"forward_b1_cached_goal_ms": step, "train_samples_per_s": rate}
+
+
 def _bf16_ab(model, policy, batches, cfg, cur, goal, args) -> dict[str, object]:  # type: ignore[no-untyped-def]
     """bf16 autocast against fp32, alternated: training samples/s (`--bf16` of `train`) and the
     cached-goal step; `emulated` says whether the CPU lacks native bf16 (then it is slower)."""
@@ -242,9 +320,16 @@ def main() -> None:
     parser.add_argument(
         "--bf16", action="store_true", help="also bf16 autocast against fp32 (training, step)"
     )
+    parser.add_argument(
+        "--no-wait-policy", action="store_true", help="skip the OMP_WAIT_POLICY A/B (children)"
+    )
+    parser.add_argument("--quick", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.quick:
+        print(json.dumps(_quick(args)))
+        return
     torch.manual_seed(0)
     model = DeformerNet().eval()
     policy = DeformerNetPolicy(model)
@@ -262,6 +347,7 @@ def main() -> None:
     x = data[0]["cloud"][None]
     result["geometry_b1_ms"] = round(_median_ms(lambda: model.compute_geometry(x), args.repeats), 2)
     ab = _geometry_ab(model, policy, cur, x, args.repeats)
+    result["fused_layers"] = _fused_ab(policy, cur, args.repeats)
     threads = torch.get_num_threads()
     if threads > 1:
         torch.set_num_threads(1)
@@ -361,8 +447,12 @@ def main() -> None:
     if args.bf16:
         result["bf16"] = _bf16_ab(model, policy, batches, cfg, cur, goal, args)
 
+    if not args.no_wait_policy:
+        result["wait_policy"] = _wait_policy_ab(args)
+
     result["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
     result["threads"] = torch.get_num_threads()
+    result["omp_wait_policy"] = WAIT_POLICY
     result["params"] = model.num_parameters
     result["cpu_count"] = os.cpu_count()
     result["loadavg_1min_before"] = round(load_before, 2)

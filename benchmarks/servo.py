@@ -3,8 +3,11 @@
 Prints one JSON object: {"step_ms": {"capture" (render, segment, unproject), "fps", "network",
 "controller", "physics"}, "episode_s", ..., "previous": {...}, "vs_previous": {...}}. The same
 seeded episode runs twice in this process: with the previous paths (generic DH kinematics, two
-renders per observation, a fixed 0.5 s hold) and with the current defaults plus
-`hold_until_still`, so the ratios are measured under the same load.
+renders per observation, a fixed 0.5 s hold, the encoder's tensor path instead of its fused
+inference kernel) and with the current defaults plus `hold_until_still`, so the ratios are
+measured under the same load. OpenMP's wait policy is the environment's (reported as
+`omp_wait_policy`): unset, as `deformernet` commands run, libgomp's threads spin briefly
+between operations, which the batch-1 network needs (benchmarks/model.py measures both).
 Goal on a 2-core CPU: <= 30 ms per step for everything but physics, controller <= 5 ms.
 
     python benchmarks/servo.py [--steps 6] [--compile]
@@ -17,18 +20,17 @@ import json
 import os
 import time
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+import torch
 
-import torch  # noqa: E402
-
-from deformernet.control.servo import ServoConfig, ShapeServo  # noqa: E402
-from deformernet.evaluation.episodes import goal_episodes  # noqa: E402
-from deformernet.geometry import resample_cloud  # noqa: E402
-from deformernet.models.policy import load_policy  # noqa: E402
-from deformernet.models.zoo import resolve_checkpoint  # noqa: E402
-from deformernet.robots.sim import SimCamera, SimRobot  # noqa: E402
-from deformernet.sim.robot import PSMConfig  # noqa: E402
-from deformernet.sim.world import SimWorld, WorldConfig  # noqa: E402
+from deformernet.control.servo import ServoConfig, ShapeServo
+from deformernet.evaluation.episodes import goal_episodes
+from deformernet.geometry import resample_cloud
+from deformernet.models.pointconv import PointConvSetAbstraction
+from deformernet.models.policy import load_policy
+from deformernet.models.zoo import resolve_checkpoint
+from deformernet.robots.sim import SimCamera, SimRobot
+from deformernet.sim.robot import PSMConfig
+from deformernet.sim.world import SimWorld, WorldConfig
 
 
 def timed(fn, n: int = 20) -> float:  # type: ignore[no-untyped-def]
@@ -44,6 +46,7 @@ def timed(fn, n: int = 20) -> float:  # type: ignore[no-untyped-def]
 
 def measure(previous: bool, steps: int, policy, seed: int) -> dict:  # type: ignore[no-untyped-def]
     cfg = WorldConfig(robot=PSMConfig(legacy_kinematics=previous), hold_until_still=not previous)
+    PointConvSetAbstraction.fused_inference = not previous
     world = SimWorld(cfg)
     ep = next(goal_episodes(world, "box", 5, True, 1, 1, seed=seed))
     policy.set_goal(ep.goal_cloud)
@@ -84,6 +87,7 @@ def measure(previous: bool, steps: int, policy, seed: int) -> dict:  # type: ign
             "legacy_kinematics": previous,
             "hold_until_still": cfg.hold_until_still,
             "single_pass_render": single,
+            "fused_inference": not previous,
         },
     }
 
@@ -121,6 +125,7 @@ def main() -> None:
                 "compile_s": round(compiled.compile_seconds, 1) if compiled else None,
                 "compile_fallback": compile_note,
                 "threads": torch.get_num_threads(),
+                "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY") or "unset (libgomp default)",
                 "load_average_before": [round(x, 2) for x in load],
                 "note": "controller and physics are per servo step (each executes one action: "
                 "up to 1.5 s of motion plus a hold of at most 0.5 s at 5 ms steps); the "

@@ -17,7 +17,7 @@ def test_pairwise_matches_the_formula_with_and_without_numba(dtype, monkeypatch)
     assert np.array_equal(got, got.T) and not np.diag(got).any()
     ref = ((p[None] - p[:, None]).astype(np.float64) ** 2).sum(-1)
     np.testing.assert_allclose(got, ref, rtol=1e-6 if dtype == np.float32 else 1e-14, atol=1e-12)
-    monkeypatch.setattr(neighbors._numba_pairwise, "kernel", None)  # the numpy fallback
+    monkeypatch.setattr(neighbors, "_numba_pairwise", lambda: None)  # the numpy fallback
     assert np.array_equal(pairwise_sq_distances(p), got)
 
 

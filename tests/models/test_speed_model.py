@@ -98,16 +98,23 @@ def test_shipped_checkpoints_load_and_predict_the_same(name):
     model = load_policy(path).model
     ds = SyntheticPairDataset(2, seed=5)
     cur, goal = ds[0]["cloud"][None], ds[1]["goal"][None]
-    with torch.no_grad():  # inference: the unchanged separate-pass path
+    with torch.no_grad():  # inference: the fused kernel where numba is installed
         infer = model(cur, goal)
+        PointConvSetAbstraction.fused_inference = False
+        try:
+            infer_tensor = model(cur, goal)  # the separate tensor passes
+        finally:
+            PointConvSetAbstraction.fused_inference = True
     PointConvSetAbstraction.fuse_norm = False
     try:
         ref = model(cur, goal).detach()
     finally:
         PointConvSetAbstraction.fuse_norm = True
     got = model(cur, goal).detach()  # gradients on: the folded training path
-    assert torch.equal(infer, ref)
-    assert (got - ref).abs().max() <= 1e-4 * max(ref.abs().max().item(), 1e-3)
+    assert torch.equal(infer_tensor, ref)
+    tol = 1e-4 * max(ref.abs().max().item(), 1e-3)
+    assert (got - ref).abs().max() <= tol
+    assert (infer - ref).abs().max() <= tol
 
 
 def test_compile_falls_back_cleanly_without_a_compiler(monkeypatch):

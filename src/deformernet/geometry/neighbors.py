@@ -17,32 +17,26 @@ from __future__ import annotations
 
 import numpy as np
 
+from deformernet.geometry.jit import numba_kernel
+
 # scipy loads on first use, as in `sampling`: every command's --help imports the models.
 
 
-def _numba_pairwise():  # type: ignore[no-untyped-def]
-    """The compiled kernel, or None without numba (compiled on first use, cached on disk)."""
-    if "kernel" in _numba_pairwise.__dict__:
-        return _numba_pairwise.kernel  # type: ignore[attr-defined]
-    try:
-        import numba
-    except ImportError:
-        kernel = None
-    else:
+@numba_kernel
+def _numba_pairwise(numba):  # type: ignore[no-untyped-def]
+    """The compiled kernel (None without numba)."""
 
-        @numba.njit(nogil=True, boundscheck=False, cache=True)
-        def rows(x, y, z, out):  # type: ignore[no-untyped-def]
-            n = x.shape[0]
-            for i in range(n):
-                xi, yi, zi = x[i], y[i], z[i]
-                for j in range(n):
-                    dx, dy, dz = x[j] - xi, y[j] - yi, z[j] - zi
-                    out[i, j] = (dx * dx + dy * dy) + dz * dz
-            return out
+    @numba.njit(nogil=True, boundscheck=False, cache=True)
+    def rows(x, y, z, out):  # type: ignore[no-untyped-def]
+        n = x.shape[0]
+        for i in range(n):
+            xi, yi, zi = x[i], y[i], z[i]
+            for j in range(n):
+                dx, dy, dz = x[j] - xi, y[j] - yi, z[j] - zi
+                out[i, j] = (dx * dx + dy * dy) + dz * dz
+        return out
 
-        kernel = rows
-    _numba_pairwise.kernel = kernel  # type: ignore[attr-defined]
-    return kernel
+    return rows
 
 
 def pairwise_sq_distances(points: np.ndarray) -> np.ndarray:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from deformernet.geometry.jit import numba_kernel
 from deformernet.geometry.validation import check_cloud
 
 # open3d (with its web-viewer dependencies) and scipy take ~1.5 s to import: they load on first
@@ -17,6 +18,57 @@ def _pad(idx: np.ndarray, n: int) -> np.ndarray:
     if len(idx) >= n:
         return idx
     return np.concatenate([idx, idx[np.arange(n - len(idx)) % len(idx)]])
+
+
+@numba_kernel
+def _fps_kernel(numba):  # type: ignore[no-untyped-def]
+    """The blocked exact FPS kernel of `farthest_point_sample` (None without numba)."""
+
+    @numba.njit(nogil=True, boundscheck=False, cache=True)
+    def blocked_fps(x, y, z, orig, inv, n, start, block):  # type: ignore[no-untyped-def]
+        m = x.shape[0]
+        nb = (m + block - 1) // block
+        box = np.empty((nb, 6))
+        for b in range(nb):
+            a, e = b * block, min(b * block + block, m)
+            box[b, 0], box[b, 1], box[b, 2] = x[a:e].min(), y[a:e].min(), z[a:e].min()
+            box[b, 3], box[b, 4], box[b, 5] = x[a:e].max(), y[a:e].max(), z[a:e].max()
+        dist = np.full(m, np.inf)
+        bmax = np.full(nb, np.inf)  # largest distance in each block ...
+        barg = orig[::block].copy()  # ... at the lowest original index
+        sel = np.empty(n, np.int64)
+        far = start
+        for i in range(n):
+            sel[i] = orig[far]
+            sx, sy, sz = x[far], y[far], z[far]
+            for b in range(nb):
+                ex = max(box[b, 0] - sx, 0.0, sx - box[b, 3])
+                ey = max(box[b, 1] - sy, 0.0, sy - box[b, 4])
+                ez = max(box[b, 2] - sz, 0.0, sz - box[b, 5])
+                # Lower bound on the block's distances to the sample, with a margin far
+                # above float64 rounding: no minimum can change in a skipped block.
+                if ((ex * ex + ey * ey) + ez * ez) * (1.0 - 1e-9) >= bmax[b]:
+                    continue
+                a, e = b * block, min(b * block + block, m)
+                best, arg = -1.0, orig[a]
+                for j in range(a, e):
+                    dx, dy, dz = x[j] - sx, y[j] - sy, z[j] - sz
+                    d = (dx * dx + dy * dy) + dz * dz  # open3d's (Eigen's) order
+                    if d < dist[j]:
+                        dist[j] = d
+                    if dist[j] > best or (dist[j] == best and orig[j] < arg):
+                        best, arg = dist[j], orig[j]
+                bmax[b], barg[b] = best, arg
+            best, arg = 0.0, -1  # open3d: the first index with the largest distance
+            for b in range(nb):  # (none above 0: it keeps the previous one)
+                v = bmax[b]
+                if v > best or (v == best and arg >= 0 and barg[b] < arg):
+                    best, arg = v, barg[b]
+            if arg >= 0:
+                far = inv[arg]
+        return sel
+
+    return blocked_fps
 
 
 def farthest_point_sample(cloud: np.ndarray, n: int, start_index: int = 0) -> np.ndarray:
@@ -41,61 +93,8 @@ def farthest_point_sample(cloud: np.ndarray, n: int, start_index: int = 0) -> np
     # the block's largest distance: no distance there can decrease. Checked equal to open3d
     # (tests/sim/test_speed_sim.py); 2-7x faster on the camera's 1-9k point clouds. The kernel
     # compiles on first use (cached on disk by numba when the package folder is writable).
-    kernel = farthest_point_sample.__dict__.get("_kernel")
-    if kernel is None:
-        try:
-            import numba
-        except ImportError:
-            kernel = False
-        else:
-
-            @numba.njit(nogil=True, boundscheck=False, cache=True)
-            def blocked_fps(x, y, z, orig, inv, n, start, block):  # type: ignore[no-untyped-def]
-                m = x.shape[0]
-                nb = (m + block - 1) // block
-                box = np.empty((nb, 6))
-                for b in range(nb):
-                    a, e = b * block, min(b * block + block, m)
-                    box[b, 0], box[b, 1], box[b, 2] = x[a:e].min(), y[a:e].min(), z[a:e].min()
-                    box[b, 3], box[b, 4], box[b, 5] = x[a:e].max(), y[a:e].max(), z[a:e].max()
-                dist = np.full(m, np.inf)
-                bmax = np.full(nb, np.inf)  # largest distance in each block ...
-                barg = orig[::block].copy()  # ... at the lowest original index
-                sel = np.empty(n, np.int64)
-                far = start
-                for i in range(n):
-                    sel[i] = orig[far]
-                    sx, sy, sz = x[far], y[far], z[far]
-                    for b in range(nb):
-                        ex = max(box[b, 0] - sx, 0.0, sx - box[b, 3])
-                        ey = max(box[b, 1] - sy, 0.0, sy - box[b, 4])
-                        ez = max(box[b, 2] - sz, 0.0, sz - box[b, 5])
-                        # Lower bound on the block's distances to the sample, with a margin far
-                        # above float64 rounding: no minimum can change in a skipped block.
-                        if ((ex * ex + ey * ey) + ez * ez) * (1.0 - 1e-9) >= bmax[b]:
-                            continue
-                        a, e = b * block, min(b * block + block, m)
-                        best, arg = -1.0, orig[a]
-                        for j in range(a, e):
-                            dx, dy, dz = x[j] - sx, y[j] - sy, z[j] - sz
-                            d = (dx * dx + dy * dy) + dz * dz  # open3d's (Eigen's) order
-                            if d < dist[j]:
-                                dist[j] = d
-                            if dist[j] > best or (dist[j] == best and orig[j] < arg):
-                                best, arg = dist[j], orig[j]
-                        bmax[b], barg[b] = best, arg
-                    best, arg = 0.0, -1  # open3d: the first index with the largest distance
-                    for b in range(nb):  # (none above 0: it keeps the previous one)
-                        v = bmax[b]
-                        if v > best or (v == best and arg >= 0 and barg[b] < arg):
-                            best, arg = v, barg[b]
-                    if arg >= 0:
-                        far = inv[arg]
-                return sel
-
-            kernel = blocked_fps
-        farthest_point_sample._kernel = kernel  # type: ignore[attr-defined]
-    if kernel is not False:
+    kernel = _fps_kernel()
+    if kernel is not None:
         if not 0 <= start_index < m:
             raise ValueError(f"start_index: must be in [0, {m}), got {start_index}")
         lo = pts.min(axis=0)
@@ -130,7 +129,7 @@ def resample_cloud(cloud: np.ndarray, n: int = 1024, start_index: int = 0) -> np
     (this runs on every observation).
     """
     pts = check_cloud(cloud, "cloud")
-    if n <= 0 or pts.shape[0] <= n or farthest_point_sample.__dict__.get("_kernel") is not False:
+    if n <= 0 or pts.shape[0] <= n or _fps_kernel() is not None:
         # With numba the indices are open3d's own (no lookup to skip); without, only the call
         # that finds numba missing takes this path.
         return pts[farthest_point_sample(pts, n, start_index)].astype(np.float32)
