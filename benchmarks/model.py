@@ -228,6 +228,7 @@ def _wait_policy_ab(args) -> dict[str, object]:  # type: ignore[no-untyped-def]
     """The --quick figures in child processes, OMP_WAIT_POLICY unset and PASSIVE alternated."""
     runs: dict[str, list[dict[str, float]]] = {"default": [], "PASSIVE": []}
     cmd = [sys.executable, __file__, "--quick", "--repeats", str(args.repeats)]
+    cmd += ["--train-steps", str(args.train_steps), "--micro-batch", str(args.micro_batch)]
     if args.threads:
         cmd += ["--threads", str(args.threads)]
     for _ in range(2):

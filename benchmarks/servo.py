@@ -44,9 +44,24 @@ def timed(fn, n: int = 20) -> float:  # type: ignore[no-untyped-def]
     return sorted(times)[n // 2] * 1000
 
 
+def _network_ms(policy, cloud) -> dict[bool, float]:  # type: ignore[no-untyped-def]
+    """Median ms of the network step with the fused inference kernel (True) and the tensor path
+    (False), alternated in blocks of 10 calls, so that both see the same load."""
+    times: dict[bool, list[float]] = {True: [], False: []}
+    for _ in range(5):
+        for fused in (True, False):
+            PointConvSetAbstraction.fused_inference = fused
+            policy.predict(cloud)
+            for _ in range(10):
+                t = time.perf_counter()
+                policy.predict(cloud)
+                times[fused].append(time.perf_counter() - t)
+    PointConvSetAbstraction.fused_inference = True
+    return {k: 1000 * sorted(v)[len(v) // 2] for k, v in times.items()}
+
+
 def measure(previous: bool, steps: int, policy, seed: int) -> dict:  # type: ignore[no-untyped-def]
     cfg = WorldConfig(robot=PSMConfig(legacy_kinematics=previous), hold_until_still=not previous)
-    PointConvSetAbstraction.fused_inference = not previous
     world = SimWorld(cfg)
     ep = next(goal_episodes(world, "box", 5, True, 1, 1, seed=seed))
     policy.set_goal(ep.goal_cloud)
@@ -57,16 +72,18 @@ def measure(previous: bool, steps: int, policy, seed: int) -> dict:  # type: ign
     raw = world.camera.capture(d).cloud
     fps = timed(lambda: resample_cloud(raw, 1024))
     cloud = resample_cloud(raw, 1024)
-    network = timed(lambda: policy.predict(cloud))
+    network = _network_ms(policy, cloud)[not previous]
 
     world.set_state(ep.start_state)
     world.timing = {"controller_s": 0.0, "physics_s": 0.0}
     # Every step runs (no early stop), so both paths execute the same number of actions.
     scfg = ServoConfig(max_steps=steps, success_chamfer_paper=0.0, min_action=0.0, patience=steps)
     servo = ShapeServo(policy, SimRobot(world), SimCamera(world), scfg)
+    PointConvSetAbstraction.fused_inference = not previous
     t = time.perf_counter()
     rec = servo.run(ep.goal_cloud)
     episode_s = time.perf_counter() - t
+    PointConvSetAbstraction.fused_inference = True
     n = max(rec.steps, 1)
     step_ms = {
         "capture": round(capture, 2),

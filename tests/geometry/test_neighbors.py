@@ -32,6 +32,23 @@ def test_knn_is_exact_and_sorted_by_index() -> None:
     assert np.array_equal(knn_indices(p, q, 500), np.tile(np.arange(500), (40, 1)))
 
 
+@pytest.mark.skipif(neighbors._pykdtree() is None, reason="needs pykdtree (the fast extra)")
+def test_pykdtree_and_scipy_give_the_same_neighbours(monkeypatch) -> None:
+    rng = np.random.default_rng(2)
+    for n, q, k, scale in ((1024, 512, 32, (0.2, 0.1, 0.05)), (512, 128, 64, (0.1, 0.1, 0.1))):
+        p = rng.uniform(0, 1, (n, 3)) * scale
+        queries = p[np.sort(rng.choice(n, q, replace=False))]
+        fast = knn_indices(p, queries, k)
+        with monkeypatch.context() as m:
+            m.setattr(neighbors, "_pykdtree", lambda: None)  # scipy's cKDTree
+            assert np.array_equal(knn_indices(p, queries, k), fast)
+    # duplicate points: either copy may be kept, the coordinates are the same
+    p = np.repeat(rng.normal(size=(100, 3)), 2, axis=0)
+    fast = knn_indices(p, p[:10], 6)
+    monkeypatch.setattr(neighbors, "_pykdtree", lambda: None)
+    assert np.array_equal(np.sort(p[fast], axis=1), np.sort(p[knn_indices(p, p[:10], 6)], axis=1))
+
+
 def test_bad_input_is_refused() -> None:
     with pytest.raises(ValueError, match="points"):
         pairwise_sq_distances(np.zeros((4, 2)))

@@ -9,8 +9,10 @@ the CPU the general-purpose tensor kernels were most of the cost of a servo step
 * `pairwise_sq_distances` computes `(dx^2 + dy^2) + dz^2` row by row in the input's dtype; with
   numba (the optional `fast` extra) one compiled loop that the compiler vectorises (~20x faster
   than the exact `cdist` here), else numpy broadcasting (the same formula and result);
-* `knn_indices` asks scipy's `cKDTree` (exact, float64) for the k nearest points and returns
-  them in ascending index order, so a neighbourhood's order does not depend on distances.
+* `knn_indices` asks a KD-tree (exact, float64: pykdtree with the `fast` extra, its queries
+  on OpenMP threads: 1.6x faster here than scipy's `cKDTree` on 2 cores, the fallback) for
+  the k nearest points and returns them in ascending index order, so a neighbourhood's order
+  does not depend on distances.
 """
 
 from __future__ import annotations
@@ -58,22 +60,37 @@ def pairwise_sq_distances(points: np.ndarray) -> np.ndarray:
     return (dx * dx + dy * dy) + dz * dz
 
 
+def _pykdtree():  # type: ignore[no-untyped-def]
+    """pykdtree's KDTree class, or None (it is in the optional `fast` extra)."""
+    try:
+        from pykdtree.kdtree import KDTree
+    except ImportError:
+        return None
+    return KDTree
+
+
 def knn_indices(points: np.ndarray, queries: np.ndarray, k: int) -> np.ndarray:
     """(Q, k) indices of the k points of `points` (N, 3) nearest each query, ascending index.
 
-    Exact (float64 KD-tree). Which of several exactly equal distances is kept is decided by the
-    tree, deterministically for the same input; equal distances only arise from duplicate
-    points, whose coordinates (and so every feature built from them) are identical.
+    Exact (float64 KD-tree): pykdtree where it is installed (the `fast` extra; its queries run
+    on OpenMP threads, `OMP_NUM_THREADS`), else scipy's cKDTree; both return the same sets.
+    Which of several exactly equal distances is kept is decided by the tree, deterministically
+    for the same input; equal distances almost only arise from duplicate points, whose
+    coordinates (and so every feature built from them) are identical.
     """
-    from scipy.spatial import cKDTree
-
-    pts = np.asarray(points, dtype=np.float64)
-    q = np.asarray(queries, dtype=np.float64)
+    pts = np.ascontiguousarray(points, dtype=np.float64)
+    q = np.ascontiguousarray(queries, dtype=np.float64)
     if not 1 <= k <= len(pts):
         raise ValueError(f"k: must be in 1..{len(pts)} (the points), got {k}")
     if k == len(pts):
         return np.broadcast_to(np.arange(k), (len(q), k)).copy()
-    idx = cKDTree(pts).query(q, k=k)[1].reshape(len(q), k)
+    tree = _pykdtree()
+    if tree is not None:
+        idx = tree(pts).query(q, k=k)[1].astype(np.int64).reshape(len(q), k)
+    else:
+        from scipy.spatial import cKDTree
+
+        idx = cKDTree(pts).query(q, k=k)[1].reshape(len(q), k)
     idx.sort(axis=1)
     return idx.astype(np.int64, copy=False)
 
