@@ -61,6 +61,7 @@ import time
 
 import torch
 
+from _fused_ab import fused_and_tensor_ms
 from deformernet.models import pointconv
 from deformernet.models.deformernet import DeformerNet
 from deformernet.models.onnx_runtime import (
@@ -206,21 +207,11 @@ def _geometry_ab(model, policy, cur, x, repeats: int) -> dict[str, dict[str, flo
 
 def _fused_ab(policy, cur, repeats: int) -> dict[str, float]:  # type: ignore[no-untyped-def]
     """Cached-goal step with the fused inference kernel and with the tensor path, in blocks."""
-    times: dict[bool, list[float]] = {True: [], False: []}
-    for _ in range(max(2, repeats // 10)):
-        for fused in (True, False):
-            PointConvSetAbstraction.fused_inference = fused
-            policy.predict(cur)
-            for _ in range(10):
-                t0 = time.perf_counter()
-                policy.predict(cur)
-                times[fused].append(1e3 * (time.perf_counter() - t0))
-    PointConvSetAbstraction.fused_inference = True
-    on, off = statistics.median(times[True]), statistics.median(times[False])
+    ms = fused_and_tensor_ms(policy, cur, blocks=max(2, repeats // 10))
     return {
-        "forward_b1_cached_goal_ms": round(on, 2),
-        "tensor_path_ms": round(off, 2),
-        "speedup": round(off / on, 3),
+        "forward_b1_cached_goal_ms": round(ms[True], 2),
+        "tensor_path_ms": round(ms[False], 2),
+        "speedup": round(ms[False] / ms[True], 3),
     }
 
 

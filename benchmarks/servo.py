@@ -22,6 +22,7 @@ import time
 
 import torch
 
+from _fused_ab import fused_and_tensor_ms
 from deformernet.control.servo import ServoConfig, ShapeServo
 from deformernet.evaluation.episodes import goal_episodes
 from deformernet.geometry import resample_cloud
@@ -44,22 +45,6 @@ def timed(fn, n: int = 20) -> float:  # type: ignore[no-untyped-def]
     return sorted(times)[n // 2] * 1000
 
 
-def _network_ms(policy, cloud) -> dict[bool, float]:  # type: ignore[no-untyped-def]
-    """Median ms of the network step with the fused inference kernel (True) and the tensor path
-    (False), alternated in blocks of 10 calls, so that both see the same load."""
-    times: dict[bool, list[float]] = {True: [], False: []}
-    for _ in range(5):
-        for fused in (True, False):
-            PointConvSetAbstraction.fused_inference = fused
-            policy.predict(cloud)
-            for _ in range(10):
-                t = time.perf_counter()
-                policy.predict(cloud)
-                times[fused].append(time.perf_counter() - t)
-    PointConvSetAbstraction.fused_inference = True
-    return {k: 1000 * sorted(v)[len(v) // 2] for k, v in times.items()}
-
-
 def measure(previous: bool, steps: int, policy, seed: int) -> dict:  # type: ignore[no-untyped-def]
     cfg = WorldConfig(robot=PSMConfig(legacy_kinematics=previous), hold_until_still=not previous)
     world = SimWorld(cfg)
@@ -72,7 +57,7 @@ def measure(previous: bool, steps: int, policy, seed: int) -> dict:  # type: ign
     raw = world.camera.capture(d).cloud
     fps = timed(lambda: resample_cloud(raw, 1024))
     cloud = resample_cloud(raw, 1024)
-    network = _network_ms(policy, cloud)[not previous]
+    network = fused_and_tensor_ms(policy, cloud)[not previous]
 
     world.set_state(ep.start_state)
     world.timing = {"controller_s": 0.0, "physics_s": 0.0}
