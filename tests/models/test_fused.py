@@ -7,6 +7,7 @@ import torch
 import torch.nn.functional as F
 
 from deformernet.models import fused
+from deformernet.models.config import DeformerNetConfig, EncoderConfig
 from deformernet.models.deformernet import DeformerNet
 from deformernet.models.pointconv import PointConvSetAbstraction, compute_geometry
 
@@ -85,3 +86,13 @@ def test_without_numba_the_tensor_path_runs(monkeypatch) -> None:
         fused, "first_conv_norm_relu", lambda *a: pytest.fail("kernel used without numba")
     )
     assert torch.equal(_encode(model, x, True), ref)
+
+
+def test_encoder_without_xyz_features_uses_the_kernel_too() -> None:
+    torch.manual_seed(2)
+    cfg = DeformerNetConfig(encoder=EncoderConfig(xyz_as_features=False))
+    model = DeformerNet(cfg).double().eval()
+    x = torch.rand(1, 1024, 3, dtype=torch.float64) * 0.1
+    torch.testing.assert_close(
+        _encode(model, x, True), _encode(model, x, False), rtol=1e-12, atol=1e-12
+    )

@@ -446,18 +446,6 @@ class PointConvSetAbstraction(nn.Module):
         dt = grouped.dtype  # differs from the weights' under autocast
         return grouped.addmm_(flat_off.to(dt), w_xyz.t().to(dt))
 
-    def _conv_weights(self, offsets: Tensor, grouped_inv: Tensor) -> Tensor:
-        """WeightNet(offsets) times DensityNet(density scale): [B, S, K, ...] -> [B, S, 16, K]."""
-        b, s, k = offsets.shape[:3]
-        # Density scale: inverse density relative to the neighbourhood's maximum (constants of
-        # the KDE cancel here), through the DensityNet.
-        scale = grouped_inv / grouped_inv.amax(dim=2, keepdim=True)
-        d_weight = self.densitynet(scale.reshape(b, 1, s * k))  # [B, 1, S*K]
-        off_cf = offsets.reshape(b, s * k, 3).transpose(1, 2).contiguous()
-        # (h * d)^T W == h^T (d * W): scale the 16 weight channels, not the C features.
-        weights = self.weightnet(off_cf) * d_weight  # [B, 16, S*K]
-        return weights.view(b, -1, s, k).transpose(1, 2).contiguous()  # [B, S, 16, K]
-
     def _fused_ok(self, xyz: Tensor) -> bool:
         """Whether this call takes the fused inference kernel (see `fused_inference`)."""
         return (
@@ -473,32 +461,18 @@ class PointConvSetAbstraction(nn.Module):
             and fused.available()
         )
 
-    def _fused_forward(
-        self,
-        xyz: Tensor,
-        features: Tensor | None,
-        inv_density: Tensor,
-        centers: Tensor,
-        neighbors: Tensor,
-    ) -> tuple[Tensor, Tensor]:
-        """The sampled layer at inference through `models.fused` (same function, fewer passes)."""
-        b, n = xyz.shape[:2]
+    def _fused_first_conv(
+        self, xyz: Tensor, features: Tensor | None, offsets: Tensor, neighbors: Tensor
+    ) -> Tensor:
+        """First conv + GroupNorm + ReLU [B, S, K, C] through `models.fused` (inference)."""
         first, norm = self.mlp[0], self.mlp_norms[0]
-        new_xyz = _take_rows(xyz, centers)
-        offsets = _gather(xyz, neighbors).view(*neighbors.shape, 3) - new_xyz.unsqueeze(2)
-        grouped_inv = _gather(inv_density, neighbors).view(*neighbors.shape, 1)
-        w_xyz = first.weight[:, :3]
         if features is None:
-            per_point = first.bias.expand(b, n, -1)
+            per_point = first.bias.expand(xyz.shape[0], xyz.shape[1], -1)
         else:
             per_point = F.linear(features, first.weight[:, 3:], first.bias)
-        h = fused.first_conv_norm_relu(
-            per_point, w_xyz, offsets, neighbors, norm.weight, norm.bias, norm.eps
+        return fused.first_conv_norm_relu(
+            per_point, first.weight[:, :3], offsets, neighbors, norm.weight, norm.bias, norm.eps
         )
-        weights = self._conv_weights(offsets, grouped_inv)
-        conv = torch.matmul(weights, h)
-        out = self.linear(conv.reshape(b, centers.shape[1], -1))
-        return new_xyz, _norm_act(out, self.norm_linear)
 
     def forward(
         self,
@@ -512,8 +486,6 @@ class PointConvSetAbstraction(nn.Module):
         b = xyz.shape[0]
         fold = self.fuse_norm and torch.is_grad_enabled()
         inv_density = (1.0 / density.to(xyz.dtype)).unsqueeze(-1)  # [B, N, 1]
-        if centers is not None and neighbors is not None and self._fused_ok(xyz):
-            return self._fused_forward(xyz, features, inv_density, centers, neighbors)
         if self.group_all:
             new_xyz = xyz.mean(dim=1, keepdim=True)  # the original centres group-all on the mean
             offsets = (xyz - new_xyz).unsqueeze(1)  # [B, 1, N, 3]
@@ -530,7 +502,9 @@ class PointConvSetAbstraction(nn.Module):
             grouped_xyz = _gather(xyz, neighbors).view(*neighbors.shape, 3)
             offsets = grouped_xyz - new_xyz.unsqueeze(2)  # [B, S, K, 3]
             grouped_inv = _gather(inv_density, neighbors).view(*neighbors.shape, 1)
-            if fold and (features is None or self.in_features <= _NARROW):
+            if self._fused_ok(xyz):
+                h = self._fused_first_conv(xyz, features, offsets, neighbors)
+            elif fold and (features is None or self.in_features <= _NARROW):
                 raw = None
                 if features is not None:
                     raw = grouped_xyz if features is xyz else _gather(features, neighbors)
@@ -544,7 +518,14 @@ class PointConvSetAbstraction(nn.Module):
             h = _norm_act(h.view(b, s, k, -1), self.mlp_norms[0])
         for lin, norm in zip(self.mlp[1:], self.mlp_norms[1:], strict=True):
             h = _norm_act(lin(h), norm)
-        weights = self._conv_weights(offsets, grouped_inv)
+        # Density scale: inverse density relative to the neighbourhood's maximum (constants of
+        # the KDE cancel here), through the DensityNet.
+        scale = grouped_inv / grouped_inv.amax(dim=2, keepdim=True)
+        d_weight = self.densitynet(scale.reshape(b, 1, s * k))  # [B, 1, S*K]
+        off_cf = offsets.reshape(b, s * k, 3).transpose(1, 2).contiguous()
+        # (h * d)^T W == h^T (d * W): scale the 16 weight channels, not the C features.
+        weights = self.weightnet(off_cf) * d_weight  # [B, 16, S*K]
+        weights = weights.view(b, -1, s, k).transpose(1, 2).contiguous()  # [B, S, 16, K]
         # W^T h ([B, S, 16, C]) rather than the original's h^T W ([B, S, C, 16]): both matmul
         # gradients then come out in h's own layout (a transposed gradient made the ReLU
         # backward 8x slower). So `self.linear` reads its 16*C inputs weight-major (w * C + c)
