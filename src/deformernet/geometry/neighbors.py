@@ -17,6 +17,8 @@ the CPU the general-purpose tensor kernels were most of the cost of a servo step
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from deformernet.geometry.jit import numba_kernel
@@ -60,6 +62,7 @@ def pairwise_sq_distances(points: np.ndarray) -> np.ndarray:
     return (dx * dx + dy * dy) + dz * dz
 
 
+@functools.cache
 def _pykdtree():  # type: ignore[no-untyped-def]
     """pykdtree's KDTree class, or None (it is in the optional `fast` extra)."""
     try:

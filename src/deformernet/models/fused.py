@@ -5,10 +5,7 @@ Why: at batch 1 the encoder's cost was passes over that tensor (4 MB per layer a
 the default architecture): the first conv's bias copy and output, the GroupNorm's statistics
 pass and normalised copy, the ReLU. Here the statistics come from the N input points and the
 offsets (no pass over the tensor), and one kernel writes the normalised, rectified features.
-(A kernel that also did the per-centre products with the WeightNet's weights, never writing
-the features at all, measured slower than oneDNN's batched GEMM on them. A training version,
-the GroupNorm and ReLU backward written out as a second kernel, measured no faster end to end
-than the tensor path with its folded first norm, so training keeps the tensor path.)
+Inference only: training keeps the tensor path (variants measured: docs/speed.md, session 9).
 
 The maths is that of `PointConvSetAbstraction.forward` (inference), rearranged exactly:
 
