@@ -7,6 +7,7 @@ JSON object, with the data statistics of the previous and current runs on the sa
 time counts this process and its (joined) worker processes. On a machine shared with other
 jobs the wall-clock numbers (and so the speed-up) depend on the load, which is reported as
 `load_average_before`.
+`machine`: the CPU and its rates measured in this run (`benchmarks/_machine.py`).
 
     python benchmarks/datagen.py [--pairs 4] [--targets 3] [--target-vertices 500]
 """
@@ -25,6 +26,7 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
+from _machine import machine  # noqa: E402
 from deformernet.data.config import GenerateConfig  # noqa: E402
 from deformernet.data.generate import run_generate  # noqa: E402
 from deformernet.sim.robot import PSMConfig  # noqa: E402
@@ -89,6 +91,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     load = os.getloadavg()
+    host = machine()
     tmp = Path(tempfile.mkdtemp(prefix="datagen_bench_"))
     try:
         prev = _run(tmp / "prev", 1, args, PREVIOUS_WORLD)
@@ -147,8 +150,8 @@ def main() -> None:
         "bytes_per_trajectory": int(one["bytes"] / n),
         "projected_gb_3000_trajectories": round(one["bytes"] / n * 3000 / 1e9, 3),
         "same_data_1_and_2_workers": same,
-        "cpu_count": os.cpu_count(),
         "load_average_before": [round(x, 2) for x in load],
+        "machine": host,
         "threads": {
             "workers": [1, 2],
             "per_worker": "1 (MuJoCo stepping is single-threaded)",

@@ -34,10 +34,25 @@
   threads spin briefly between parallel regions, what `deformernet` commands get unless the
   environment says otherwise) and PASSIVE (what `make test` and data generation set), twice
   each; medians, and default_vs_passive ratios. --no-wait-policy skips it.
-* cpu_model / native_bf16: from /proc/cpuinfo (bf16 autocast only pays with native bf16).
+* machine: the CPU (model name, family and model numbers, widest vector extension) and its
+  rates measured in this run (`benchmarks/_machine.py`: a 1024^3 fp32 matmul with 1 thread and
+  with all, a scalar Python loop); native_bf16 from /proc/cpuinfo (bf16 autocast only pays
+  with native bf16).
 * --bf16: also bf16 autocast against fp32, alternated in this run: training samples/s and the
   cached-goal step (`train_vs_fp32` = bf16 rate / fp32 rate, `forward_vs_fp32` = fp32 ms / bf16
   ms), and the largest difference of the predicted displacement (`max_abs_diff_mm`).
+* roofline: what the hardware allows. `train_gflop_per_sample` and
+  `forward_gflop_per_cloud` are the matrix-product FLOPs (matmul, bmm, addmm, baddbmm, conv;
+  backward included) that torch's `FlopCounterMode` counts in one training step of batch 32
+  (per sample) and in one cached-goal step on the tensor path (per current cloud; the fused
+  kernel does fewer). They are set against this machine's rate on a large square fp32 matmul
+  (`machine.sgemm_gflops*`, the better of 1 thread and all: the practical peak, measured here):
+  `train_gflops` is the rate the training steps above reach, `train_bar_gflops` = 40
+  samples/s x FLOPs per sample the rate the training bar needs before any memory traffic,
+  norm or geometry; with
+  `train_bar_vs_sgemm` > 1 no fp32 implementation of this architecture meets it here.
+  `forward_bar_gflops` is the same for the 10 ms cached-goal bar (its products alone, at the
+  large-GEMM rate; batch-1 products of these shapes run at a fraction of it).
 * onnx: the same cached-goal servo step with the encoder in ONNX Runtime (CPU EP, all graph
   optimisations; `models.onnx_runtime`), geometry and head as in eager. Eager and ONNX (1 and 2
   intra-op threads) alternate call by call at torch's 1 and current thread count, so every
@@ -52,7 +67,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import statistics
 import subprocess
@@ -60,8 +74,10 @@ import sys
 import time
 
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 from _fused_ab import fused_and_tensor_ms
+from _machine import machine
 from deformernet.models import pointconv
 from deformernet.models.deformernet import DeformerNet
 from deformernet.models.onnx_runtime import (
@@ -80,16 +96,6 @@ from deformernet.training.train import (
 )
 
 WAIT_POLICY = os.environ.get("OMP_WAIT_POLICY") or "unset (libgomp default)"
-
-
-def _cpu_model() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def _train_rate(model, batches, cfg, micro: int, steps: int) -> float:  # type: ignore[no-untyped-def]
@@ -124,6 +130,39 @@ def _median_ms(fn, repeats: int, warmup: int = 3) -> float:  # type: ignore[no-u
         fn()
         times.append(time.perf_counter() - t0)
     return 1e3 * statistics.median(times)
+
+
+def _flops(fn) -> int:  # type: ignore[no-untyped-def]
+    """Matrix-product FLOPs of one call of `fn` (torch's FlopCounterMode, backward included)."""
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return int(counter.get_total_flops())
+
+
+def _roofline(model, policy, cur, batch, cfg, micro, rate, sgemm) -> dict[str, float]:  # type: ignore[no-untyped-def]
+    """FLOPs of the training step and the cached-goal step against the machine's GEMM rate."""
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    per_sample = (
+        _flops(lambda: train_step(model, batch, opt, cfg, micro, torch.device("cpu")))
+        / batch["cloud"].shape[0]
+    )
+    model.eval()
+    PointConvSetAbstraction.fused_inference = False
+    try:
+        with torch.no_grad():
+            per_cloud = _flops(lambda: policy.predict(cur))
+    finally:
+        PointConvSetAbstraction.fused_inference = True
+        model.train()
+    return {
+        "train_gflop_per_sample": round(per_sample / 1e9, 3),
+        "forward_gflop_per_cloud": round(per_cloud / 1e9, 3),
+        "train_gflops": round(rate * per_sample / 1e9, 1),
+        "train_bar_gflops": round(40 * per_sample / 1e9, 1),
+        "train_bar_vs_sgemm": round(40 * per_sample / 1e9 / sgemm, 3),
+        "forward_bar_gflops": round(per_cloud / 0.010 / 1e9, 1),
+        "forward_bar_vs_sgemm": round(per_cloud / 0.010 / 1e9 / sgemm, 3),
+    }
 
 
 def _onnx_ab(model, cur, goal, repeats: int) -> dict[str, object]:  # type: ignore[no-untyped-def]
@@ -398,6 +437,17 @@ def main() -> None:
         "vs_each_goal_encoded": round(once / every, 3),
     }
     rate = rates["current"]
+    host = machine()
+    result["roofline"] = _roofline(
+        model,
+        policy,
+        cur,
+        batches[0],
+        cfg,
+        args.micro_batch,
+        rate,
+        max(host["sgemm_gflops"], host["sgemm_gflops_1thread"]),
+    )
     previous = {"train_samples_per_s": round(rates["previous"], 2)}
     result["train_samples_per_s"] = round(rate, 2)
     result["train_batch"] = 32
@@ -446,10 +496,8 @@ def main() -> None:
     result["threads"] = torch.get_num_threads()
     result["omp_wait_policy"] = WAIT_POLICY
     result["params"] = model.num_parameters
-    result["cpu_count"] = os.cpu_count()
     result["loadavg_1min_before"] = round(load_before, 2)
-    result["machine"] = platform.processor() or platform.machine()
-    result["cpu_model"] = _cpu_model()
+    result["machine"] = host
     result["native_bf16"] = cpu_has_native_bf16()
     result["torch"] = torch.__version__
     print(json.dumps(result))

@@ -5,10 +5,12 @@ Prints one JSON object: {"step_ms": {"capture" (render, segment, unproject), "fp
 seeded episode runs twice in this process: with the previous paths (generic DH kinematics, two
 renders per observation, a fixed 0.5 s hold, the encoder's tensor path instead of its fused
 inference kernel) and with the current defaults plus `hold_until_still`, so the ratios are
-measured under the same load. OpenMP's wait policy is the environment's (reported as
+measured under the same load; the FPS, the same code in both, is measured once and not given
+a ratio. OpenMP's wait policy is the environment's (reported as
 `omp_wait_policy`): unset, as `deformernet` commands run, libgomp's threads spin briefly
 between operations, which the batch-1 network needs (benchmarks/model.py measures both).
 Goal on a 2-core CPU: <= 30 ms per step for everything but physics, controller <= 5 ms.
+`machine`: the CPU and its rates measured in this run (`benchmarks/_machine.py`).
 
     python benchmarks/servo.py [--steps 6] [--compile]
 """
@@ -23,6 +25,7 @@ import time
 import torch
 
 from _fused_ab import fused_and_tensor_ms
+from _machine import machine
 from deformernet.control.servo import ServoConfig, ShapeServo
 from deformernet.evaluation.episodes import goal_episodes
 from deformernet.geometry import resample_cloud
@@ -45,7 +48,9 @@ def timed(fn, n: int = 20) -> float:  # type: ignore[no-untyped-def]
     return sorted(times)[n // 2] * 1000
 
 
-def measure(previous: bool, steps: int, policy, seed: int) -> dict:  # type: ignore[no-untyped-def]
+def measure(previous: bool, steps: int, policy, seed: int, fps: float | None = None) -> dict:  # type: ignore[no-untyped-def]
+    """One path's step costs and episode. `fps`: the FPS ms measured by the other path's call
+    (both paths run the same FPS code, so it is measured once and shared)."""
     cfg = WorldConfig(robot=PSMConfig(legacy_kinematics=previous), hold_until_still=not previous)
     world = SimWorld(cfg)
     ep = next(goal_episodes(world, "box", 5, True, 1, 1, seed=seed))
@@ -55,7 +60,8 @@ def measure(previous: bool, steps: int, policy, seed: int) -> dict:  # type: ign
     render = timed(lambda: world.camera.render_depth_and_segmentation(d, single_pass=single))
     capture = timed(lambda: world.camera.capture(d, single_pass=single))  # render + unproject
     raw = world.camera.capture(d).cloud
-    fps = timed(lambda: resample_cloud(raw, 1024))
+    if fps is None:
+        fps = timed(lambda: resample_cloud(raw, 1024))
     cloud = resample_cloud(raw, 1024)
     network = fused_and_tensor_ms(policy, cloud)[not previous]
 
@@ -101,17 +107,18 @@ def main() -> None:
     ap.add_argument("--compile", action="store_true", help="torch.compile the encoder (slow)")
     args = ap.parse_args()
     load = os.getloadavg()
+    host = machine()
     policy = load_policy(resolve_checkpoint(None, "box", 5))
     old = measure(True, args.steps, policy, args.seed)
     compile_note = None
     if args.compile:
         compile_note = policy.model.enable_compile()  # None, or why it runs eagerly
-    new = measure(False, args.steps, policy, args.seed)
+    new = measure(False, args.steps, policy, args.seed, fps=old["step_ms"]["fps"])
     compiled = policy.model.encoder.compiled
     ratio = {
         k: round(old["step_ms"][k] / new["step_ms"][k], 2)
         for k in new["step_ms"]
-        if new["step_ms"][k] > 0
+        if new["step_ms"][k] > 0 and k != "fps"
     }
     ratio["step_ms_without_physics"] = round(
         old["step_ms_without_physics"] / new["step_ms_without_physics"], 2
@@ -129,6 +136,7 @@ def main() -> None:
                 "threads": torch.get_num_threads(),
                 "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY") or "unset (libgomp default)",
                 "load_average_before": [round(x, 2) for x in load],
+                "machine": host,
                 "note": "controller and physics are per servo step (each executes one action: "
                 "up to 1.5 s of motion plus a hold of at most 0.5 s at 5 ms steps); the "
                 "speed-ups are previous / current, measured back to back in this process",

@@ -10,6 +10,7 @@ installed, see `geometry.sampling`), `fps_ms_open3d` open3d's own FPS on the sam
 alternated call by call with it; `observation_ms_open3d_fps` = the observation with open3d's
 FPS in its place, `fps_vs_open3d` their ratio, `fps_equals_open3d` whether every sample was
 identical (points and order).
+`machine`: the CPU and its measured rates (`benchmarks/_machine.py`).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np  # noqa: E402
 
+from _machine import machine  # noqa: E402
 from deformernet.geometry import resample_cloud  # noqa: E402
 from deformernet.sim.objects import NEW_FAMILIES, SHAPES, sample_object  # noqa: E402
 from deformernet.sim.world import SimWorld  # noqa: E402
@@ -52,6 +54,7 @@ def family_trajectories(world: SimWorld) -> tuple[dict[str, float], dict[str, in
 
 
 def main() -> None:
+    host = machine()
     world = SimWorld()
     traj, verts, obs_ms, parts = {}, {}, [], {"render_ms": [], "fps_ms": [], "fps_ms_open3d": []}
     fps_equal = True
@@ -117,6 +120,7 @@ def main() -> None:
                 ),
                 "fps_equals_open3d": fps_equal,
                 "load_average": [round(x, 2) for x in os.getloadavg()],
+                "machine": host,
                 "vertices": {**verts, **family_verts},
                 "move": "8 cm at <= 0.1 m/s through the resolved-rate controller, then 0.5 s hold",
                 "timestep_s": world.config.scene.sim.timestep,
