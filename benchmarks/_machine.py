@@ -11,10 +11,10 @@ from __future__ import annotations
 
 import os
 import platform
-import statistics
-import time
 
 import torch
+
+from _timing import median_ms
 
 
 def _cpuinfo() -> dict[str, str]:
@@ -32,20 +32,10 @@ def _cpuinfo() -> dict[str, str]:
     return fields
 
 
-def _median_s(fn, repeats: int) -> float:  # type: ignore[no-untyped-def]
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
-
-
 def sgemm_gflops(n: int = 1024, repeats: int = 10) -> float:
     """fp32 GFLOP/s of an n x n x n matrix product at torch's current thread count."""
     a, b = torch.randn(n, n), torch.randn(n, n)
-    return 2 * n**3 / _median_s(lambda: a @ b, repeats) / 1e9
+    return 2 * n**3 / (median_ms(lambda: a @ b, repeats) / 1e3) / 1e9
 
 
 def python_mloops_per_s(n: int = 200_000, repeats: int = 5) -> float:
@@ -57,7 +47,7 @@ def python_mloops_per_s(n: int = 200_000, repeats: int = 5) -> float:
             acc += i * 0.5
         return acc
 
-    return n / _median_s(loop, repeats) / 1e6
+    return n / (median_ms(loop, repeats) / 1e3) / 1e6
 
 
 def machine() -> dict[str, object]:

@@ -78,6 +78,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from _fused_ab import fused_and_tensor_ms
 from _machine import machine
+from _timing import median_ms
 from deformernet.models import pointconv
 from deformernet.models.deformernet import DeformerNet
 from deformernet.models.onnx_runtime import (
@@ -122,14 +123,7 @@ def _alternated_rates(model, variants, args) -> dict[str, float]:  # type: ignor
 
 
 def _median_ms(fn, repeats: int, warmup: int = 3) -> float:  # type: ignore[no-untyped-def]
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(times)
+    return median_ms(fn, repeats, warmup)
 
 
 def _flops(fn) -> int:  # type: ignore[no-untyped-def]

@@ -26,6 +26,7 @@ import torch
 
 from _fused_ab import fused_and_tensor_ms
 from _machine import machine
+from _timing import median_ms
 from deformernet.control.servo import ServoConfig, ShapeServo
 from deformernet.evaluation.episodes import goal_episodes
 from deformernet.geometry import resample_cloud
@@ -38,14 +39,8 @@ from deformernet.sim.world import SimWorld, WorldConfig
 
 
 def timed(fn, n: int = 20) -> float:  # type: ignore[no-untyped-def]
-    """Median ms of `n` calls after one warm-up (the median resists other jobs' bursts)."""
-    fn()
-    times = []
-    for _ in range(n):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return sorted(times)[n // 2] * 1000
+    """Median ms of `n` calls after one warm-up."""
+    return median_ms(fn, n)
 
 
 def measure(previous: bool, steps: int, policy, seed: int, fps: float | None = None) -> dict:  # type: ignore[no-untyped-def]
