@@ -47,10 +47,10 @@
   (per sample) and in one cached-goal step on the tensor path (per current cloud; the fused
   kernel does fewer). They are set against this machine's rate on a large square fp32 matmul
   (`machine.sgemm_gflops*`, the better of 1 thread and all: the practical peak, measured here):
-  `train_gflops` is the rate the training steps above reach, `train_bar_gflops` = 40
-  samples/s x FLOPs per sample the rate the training bar needs before any memory traffic,
-  norm or geometry; with
-  `train_bar_vs_sgemm` > 1 no fp32 implementation of this architecture meets it here.
+  `train_gflops` is the rate the training steps above reach; `train_bar_gflops` (40 samples/s
+  x FLOPs per sample) is the rate the training bar needs before any memory traffic, norm or
+  geometry, so with `train_bar_vs_sgemm` > 1 no fp32 implementation of this architecture
+  meets it on this machine.
   `forward_bar_gflops` is the same for the 10 ms cached-goal bar (its products alone, at the
   large-GEMM rate; batch-1 products of these shapes run at a fraction of it).
 * onnx: the same cached-goal servo step with the encoder in ONNX Runtime (CPU EP, all graph
@@ -361,6 +361,7 @@ def main() -> None:
     data = SyntheticPairDataset(64, seed=0)
     cur, goal = data[0]["cloud"].numpy(), data[0]["goal"].numpy()
     load_before = os.getloadavg()[0]
+    host = machine()
 
     result: dict[str, object] = {}
     result["forward_b1_ms"] = round(_median_ms(lambda: policy(cur, goal), args.repeats), 2)
@@ -431,7 +432,6 @@ def main() -> None:
         "vs_each_goal_encoded": round(once / every, 3),
     }
     rate = rates["current"]
-    host = machine()
     result["roofline"] = _roofline(
         model,
         policy,
