@@ -17,14 +17,15 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import statistics
 import time
 
 import torch
-from torch.utils.flop_counter import FlopCounterMode
 
 from _machine import machine
+from _training import matmul_flops, train_samples_per_s
 from deformernet.models.config import DeformerNetConfig, EncoderConfig
 from deformernet.models.deformernet import DeformerNet
 from deformernet.models.policy import DeformerNetPolicy
@@ -63,34 +64,30 @@ def main() -> None:
         model = DeformerNet(DeformerNetConfig(encoder=enc))
         cache = GeometryCache(data, enc)
         batches = [collate_pairs([cache[i] for i in range(a, a + 32)]) for a in (0, 32)]
-        opt = torch.optim.Adam(model.parameters(), lr=1e-3)
-        runs[name] = (model, batches, opt, DeformerNetPolicy(model))
+        runs[name] = (model, batches, DeformerNetPolicy(model))
 
     out: dict[str, dict[str, float]] = {}
-    for name, (model, batches, opt, _) in runs.items():
+    for name, (model, batches, _) in runs.items():
         model.train()
-        with FlopCounterMode(display=False) as counter:
-            train_step(model, batches[0], opt, cfg, 8, cpu)
+        opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+        step = functools.partial(train_step, model, batches[0], opt, cfg, 8, cpu)
+        flops = matmul_flops(step)
         out[name] = {
             "params": model.num_parameters,
-            "train_gflop_per_sample": round(counter.get_total_flops() / 32 / 1e9, 3),
+            "train_gflop_per_sample": round(flops / 32 / 1e9, 3),
         }
 
     rates: dict[str, list[float]] = {name: [] for name in runs}
     for _ in range(2):
-        for name, (model, batches, opt, _) in runs.items():
-            train_step(model, batches[1], opt, cfg, 8, cpu)  # warm-up
-            t0 = time.perf_counter()
-            for i in range(args.train_steps):
-                train_step(model, batches[i % 2], opt, cfg, 8, cpu)
-            rates[name].append(32 * args.train_steps / (time.perf_counter() - t0))
+        for name, (model, batches, _) in runs.items():
+            rates[name].append(train_samples_per_s(model, batches, cfg, 8, args.train_steps))
 
     steps: dict[str, list[float]] = {name: [] for name in runs}
-    for model, _, _, policy in runs.values():
+    for model, _, policy in runs.values():
         model.eval()
         policy.set_goal(goal)
     for _ in range(args.blocks):
-        for name, (_, _, _, policy) in runs.items():
+        for name, (_, _, policy) in runs.items():
             policy.predict(cur)
             for _ in range(10):
                 t0 = time.perf_counter()

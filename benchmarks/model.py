@@ -74,11 +74,11 @@ import sys
 import time
 
 import torch
-from torch.utils.flop_counter import FlopCounterMode
 
 from _fused_ab import fused_and_tensor_ms
 from _machine import machine
 from _timing import median_ms
+from _training import matmul_flops, train_samples_per_s
 from deformernet.models import pointconv
 from deformernet.models.deformernet import DeformerNet
 from deformernet.models.onnx_runtime import (
@@ -99,17 +99,6 @@ from deformernet.training.train import (
 WAIT_POLICY = os.environ.get("OMP_WAIT_POLICY") or "unset (libgomp default)"
 
 
-def _train_rate(model, batches, cfg, micro: int, steps: int) -> float:  # type: ignore[no-untyped-def]
-    """Samples per second over `steps` optimizer steps (after one warm-up step)."""
-    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
-    cpu = torch.device("cpu")
-    train_step(model, batches[1], opt, cfg, micro, cpu)  # warm-up
-    t0 = time.perf_counter()
-    for i in range(steps):
-        train_step(model, batches[i % 2], opt, cfg, micro, cpu)
-    return 32 * steps / (time.perf_counter() - t0)
-
-
 def _alternated_rates(model, variants, args) -> dict[str, float]:  # type: ignore[no-untyped-def]
     """Mean training samples/s of each variant, the variants alternated twice so that all see
     the same load. `variants`: name -> (batches, TrainConfig, set-up run before its steps)."""
@@ -118,7 +107,7 @@ def _alternated_rates(model, variants, args) -> dict[str, float]:  # type: ignor
     for _ in range(2):
         for name, (batches, cfg, setup) in variants.items():
             setup()
-            rates[name].append(_train_rate(model, batches, cfg, args.micro_batch, steps))
+            rates[name].append(train_samples_per_s(model, batches, cfg, args.micro_batch, steps))
     return {name: statistics.mean(r) for name, r in rates.items()}
 
 
@@ -126,25 +115,18 @@ def _median_ms(fn, repeats: int, warmup: int = 3) -> float:  # type: ignore[no-u
     return median_ms(fn, repeats, warmup)
 
 
-def _flops(fn) -> int:  # type: ignore[no-untyped-def]
-    """Matrix-product FLOPs of one call of `fn` (torch's FlopCounterMode, backward included)."""
-    with FlopCounterMode(display=False) as counter:
-        fn()
-    return int(counter.get_total_flops())
-
-
 def _roofline(model, policy, cur, batch, cfg, micro, rate, sgemm) -> dict[str, float]:  # type: ignore[no-untyped-def]
     """FLOPs of the training step and the cached-goal step against the machine's GEMM rate."""
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
     per_sample = (
-        _flops(lambda: train_step(model, batch, opt, cfg, micro, torch.device("cpu")))
+        matmul_flops(lambda: train_step(model, batch, opt, cfg, micro, torch.device("cpu")))
         / batch["cloud"].shape[0]
     )
     model.eval()
     PointConvSetAbstraction.fused_inference = False
     try:
         with torch.no_grad():
-            per_cloud = _flops(lambda: policy.predict(cur))
+            per_cloud = matmul_flops(lambda: policy.predict(cur))
     finally:
         PointConvSetAbstraction.fused_inference = True
         model.train()
@@ -292,7 +274,7 @@ def _quick(args) -> dict[str, float]:  # type: ignore[no-untyped-def]
     cache = GeometryCache(data, model.cfg.encoder)
     batches = [collate_pairs([cache[i] for i in range(a, a + 32)]) for a in (0, 32)]
     cfg = TrainConfig(data="synthetic:64", out="unused")  # type: ignore[arg-type]
-    rate = _train_rate(model, batches, cfg, args.micro_batch, args.train_steps)
+    rate = train_samples_per_s(model, batches, cfg, args.micro_batch, args.train_steps)
     return {"forward_b1_cached_goal_ms": step, "train_samples_per_s": rate}
 
 
@@ -471,7 +453,7 @@ def main() -> None:
             }
             model.train()
             t0 = time.perf_counter()
-            rate_c = _train_rate(model, batches, cfg, args.micro_batch, args.train_steps)
+            rate_c = train_samples_per_s(model, batches, cfg, args.micro_batch, args.train_steps)
             compiled["compile_s_training"] = round(comp.compile_seconds - fwd_compile_s, 1)
             compiled["train_samples_per_s"] = round(rate_c, 2)
             compiled["train_wall_s_with_compile"] = round(time.perf_counter() - t0, 1)
