@@ -20,11 +20,11 @@ import dataclasses
 import functools
 import json
 import statistics
-import time
 
 import torch
 
 from _machine import machine
+from _timing import alternated_block_medians
 from _training import matmul_flops, train_samples_per_s
 from deformernet.models.config import DeformerNetConfig, EncoderConfig
 from deformernet.models.deformernet import DeformerNet
@@ -82,21 +82,17 @@ def main() -> None:
         for name, (model, batches, _) in runs.items():
             rates[name].append(train_samples_per_s(model, batches, cfg, 8, args.train_steps))
 
-    steps: dict[str, list[float]] = {name: [] for name in runs}
     for model, _, policy in runs.values():
         model.eval()
         policy.set_goal(goal)
-    for _ in range(args.blocks):
-        for name, (_, _, policy) in runs.items():
-            policy.predict(cur)
-            for _ in range(10):
-                t0 = time.perf_counter()
-                policy.predict(cur)
-                steps[name].append(1e3 * (time.perf_counter() - t0))
+    step_ms = alternated_block_medians(
+        {name: functools.partial(policy.predict, cur) for name, (_, _, policy) in runs.items()},
+        args.blocks,
+    )
 
     for name in runs:
         out[name]["train_samples_per_s"] = round(statistics.mean(rates[name]), 2)
-        out[name]["forward_b1_cached_goal_ms"] = round(statistics.median(steps[name]), 2)
+        out[name]["forward_b1_cached_goal_ms"] = round(step_ms[name], 2)
     base = out["default"]
     for row in out.values():
         row["train_vs_default"] = round(row["train_samples_per_s"] / base["train_samples_per_s"], 3)
