@@ -24,6 +24,9 @@ class Command(NamedTuple):
     config: str | None = None
     """`module:Class` of the config dataclass `func` parses with `parse_command`, in a module
     that does not import the command's heavy dependencies; None: `--help` imports `module`"""
+    parsed: str | None = None
+    """`module:Class` of the config dataclass when it lives with the command's code (so
+    `config` is None): every command's options are known (`command_config`)."""
 
 
 COMMANDS: dict[str, Command] = {
@@ -31,16 +34,19 @@ COMMANDS: dict[str, Command] = {
         "deformernet.commands.demo",
         "main",
         "the main job: servo an object to unseen goal shapes with a shipped model",
+        parsed="deformernet.commands.demo:DemoConfig",
     ),
     "show-object": Command(
         "deformernet.commands.show_object",
         "main",
         "render an object: RGB view, depth image and extracted cloud (PNG)",
+        parsed="deformernet.commands.show_object:ShowObjectConfig",
     ),
     "generate": Command(
         "deformernet.data.generate",
         "main_generate",
         "record random manipulation trajectories as a training dataset (resumable, parallel)",
+        parsed="deformernet.data.config:GenerateConfig",
     ),
     "data show": Command(
         "deformernet.data.show",
@@ -106,56 +112,67 @@ COMMANDS: dict[str, Command] = {
         "deformernet.evaluation.baselines",
         "main",
         "DeformerNet vs RRT vs PPO+HER vs FPFH on the same goals: success vs tolerance, compute",
+        parsed="deformernet.evaluation.baselines:BaselinesConfig",
     ),
     "evaluate generalization": Command(
         "deformernet.evaluation.generalization",
         "main",
         "servo to unseen goals inside/outside the training range; results, box plot, curve",
+        parsed="deformernet.evaluation.generalization:GeneralizationConfig",
     ),
     "servo": Command(
         "deformernet.commands.realworld",
         "main_servo",
         "servo to a goal cloud file: simulator (--robot sim) or your arm (--robot module:Class)",
+        parsed="deformernet.commands.realworld:ServoCommandConfig",
     ),
     "predict": Command(
         "deformernet.commands.realworld",
         "main_predict",
         "one tool displacement from a current and a goal cloud file, printed as JSON",
+        parsed="deformernet.commands.realworld:PredictConfig",
     ),
     "calibrate": Command(
         "deformernet.robots.calibration",
         "main_calibrate",
         "camera-to-robot transform from tool-tip pairs + the table plane -> calibration JSON",
+        parsed="deformernet.robots.calibration:CalibrateConfig",
     ),
     "capture": Command(
         "deformernet.robots.cameras",
         "main_capture",
         "one scene cloud from a Kinect/RealSense/recording (robot frame): a goal or a table",
+        parsed="deformernet.robots.cameras:CaptureConfig",
     ),
     "evaluate robustness": Command(
         "deformernet.evaluation.robustness",
         "main",
         "success and final Chamfer vs simulated depth-sensor noise (noisy vs clean goals)",
+        parsed="deformernet.evaluation.robustness:RobustnessConfig",
     ),
     "export-model": Command(
         "deformernet.commands.export_model",
         "main",
         "ship a trained run (float16) as a package asset with its model card",
+        parsed="deformernet.commands.export_model:ExportConfig",
     ),
     "retract": Command(
         "deformernet.evaluation.retraction",
         "main_retract",
         "retract the tissue past a plane over the kidney; GIF/MP4 with the plane drawn",
+        parsed="deformernet.evaluation.retraction:RetractConfig",
     ),
     "evaluate retraction": Command(
         "deformernet.evaluation.retraction",
         "main_evaluate",
         "surgical retraction on random planes: success, tissue beyond, kidney exposure",
+        parsed="deformernet.evaluation.retraction:EvaluateRetractionConfig",
     ),
     "servo-video": Command(
         "deformernet.commands.video",
         "main",
         "GIF/MP4 of one servo episode with the goal cloud in red over the camera view",
+        parsed="deformernet.commands.video:ServoVideoConfig",
     ),
 }
 
@@ -211,6 +228,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if cmd.config is not None and _asks_help(rest):
             command_help(name, rest)  # prints the help and exits, as the command's main would
+        if name in _CHECKED_HERE:
+            from deformernet.config import parse_command
+
+            parse_command(command_config(name), rest, name)  # option checks, before any work
         getattr(importlib.import_module(cmd.module), cmd.func)(rest)
     except (ValueError, OSError, RuntimeError) as exc:
         # OSError covers FileNotFoundError, FileExistsError, PermissionError, disk full ...
@@ -238,6 +259,24 @@ def config_class(name: str) -> type:
     spec = COMMANDS[name].config
     if spec is None:
         raise KeyError(f"{name}: its config class is not listed (it is parsed by its module)")
+    module, _, cls = spec.partition(":")
+    return getattr(importlib.import_module(module), cls)
+
+
+_CHECKED_HERE = {"evaluate generalization": "deformernet.evaluation.config"}
+"""Commands whose module parses its options with tyro itself rather than `parse_command`:
+the CLI checks their options first (`config.check_options`), with the checks declared in the
+module named here."""
+
+
+def command_config(name: str) -> type:
+    """The config dataclass of command `name`, its option checks declared (`option_checks`)."""
+    cmd = COMMANDS[name]
+    spec = cmd.config or cmd.parsed
+    if spec is None:
+        raise KeyError(f"{name}: no config class is listed")
+    if name in _CHECKED_HERE:
+        importlib.import_module(_CHECKED_HERE[name])
     module, _, cls = spec.partition(":")
     return getattr(importlib.import_module(module), cls)
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import tempfile
 import types
@@ -87,8 +88,11 @@ def from_dict(cls: type[T], data: dict[str, Any]) -> T:
     return cls(**kwargs)
 
 
-def parse_command(cls: type[T], argv: Sequence[str] | None, name: str) -> T:
-    """Parse `deformernet NAME`'s config dataclass from `argv` (None: sys.argv[1:]) with tyro.
+def parse_command(
+    cls: type[T], argv: Sequence[str] | None, name: str, description: str | None = None
+) -> T:
+    """Parse `deformernet NAME`'s config dataclass from `argv` (None: sys.argv[1:]) with tyro,
+    then check every option (`check_options`) before the command does any work.
 
     The one place a command's parser is built: its usage line says `deformernet NAME` and its
     description is the class docstring, whether the command's own `main` parses (to run it) or
@@ -96,12 +100,14 @@ def parse_command(cls: type[T], argv: Sequence[str] | None, name: str) -> T:
     """
     import tyro  # ~0.1 s: paid by the commands, not by modules that only need the JSON helpers
 
-    return tyro.cli(
+    cfg = tyro.cli(
         cls,
         args=None if argv is None else list(argv),
         prog=f"deformernet {name}",
-        description=cls.__doc__,
+        description=description or cls.__doc__,
     )
+    check_options(cfg)
+    return cfg
 
 
 def fsync_dir(path: str | os.PathLike[str]) -> None:
@@ -265,3 +271,294 @@ def hardware_summary(hw: dict[str, Any]) -> str:
         else:
             parts.append("GPU: none")
     return ", ".join(parts)
+
+
+# -- option checks: every numeric and output-path option says what it accepts ----------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Range:
+    """What a numeric option (or each number of a tuple option) accepts.
+
+    Bounds are inclusive (`ge`, `le`) or exclusive (`gt`, `lt`); the value must be finite unless
+    `finite` is False. A range with no bound at all must say why (`reason`): the option takes
+    any finite number (a coordinate, an offset).
+    """
+
+    ge: float | None = None
+    gt: float | None = None
+    le: float | None = None
+    lt: float | None = None
+    finite: bool = True
+    reason: str = ""
+
+    def __post_init__(self) -> None:
+        bounded = any(b is not None for b in (self.ge, self.gt, self.le, self.lt))
+        if not bounded and not self.reason:
+            raise ValueError("Range: give a bound, or say why the option is unbounded (reason)")
+
+    def describe(self) -> str:
+        """`>= 1`, `> 0`, `in [0, 1]`, `in (0, 180)` or `a finite number`."""
+        low = (f"[{self.ge:g}" if self.ge is not None else None) or (
+            f"({self.gt:g}" if self.gt is not None else None
+        )
+        high = (f"{self.le:g}]" if self.le is not None else None) or (
+            f"{self.lt:g})" if self.lt is not None else None
+        )
+        if low and high:
+            return f"in {low}, {high}"
+        if low:
+            return (">= " if low[0] == "[" else "> ") + low[1:]
+        if high:
+            return ("<= " if high[-1] == "]" else "< ") + high[:-1]
+        return "a finite number"
+
+    def accepts(self, v: float) -> bool:
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            return False
+        if math.isnan(v) or (self.finite and math.isinf(v)):
+            return False
+        return (
+            (self.ge is None or v >= self.ge)
+            and (self.gt is None or v > self.gt)
+            and (self.le is None or v <= self.le)
+            and (self.lt is None or v < self.lt)
+        )
+
+
+def unbounded(reason: str) -> Range:
+    """Any finite number, for the `reason` given (e.g. "a world coordinate")."""
+    return Range(reason=reason)
+
+
+POSITIVE = Range(gt=0)
+NON_NEGATIVE = Range(ge=0)
+COUNT = Range(ge=1)
+"""A whole number of things or steps, at least one."""
+FRACTION = Range(ge=0, le=1)
+SEED = Range(ge=0, le=2**32 - 1)
+"""numpy's and torch's seeds: a non-negative 32-bit integer."""
+COORDINATE = unbounded("a position in metres, anywhere in the frame")
+
+
+@dataclasses.dataclass(frozen=True)
+class OutputPath:
+    """An option naming a file or folder the command writes: checked before any work starts."""
+
+    kind: typing.Literal["dir", "file"] = "dir"
+    suffixes: tuple[str, ...] = ()
+
+
+OUT_DIR = OutputPath("dir")
+OUT_FILE = OutputPath("file")
+
+OptionCheck = Range | OutputPath
+
+_CHECKS: dict[str, dict[str, OptionCheck]] = {}
+"""`module.Class` -> field -> its check, filled by `option_checks`."""
+
+
+def _class_key(cls: type | str) -> str:
+    return cls if isinstance(cls, str) else f"{cls.__module__}.{cls.__qualname__}"
+
+
+def option_checks(cls: type | str | None = None, /, **checks: OptionCheck) -> Any:
+    """Declare what each numeric or output-path field of a config dataclass accepts.
+
+    As a class decorator, `@option_checks(max_steps=COUNT, out=OUT_DIR)` above `@dataclass`;
+    for a class whose module cannot carry the decorator, `option_checks(Cls, ...)` or
+    `option_checks("module.Class", ...)` (without importing it). `check_options` applies them.
+    """
+    for name, check in checks.items():
+        if not isinstance(check, Range | OutputPath):
+            raise TypeError(f"option_checks: {name}: expected a Range or OutputPath")
+
+    def register(target: type | str) -> Any:
+        if not isinstance(target, str) and dataclasses.is_dataclass(target):
+            names = {f.name for f in dataclasses.fields(target)}
+            unknown = sorted(set(checks) - names)
+            if unknown:
+                raise TypeError(f"option_checks: {target.__name__} has no field(s) {unknown}")
+        _CHECKS.setdefault(_class_key(target), {}).update(checks)
+        return target
+
+    if cls is None:
+        return register
+    return register(cls)
+
+
+def declared_check(cls: type, name: str) -> OptionCheck | None:
+    """The check declared for field `name` of `cls` (or of the base class declaring it)."""
+    for klass in cls.__mro__:
+        check = _CHECKS.get(_class_key(klass), {}).get(name)
+        if check is not None:
+            return check
+    return None
+
+
+def _option_name(prefix: str, name: str, positional: bool) -> str:
+    flag = name.replace("_", "-")
+    if positional:
+        return flag.upper()
+    return f"--{prefix}{flag}"
+
+
+def _field_marks(cls: type) -> dict[str, tuple[bool, bool]]:
+    """field -> (its options drop the prefix, it is positional), from tyro's markers."""
+    import tyro  # the configs are tyro configs: their annotations already need it
+
+    try:
+        hints = typing.get_type_hints(cls, include_extras=True)
+    except (NameError, TypeError):  # an annotation that cannot be evaluated: no markers
+        return {}
+    marks = {}
+    for name, tp in hints.items():
+        extras = typing.get_args(tp)[1:] if typing.get_origin(tp) is typing.Annotated else ()
+        marks[name] = (
+            any(m is tyro.conf.OmitArgPrefixes for m in extras),
+            any(m is tyro.conf.Positional for m in extras),
+        )
+    return marks
+
+
+def _numbers(value: Any) -> list[Any] | None:
+    """The numbers of a numeric option's value (one, or those of a (nested) tuple)."""
+    if isinstance(value, bool):
+        return None
+    if isinstance(value, int | float):
+        return [value]
+    if isinstance(value, tuple | list):
+        out: list[Any] = []
+        for v in value:
+            inner = _numbers(v)
+            if inner is None:
+                return None
+            out += inner
+        return out
+    return None
+
+
+def _check_range(option: str, value: Any, rng: Range) -> str | None:
+    numbers = _numbers(value)
+    if numbers is None:
+        return None  # not a number (a None default, a string alternative)
+    bad = [v for v in numbers if not rng.accepts(v)]
+    if not bad:
+        return None
+    desc = rng.describe()
+    if rng.finite and desc != "a finite number" and isinstance(bad[0], float):
+        desc = f"finite and {desc}" if math.isinf(bad[0]) else desc
+    if isinstance(value, tuple | list):
+        return f"{option}: every number must be {desc}, got {bad[0]!r} in {_show(value)}"
+    return f"{option}: must be {desc}, got {value!r}"
+
+
+def _show(value: Any) -> str:
+    return " ".join(_show(v) if isinstance(v, tuple | list) else repr(v) for v in value)
+
+
+def _probe_writable(folder: Path) -> str | None:
+    """Why nothing can be created in the existing `folder`, or None: creates and removes an
+    empty folder there (permission bits say nothing for root, /proc or a read-only mount)."""
+    try:
+        os.rmdir(tempfile.mkdtemp(dir=folder, prefix=".deformernet-probe-"))
+    except OSError as exc:
+        return exc.strerror or type(exc).__name__
+    return None
+
+
+def _writable_ancestor(path: Path, option: str) -> None:
+    """The nearest existing folder above `path` must be a folder something can be made in."""
+    for parent in path.absolute().parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ValueError(f"{option}: {path}: {parent} is a file, not a folder")
+            why = _probe_writable(parent)
+            if why is not None:
+                raise ValueError(f"{option}: {path}: cannot create it in {parent} ({why})")
+            return
+
+
+def check_output_dir(path: str | os.PathLike[str], option: str = "--out") -> Path:
+    """An output folder that can be created or written, checked before any work starts."""
+    p = Path(path)
+    if p.exists():
+        if not p.is_dir():
+            raise ValueError(f"{option}: {p} exists and is a file, not a folder (choose another)")
+        why = _probe_writable(p)
+        if why is not None:
+            raise ValueError(f"{option}: {p} is not writable ({why})")
+        return p
+    _writable_ancestor(p, option)
+    return p
+
+
+def check_output_file(
+    path: str | os.PathLike[str], option: str = "--out", suffixes: tuple[str, ...] = ()
+) -> Path:
+    """An output file whose folder can be created or written (and with one of `suffixes`)."""
+    p = Path(path)
+    if suffixes and p.suffix.lower() not in suffixes:
+        raise ValueError(f"{option}: {p} must end in {' or '.join(suffixes)}")
+    if p.is_dir():
+        raise ValueError(f"{option}: {p} is a folder, a file name is needed")
+    if p.exists() and not os.access(p, os.W_OK):
+        raise ValueError(f"{option}: {p} exists and is not writable")
+    check_output_dir(p.parent if str(p.parent) else Path("."), option)
+    return p
+
+
+def _check_output(option: str, value: Any, out: OutputPath) -> str | None:
+    try:
+        if out.kind == "dir":
+            check_output_dir(value, option)
+        else:
+            check_output_file(value, option, out.suffixes)
+    except ValueError as exc:
+        return str(exc)
+    return None
+
+
+def check_options(cfg: Any, prefix: str = "") -> None:
+    """Apply every declared option check of `cfg` (nested configs included); raise ValueError
+    with one line naming the first bad option as typed, e.g.
+    `--servo.max-steps: must be >= 1, got 0`."""
+    errors = option_errors(cfg, prefix)
+    if errors:
+        raise ValueError(errors[0])
+
+
+def option_errors(cfg: Any, prefix: str = "") -> list[str]:
+    """Every failed option check of `cfg`, one line each (see `check_options`)."""
+    errors: list[str] = []
+    cls = type(cfg)
+    marks = _field_marks(cls)
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        omit, positional = marks.get(f.name, (False, False))
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            sub = prefix if omit else f"{prefix}{f.name.replace('_', '-')}."
+            errors += option_errors(value, sub)
+            continue
+        check = declared_check(cls, f.name)
+        if check is None or value is None:
+            continue
+        option = _option_name(prefix, f.name, positional)
+        if isinstance(check, Range):
+            msg = _check_range(option, value, check)
+        else:
+            msg = _check_output(option, value, check)
+        if msg:
+            errors.append(msg)
+    return errors
+
+
+TARGET_VERTICES = Range(ge=50, le=20000)
+"""The mesher's resolution range (vertices), as `sim.objects.ObjectSpec.validate` checks it."""
+STIFFNESS_KPA = Range(gt=0, le=1000)
+"""A stiffness class (kPa); which classes exist is checked where the class is used."""
+TIME_S = Range(gt=0, le=1e6)
+"""A time limit or duration (s)."""
+EPOCHS = Range(ge=1, le=1_000_000)
+LEARNING_RATE = Range(gt=0, le=10)
+THREADS = Range(ge=1, le=4096)

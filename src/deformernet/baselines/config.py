@@ -13,6 +13,21 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+from deformernet.config import (
+    COORDINATE,
+    COUNT,
+    EPOCHS,
+    FRACTION,
+    LEARNING_RATE,
+    OUT_DIR,
+    POSITIVE,
+    SEED,
+    STIFFNESS_KPA,
+    TARGET_VERTICES,
+    THREADS,
+    Range,
+    option_checks,
+)
 from deformernet.models.config import EncoderConfig
 from deformernet.sim.objects import ObjectArgs, ObjectOptions
 
@@ -20,6 +35,11 @@ FPFH_BINS = 33
 """Bins of one point's FPFH: three 11-bin sub-histograms (open3d)."""
 
 
+@option_checks(
+    stiffness_kpa=STIFFNESS_KPA,
+    object_seed=SEED,
+    target_vertices=TARGET_VERTICES,
+)
 @dataclass
 class BaselineTask:
     """Which object and grasp the baselines share."""
@@ -35,6 +55,15 @@ class BaselineTask:
     """`--object`: another family or a mesh file instead of the `shape` primitive"""
 
 
+@option_checks(
+    normal_radius=POSITIVE,
+    normal_max_nn=COUNT,
+    feature_radius=POSITIVE,
+    feature_max_nn=COUNT,
+    value_bins=Range(ge=1, le=1000),
+    viewpoint=COORDINATE,
+    num_points=Range(ge=8, le=1_000_000),
+)
 @dataclass(frozen=True)
 class DescriptorConfig:
     """How the per-point FPFH is computed and aggregated into one vector per cloud.
@@ -59,6 +88,21 @@ class DescriptorConfig:
         return FPFH_BINS * (1 + self.value_bins)
 
 
+@option_checks(
+    val_fraction=Range(ge=0, lt=1),
+    seed=SEED,
+    pca_dim=COUNT,
+    hidden=COUNT,
+    epochs=EPOCHS,
+    batch_size=COUNT,
+    lr=LEARNING_RATE,
+    lr_step_epochs=COUNT,
+    lr_gamma=Range(gt=0, le=1),
+    label_scale=POSITIVE,
+    max_pairs=COUNT,
+    threads=THREADS,
+    out=OUT_DIR,
+)
 @dataclass
 class FpfhTrainConfig:
     """Train the Hu et al. 2019 FPFH baseline on a DeformerNet dataset (same pairs and split)."""
@@ -94,6 +138,10 @@ def small_encoder() -> EncoderConfig:
     )
 
 
+@option_checks(
+    head=COUNT,
+    init_log_std=Range(ge=-20, le=5),
+)
 @dataclass(frozen=True)
 class ActorCriticConfig:
     encoder: EncoderConfig = field(default_factory=small_encoder)
@@ -104,6 +152,22 @@ class ActorCriticConfig:
     """initial log std of the Gaussian policy, in [-1, 1] action units"""
 
 
+@option_checks(
+    total_steps=COUNT,
+    steps_per_update=COUNT,
+    epochs=EPOCHS,
+    minibatch=COUNT,
+    lr=LEARNING_RATE,
+    gamma=FRACTION,
+    gae_lambda=FRACTION,
+    clip=Range(gt=0, le=10),
+    value_coef=Range(ge=0, le=1e6),
+    entropy_coef=Range(ge=0, le=1e6),
+    max_grad_norm=POSITIVE,
+    her_copies=Range(ge=0, le=1000),
+    success_chamfer_paper=Range(gt=0, le=10),
+    seed=SEED,
+)
 @dataclass
 class PPOConfig:
     total_steps: int = 400
@@ -125,6 +189,13 @@ class PPOConfig:
     seed: int = 0
 
 
+@option_checks(
+    episode_steps=COUNT,
+    max_action=Range(gt=0, le=1),
+    multiplier=POSITIVE,
+    threads=THREADS,
+    out=OUT_DIR,
+)
 @dataclass
 class TrainRLConfig:
     """Train the PPO + hindsight-relabelling baseline (see the README, "Baselines")."""

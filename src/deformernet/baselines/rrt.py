@@ -36,10 +36,38 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from deformernet.config import (
+    COORDINATE,
+    COUNT,
+    FRACTION,
+    POSITIVE,
+    SEED,
+    TIME_S,
+    Range,
+    option_checks,
+)
 from deformernet.geometry import chamfer_paper
 from deformernet.sim.world import SimulationDiverged, SimWorld
 
 
+@option_checks(
+    step_size=POSITIVE,
+    insertion_scale=POSITIVE,
+    max_samples=COUNT,
+    time_budget_s=TIME_S,
+    tolerance=Range(gt=0, le=10),
+    goal_bias=FRACTION,
+    goal_bias_sigma=Range(ge=0, le=1e6),
+    sample_range=POSITIVE,
+    min_progress=FRACTION,
+    min_tip_z=COORDINATE,
+    move_time_limit_s=TIME_S,
+    reach_tolerance=Range(gt=0, le=1),
+    settle_s=Range(ge=0, le=1e6),
+    joint_lower=Range(ge=-3.15, le=3.15),
+    joint_upper=Range(ge=-3.15, le=3.15),
+    seed=SEED,
+)
 @dataclass
 class RRTConfig:
     """Planner settings; the original: step 0.05 rad, up to 10,000 samples, tolerance 0.1."""

@@ -13,7 +13,18 @@ import numpy as np
 from tqdm import tqdm
 
 from deformernet.commands.video import record_episode, write_animation
-from deformernet.config import atomic_write_text, save_resolved_config
+from deformernet.config import (
+    OUT_DIR,
+    OUT_FILE,
+    SEED,
+    STIFFNESS_KPA,
+    TARGET_VERTICES,
+    Range,
+    atomic_write_text,
+    option_checks,
+    parse_command,
+    save_resolved_config,
+)
 from deformernet.control.config import GraspArgs, GraspChoice
 from deformernet.control.servo import ServoConfig, ShapeServo
 from deformernet.evaluation.episodes import goal_episodes
@@ -24,6 +35,14 @@ from deformernet.sim.objects import ObjectArgs, ObjectOptions, check_shape, chec
 from deformernet.sim.world import SimWorld, WorldConfig
 
 
+@option_checks(
+    stiffness=STIFFNESS_KPA,
+    goals=Range(ge=1, le=100_000),
+    seed=SEED,
+    target_vertices=TARGET_VERTICES,
+    out=OUT_DIR,
+    view_out=OUT_FILE,
+)
 @dataclass
 class DemoConfig(ViewOptions):
     """Servo one object to a few goal shapes it has never seen, with a shipped DeformerNet."""
@@ -134,9 +153,7 @@ def format_table(result: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    import tyro
-
-    cfg = tyro.cli(DemoConfig, args=argv, description=DemoConfig.__doc__)
+    cfg = parse_command(DemoConfig, argv, "demo")
     res = run_demo(cfg)
     print(f"{cfg.shape} {cfg.stiffness} kPa, model {res['checkpoint']}")
     print(f"manipulation point: {res['manipulation_point']}")

@@ -15,10 +15,21 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from deformernet.config import hardware_summary, load_json
+from deformernet.config import (
+    OUT_DIR,
+    STIFFNESS_KPA,
+    hardware_summary,
+    load_json,
+    option_checks,
+    parse_command,
+)
 from deformernet.models.zoo import GENERALIST
 
 
+@option_checks(
+    stiffness=STIFFNESS_KPA,
+    dest=OUT_DIR,
+)
 @dataclass
 class ExportConfig:
     """Export RUN's best checkpoint (float16) to the package's shipped models."""
@@ -213,8 +224,6 @@ def export_model(cfg: ExportConfig) -> Path:
 
 
 def main(argv: list[str] | None = None) -> None:
-    import tyro
-
-    cfg = tyro.cli(ExportConfig, args=argv, description=ExportConfig.__doc__)
+    cfg = parse_command(ExportConfig, argv, "export-model")
     dest = export_model(cfg)
     print(json.dumps({"exported": str(dest), "bytes": (dest / "model.safetensors").stat().st_size}))

@@ -24,7 +24,19 @@ from typing import Any
 
 import numpy as np
 
-from deformernet.config import atomic_write_text, save_resolved_config
+from deformernet.config import (
+    OUT_DIR,
+    OUT_FILE,
+    POSITIVE,
+    SEED,
+    STIFFNESS_KPA,
+    TARGET_VERTICES,
+    Range,
+    atomic_write_text,
+    option_checks,
+    parse_command,
+    save_resolved_config,
+)
 from deformernet.control.config import GraspArgs, GraspChoice
 from deformernet.control.servo import EpisodeRecord, ServoConfig, ShapeServo
 from deformernet.evaluation.episodes import grasp_nearest, graspable_points
@@ -48,6 +60,11 @@ CAMERA_METHODS = ("object_cloud",)
 
 
 # -- shared input handling ------------------------------------------------------------------------
+@option_checks(
+    index=Range(ge=-1_000_000_000, le=1_000_000_000),
+    intrinsics=POSITIVE,
+    depth_scale=Range(gt=0, le=1),
+)
 @dataclass
 class CloudInput:
     """How cloud files are read (bags, depth PNGs) and whether raw scenes are segmented."""
@@ -109,6 +126,9 @@ def _predict(policy: Any, current: np.ndarray, goal: np.ndarray) -> np.ndarray:
 
 
 # -- predict --------------------------------------------------------------------------------------
+@option_checks(
+    stiffness=STIFFNESS_KPA,
+)
 @dataclass
 class PredictConfig:
     """Print the tool displacement DeformerNet predicts from a current and a goal cloud (JSON)."""
@@ -148,9 +168,7 @@ def predict_action(cfg: PredictConfig, policy: Any | None = None) -> dict[str, A
 
 
 def main_predict(argv: list[str] | None = None) -> None:
-    import tyro
-
-    cfg = tyro.cli(PredictConfig, args=argv, description=PredictConfig.__doc__)
+    cfg = parse_command(PredictConfig, argv, "predict")
     print(json.dumps(predict_action(cfg)))
 
 
@@ -213,6 +231,13 @@ class SegmentingCamera:
 
 
 # -- servo ----------------------------------------------------------------------------------------
+@option_checks(
+    stiffness=STIFFNESS_KPA,
+    seed=SEED,
+    target_vertices=TARGET_VERTICES,
+    out=OUT_DIR,
+    view_out=OUT_FILE,
+)
 @dataclass
 class ServoCommandConfig(ViewOptions):
     """Run the shape-servo loop with a trained model on the simulator or on your robot."""
@@ -411,9 +436,7 @@ def _episode_json(
 
 
 def main_servo(argv: list[str] | None = None) -> None:
-    import tyro
-
-    cfg = tyro.cli(ServoCommandConfig, args=argv, description=ServoCommandConfig.__doc__)
+    cfg = parse_command(ServoCommandConfig, argv, "servo")
     t = time.perf_counter()
     res = run_servo(cfg)
     s = res["summary"]

@@ -7,12 +7,29 @@ from pathlib import Path
 
 import numpy as np
 
-from deformernet.config import save_json, save_resolved_config
+from deformernet.config import (
+    OUT_DIR,
+    SEED,
+    STIFFNESS_KPA,
+    TARGET_VERTICES,
+    Range,
+    option_checks,
+    parse_command,
+    save_json,
+    save_resolved_config,
+)
 from deformernet.geometry.validation import check_output_dir
 from deformernet.sim.objects import ObjectArgs, ObjectOptions, check_shape, check_stiffness_class
 from deformernet.sim.world import SimWorld, WorldConfig
 
 
+@option_checks(
+    stiffness=STIFFNESS_KPA,
+    seed=SEED,
+    target_vertices=TARGET_VERTICES,
+    lift=Range(ge=0, le=1),
+    out=OUT_DIR,
+)
 @dataclass
 class ShowObjectConfig:
     """Render one sampled object: RGB view, depth image and the extracted object cloud."""
@@ -107,8 +124,6 @@ def show_object(cfg: ShowObjectConfig) -> Path:
 
 
 def main(argv: list[str] | None = None) -> None:
-    import tyro
-
-    cfg = tyro.cli(ShowObjectConfig, args=argv, description=ShowObjectConfig.__doc__)
+    cfg = parse_command(ShowObjectConfig, argv, "show-object")
     png = show_object(cfg)
     print(f"wrote {png}")

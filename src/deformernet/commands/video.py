@@ -8,7 +8,17 @@ from pathlib import Path
 
 import numpy as np
 
-from deformernet.config import save_json, save_resolved_config
+from deformernet.config import (
+    OUT_FILE,
+    SEED,
+    STIFFNESS_KPA,
+    TARGET_VERTICES,
+    Range,
+    option_checks,
+    parse_command,
+    save_json,
+    save_resolved_config,
+)
 from deformernet.control.servo import EpisodeRecord, ServoConfig, ShapeServo
 from deformernet.evaluation.episodes import goal_episodes
 from deformernet.geometry.validation import check_output_file
@@ -17,6 +27,13 @@ from deformernet.sim.objects import ObjectArgs, ObjectOptions, check_shape, chec
 from deformernet.sim.world import SimWorld, WorldConfig
 
 
+@option_checks(
+    stiffness=STIFFNESS_KPA,
+    seed=SEED,
+    target_vertices=TARGET_VERTICES,
+    fps=Range(gt=0, le=1000),
+    out=OUT_FILE,
+)
 @dataclass
 class ServoVideoConfig:
     """Record one closed-loop episode on an unseen goal as an animation."""
@@ -152,9 +169,7 @@ def servo_video(cfg: ServoVideoConfig, policy: object | None = None) -> dict:
 
 
 def main(argv: list[str] | None = None) -> None:
-    import tyro
-
-    cfg = tyro.cli(ServoVideoConfig, args=argv, description=ServoVideoConfig.__doc__)
+    cfg = parse_command(ServoVideoConfig, argv, "servo-video")
     s = servo_video(cfg)
     print(
         f"wrote {cfg.out}: chamfer_mm {s['initial_chamfer_mm']:.2f} -> {s['final_chamfer_mm']:.2f} "

@@ -14,9 +14,14 @@ from typing import Literal
 
 import tyro
 
+from deformernet.config import COUNT, option_checks
+
 MPMethod = Literal["auto", "oracle", "keypoint", "regression", "predictor", "random"]
 
 
+@option_checks(
+    mp_top_m=COUNT,
+)
 @dataclass
 class GraspModels:
     """The manipulation-point models a command may use; None: the one shipped for the type."""

@@ -42,6 +42,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from deformernet.config import COORDINATE, COUNT, POSITIVE, SEED, TIME_S, Range, option_checks
 from deformernet.control.servo import (
     EpisodeRecord,
     ServoConfig,
@@ -116,6 +117,10 @@ def parse_plane(text: str) -> list[float]:
     return values
 
 
+@option_checks(
+    lower=COORDINATE,
+    upper=COORDINATE,
+)
 @dataclass
 class Workspace:
     """Axis-aligned box (m) the tissue can be moved within; the default covers the PSM's reach
@@ -401,6 +406,15 @@ def fraction_beyond(cloud: np.ndarray, plane: Plane) -> float:
     return float(np.mean(plane.signed_distance(cloud) > 0))
 
 
+@option_checks(
+    offset=Range(ge=0, le=1),
+    shift=Range(ge=0, le=1),
+    max_rounds=COUNT,
+    ransac_threshold=POSITIVE,
+    ransac_iterations=COUNT,
+    seed=SEED,
+    time_limit_s=TIME_S,
+)
 @dataclass
 class RetractionConfig:
     """The original's constants: offset 3 cm, +2 cm per new goal, at most 10 goals."""

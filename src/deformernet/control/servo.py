@@ -13,10 +13,21 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from deformernet.config import COUNT, TIME_S, Range, option_checks
 from deformernet.geometry import chamfer_mm, chamfer_paper, check_cloud, resample_cloud
 from deformernet.robots.interface import Camera, Robot
 
 
+@option_checks(
+    success_chamfer_paper=Range(gt=0, le=10),
+    min_action=Range(ge=0, le=1),
+    patience=Range(ge=1, le=10_000),
+    max_steps=COUNT,
+    time_limit_s=TIME_S,
+    move_time_limit_s=TIME_S,
+    max_action=Range(gt=0, le=1),
+    cloud_points=Range(ge=64, le=1_000_000),
+)
 @dataclass
 class ServoConfig:
     """Stop rules and execution limits (the original's values by default, docs/design.md 6)."""

@@ -29,7 +29,19 @@ from typing import Annotated, Any, Literal
 import numpy as np
 import tyro
 
-from deformernet.config import to_dict
+from deformernet.config import (
+    COUNT,
+    FRACTION,
+    OUT_DIR,
+    OUT_FILE,
+    SEED,
+    STIFFNESS_KPA,
+    TARGET_VERTICES,
+    THREADS,
+    Range,
+    option_checks,
+    to_dict,
+)
 from deformernet.sim.objects import (
     DEFAULT_DIMS,
     FAMILIES,
@@ -60,6 +72,10 @@ MIX_ALL = "all"
 """`--mix.families all`: every procedural family (FAMILIES)."""
 
 
+@option_checks(
+    stiffness_kpa_range=STIFFNESS_KPA,
+    inside_fraction=FRACTION,
+)
 @dataclass
 class MixConfig:
     """Mixed training data (one run over several object types, docs/data.md "Mixed data").
@@ -145,6 +161,27 @@ class MixConfig:
         return float(kpa * 1000.0)
 
 
+@option_checks(
+    stiffness=STIFFNESS_KPA,
+    pairs=COUNT,
+    targets=COUNT,
+    seed=SEED,
+    target_vertices=TARGET_VERTICES,
+    density=Range(gt=0, le=1e5),
+    displacement_scale=Range(gt=0, le=100),
+    max_displacement=Range(ge=0, le=1),
+    record_every=Range(gt=0, le=1e6),
+    max_checkpoints=Range(ge=1, le=1_000_000),
+    organized_size=Range(ge=0, le=4096),
+    grasp_free_fraction=FRACTION,
+    grasp_min_normal_z=Range(ge=-1, le=1),
+    grasp_tries=COUNT,
+    max_pair_attempts=COUNT,
+    max_trajectory_attempts=COUNT,
+    workers=THREADS,
+    max_pool_restarts=Range(ge=0, le=1_000_000),
+    out=OUT_DIR,
+)
 @dataclass
 class GenerateConfig:
     """Training data for one object type (family x stiffness class), or for several mixed
@@ -357,6 +394,11 @@ def displacement_bound(params: ObjectSpec, cfg: GenerateConfig) -> np.ndarray:
     return m * cfg.displacement_scale
 
 
+@option_checks(
+    pairs=COUNT,
+    seed=SEED,
+    out=OUT_FILE,
+)
 @dataclass
 class ShowConfig:
     """Plot a few pairs of a generated dataset and a histogram of label magnitudes."""

@@ -22,10 +22,9 @@ from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any
 
-import tyro
 from tqdm import tqdm
 
-from deformernet.config import load_json, save_json, save_resolved_config, to_dict
+from deformernet.config import load_json, parse_command, save_json, save_resolved_config, to_dict
 from deformernet.data.config import GenerateConfig, config_differences, data_fields
 from deformernet.data.format import (
     CHUNK_DIR,
@@ -472,10 +471,11 @@ def _generate_locked(root: Path, cfg: GenerateConfig) -> Path:
 
 def main_generate(argv: list[str] | None = None) -> Path:
     """CLI entry (`deformernet generate`), generated from GenerateConfig by tyro."""
-    cfg = tyro.cli(
+    cfg = parse_command(
         GenerateConfig,
-        args=argv,
-        description="Generate DeformerNet training trajectories for one object type, or for "
+        argv,
+        "generate",
+        "Generate DeformerNet training trajectories for one object type, or for "
         "several (--mix.families).",
     )
     try:

@@ -24,7 +24,19 @@ import numpy as np
 
 from deformernet.baselines.rrt import JointSpaceRRT, RRTConfig
 from deformernet.baselines.task import BaselineTask, make_goal, setup_task
-from deformernet.config import atomic_write_text, save_resolved_config, to_dict, write_csv
+from deformernet.config import (
+    COUNT,
+    OUT_DIR,
+    SEED,
+    THREADS,
+    Range,
+    atomic_write_text,
+    option_checks,
+    parse_command,
+    save_resolved_config,
+    to_dict,
+    write_csv,
+)
 from deformernet.control.servo import ServoConfig, ShapeServo
 from deformernet.evaluation.episodes import GoalEpisode
 from deformernet.geometry import chamfer_mm
@@ -44,6 +56,13 @@ as given. quick is what a run without --scale uses: about a minute, a first look
 DEFAULT_TOLERANCES = tuple(round(0.05 * k, 2) for k in range(1, 21))
 
 
+@option_checks(
+    goals=COUNT,
+    seed=SEED,
+    tolerances=Range(gt=0, le=10),
+    threads=THREADS,
+    out=OUT_DIR,
+)
 @dataclass
 class BaselinesConfig:
     """Compare DeformerNet with RRT, PPO+HER and Hu et al.'s FPFH model on one box and grasp."""
@@ -343,9 +362,7 @@ def write_outputs(out: Path, results: dict) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    import tyro
-
-    cfg = tyro.cli(BaselinesConfig, args=argv, description=BaselinesConfig.__doc__)
+    cfg = parse_command(BaselinesConfig, argv, "evaluate baselines")
     res = run_baselines(cfg)
     for m, why in res["methods_left_out"].items():
         print(f"left out {m}: {why}", file=sys.stderr)

@@ -12,12 +12,28 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+from deformernet.config import (
+    COORDINATE,
+    COUNT,
+    OUT_DIR,
+    OUT_FILE,
+    SEED,
+    STIFFNESS_KPA,
+    TARGET_VERTICES,
+    Range,
+    option_checks,
+)
 from deformernet.control.config import GraspModelArgs, GraspModels
 from deformernet.control.servo import ServoConfig
 from deformernet.sim.objects import ObjectArgs, ObjectOptions
 from deformernet.sim.world import WorldConfig
 
 
+@option_checks(
+    stiffness=STIFFNESS_KPA,
+    batch_size=Range(ge=1, le=1_000_000),
+    out=OUT_DIR,
+)
 @dataclass
 class ModelErrorConfig:
     """Displacement error (mm) of a DeformerNet checkpoint on every pair of a dataset."""
@@ -41,6 +57,15 @@ SCALES = {"default": (2, 2), "paper": (10, 10)}
 """(objects, goals per object)."""
 
 
+@option_checks(
+    stiffness=STIFFNESS_KPA,
+    oracle_max_step=Range(gt=0, le=1),
+    objects=COUNT,
+    goals_per_object=COUNT,
+    seed=SEED,
+    target_vertices=TARGET_VERTICES,
+    out=OUT_DIR,
+)
 @dataclass
 class MPEvalConfig:
     """Compare grasp selection methods: servo from each method's grasp to the same goals."""
@@ -77,6 +102,17 @@ class MPEvalConfig:
     progress: bool = True
 
 
+@option_checks(
+    exclude=COORDINATE,
+    exclude_radius_mm=Range(ge=0, le=10_000),
+    stiffness=STIFFNESS_KPA,
+    top_m=COUNT,
+    camera_position=COORDINATE,
+    camera_target=COORDINATE,
+    camera_fovy=Range(gt=0, lt=180),
+    index=Range(ge=-1_000_000_000, le=1_000_000_000),
+    picture=OUT_FILE,
+)
 @dataclass
 class SelectMPConfig:
     """Choose where to grasp from an initial and a goal cloud file; print JSON, draw a PNG."""
@@ -117,3 +153,21 @@ class SelectMPConfig:
 
 
 __all__ = ["MPEvalConfig", "ModelErrorConfig", "SCALES", "SelectMPConfig"]
+
+
+option_checks(
+    "deformernet.evaluation.generalization.GeneralizationConfig",
+    stiffness=STIFFNESS_KPA,
+    out=OUT_DIR,
+    view_out=OUT_FILE,
+    objects_inside=Range(ge=0, le=1_000_000),
+    objects_outside=Range(ge=0, le=1_000_000),
+    goals_per_object=COUNT,
+    seed=SEED,
+    target_vertices=TARGET_VERTICES,
+    regrasps=Range(ge=0, le=1000),
+    regrasp_radius_mm=Range(ge=0, le=10_000),
+    tolerances=Range(gt=0, le=10),
+)
+"""`evaluate generalization`'s checks, declared by name: its module parses with tyro itself,
+so the CLI applies them (`cli._CHECKED_HERE`)."""

@@ -18,7 +18,19 @@ from typing import Any, Literal
 
 import numpy as np
 
-from deformernet.config import atomic_write_text, command_line, save_resolved_config
+from deformernet.config import (
+    COUNT,
+    OUT_DIR,
+    OUT_FILE,
+    SEED,
+    TARGET_VERTICES,
+    Range,
+    atomic_write_text,
+    command_line,
+    option_checks,
+    parse_command,
+    save_resolved_config,
+)
 from deformernet.control.retraction import (
     PLANE_FAMILIES,
     GoalPointOracle,
@@ -102,6 +114,14 @@ def _rest_world(world_cfg: WorldConfig, young: float, target_vertices: int) -> S
 # ----------------------------------------------------------------------------------------------
 
 
+@option_checks(
+    young=Range(gt=0, le=1e9),
+    target_vertices=TARGET_VERTICES,
+    fps=Range(gt=0, le=1000),
+    scale=Range(ge=1, le=16),
+    out=OUT_FILE,
+    view_out=OUT_FILE,
+)
 @dataclass
 class RetractConfig(ViewOptions):
     """Retract the tissue past one plane and record it as a GIF or MP4 (plane drawn in)."""
@@ -225,11 +245,7 @@ def _episode(
 
 def main_retract(argv: list[str] | None = None) -> None:
     """CLI entry: `deformernet retract --plane "nx ny nz d" [--out retraction.gif] ...`."""
-    import tyro
-
-    cfg = tyro.cli(
-        RetractConfig, args=argv, prog="deformernet retract", description=RetractConfig.__doc__
-    )
+    cfg = parse_command(RetractConfig, argv, "retract")
     s = retract(cfg)
     print(
         f"wrote {cfg.out}: {'success' if s['success'] else 'failure'} after {s['rounds']} rounds "
@@ -244,6 +260,13 @@ def main_retract(argv: list[str] | None = None) -> None:
 # ----------------------------------------------------------------------------------------------
 
 
+@option_checks(
+    planes=COUNT,
+    seed=SEED,
+    young=Range(gt=0, le=1e9),
+    target_vertices=TARGET_VERTICES,
+    out=OUT_DIR,
+)
 @dataclass
 class EvaluateRetractionConfig:
     """Retract past random planes of the original's three families; writes results.json."""
@@ -380,14 +403,7 @@ def summarise(episodes: list[dict[str, Any]]) -> dict[str, Any]:
 
 def main_evaluate(argv: list[str] | None = None) -> None:
     """CLI entry: `deformernet evaluate retraction [--planes 100] [--policy oracle] ...`."""
-    import tyro
-
-    cfg = tyro.cli(
-        EvaluateRetractionConfig,
-        args=argv,
-        prog="deformernet evaluate retraction",
-        description=EvaluateRetractionConfig.__doc__,
-    )
+    cfg = parse_command(EvaluateRetractionConfig, argv, "evaluate retraction")
     r = evaluate_retraction(cfg)
     print(
         f"wrote {cfg.out / 'results.json'}: success {100 * r['success_rate']:.0f}% of "

@@ -26,7 +26,20 @@ from typing import Any, Literal
 import numpy as np
 from tqdm import tqdm
 
-from deformernet.config import atomic_write_text, save_resolved_config, write_csv
+from deformernet.config import (
+    COUNT,
+    FRACTION,
+    OUT_DIR,
+    SEED,
+    STIFFNESS_KPA,
+    TARGET_VERTICES,
+    Range,
+    atomic_write_text,
+    option_checks,
+    parse_command,
+    save_resolved_config,
+    write_csv,
+)
 from deformernet.control.servo import ServoConfig, ShapeServo
 from deformernet.geometry import chamfer_mm, chamfer_paper
 from deformernet.geometry.validation import check_output_dir
@@ -68,6 +81,20 @@ SCALES: dict[str, dict[str, Any]] = {
 }
 
 
+@option_checks(
+    stiffness=STIFFNESS_KPA,
+    episodes=COUNT,
+    sigmas_mm=Range(ge=0, le=1000),
+    dropouts=FRACTION,
+    flying_pixel_probs=FRACTION,
+    extrinsic_rotation_deg=Range(ge=0, le=180),
+    extrinsic_translation_mm=Range(ge=0, le=1000),
+    z0_m=Range(gt=0, le=100),
+    seed=SEED,
+    target_vertices=TARGET_VERTICES,
+    oracle_max_step=Range(gt=0, le=1),
+    out=OUT_DIR,
+)
 @dataclass
 class RobustnessConfig:
     """Evaluate a checkpoint's success and final Chamfer against simulated sensor noise."""
@@ -383,9 +410,7 @@ def plot_robustness(levels: list[dict], path: Path) -> Path:
 
 
 def main(argv: list[str] | None = None) -> None:
-    import tyro
-
-    cfg = tyro.cli(RobustnessConfig, args=argv, description=RobustnessConfig.__doc__)
+    cfg = parse_command(RobustnessConfig, argv, "evaluate robustness")
     res = run_robustness(cfg)
     for lv in res["levels"]:
         print(

@@ -2,10 +2,17 @@
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
-
 import numpy as np
+
+from deformernet.config import check_output_dir, check_output_file
+
+__all__ = [
+    "check_cloud",
+    "check_object_cloud",
+    "check_output_dir",
+    "check_output_file",
+    "check_vector",
+]
 
 
 def check_cloud(cloud: object, name: str = "cloud", min_points: int = 1) -> np.ndarray:
@@ -68,42 +75,3 @@ def check_object_cloud(cloud: object, name: str = "cloud", min_distinct: int = 6
             "points must be in metres (a cloud in kilometres, or a single blob?)"
         )
     return arr
-
-
-def _writable_ancestor(path: Path, option: str) -> None:
-    """The nearest existing folder above `path` must be a writable folder."""
-    for parent in path.absolute().parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise ValueError(f"{option}: {path}: {parent} is a file, not a folder")
-            if not os.access(parent, os.W_OK | os.X_OK):
-                raise ValueError(f"{option}: {path}: {parent} is not writable")
-            return
-
-
-def check_output_dir(path: str | os.PathLike[str], option: str = "--out") -> Path:
-    """An output folder that can be created or written, checked before any work starts."""
-    p = Path(path)
-    if p.exists():
-        if not p.is_dir():
-            raise ValueError(f"{option}: {p} exists and is a file, not a folder (choose another)")
-        if not os.access(p, os.W_OK | os.X_OK):
-            raise ValueError(f"{option}: {p} is not writable")
-        return p
-    _writable_ancestor(p, option)
-    return p
-
-
-def check_output_file(
-    path: str | os.PathLike[str], option: str = "--out", suffixes: tuple[str, ...] = ()
-) -> Path:
-    """An output file whose folder can be created or written (and with one of `suffixes`)."""
-    p = Path(path)
-    if suffixes and p.suffix.lower() not in suffixes:
-        raise ValueError(f"{option}: {p} must end in {' or '.join(suffixes)}")
-    if p.is_dir():
-        raise ValueError(f"{option}: {p} is a folder, a file name is needed")
-    if p.exists() and not os.access(p, os.W_OK):
-        raise ValueError(f"{option}: {p} exists and is not writable")
-    check_output_dir(p.parent if str(p.parent) else Path("."), option)
-    return p

@@ -12,12 +12,24 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from deformernet.config import COORDINATE, COUNT, POSITIVE, Range, option_checks
+
 REGRESSOR_ROLE = "mp_regressor"
 """config.json `role` of a manipulation-point regressor (`deformernet train-mp-regressor`)."""
 PREDICTOR_ROLE = "mp_predictor"
 """config.json `role` of a dense manipulation-point predictor (`deformernet train-mp-predictor`)."""
 
 
+@option_checks(
+    num_points=Range(ge=8, le=1_000_000),
+    npoints=COUNT,
+    nsamples=COUNT,
+    mlps=COUNT,
+    bandwidths=POSITIVE,
+    weightnet_hidden=COUNT,
+    weightnet_out=COUNT,
+    densitynet_hidden=COUNT,
+)
 @dataclass(frozen=True)
 class EncoderConfig:
     """Architecture of the shared PointConv encoder; defaults are the original ICRA code's.
@@ -71,6 +83,10 @@ class EncoderConfig:
         return self.mlps[-1][-1]
 
 
+@option_checks(
+    head=COUNT,
+    out_dim=COUNT,
+)
 @dataclass(frozen=True)
 class DeformerNetConfig:
     """Architecture; saved in every checkpoint's config.json and rebuilt from it."""
@@ -82,6 +98,14 @@ class DeformerNetConfig:
     """output: the tool displacement (in the label units, millimetres by default)"""
 
 
+@option_checks(
+    num_keypoints=COUNT,
+    image_size=Range(ge=8, le=4096),
+    widths=COUNT,
+    gaussian_std=POSITIVE,
+    center=COORDINATE,
+    scale=POSITIVE,
+)
 @dataclass(frozen=True)
 class KeypointConfig:
     """Architecture and input normalisation; saved in config.json and rebuilt from it.
@@ -128,6 +152,11 @@ class KeypointConfig:
         return self.image_size // self.stride
 
 
+@option_checks(
+    fp=COUNT,
+    head=COUNT,
+    interpolation_k=Range(ge=1, le=64),
+)
 @dataclass(frozen=True)
 class MPPredictorConfig:
     """Dense manipulation-point predictor (`models.mp_predictor`): one logit per initial point.

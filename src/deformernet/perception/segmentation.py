@@ -22,9 +22,28 @@ from typing import Any
 
 import numpy as np
 
+from deformernet.config import COORDINATE, FRACTION, POSITIVE, SEED, Range, option_checks, unbounded
 from deformernet.geometry.validation import check_vector
 
 
+@option_checks(
+    crop_min=COORDINATE,
+    crop_max=COORDINATE,
+    plane_distance=Range(gt=0, le=1),
+    plane_iterations=Range(ge=1, le=10_000_000),
+    min_height=Range(ge=0, le=10),
+    max_height=Range(gt=0, le=10),
+    up=unbounded("a direction (normalised where used)"),
+    viewpoint=COORDINATE,
+    min_intensity=FRACTION,
+    min_saturation=FRACTION,
+    outlier_neighbors=Range(ge=0, le=10_000),
+    outlier_std_ratio=POSITIVE,
+    cluster_eps=Range(gt=0, le=10),
+    cluster_min_points=Range(ge=1, le=10_000_000),
+    min_points=Range(ge=1, le=10_000_000),
+    seed=SEED,
+)
 @dataclass
 class SegmentationConfig:
     """Every step of `segment_object`; a step whose switch is off is reported as skipped."""

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from deformernet.config import atomic_write_text
+from deformernet.config import OUT_FILE, Range, atomic_write_text, option_checks, parse_command
 
 CALIBRATION_VERSION = 1
 
@@ -223,6 +223,10 @@ def read_pairs(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     return cam, rob
 
 
+@option_checks(
+    max_residual_mm=Range(gt=0, le=1000),
+    out=OUT_FILE,
+)
 @dataclass
 class CalibrateConfig:
     """Fit the camera-to-robot transform from tool-tip pairs and the table plane; write JSON."""
@@ -256,9 +260,7 @@ def run_calibrate(cfg: CalibrateConfig) -> Calibration:
 
 
 def main_calibrate(argv: list[str] | None = None) -> None:
-    import tyro
-
-    cfg = tyro.cli(CalibrateConfig, args=argv, description=CalibrateConfig.__doc__)
+    cfg = parse_command(CalibrateConfig, argv, "calibrate")
     cal = run_calibrate(cfg)
     r = cal.residual_mm
     print(

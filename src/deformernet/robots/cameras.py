@@ -24,6 +24,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from deformernet.config import OUT_FILE, TIME_S, Range, option_checks, parse_command
 from deformernet.geometry.io import CloudData, Intrinsics, depth_to_cloud
 from deformernet.perception.segmentation import SegmentationConfig, segment_object
 from deformernet.robots.calibration import Calibration, check_transform, transform_points
@@ -357,6 +358,16 @@ CameraName = Literal["kinect", "realsense", "recorded"]
 BUILTIN_CAMERAS = ("kinect", "realsense", "recorded")
 
 
+@option_checks(
+    min_depth=Range(ge=0, le=100),
+    max_depth=Range(gt=0, le=100),
+    device=Range(ge=0, le=1024),
+    width=Range(ge=8, le=16384),
+    height=Range(ge=8, le=16384),
+    fps=Range(ge=1, le=1000),
+    timeout_s=TIME_S,
+    record=OUT_FILE,
+)
 @dataclass
 class SensorConfig:
     """The built-in cameras (`--camera kinect|realsense|recorded`)."""
@@ -418,6 +429,9 @@ def make_camera(
     )
 
 
+@option_checks(
+    out=OUT_FILE,
+)
 @dataclass
 class CaptureConfig:
     """Grab one scene cloud (robot frame, with colour) from a camera: a goal, or a table cloud."""
@@ -448,9 +462,7 @@ def capture(cfg: CaptureConfig) -> CloudData:
 
 
 def main_capture(argv: list[str] | None = None) -> None:
-    import tyro
-
-    cfg = tyro.cli(CaptureConfig, args=argv, description=CaptureConfig.__doc__)
+    cfg = parse_command(CaptureConfig, argv, "capture")
     cloud = capture(cfg)
     frame = "robot" if cfg.calibration is not None else "camera"
     print(f"wrote {cfg.out}: {len(cloud)} points ({frame} frame)")

@@ -27,6 +27,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from deformernet.config import COORDINATE, TIME_S, Range, option_checks
 from deformernet.geometry.validation import check_vector
 
 
@@ -34,6 +35,19 @@ class MotionRefused(ValueError):
     """A commanded move broke a limit of `DvrkConfig` and was not sent."""
 
 
+@option_checks(
+    port=Range(ge=1, le=65535),
+    rate_hz=Range(gt=0, le=10_000),
+    max_speed=Range(gt=0, le=1),
+    max_step=Range(gt=0, le=1),
+    workspace_min=COORDINATE,
+    workspace_max=COORDINATE,
+    tolerance=Range(gt=0, le=1),
+    jaw_closed=Range(ge=-3.2, le=3.2),
+    jaw_open=Range(ge=-3.2, le=3.2),
+    connect_timeout_s=TIME_S,
+    state_timeout_s=TIME_S,
+)
 @dataclass
 class DvrkConfig:
     """Connection, topics and the safety limits of the dVRK PSM driver (`--robot dvrk`)."""

@@ -25,3 +25,64 @@ def _mujoco_warning(message: str) -> None:
 
 
 mujoco.set_mju_user_warning(_mujoco_warning)
+
+# What the numeric options of the scene and world configs accept (`config.check_options`),
+# declared by name so that this package's `__init__` (run before any of its modules) holds
+# them for every command that nests these configs.
+from deformernet.config import (  # noqa: E402
+    COORDINATE,
+    POSITIVE,
+    TIME_S,
+    Range,
+    option_checks,
+    unbounded,
+)
+
+option_checks(
+    "deformernet.sim.scene.SimConfig",
+    timestep=Range(gt=0, le=1),
+    tolerance=Range(ge=0, le=1),
+    iterations=Range(ge=1, le=1_000_000),
+    gravity=Range(ge=-1000, le=1000),
+    flex_radius=Range(ge=0, le=0.1),
+    damping=Range(ge=0, le=100),
+    grasp_radius=Range(gt=0, le=1),
+    grasp_min_vertices=Range(ge=1, le=10_000),
+    grasp_solref=unbounded(
+        "MuJoCo solref: (time constant, damping ratio) or negative (stiffness, damping)"
+    ),
+    grasp_solimp=Range(gt=0, le=1),
+    friction=Range(ge=0, le=10),
+)
+option_checks(
+    "deformernet.sim.scene.CameraConfig",
+    position=COORDINATE,
+    target=COORDINATE,
+    fovy=Range(gt=0, lt=180),
+    width=Range(ge=8, le=4096),
+    height=Range(ge=8, le=4096),
+    table_margin=Range(ge=0, le=1),
+    up=unbounded("a direction; its length does not matter"),
+    roll_deg=Range(ge=-360, le=360),
+    quaternion=unbounded("an orientation (w x y z), normalised where it is used"),
+    matrix=unbounded("the entries of a 4x4 pose; its rotation is checked where it is used"),
+    preset_scale=Range(gt=0, le=16),
+    fx=POSITIVE,
+    fy=POSITIVE,
+    cx=Range(ge=0, le=16384),
+    cy=Range(ge=0, le=16384),
+    jitter_mm=Range(ge=0, le=1000),
+    jitter_deg=Range(ge=0, le=180),
+)
+option_checks(
+    "deformernet.sim.world.WorldConfig",
+    settle_time=Range(ge=0, le=1e6),
+    settle_speed=POSITIVE,
+    move_tolerance=Range(gt=0, le=1),
+    move_time_limit=TIME_S,
+    hold_time=Range(ge=0, le=1e6),
+    control_period=Range(gt=0, le=10),
+    max_vertex_speed=POSITIVE,
+    cloud_points=Range(ge=8, le=1_000_000),
+    max_grasp_distance=Range(gt=0, le=1),
+)

@@ -23,7 +23,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from deformernet.config import FRACTION, POSITIVE, Range, option_checks
 
+
+@option_checks(
+    sigma0_mm=Range(ge=0, le=1000),
+    z0_m=Range(gt=0, le=100),
+    dropout=FRACTION,
+    edge_threshold_m=POSITIVE,
+    flying_pixel_prob=FRACTION,
+    extrinsic_rotation_deg=Range(ge=0, le=180),
+    extrinsic_translation_mm=Range(ge=0, le=1000),
+    quantization_mm=Range(ge=0, le=1000),
+)
 @dataclass
 class DepthNoiseConfig:
     """Sensor noise; every default is 0 (no effect), so enabling it is explicit per knob."""

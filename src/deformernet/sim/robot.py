@@ -12,6 +12,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from deformernet.config import COORDINATE, Range, option_checks
+
 # dVRK PSM modified DH parameters (large needle driver): alpha, a, theta offset, d offset, type.
 # From the dVRK kinematics files (psm-large-needle-driver): l_RCC = 0.4318, l_tool = 0.4162,
 # l_p2y = 0.0091 (pitch-to-yaw), l_tip = 0.0102 (yaw axis to the jaw tip).
@@ -47,6 +49,15 @@ def _mdh(alpha: float, a: float, theta: float, d: float) -> np.ndarray:
     )
 
 
+@option_checks(
+    rcm_position=COORDINATE,
+    rcm_rpy=Range(ge=-10, le=10),
+    controlled_joints=Range(ge=0, le=5),
+    damping=Range(gt=0, le=1),
+    gain=Range(gt=0, le=1000),
+    max_tool_speed=Range(gt=0, le=10),
+    home=Range(ge=-3.15, le=3.15),
+)
 @dataclass
 class PSMConfig:
     """Where the arm stands and how its controller behaves."""

@@ -14,6 +14,18 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+from deformernet.config import (
+    COUNT,
+    EPOCHS,
+    FRACTION,
+    LEARNING_RATE,
+    OUT_DIR,
+    POSITIVE,
+    SEED,
+    THREADS,
+    Range,
+    option_checks,
+)
 from deformernet.models.config import DeformerNetConfig, KeypointConfig, MPPredictorConfig
 
 
@@ -39,6 +51,29 @@ def _check_schedule(cfg: object) -> None:
         raise ValueError(f"label_scale: must be positive, got {g['label_scale']}")
 
 
+_TRAINING = {
+    "epochs": EPOCHS,
+    "batch_size": Range(ge=1, le=1_000_000),
+    "lr": LEARNING_RATE,
+    "lr_step_epochs": Range(ge=1, le=1_000_000),
+    "lr_gamma": Range(gt=0, le=1),
+    "val_fraction": Range(ge=0, lt=1),
+    "seed": SEED,
+    "threads": THREADS,
+    "max_steps_per_epoch": Range(ge=1, le=1_000_000_000),
+    "out": OUT_DIR,
+}
+"""The checks of the options every trainer shares."""
+
+
+@option_checks(
+    **_TRAINING,
+    weight_decay=Range(ge=0, le=10),
+    label_scale=POSITIVE,
+    micro_batch=Range(ge=1, le=1_000_000),
+    num_workers=Range(ge=0, le=1024),
+    pairs_per_goal=Range(ge=1, le=1_000_000),
+)
 @dataclass
 class TrainConfig:
     """Train DeformerNet on (current cloud, goal cloud) -> tool displacement pairs.
@@ -112,6 +147,15 @@ class TrainConfig:
             raise ValueError("init and resume exclude each other: resume continues its own run")
 
 
+@option_checks(
+    **_TRAINING,
+    swap=FRACTION,
+    max_val_pairs=COUNT,
+    normalisation_images=COUNT,
+    fixed_fraction=FRACTION,
+    max_val_goals=Range(ge=0, le=1_000_000_000),
+    correspondence_weight=Range(ge=0, le=1e6),
+)
 @dataclass
 class KeypointTrainConfig:
     """Train the unsupervised keypoint (Transporter) network on organized-cloud pairs."""
@@ -163,6 +207,11 @@ class KeypointTrainConfig:
             )
 
 
+@option_checks(
+    **_TRAINING,
+    label_scale=POSITIVE,
+    max_val_examples=COUNT,
+)
 @dataclass
 class MPRegressorTrainConfig:
     """Train the manipulation-point regressor on (initial cloud, goal cloud) -> point."""
@@ -200,6 +249,11 @@ class MPRegressorTrainConfig:
             raise ValueError("model.out_dim: the regressor outputs a 3D point (out_dim 3)")
 
 
+@option_checks(
+    **_TRAINING,
+    sigma=Range(gt=0, le=10),
+    max_val_examples=COUNT,
+)
 @dataclass
 class MPPredictorTrainConfig:
     """Train the dense manipulation-point predictor: a score per initial point, given the goal."""
