@@ -1,7 +1,7 @@
 """Shared by the benchmarks (not one itself): what machine a figure was measured on.
 
 The project's VMs all report "AMD EPYC" as their model name while differing by 2-4x in speed
-(docs/speed.md, session 10), so each benchmark's JSON carries the CPU's family and model
+(docs/performance.md), so each benchmark's JSON carries the CPU's family and model
 numbers, its widest vector extension, and two rates measured on the spot: a large fp32 matrix
 product (the arithmetic peak torch reaches here, with 1 thread and with torch's thread count)
 and a plain Python loop (what the scalar code, e.g. the controller, runs at).

@@ -27,6 +27,7 @@ from pathlib import Path
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 from _machine import machine  # noqa: E402
+from _report import add_out_option, emit  # noqa: E402
 from deformernet.data.config import GenerateConfig  # noqa: E402
 from deformernet.data.generate import run_generate  # noqa: E402
 from deformernet.sim.robot import PSMConfig  # noqa: E402
@@ -89,6 +90,7 @@ def main() -> None:
     ap.add_argument("--shape", default="box")
     ap.add_argument("--stiffness", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
+    add_out_option(ap, "datagen")
     args = ap.parse_args()
     load = os.getloadavg()
     host = machine()
@@ -160,7 +162,7 @@ def main() -> None:
         },
         "python": sys.version.split()[0],
     }
-    print(json.dumps(out))
+    emit(out, args.out)
 
 
 if __name__ == "__main__":

@@ -3,9 +3,9 @@
     python benchmarks/encoders.py [--train-steps 4] [--blocks 5]
 
 Speed only: none of the variants is trained, so nothing here says how well one would servo.
-The variants narrow the two knobs that set the encoder's matrix-product FLOPs (docs/speed.md,
-session 10): the WeightNet's output width (`weightnet_out`, the 16 kernel weights per
-neighbour) and the sampled layers' widths (`mlps`). For each: parameters, matrix-product
+The variants narrow the two knobs that set the encoder's matrix-product FLOPs
+(docs/performance.md): the WeightNet's output width (`weightnet_out`, the 16 kernel weights
+per neighbour) and the sampled layers' widths (`mlps`). For each: parameters, matrix-product
 GFLOP per training sample (torch's FlopCounterMode, forward and backward of batch 32),
 training samples/s (batch 32, fp32, precomputed geometry, the trainer's CPU defaults), and the
 cached-goal batch-1 step (geometry + encoder + head). The variants alternate (training twice,
@@ -18,12 +18,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
-import json
 import statistics
 
 import torch
 
 from _machine import machine
+from _report import add_out_option, emit
 from _timing import alternated_block_medians
 from _training import matmul_flops, train_samples_per_s
 from deformernet.models.config import DeformerNetConfig, EncoderConfig
@@ -49,6 +49,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--train-steps", type=int, default=4, help="timed steps per alternation")
     ap.add_argument("--blocks", type=int, default=5, help="10-call blocks of the batch-1 step")
+    add_out_option(ap, "encoders")
     args = ap.parse_args()
     if args.train_steps < 1 or args.blocks < 1:
         ap.error("--train-steps and --blocks must be at least 1")
@@ -99,16 +100,15 @@ def main() -> None:
         row["step_vs_default"] = round(
             base["forward_b1_cached_goal_ms"] / row["forward_b1_cached_goal_ms"], 3
         )
-    print(
-        json.dumps(
-            {
-                "variants": out,
-                "configs": {name: dataclasses.asdict(enc) for name, enc in VARIANTS.items()},
-                "trained": False,
-                "threads": torch.get_num_threads(),
-                "machine": host,
-            }
-        )
+    emit(
+        {
+            "variants": out,
+            "configs": {name: dataclasses.asdict(enc) for name, enc in VARIANTS.items()},
+            "trained": False,
+            "threads": torch.get_num_threads(),
+            "machine": host,
+        },
+        args.out,
     )
 
 

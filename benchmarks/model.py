@@ -77,6 +77,7 @@ import torch
 
 from _fused_ab import fused_and_tensor_ms
 from _machine import machine
+from _report import add_out_option, emit
 from _timing import median_ms
 from _training import matmul_flops, train_samples_per_s
 from deformernet.models import pointconv
@@ -331,6 +332,7 @@ def main() -> None:
         "--no-wait-policy", action="store_true", help="skip the OMP_WAIT_POLICY A/B (children)"
     )
     parser.add_argument("--quick", action="store_true", help=argparse.SUPPRESS)
+    add_out_option(parser, "model")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -476,7 +478,7 @@ def main() -> None:
     result["machine"] = host
     result["native_bf16"] = cpu_has_native_bf16()
     result["torch"] = torch.__version__
-    print(json.dumps(result))
+    emit(result, args.out)
 
 
 if __name__ == "__main__":

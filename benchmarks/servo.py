@@ -18,7 +18,6 @@ Goal on a 2-core CPU: <= 30 ms per step for everything but physics, controller <
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 
@@ -26,6 +25,7 @@ import torch
 
 from _fused_ab import fused_and_tensor_ms
 from _machine import machine
+from _report import add_out_option, emit
 from _timing import median_ms
 from deformernet.control.servo import ServoConfig, ShapeServo
 from deformernet.evaluation.episodes import goal_episodes
@@ -100,6 +100,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=6, help="servo steps per episode")
     ap.add_argument("--seed", type=int, default=99)
     ap.add_argument("--compile", action="store_true", help="torch.compile the encoder (slow)")
+    add_out_option(ap, "servo")
     args = ap.parse_args()
     load = os.getloadavg()
     host = machine()
@@ -119,24 +120,23 @@ def main() -> None:
         old["step_ms_without_physics"] / new["step_ms_without_physics"], 2
     )
     ratio["episode_s"] = round(old["episode_s"] / new["episode_s"], 2)
-    print(
-        json.dumps(
-            {
-                **new,
-                "previous": old,
-                "vs_previous": ratio,
-                "compiled": bool(compiled and compiled.active),
-                "compile_s": round(compiled.compile_seconds, 1) if compiled else None,
-                "compile_fallback": compile_note,
-                "threads": torch.get_num_threads(),
-                "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY") or "unset (libgomp default)",
-                "load_average_before": [round(x, 2) for x in load],
-                "machine": host,
-                "note": "controller and physics are per servo step (each executes one action: "
-                "up to 1.5 s of motion plus a hold of at most 0.5 s at 5 ms steps); the "
-                "speed-ups are previous / current, measured back to back in this process",
-            }
-        )
+    emit(
+        {
+            **new,
+            "previous": old,
+            "vs_previous": ratio,
+            "compiled": bool(compiled and compiled.active),
+            "compile_s": round(compiled.compile_seconds, 1) if compiled else None,
+            "compile_fallback": compile_note,
+            "threads": torch.get_num_threads(),
+            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY") or "unset (libgomp default)",
+            "load_average_before": [round(x, 2) for x in load],
+            "machine": host,
+            "note": "controller and physics are per servo step (each executes one action: "
+            "up to 1.5 s of motion plus a hold of at most 0.5 s at 5 ms steps); the "
+            "speed-ups are previous / current, measured back to back in this process",
+        },
+        args.out,
     )
 
 

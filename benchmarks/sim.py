@@ -15,7 +15,7 @@ identical (points and order).
 
 from __future__ import annotations
 
-import json
+import argparse
 import os
 import time
 
@@ -24,6 +24,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np  # noqa: E402
 
 from _machine import machine  # noqa: E402
+from _report import add_out_option, emit  # noqa: E402
 from deformernet.geometry import resample_cloud  # noqa: E402
 from deformernet.sim.objects import NEW_FAMILIES, SHAPES, sample_object  # noqa: E402
 from deformernet.sim.world import SimWorld  # noqa: E402
@@ -54,6 +55,9 @@ def family_trajectories(world: SimWorld) -> tuple[dict[str, float], dict[str, in
 
 
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_out_option(ap, "sim")
+    args = ap.parse_args()
     host = machine()
     world = SimWorld()
     traj, verts, obs_ms, parts = {}, {}, [], {"render_ms": [], "fps_ms": [], "fps_ms_open3d": []}
@@ -101,32 +105,29 @@ def main() -> None:
         parts["fps_ms_open3d"].append(float(np.mean(o3d_s)) * 1000)
     family_traj, family_verts = family_trajectories(world)
     world.close()
-    print(
-        json.dumps(
-            {
-                "trajectory_cpu_s": {**traj, **family_traj},
-                "observation_ms": round(float(np.mean(obs_ms)), 2),
-                "observation_parts_ms": {k: round(float(np.mean(v)), 2) for k, v in parts.items()},
-                "observation_ms_previous": round(float(np.mean(previous)), 2),
-                "observation_vs_previous": round(float(np.mean(previous) / np.mean(obs_ms)), 3),
-                "observation_ms_open3d_fps": round(
-                    float(
-                        np.mean(obs_ms) - np.mean(parts["fps_ms"]) + np.mean(parts["fps_ms_open3d"])
-                    ),
-                    2,
-                ),
-                "fps_vs_open3d": round(
-                    float(np.mean(parts["fps_ms_open3d"]) / np.mean(parts["fps_ms"])), 3
-                ),
-                "fps_equals_open3d": fps_equal,
-                "load_average": [round(x, 2) for x in os.getloadavg()],
-                "machine": host,
-                "vertices": {**verts, **family_verts},
-                "move": "8 cm at <= 0.1 m/s through the resolved-rate controller, then 0.5 s hold",
-                "timestep_s": world.config.scene.sim.timestep,
-                "camera": [world.config.scene.camera.width, world.config.scene.camera.height],
-            }
-        )
+    emit(
+        {
+            "trajectory_cpu_s": {**traj, **family_traj},
+            "observation_ms": round(float(np.mean(obs_ms)), 2),
+            "observation_parts_ms": {k: round(float(np.mean(v)), 2) for k, v in parts.items()},
+            "observation_ms_previous": round(float(np.mean(previous)), 2),
+            "observation_vs_previous": round(float(np.mean(previous) / np.mean(obs_ms)), 3),
+            "observation_ms_open3d_fps": round(
+                float(np.mean(obs_ms) - np.mean(parts["fps_ms"]) + np.mean(parts["fps_ms_open3d"])),
+                2,
+            ),
+            "fps_vs_open3d": round(
+                float(np.mean(parts["fps_ms_open3d"]) / np.mean(parts["fps_ms"])), 3
+            ),
+            "fps_equals_open3d": fps_equal,
+            "load_average": [round(x, 2) for x in os.getloadavg()],
+            "machine": host,
+            "vertices": {**verts, **family_verts},
+            "move": "8 cm at <= 0.1 m/s through the resolved-rate controller, then 0.5 s hold",
+            "timestep_s": world.config.scene.sim.timestep,
+            "camera": [world.config.scene.camera.width, world.config.scene.camera.height],
+        },
+        args.out,
     )
 
 
