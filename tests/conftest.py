@@ -1,4 +1,36 @@
 import os
+from pathlib import Path
+
+import pytest
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+@pytest.fixture(scope="session")
+def tiny_box_data(tmp_path_factory) -> Path:
+    """A tiny generated box 5 kPa dataset, made once per test run: 2 pairs x 2 targets, 150-vertex
+    meshes, 32 x 32 organized clouds and their material images (for keypoint training).
+
+    Shared by the grasp-selection, predictor and keypoint tests; none of them writes into it.
+    """
+    from deformernet.data.config import GenerateConfig
+    from deformernet.data.generate import run_generate
+    from deformernet.sim.world import WorldConfig
+
+    root = tmp_path_factory.mktemp("tiny_box_data")
+    cfg = GenerateConfig(
+        out=root / "box5",
+        pairs=2,
+        targets=2,
+        target_vertices=150,
+        displacement_scale=0.5,
+        organized_size=32,
+        material=True,
+        workers=1,
+        progress=False,
+        world=WorldConfig(hold_time=0.2, settle_time=0.5),
+    )
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(root)  # MuJoCo's MUJOCO_LOG.TXT
+        return run_generate(cfg)

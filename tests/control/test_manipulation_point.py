@@ -279,36 +279,15 @@ def test_auto_uses_a_model_and_never_the_oracle(tmp_path: Path, monkeypatch) -> 
 # -- regressor data and training, select-mp ---------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def ds(tmp_path_factory) -> Path:
-    from deformernet.data.config import GenerateConfig
-    from deformernet.data.generate import run_generate
-    from deformernet.sim.world import WorldConfig
-
-    root = tmp_path_factory.mktemp("mp_ds")
-    cfg = GenerateConfig(
-        out=root / "box5",
-        pairs=2,
-        targets=2,
-        target_vertices=150,
-        displacement_scale=0.5,
-        organized_size=32,
-        workers=1,
-        progress=False,
-        world=WorldConfig(hold_time=0.2, settle_time=0.5),
-    )
-    with pytest.MonkeyPatch.context() as mp:
-        mp.chdir(root)
-        return run_generate(cfg)
-
-
-def test_regressor_examples_pair_the_initial_view_with_every_later_shape(ds: Path) -> None:
+def test_regressor_examples_pair_the_initial_view_with_every_later_shape(
+    tiny_box_data: Path,
+) -> None:
     import h5py
 
     from deformernet.data.dataset import TrajectoryStore
     from deformernet.training.mp_regressor import ManipulationPointPairs, open_mp_datasets
 
-    store = TrajectoryStore(ds)
+    store = TrajectoryStore(tiny_box_data)
     every = ManipulationPointPairs(store)
     final = ManipulationPointPairs(store, goals="final")
     assert len(every) == sum(c.n_checkpoints - 1 for c in store.chunks)
@@ -324,12 +303,14 @@ def test_regressor_examples_pair_the_initial_view_with_every_later_shape(ds: Pat
         np.testing.assert_allclose(item["dx"].numpy(), mp - centroid, atol=1e-6)
         # The initial view is the grasped, un-deformed object: the grasp sits on its surface.
         assert np.linalg.norm(item["cloud"].numpy() - mp, axis=1).min() < 0.01
-    train, val, summary = open_mp_datasets(ds, 0.5, 0)
+    train, val, summary = open_mp_datasets(tiny_box_data, 0.5, 0)
     assert summary["pairs"] == {"train": 1, "val": 1}
     assert {e[0] for e in train.examples}.isdisjoint({e[0] for e in val.examples})
 
 
-def test_train_regressor_then_select_mp_from_files(ds: Path, tmp_path: Path, capsys) -> None:
+def test_train_regressor_then_select_mp_from_files(
+    tiny_box_data: Path, tmp_path: Path, capsys
+) -> None:
     from deformernet.data.dataset import TrajectoryStore
     from deformernet.evaluation.manipulation_point import main_select
     from deformernet.geometry.io import read_cloud, write_cloud
@@ -337,7 +318,7 @@ def test_train_regressor_then_select_mp_from_files(ds: Path, tmp_path: Path, cap
 
     run = tmp_path / "reg_run"
     train_main(
-        ["--data", str(ds), "--out", str(run), "--epochs", "1", "--batch-size", "4"]
+        ["--data", str(tiny_box_data), "--out", str(run), "--epochs", "1", "--batch-size", "4"]
         + ["--max-steps-per-epoch", "1", "--val-fraction", "0.5", "--no-progress"]
     )
     config = json.loads((run / "best" / "config.json").read_text())
@@ -346,7 +327,7 @@ def test_train_regressor_then_select_mp_from_files(ds: Path, tmp_path: Path, cap
     assert (run / "metrics.csv").is_file()
     capsys.readouterr()
 
-    t = TrajectoryStore(ds).trajectory(0)
+    t = TrajectoryStore(tiny_box_data).trajectory(0)
     write_cloud(tmp_path / "a.ply", t.cloud[0])
     write_cloud(tmp_path / "b.ply", t.cloud[-1])
     initial = read_cloud(tmp_path / "a.ply").points
@@ -369,7 +350,9 @@ def test_train_regressor_then_select_mp_from_files(ds: Path, tmp_path: Path, cap
         main_select(["--initial", str(tmp_path / "no.ply"), "--goal", str(tmp_path / "b.ply")])
 
 
-def test_regressor_init_starts_from_a_displacement_model(ds: Path, tmp_path: Path) -> None:
+def test_regressor_init_starts_from_a_displacement_model(
+    tiny_box_data: Path, tmp_path: Path
+) -> None:
     """--init adopts the checkpoint's (non-default) architecture and starts from its weights."""
     from deformernet.models.checkpoint import load_checkpoint
     from deformernet.training.mp_regressor import main as train_main
@@ -380,7 +363,7 @@ def test_regressor_init_starts_from_a_displacement_model(ds: Path, tmp_path: Pat
     src = save_checkpoint(tmp_path / "displacement_model", source, {})
     run = tmp_path / "reg_init"
     train_main(
-        ["--data", str(ds), "--out", str(run), "--init", str(src), "--epochs", "1"]
+        ["--data", str(tiny_box_data), "--out", str(run), "--init", str(src), "--epochs", "1"]
         + ["--batch-size", "4", "--max-steps-per-epoch", "1", "--lr", "1e-12", "--no-progress"]
     )
     resolved = json.loads((run / "resolved_config.json").read_text())["config"]
@@ -396,9 +379,13 @@ def test_regressor_init_starts_from_a_displacement_model(ds: Path, tmp_path: Pat
         {},
     )
     with pytest.raises(ValueError, match="6 outputs, need 3"):
-        train_main(["--data", str(ds), "--out", str(tmp_path / "r6"), "--init", str(wide)])
+        train_main(
+            ["--data", str(tiny_box_data), "--out", str(tmp_path / "r6"), "--init", str(wide)]
+        )
     with pytest.raises(FileNotFoundError, match="no such checkpoint"):
-        train_main(["--data", str(ds), "--out", str(tmp_path / "r7"), "--init", "nowhere"])
+        train_main(
+            ["--data", str(tiny_box_data), "--out", str(tmp_path / "r7"), "--init", "nowhere"]
+        )
 
 
 # -- in the servo evaluations -------------------------------------------------------------------

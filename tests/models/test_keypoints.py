@@ -184,34 +184,12 @@ def test_checkpoint_round_trip_and_damaged_files(tmp_path: Path) -> None:
         load_keypoint_model(tmp_path / "kp")
 
 
-@pytest.fixture(scope="module")
-def ds(tmp_path_factory) -> Path:
-    from deformernet.data.config import GenerateConfig
-    from deformernet.data.generate import run_generate
-    from deformernet.sim.world import WorldConfig
-
-    root = tmp_path_factory.mktemp("kp_ds")
-    cfg = GenerateConfig(
-        out=root / "box5",
-        pairs=2,
-        targets=2,
-        target_vertices=150,
-        displacement_scale=0.5,
-        organized_size=32,
-        material=True,
-        workers=1,
-        progress=False,
-        world=WorldConfig(hold_time=0.2, settle_time=0.5),
-    )
-    with pytest.MonkeyPatch.context() as mp:
-        mp.chdir(root)
-        return run_generate(cfg)
-
-
-def test_material_images_name_the_rest_position_of_what_each_pixel_sees(ds: Path) -> None:
+def test_material_images_name_the_rest_position_of_what_each_pixel_sees(
+    tiny_box_data: Path,
+) -> None:
     from deformernet.data.dataset import TrajectoryStore
 
-    store = TrajectoryStore(ds)
+    store = TrajectoryStore(tiny_box_data)
     assert store.has_material
     for t in (0, 1):
         ci, start, count = store.trajectories[t]
@@ -266,12 +244,12 @@ def test_sample_at_and_the_correspondence_loss() -> None:
     assert float(correspondence_loss(net, out, shifted)) == pytest.approx(expected, rel=1e-3)
 
 
-def test_correspondence_loss_teaches_the_keypoints_to_track(ds: Path) -> None:
+def test_correspondence_loss_teaches_the_keypoints_to_track(tiny_box_data: Path) -> None:
     """On real (source, goal) views, optimising transport + correspondence lowers the distance
     between the material points under matching keypoints."""
     from deformernet.data.dataset import open_organized_datasets
 
-    pairs, _, _ = open_organized_datasets(ds, 0.0, 0, split_by="pair")
+    pairs, _, _ = open_organized_datasets(tiny_box_data, 0.0, 0, split_by="pair")
     data = OrganizedPairs(pairs, material=True)
     batch = {k: torch.stack([data[i][k] for i in range(0, len(data), 2)]) for k in data[0]}
     torch.manual_seed(0)
@@ -288,9 +266,9 @@ def test_correspondence_loss_teaches_the_keypoints_to_track(ds: Path) -> None:
     assert float(corr.detach()) < 0.5 * first, (first, float(corr.detach()))
 
 
-def test_train_keypoints_command(ds: Path, tmp_path: Path, capsys) -> None:
+def test_train_keypoints_command(tiny_box_data: Path, tmp_path: Path, capsys) -> None:
     run = tmp_path / "kp_run"
-    args = ["--data", str(ds), "--out", str(run), "--epochs", "2", "--batch-size", "4"]
+    args = ["--data", str(tiny_box_data), "--out", str(run), "--epochs", "2", "--batch-size", "4"]
     args += ["--model.image-size", "32", "--model.widths", "8", "16"]
     args += ["--model.num-keypoints", "5", "--val-fraction", "0.5", "--no-progress"]
     main(args)
@@ -310,13 +288,13 @@ def test_train_keypoints_command(ds: Path, tmp_path: Path, capsys) -> None:
     with pytest.raises(FileExistsError, match="already holds"):
         main(args)
     with pytest.raises(ValueError, match="image-size"):
-        main(["--data", str(ds), "--out", str(tmp_path / "other"), "--no-progress"])
+        main(["--data", str(tiny_box_data), "--out", str(tmp_path / "other"), "--no-progress"])
 
     # Fine-tune it with the material-correspondence term: architecture and normalisation come
     # from the initial run, and the held-out correspondence error is logged.
     tuned = tmp_path / "kp_tuned"
     main(
-        ["--data", str(ds), "--out", str(tuned), "--init", str(run), "--epochs", "1"]
+        ["--data", str(tiny_box_data), "--out", str(tuned), "--init", str(run), "--epochs", "1"]
         + ["--batch-size", "4", "--val-fraction", "0.5", "--correspondence-weight", "1"]
         + ["--no-progress"]
     )
@@ -327,5 +305,14 @@ def test_train_keypoints_command(ds: Path, tmp_path: Path, capsys) -> None:
     assert "val_correspondence_mm" in (tuned / "metrics.csv").read_text().splitlines()[0]
     capsys.readouterr()
     with pytest.raises(SystemExit):
-        main(["--data", str(ds), "--out", str(tmp_path / "x"), "--correspondence-weight", "-1"])
+        main(
+            [
+                "--data",
+                str(tiny_box_data),
+                "--out",
+                str(tmp_path / "x"),
+                "--correspondence-weight",
+                "-1",
+            ]
+        )
     assert "correspondence_weight" in " ".join(capsys.readouterr().err.split())

@@ -26,7 +26,6 @@ from deformernet.models.pointconv import PointConvEncoder
 from deformernet.training.config import MPPredictorTrainConfig
 from deformernet.training.mp_predictor import soft_cross_entropy, soft_target, train_mp_predictor
 from tests.control.test_manipulation_point import TINY_ENCODER, box, tiny_regressor
-from tests.control.test_manipulation_point import ds as ds  # noqa: F401 - the tiny generated dataset
 
 torch.set_num_threads(1)
 TINY = MPPredictorConfig(encoder=TINY_ENCODER, fp=((16,), (16,), (16,)), head=(16,))
@@ -88,13 +87,13 @@ def test_soft_target_is_a_distribution_peaked_at_the_nearest_point() -> None:
         MPPredictorTrainConfig(data=Path("d"), out=Path("o"), sigma=-1.0)
 
 
-def _train_cfg(ds: Path, out: Path, **kw) -> MPPredictorTrainConfig:
+def _train_cfg(data: Path, out: Path, **kw) -> MPPredictorTrainConfig:
     base = {"model": TINY_1024, "batch_size": 4, "progress": False, "val_fraction": 0.5}
-    return MPPredictorTrainConfig(data=ds, out=out, **{**base, **kw})
+    return MPPredictorTrainConfig(data=data, out=out, **{**base, **kw})
 
 
 def test_train_writes_a_predictor_checkpoint_the_selector_loads(
-    ds: Path, tmp_path: Path, monkeypatch
+    tiny_box_data: Path, tmp_path: Path, monkeypatch
 ) -> None:
     from deformernet.data.dataset import TrajectoryStore
     from deformernet.evaluation.manipulation_point import main_select
@@ -103,7 +102,7 @@ def test_train_writes_a_predictor_checkpoint_the_selector_loads(
 
     run = tmp_path / "pred"
     train_main(
-        ["--data", str(ds), "--out", str(run), "--epochs", "1", "--batch-size", "4"]
+        ["--data", str(tiny_box_data), "--out", str(run), "--epochs", "1", "--batch-size", "4"]
         + ["--max-steps-per-epoch", "1", "--val-fraction", "0.5", "--no-progress"]
         + ["--model.encoder.num-points", "1024", "--model.encoder.npoints", "64", "16"]
         + ["--model.encoder.nsamples", "8", "8", "--model.encoder.mlps.0", "16"]
@@ -118,11 +117,11 @@ def test_train_writes_a_predictor_checkpoint_the_selector_loads(
     assert m["val_nearest_point_mm"] <= m["val_argmax_error_mm"]
     assert (run / "last" / "model.safetensors").is_file() and (run / "metrics.csv").is_file()
     with pytest.raises(FileExistsError, match="--out"):
-        train_main(["--data", str(ds), "--out", str(run)])
+        train_main(["--data", str(tiny_box_data), "--out", str(run)])
 
     sel = load_predictor_selector(run)
     assert isinstance(sel, PredictorSelector)
-    t = TrajectoryStore(ds).trajectory(0)
+    t = TrajectoryStore(tiny_box_data).trajectory(0)
     initial, goal = t.cloud[0].astype(np.float64), t.cloud[-1].astype(np.float64)
     candidates = candidates_from_cloud(initial, "ymin:40%")
     y_cut = initial[fixed_side_mask(initial, "ymin:40%"), 1].max()
@@ -178,17 +177,19 @@ def test_train_writes_a_predictor_checkpoint_the_selector_loads(
     assert np.linalg.norm(half.point - res.point) < 0.05  # float16 copy of the same model
 
 
-def test_overfitting_a_handful_of_examples_halves_the_loss(ds: Path, tmp_path: Path) -> None:
+def test_overfitting_a_handful_of_examples_halves_the_loss(
+    tiny_box_data: Path, tmp_path: Path
+) -> None:
     import csv
 
-    cfg = _train_cfg(ds, tmp_path / "fit", val_fraction=0.0, epochs=12, lr=3e-3)
+    cfg = _train_cfg(tiny_box_data, tmp_path / "fit", val_fraction=0.0, epochs=12, lr=3e-3)
     run = train_mp_predictor(cfg)
     rows = list(csv.DictReader(open(run / "metrics.csv")))
     kl = [float(r["train_kl"]) for r in rows]
     assert kl[-1] < 0.5 * kl[0], kl
 
 
-def test_other_roles_are_refused(ds: Path, tmp_path: Path, monkeypatch) -> None:
+def test_other_roles_are_refused(tiny_box_data: Path, tmp_path: Path, monkeypatch) -> None:
     from deformernet.models.checkpoint import load_init_model, save_checkpoint
     from deformernet.models.policy import load_policy
 
@@ -209,7 +210,7 @@ def test_other_roles_are_refused(ds: Path, tmp_path: Path, monkeypatch) -> None:
     with pytest.raises(FileNotFoundError, match="--mp-predictor"):
         resolve_selector("predictor", "box", 5)
     with pytest.raises(FileNotFoundError, match="no such checkpoint"):
-        train_mp_predictor(_train_cfg(ds, tmp_path / "r", init="nowhere"))
+        train_mp_predictor(_train_cfg(tiny_box_data, tmp_path / "r", init="nowhere"))
 
 
 def test_evaluate_mp_runs_the_predictor_method(tmp_path: Path, monkeypatch) -> None:
@@ -248,7 +249,9 @@ def test_evaluate_mp_runs_the_predictor_method(tmp_path: Path, monkeypatch) -> N
     assert "train-mp-predictor" in left["predictor"] and "--mp-predictor" in left["predictor"]
 
 
-def test_init_takes_the_encoder_of_a_displacement_model(ds: Path, tmp_path: Path) -> None:
+def test_init_takes_the_encoder_of_a_displacement_model(
+    tiny_box_data: Path, tmp_path: Path
+) -> None:
     from deformernet.models.checkpoint import save_checkpoint
     from deformernet.models.deformernet import DeformerNet, DeformerNetConfig
     from deformernet.training.mp_predictor import load_mp_predictor
@@ -257,7 +260,7 @@ def test_init_takes_the_encoder_of_a_displacement_model(ds: Path, tmp_path: Path
     enc = dataclasses.replace(TINY_ENCODER, num_points=1024, mlps=((16,), (24,), (40,)))
     source = DeformerNet(DeformerNetConfig(encoder=enc, head=(16,)))
     src = save_checkpoint(tmp_path / "displacement_model", source, {})
-    cfg = _train_cfg(ds, tmp_path / "init", init=str(src), epochs=1, lr=1e-12)
+    cfg = _train_cfg(tiny_box_data, tmp_path / "init", init=str(src), epochs=1, lr=1e-12)
     run = train_mp_predictor(dataclasses.replace(cfg, max_steps_per_epoch=1))
     model, config = load_mp_predictor(run / "last")
     assert model.cfg.encoder == enc and config["architecture"]["encoder"]["mlps"][2] == [40]
@@ -265,12 +268,16 @@ def test_init_takes_the_encoder_of_a_displacement_model(ds: Path, tmp_path: Path
         torch.testing.assert_close(model.encoder.state_dict()[name], value, rtol=0, atol=1e-6)
 
 
-def test_init_from_a_predictor_fine_tunes_the_whole_model(ds: Path, tmp_path: Path) -> None:
+def test_init_from_a_predictor_fine_tunes_the_whole_model(
+    tiny_box_data: Path, tmp_path: Path
+) -> None:
     from deformernet.training.mp_predictor import load_mp_predictor
 
-    first = train_mp_predictor(_train_cfg(ds, tmp_path / "first", epochs=1, max_steps_per_epoch=1))
+    first = train_mp_predictor(
+        _train_cfg(tiny_box_data, tmp_path / "first", epochs=1, max_steps_per_epoch=1)
+    )
     source, _ = load_mp_predictor(first / "last")
-    cfg = _train_cfg(ds, tmp_path / "tuned", init=str(first), epochs=1, lr=1e-12)
+    cfg = _train_cfg(tiny_box_data, tmp_path / "tuned", init=str(first), epochs=1, lr=1e-12)
     run = train_mp_predictor(dataclasses.replace(cfg, max_steps_per_epoch=1))
     model, _ = load_mp_predictor(run / "last")
     assert model.cfg == source.cfg
@@ -278,18 +285,21 @@ def test_init_from_a_predictor_fine_tunes_the_whole_model(ds: Path, tmp_path: Pa
         torch.testing.assert_close(model.state_dict()[name], value, rtol=0, atol=1e-6)
 
 
-def test_several_datasets_are_read_as_one(ds: Path, tmp_path: Path) -> None:
+def test_several_datasets_are_read_as_one(tiny_box_data: Path, tmp_path: Path) -> None:
     from deformernet.training.mp_regressor import open_mp_datasets
 
-    one_train, one_val, _ = open_mp_datasets(ds, 0.5, 0)
-    train, val, summary = open_mp_datasets([ds, ds], 0.5, 0)
+    one_train, one_val, _ = open_mp_datasets(tiny_box_data, 0.5, 0)
+    train, val, summary = open_mp_datasets([tiny_box_data, tiny_box_data], 0.5, 0)
     assert len(train) == 2 * len(one_train) and len(val) == 2 * len(one_val)
     assert summary["examples"] == {"train": len(train), "val": len(val)}
     assert len(summary["datasets"]) == 2
     torch.testing.assert_close(train[len(one_train)]["goal"], one_train[0]["goal"])
-    cfg = _train_cfg(ds, tmp_path / "two")
-    assert MPPredictorTrainConfig(data=(ds, ds), out=tmp_path / "x").data == (ds, ds)
-    assert cfg.data == (ds,)
+    cfg = _train_cfg(tiny_box_data, tmp_path / "two")
+    assert MPPredictorTrainConfig(data=(tiny_box_data, tiny_box_data), out=tmp_path / "x").data == (
+        tiny_box_data,
+        tiny_box_data,
+    )
+    assert cfg.data == (tiny_box_data,)
     with pytest.raises(ValueError, match="data"):
         MPPredictorTrainConfig(data=(), out=tmp_path / "x")
 
