@@ -46,7 +46,7 @@ def test_unknown_command(capsys):
     assert "unknown command" in capsys.readouterr().err
 
 
-# -- issue 19: one clear line, checked before any work ------------------------------------------
+# -- one clear line, checked before any work --------------------------------------------------
 def _one_line_error(capsys) -> str:
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1, err

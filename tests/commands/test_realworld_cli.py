@@ -314,7 +314,7 @@ def test_robustness_evaluation_tiny_with_an_oracle(tmp_path):
     assert by[1, "clean"]["depth_sigma_mm"] == 3.0 and by[1, "clean"]["dropout"] == 0.3
 
 
-# -- input sanity (issue 19) ---------------------------------------------------------------------
+# -- input sanity --------------------------------------------------------------------------------
 def _predict_rc(tmp_path, capsys, current, goal=None, extra=()):
     """`deformernet predict` exit status, stdout and stderr lines (shipped model)."""
     from deformernet.cli import main as cli_main

@@ -270,7 +270,7 @@ def test_depth_png_unprojects_with_the_intrinsics(tmp_path):
         depth_to_cloud(np.ones((2, 2)), Intrinsics(0, 1, 0, 0))
 
 
-# -- structure checks (issue 19) -----------------------------------------------------------------
+# -- structure checks ----------------------------------------------------------------------------
 PLY_XYZ = "property float x\nproperty float y\nproperty float z\n"
 
 

@@ -1,4 +1,4 @@
-"""The real learning check (issue 4), on the shipped box 5 kPa model and regenerated data.
+"""The real learning check, on the shipped box 5 kPa model and regenerated data.
 
 Data generation is a pure function of the config, the seed and the pair index, so generating
 the first 12 pairs with the training data's own config reproduces the first 120 of its 600
@@ -35,7 +35,7 @@ def test_shipped_model_beats_predicting_the_mean_on_its_validation_split(tmp_pat
     )
     result = heldout_error(checkpoint, run_generate(cfg), split="val")
     assert result["trajectories"] >= 10 and result["pairs"] >= 50, result
-    # Validation error at most 30 % of predicting the training labels' mean (issue 4).
+    # Validation error at most 30 % of predicting the training labels' mean.
     assert result["rmse_over_mean_baseline"] <= 0.30, result
 
 
