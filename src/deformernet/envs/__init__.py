@@ -6,6 +6,7 @@ loads only when an environment is made. Both are registered with `max_episode_st
 configs' default `max_steps`), so `gym.make` wraps them in the usual `TimeLimit`.
 """
 
+import gymnasium.error
 from gymnasium.envs.registration import register, registry
 
 SHAPE_SERVO_ID = "deformernet/ShapeServo-v0"
@@ -33,3 +34,18 @@ def register_envs() -> None:
 
 
 register_envs()
+
+
+class ResetNeeded(gymnasium.error.ResetNeeded, RuntimeError):
+    """`step()` or `render()` before `reset()`, or after `close()`: Gymnasium's own error, and a
+    RuntimeError, so either `except` catches it."""
+
+
+def require_reset(env_name: str, observed: bool, closed: bool) -> None:
+    """Raise `ResetNeeded` naming `env_name` unless the env was reset and not closed since."""
+    if closed:
+        raise ResetNeeded(
+            f"{env_name}: the environment is closed; call reset() before step() or render()"
+        )
+    if not observed:
+        raise ResetNeeded(f"{env_name}: call reset() before step() or render()")

@@ -19,7 +19,7 @@ from deformernet.control.retraction import (
     fraction_beyond,
     sample_plane,
 )
-from deformernet.envs import RETRACTION_MAX_STEPS
+from deformernet.envs import RETRACTION_MAX_STEPS, require_reset
 from deformernet.sim.retraction_scene import (
     kidney_exposure,
     pinned_positions,
@@ -134,6 +134,7 @@ class RetractionEnv(gym.Env):
         a = cfg.max_action
         self.action_space = spaces.Box(-a, a, shape=(3,), dtype=np.float32)
         self.world = SimWorld(cfg.world)
+        self._closed = False
         self._rest: dict | None = None
         self.plane: Plane | None = None
         self.manipulation_point: np.ndarray | None = None
@@ -151,6 +152,7 @@ class RetractionEnv(gym.Env):
         self, *, seed: int | None = None, options: dict | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         super().reset(seed=seed)
+        self._closed = False
         rng = self.np_random
         if self._rest is None:  # the settled tissue is built once and restored on every reset
             params = tissue_params(self.config.young, self.config.target_vertices)
@@ -181,8 +183,7 @@ class RetractionEnv(gym.Env):
         return info
 
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict]:
-        if self._obs is None:
-            raise RuntimeError("RetractionEnv: call reset() before step()")
+        require_reset("RetractionEnv", self._obs is not None, self._closed)
         a = np.asarray(action, dtype=np.float64).reshape(-1)
         if a.shape != (3,):
             raise ValueError(f"action: expected 3 numbers (tool displacement, m), got {a.size}")
@@ -200,8 +201,10 @@ class RetractionEnv(gym.Env):
 
     def render(self) -> np.ndarray | None:
         if self.render_mode == "rgb_array" and self.plane is not None:
+            require_reset("RetractionEnv", self._obs is not None, self._closed)
             return plane_overlay(self.world, self.plane.n, self.plane.d)
         return None
 
     def close(self) -> None:
         self.world.close()
+        self._closed = True

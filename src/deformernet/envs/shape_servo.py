@@ -12,7 +12,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from deformernet.envs import SHAPE_SERVO_MAX_STEPS
+from deformernet.envs import SHAPE_SERVO_MAX_STEPS, require_reset
 from deformernet.geometry import chamfer_mm, chamfer_paper
 from deformernet.sim.goals import build_goal
 from deformernet.sim.objects import (
@@ -140,6 +140,7 @@ class ShapeServoEnv(gym.Env):
         a = cfg.max_action
         self.action_space = spaces.Box(-a, a, shape=(3,), dtype=np.float32)
         self.world = SimWorld(cfg.world)
+        self._closed = False
         self.goal_cloud: np.ndarray | None = None
         self.goal_tool: np.ndarray | None = None
         self._steps = 0
@@ -156,6 +157,7 @@ class ShapeServoEnv(gym.Env):
         self, *, seed: int | None = None, options: dict | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         super().reset(seed=seed)
+        self._closed = False
         rng = self.np_random
         cfg = self.config
         params = cfg.obj.sample(cfg.shape, cfg.stiffness_kpa, cfg.inside, rng, cfg.target_vertices)
@@ -180,8 +182,7 @@ class ShapeServoEnv(gym.Env):
         }
 
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict]:
-        if self._obs is None:
-            raise RuntimeError("ShapeServoEnv: call reset() before step()")
+        require_reset("ShapeServoEnv", self._obs is not None, self._closed)
         a = np.asarray(action, dtype=np.float64).reshape(-1)
         if a.shape != (3,):
             raise ValueError(f"action: expected 3 numbers (tool displacement, m), got {a.size}")
@@ -200,8 +201,10 @@ class ShapeServoEnv(gym.Env):
 
     def render(self) -> np.ndarray | None:
         if self.render_mode == "rgb_array":
+            require_reset("ShapeServoEnv", self._obs is not None, self._closed)
             return self.world.render_rgb()
         return None
 
     def close(self) -> None:
         self.world.close()
+        self._closed = True

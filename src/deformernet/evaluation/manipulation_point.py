@@ -43,7 +43,7 @@ from deformernet.control.manipulation_point import (
     shipped_regressor_checkpoint,
 )
 from deformernet.evaluation.config import SCALES, MPEvalConfig, SelectMPConfig
-from deformernet.geometry.validation import check_output_dir
+from deformernet.geometry.validation import check_object_cloud, check_output_dir
 from deformernet.models.keypoints import PinholeView
 
 EPISODE_FIELDS = (
@@ -332,9 +332,10 @@ def _read(path: Path, name: str, cfg: SelectMPConfig) -> np.ndarray:
     from deformernet.geometry.io import read_cloud
 
     try:
-        return read_cloud(path, topic=cfg.topic, index=cfg.index).points
+        points = read_cloud(path, topic=cfg.topic, index=cfg.index).points
     except FileNotFoundError as exc:
         raise FileNotFoundError(f"{name}: {exc}") from exc
+    return check_object_cloud(points, f"{name} ({path})")  # the check `predict`/`servo` apply
 
 
 def select_from_files(cfg: SelectMPConfig) -> tuple[MPSelection, MPInputs]:

@@ -22,7 +22,9 @@ import io
 import os
 import re
 import tempfile
+import warnings
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -398,6 +400,13 @@ def _pcd_compressed(path: Path, body: bytes, dt: np.dtype, names: list[str], n: 
 def read_npz(path: PathLike) -> CloudData:
     """NumPy archive with `points` (N, 3) and optional `colors` (N, 3); pickles are refused."""
     p = _existing(path)
+    if p.is_dir():
+        raise ValueError(f"{p}: is a folder, not a cloud file")
+    with open(p, "rb") as f:
+        head = f.read(6)
+    if not head.startswith(b"PK"):
+        what = "a single .npy array" if head.startswith(b"\x93NUMPY") else f"it starts {head!r}"
+        raise ValueError(f"{p}: not an NPZ archive (a zip file starting 'PK'; {what})")
     try:
         z = np.load(p, allow_pickle=False)
     except Exception as exc:  # zipfile.BadZipFile, EOFError, ValueError, OSError ...
@@ -642,6 +651,28 @@ def read_cloud(
     """Read any supported cloud by its name: .ply, .pcd, .npz, .bag (ROS 1), a rosbag2 folder
     (or its .db3/.mcap), .png (depth, needs `intrinsics`)."""
     p = _existing(path, "file or bag folder")
+    with _overflow_is_an_error(p):
+        return _read_any(p, topic, index, intrinsics, depth_scale)
+
+
+@contextmanager
+def _overflow_is_an_error(p: Path) -> Iterator[None]:
+    """A numeric warning while decoding (1e40 cast to a float32 property) is the file's error,
+    said in one line, not a library warning followed by 'NaN or infinite'."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        try:
+            yield
+        except RuntimeWarning as exc:
+            raise ValueError(
+                f"{p}: a value does not fit the file's number type ({exc}); points must be in "
+                "metres (wrong units or a corrupt file?)"
+            ) from None
+
+
+def _read_any(
+    p: Path, topic: str | None, index: int, intrinsics: Intrinsics | None, depth_scale: float
+) -> CloudData:
     suffix = p.suffix.lower()
     if p.is_dir() or suffix in (".bag", ".db3", ".mcap"):
         return read_rosbag_cloud(p, topic, index)

@@ -75,6 +75,15 @@ def _check_count(n: int, limits: tuple[int, int], source: str, what: str) -> Non
         raise MeshError(f"{source}: {what} has {n} vertices, more than {hi}; decimate it first")
 
 
+def _check_finite(vertices: np.ndarray, source: str) -> None:
+    bad = ~np.isfinite(vertices).all(axis=1)
+    if bad.any():
+        raise MeshError(
+            f"{source}: {int(bad.sum())} of {len(vertices)} vertices are NaN or infinite (first: "
+            f"vertex {int(np.argmax(bad))}); a corrupt or mis-exported file"
+        )
+
+
 def check_surface(vertices: np.ndarray, faces: np.ndarray, source: str) -> None:
     """Closed (watertight), consistently wound and not self-intersecting."""
     import open3d as o3d
@@ -121,6 +130,7 @@ def load_surface(path: str | Path, scale: float = 1.0) -> tuple[np.ndarray, np.n
         trimesh.repair.fix_winding(mesh)
     v = np.asarray(mesh.vertices, dtype=np.float64) * float(scale)
     f = np.asarray(mesh.faces, dtype=np.int64)
+    _check_finite(v, str(p))
     check_surface(v, f, str(p))
     check_size(v, str(p))
     if trimesh.Trimesh(v, f, process=False).volume < 0:
@@ -150,6 +160,7 @@ def load_tet_mesh(path: str | Path, scale: float = 1.0) -> tuple[np.ndarray, np.
     remap = np.full(len(v), -1, dtype=np.int64)
     remap[used] = np.arange(len(used))
     v, t = v[used], remap[t]
+    _check_finite(v, str(p))
     _check_count(len(v), TET_VERTEX_RANGE, str(p), "tetrahedral mesh")
     check_size(v, str(p))
     check_tet_mesh(v, t, str(p))
@@ -186,6 +197,12 @@ def mesh_surface_file(
         raise MeshError(
             f"{path}: TetGen failed ({exc}); is the surface self-intersecting?"
         ) from exc
+    lo = TET_VERTEX_RANGE[0]
+    if len(nodes) < lo:
+        raise MeshError(
+            f"{path}: TetGen made only {len(nodes)} vertices from its {len(v)}-vertex surface, "
+            f"at least {lo} are needed to simulate it; subdivide the surface (more triangles)"
+        )
     tets = orient_tets(nodes, elems)
     check_tet_mesh(nodes, tets, str(path))
     return nodes, tets

@@ -7,10 +7,12 @@ import numpy as np
 from deformernet.config import check_output_dir, check_output_file
 
 __all__ = [
+    "check_camera_translation",
     "check_cloud",
     "check_object_cloud",
     "check_output_dir",
     "check_output_file",
+    "check_table_cloud",
     "check_vector",
 ]
 
@@ -53,21 +55,35 @@ MAX_EXTENT_M = 2.0
 """Largest plausible object extent (metres): above it the cloud is a room, or in millimetres."""
 
 
+UNITS_HINT = "values must be in metres (millimetres? divide by 1000)"
+"""The hint every check adds when a length looks like millimetres."""
+
+
+def _distinct_points(arr: np.ndarray, name: str, min_distinct: int) -> np.ndarray:
+    """The distinct points of `arr`, at least `min_distinct` of them."""
+    distinct = np.unique(arr, axis=0)
+    if distinct.shape[0] < min_distinct:
+        raise ValueError(
+            f"{name}: has {distinct.shape[0]} distinct points ({arr.shape[0]} in all), at least "
+            f"{min_distinct} are needed"
+        )
+    return distinct
+
+
+def _extent(arr: np.ndarray) -> float:
+    return float((arr.max(axis=0) - arr.min(axis=0)).max())
+
+
 def check_object_cloud(cloud: object, name: str = "cloud", min_distinct: int = 64) -> np.ndarray:
     """`check_cloud` plus what the model needs of an object cloud: at least `min_distinct`
     distinct points and an extent (largest bounding-box side) between 5 mm and 2 m."""
     arr = check_cloud(cloud, name, min_points=1)
-    distinct = int(np.unique(arr, axis=0).shape[0])
-    if distinct < min_distinct:
-        raise ValueError(
-            f"{name}: has {distinct} distinct points ({arr.shape[0]} in all), at least "
-            f"{min_distinct} are needed"
-        )
-    extent = float((arr.max(axis=0) - arr.min(axis=0)).max())
+    _distinct_points(arr, name, min_distinct)
+    extent = _extent(arr)
     if extent > MAX_EXTENT_M:
         raise ValueError(
-            f"{name}: spans {extent:.4g} m, more than an object's {MAX_EXTENT_M:g} m; points must "
-            f"be in metres (a cloud in millimetres? divide by 1000), or segment the scene first"
+            f"{name}: spans {extent:.4g} m, more than an object's {MAX_EXTENT_M:g} m; "
+            f"{UNITS_HINT}, or segment the scene first"
         )
     if extent < MIN_EXTENT_M:
         raise ValueError(
@@ -75,3 +91,38 @@ def check_object_cloud(cloud: object, name: str = "cloud", min_distinct: int = 6
             "points must be in metres (a cloud in kilometres, or a single blob?)"
         )
     return arr
+
+
+MIN_TABLE_POINTS = 50
+"""Fewest distinct points a table cloud needs for a plane fit worth trusting."""
+MAX_SCENE_M = 20.0
+"""Largest plausible scene extent or camera distance (metres): beyond it, millimetres."""
+
+
+def check_table_cloud(cloud: object, name: str = "table cloud") -> np.ndarray:
+    """A cloud a plane can be fitted to: finite, at least `MIN_TABLE_POINTS` distinct points
+    spanning two directions (not a line), and a scene's extent in metres."""
+    arr = check_cloud(cloud, name, min_points=1)
+    distinct = _distinct_points(arr, name, MIN_TABLE_POINTS)
+    extent = _extent(arr)
+    if extent > MAX_SCENE_M:
+        raise ValueError(f"{name}: spans {extent:.4g} m, more than {MAX_SCENE_M:g} m; {UNITS_HINT}")
+    centred = distinct - distinct.mean(axis=0)
+    sv = np.linalg.svd(centred, compute_uv=False)
+    if sv[1] <= 1e-6 * max(sv[0], 1e-12):
+        raise ValueError(
+            f"{name}: its points lie on a line; a plane needs points spread over the table"
+        )
+    return arr
+
+
+def check_camera_translation(translation: object, name: str) -> np.ndarray:
+    """A camera's position (metres) within `MAX_SCENE_M` of the origin, else a units hint."""
+    t = check_vector(translation, name)
+    dist = float(np.linalg.norm(t))
+    if dist > MAX_SCENE_M:
+        raise ValueError(
+            f"{name}: the camera is {dist:.4g} m from the origin, more than {MAX_SCENE_M:g} m; "
+            f"{UNITS_HINT}"
+        )
+    return t

@@ -18,8 +18,11 @@ from typing import Any
 import numpy as np
 
 from deformernet.config import OUT_FILE, Range, atomic_write_text, option_checks, parse_command
+from deformernet.geometry.validation import UNITS_HINT, check_camera_translation
 
 CALIBRATION_VERSION = 1
+MAX_RESIDUAL_MM = 1000.0
+"""A fit whose worst pair misses by more than a metre was made in other units than metres."""
 
 
 def check_transform(value: object, name: str = "transform") -> np.ndarray:
@@ -79,10 +82,10 @@ def table_plane(points: np.ndarray, distance: float = 0.003, iterations: int = 5
 
     Uses the segmentation's RANSAC + refit (`perception.segmentation.fit_table_plane`).
     """
-    from deformernet.geometry.validation import check_cloud
+    from deformernet.geometry.validation import check_table_cloud
     from deformernet.perception.segmentation import SegmentationConfig, fit_table_plane
 
-    pts = check_cloud(points, "table cloud", min_points=3)
+    pts = check_table_cloud(points, "table cloud")
     plane, inliers = fit_table_plane(
         pts, SegmentationConfig(plane_distance=distance, plane_iterations=iterations)
     )
@@ -118,6 +121,13 @@ class Calibration:
 
     def __post_init__(self) -> None:
         self.camera_to_robot = check_transform(self.camera_to_robot, "camera_to_robot")
+        check_camera_translation(self.camera_to_robot[:3, 3], "camera_to_robot translation")
+        worst = (self.residual_mm or {}).get("max")
+        if isinstance(worst, int | float) and not (0 <= worst <= MAX_RESIDUAL_MM):
+            raise ValueError(
+                f"residual_mm: the largest pair residual is {worst:.4g} mm, more than "
+                f"{MAX_RESIDUAL_MM:g} mm; {UNITS_HINT}"
+            )
         if self.table_plane is not None:
             p = np.asarray(self.table_plane, dtype=np.float64).reshape(-1)
             if p.shape != (4,) or not np.isfinite(p).all() or np.linalg.norm(p[:3]) < 1e-9:
