@@ -1,11 +1,11 @@
 """Inference kernels of a sampled PointConv layer: its first conv, GroupNorm and ReLU as one
 pass that writes the [S*K, C] features once (numba, CPU).
 
-Why: at batch 1 the encoder's cost was passes over that tensor (4 MB per layer and cloud for
+Why: at batch 1 the encoder's cost is passes over that tensor (4 MB per layer and cloud for
 the default architecture): the first conv's bias copy and output, the GroupNorm's statistics
 pass and normalised copy, the ReLU. Here the statistics come from the N input points and the
 offsets (no pass over the tensor), and one kernel writes the normalised, rectified features.
-Inference only: training keeps the tensor path (variants measured: docs/speed.md, session 9).
+Inference only: training keeps the tensor path (the variants measured: docs/performance.md).
 
 The maths is that of `PointConvSetAbstraction.forward` (inference), rearranged exactly:
 

@@ -348,8 +348,9 @@ class PointConvSetAbstraction(nn.Module):
     fused_inference: bool = True
     """Under no_grad on the CPU with numba, a sampled layer with a one-width MLP computes its
     first conv, GroupNorm and ReLU with the kernel of `models.fused` (one pass that writes the
-    [S*K, C] features, statistics from the input points; faster batch-1 steps, docs/speed.md).
-    False keeps the tensor path (the benchmarks' previous path, the tests' reference)."""
+    [S*K, C] features, statistics from the input points; faster batch-1 steps,
+    docs/performance.md). False keeps the tensor path (the benchmarks' previous path, the
+    tests' reference)."""
 
     def __init__(
         self,
