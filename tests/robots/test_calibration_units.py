@@ -73,3 +73,12 @@ def test_capture_refuses_a_calibration_in_millimetres_before_writing(tmp_path):
 def test_a_calibration_in_metres_still_loads(tmp_path):
     cal = Calibration.load(_calibration_file(tmp_path, [0.24, -0.27, 0.27]))
     assert np.allclose(cal.camera_position, [0.24, -0.27, 0.27])
+
+
+def test_a_calibration_file_whose_residual_says_millimetres_is_refused(tmp_path):
+    path = _calibration_file(tmp_path, [0.24, -0.27, 0.27])
+    raw = json.loads(path.read_text())
+    raw["residual_mm"] = {"mean": 2500.0, "max": 4000.0, "rms": 2600.0}
+    path.write_text(json.dumps(raw))
+    with pytest.raises(ValueError, match=r"^calibration .*residual is 4000 mm.*other units"):
+        Calibration.load(path)

@@ -329,10 +329,30 @@ def _sim_setup(cfg: ServoCommandConfig):
     return world, SimRobot(world), camera, goal_cloud, goal_tool, params, grasp_info
 
 
+def check_camera_options(cfg: ServoCommandConfig) -> None:
+    """`--sensor.*` options act on the built-in cameras only: refuse them where they would be
+    ignored (the simulator's camera, a replay, a camera class of your own)."""
+    if cfg.replay is not None:
+        used = f"--replay {cfg.replay}"  # replaces any camera
+    elif cfg.camera in BUILTIN_CAMERAS:
+        return
+    else:
+        default = "the simulated camera" if cfg.robot == "sim" else f"--robot {cfg.robot}'s camera"
+        used = default if cfg.camera is None else f"--camera {cfg.camera}"
+    for name in ("record", "recording"):
+        if getattr(cfg.sensor, name) is not None:
+            raise ValueError(
+                f"--sensor.{name}: only the built-in cameras (--camera "
+                f"{'|'.join(BUILTIN_CAMERAS)}) use it, not {used}; leave it out (every "
+                "observation is kept in OUT/clouds.npz)"
+            )
+
+
 def run_servo(cfg: ServoCommandConfig, policy: Any | None = None) -> dict[str, Any]:
     """Run one episode and write its record; `policy` overrides the checkpoint (tests)."""
     from deformernet.robots.files import FileCamera, RecordingRobot
 
+    check_camera_options(cfg)
     seg_cfg = cfg.segmentation.validate() if cfg.segment else None
     calibration = None if cfg.calibration is None else Calibration.load(cfg.calibration)
     if seg_cfg is not None and calibration is not None:  # robot-frame clouds: camera side up

@@ -82,8 +82,8 @@ def check_object_cloud(cloud: object, name: str = "cloud", min_distinct: int = 6
     extent = _extent(arr)
     if extent > MAX_EXTENT_M:
         raise ValueError(
-            f"{name}: spans {extent:.4g} m, more than an object's {MAX_EXTENT_M:g} m; "
-            f"{UNITS_HINT}, or segment the scene first"
+            f"{name}: spans {extent:.4g} m, more than an object's {MAX_EXTENT_M:g} m; points must "
+            f"be in metres (a cloud in millimetres? divide by 1000), or segment the scene first"
         )
     if extent < MIN_EXTENT_M:
         raise ValueError(

@@ -121,18 +121,19 @@ class Calibration:
 
     def __post_init__(self) -> None:
         self.camera_to_robot = check_transform(self.camera_to_robot, "camera_to_robot")
-        check_camera_translation(self.camera_to_robot[:3, 3], "camera_to_robot translation")
-        worst = (self.residual_mm or {}).get("max")
-        if isinstance(worst, int | float) and not (0 <= worst <= MAX_RESIDUAL_MM):
-            raise ValueError(
-                f"residual_mm: the largest pair residual is {worst:.4g} mm, more than "
-                f"{MAX_RESIDUAL_MM:g} mm; {UNITS_HINT}"
-            )
         if self.table_plane is not None:
             p = np.asarray(self.table_plane, dtype=np.float64).reshape(-1)
             if p.shape != (4,) or not np.isfinite(p).all() or np.linalg.norm(p[:3]) < 1e-9:
                 raise ValueError(f"table_plane: expected 4 finite numbers, got {p.tolist()}")
             self.table_plane = p / np.linalg.norm(p[:3])
+
+    def check_units(self, source: str) -> Calibration:
+        """Refuse a camera farther than a scene from the robot: a fit made in millimetres."""
+        try:
+            check_camera_translation(self.camera_to_robot[:3, 3], "camera_to_robot translation")
+        except ValueError as exc:
+            raise ValueError(f"{source}: {exc}") from None
+        return self
 
     @property
     def camera_position(self) -> np.ndarray:
@@ -168,8 +169,14 @@ class Calibration:
             raise ValueError(f"calibration {p}: no 'camera_to_robot' matrix")
         if raw.get("version", CALIBRATION_VERSION) != CALIBRATION_VERSION:
             raise ValueError(f"calibration {p}: version {raw.get('version')} is not supported")
+        worst = (raw.get("residual_mm") or {}).get("max")
+        if isinstance(worst, int | float) and not (0 <= worst <= MAX_RESIDUAL_MM):
+            raise ValueError(
+                f"calibration {p}: its largest pair residual is {worst:.4g} mm, more than "
+                f"{MAX_RESIDUAL_MM:g} mm: the fit was made in other units; {UNITS_HINT}"
+            )
         try:
-            return cls(
+            cal = cls(
                 camera_to_robot=np.asarray(raw["camera_to_robot"], dtype=np.float64),
                 table_plane=raw.get("table_plane"),
                 residual_mm=raw.get("residual_mm"),
@@ -178,6 +185,7 @@ class Calibration:
             )
         except (ValueError, TypeError) as exc:
             raise ValueError(f"calibration {p}: {exc}") from exc
+        return cal.check_units(f"calibration {p}")
 
 
 def residual_summary(residuals: np.ndarray) -> dict[str, float]:
@@ -265,6 +273,7 @@ def run_calibrate(cfg: CalibrateConfig) -> Calibration:
             f"pairs {cfg.pairs}: largest residual {cal.residual_mm['max']:.1f} mm exceeds "
             f"--max-residual-mm {cfg.max_residual_mm} (a wrong pair, or not metres?)"
         )
+    cal.check_units(f"pairs {cfg.pairs}")
     cal.save(cfg.out)
     return cal
 

@@ -24,7 +24,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from deformernet.config import OUT_FILE, TIME_S, Range, option_checks, parse_command
+from deformernet.config import OUT_DIR, OUT_FILE, TIME_S, Range, option_checks, parse_command
 from deformernet.geometry.io import CloudData, Intrinsics, depth_to_cloud
 from deformernet.perception.segmentation import SegmentationConfig, segment_object
 from deformernet.robots.calibration import Calibration, check_transform, transform_points
@@ -366,7 +366,7 @@ BUILTIN_CAMERAS = ("kinect", "realsense", "recorded")
     height=Range(ge=8, le=16384),
     fps=Range(ge=1, le=1000),
     timeout_s=TIME_S,
-    record=OUT_FILE,
+    record=OUT_DIR,
 )
 @dataclass
 class SensorConfig:
