@@ -42,7 +42,8 @@ def test_shipped_model_beats_predicting_the_mean_on_its_validation_split(tmp_pat
 @pytest.mark.slow
 def test_shipped_model_beats_predicting_the_mean_on_new_objects(tmp_path: Path) -> None:
     """New objects and grasps (another seed): harder than the trajectory-level validation
-    split, whose trajectories share objects with training ones (README: 0.37 measured)."""
+    split, whose trajectories share objects with training ones (0.373 measured,
+    docs/performance.md)."""
     checkpoint = shipped_checkpoint("box", 5)
     assert checkpoint is not None
     train_cfg = _training_data_config(checkpoint)
