@@ -7,7 +7,8 @@ import importlib
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from typing import Literal
 
 import mujoco
 import numpy as np
@@ -17,7 +18,13 @@ from deformernet.geometry.validation import check_vector
 from deformernet.sim.camera import DepthCamera
 from deformernet.sim.objects import ObjectSpec
 from deformernet.sim.robot import PSM, PSMConfig, ResolvedRateController
-from deformernet.sim.scene import BuiltScene, SceneConfig, build_scene
+from deformernet.sim.scene import BuiltScene, SceneConfig, build_scene, look_at_xyaxes
+from deformernet.sim.viewpoints import (
+    CameraEnvelope,
+    Viewpoint,
+    degenerate_reason,
+    sample_viewpoint,
+)
 
 _BAD_STATE_WARNINGS = (
     mujoco.mjtWarning.mjWARN_BADQPOS,
@@ -55,6 +62,17 @@ class WorldConfig:
     cloud_points: int = 1024
     max_grasp_distance: float = 0.012
     """A manipulation point farther than this from the object surface is rejected (m)."""
+    viewpoints: Literal["fixed", "envelope", "beyond-envelope"] = "fixed"
+    """fixed: the configured `scene.camera`; envelope: the camera's pose and intrinsics drawn
+    per episode from `envelope` (seeded by the reset seed; `sim.viewpoints`), replacing the
+    configured pose, intrinsics and jitter; beyond-envelope: drawn with the elevation, distance
+    or field of view outside it (where training never looked)."""
+    envelope: CameraEnvelope = field(default_factory=CameraEnvelope)
+    """Where a drawn camera may stand (used with `viewpoints` envelope or beyond-envelope)."""
+    viewpoint_seed: int | None = None
+    """Seed of the drawn camera; None draws from each reset's seed (a new pose per episode),
+    a number keeps one pose (azimuth, elevation, distance, roll, intrinsics about each object's
+    centre) for every episode."""
     scene_builder: str | None = None
     """'module:function' building a custom scene as `function(params, SceneConfig) -> BuiltScene`
     (e.g. 'deformernet.sim.retraction_scene:build_retraction_scene'); None = `build_scene`."""
@@ -114,6 +132,13 @@ class SimWorld:
 
     def __init__(self, config: WorldConfig | None = None) -> None:
         self.config = config or WorldConfig()
+        if self.config.viewpoints not in ("fixed", "envelope", "beyond-envelope"):
+            raise ValueError(
+                "world.viewpoints: choose fixed, envelope or beyond-envelope, got "
+                f"{self.config.viewpoints!r}"
+            )
+        if self.config.viewpoints != "fixed":
+            self.config.envelope.validate()
         cp = self.config.control_period
         if cp is not None and not (isinstance(cp, int | float) and math.isfinite(cp) and cp > 0):
             raise ValueError(f"control_period: must be positive seconds or None, got {cp!r}")
@@ -126,6 +151,10 @@ class SimWorld:
         self.grasped: list[int] = []
         self.grasp_point: np.ndarray | None = None
         self.seed = 0
+        self.viewpoint: Viewpoint | None = None
+        """The camera drawn from the envelope at the last reset (None with a fixed camera)."""
+        self.viewpoint_redraws: list[str] = []
+        """Why each degenerate draw of the last reset was rejected (one entry per redraw)."""
         self.timing = {"controller_s": 0.0, "physics_s": 0.0}
         """Accumulated wall time of the controller and of physics steps (for benchmarks)."""
         self._placed_q: np.ndarray | None = None
@@ -140,7 +169,8 @@ class SimWorld:
     def reset(self, params: ObjectSpec, seed: int = 0) -> Observation:
         """Build the scene for `params`, park the tool, and let the object settle under gravity.
 
-        With camera jitter configured, the camera pose is perturbed from `seed` (per episode).
+        With camera jitter configured, the camera pose is perturbed from `seed` (per episode);
+        with a camera envelope, the camera is drawn from it (`draw_viewpoint`).
         """
         if not isinstance(params, ObjectSpec):
             raise TypeError(
@@ -151,14 +181,18 @@ class SimWorld:
         self.seed = int(seed)
         self.scene = resolve_scene_builder(self.config.scene_builder)(params, self.config.scene)
         self.data = mujoco.MjData(self.scene.model)
-        self._jitter_camera()
-        self.camera = DepthCamera(self.scene, self.config.scene.camera, seed=self.seed)
+        self.viewpoint, self.viewpoint_redraws = None, []
+        if self.config.viewpoints == "fixed":
+            self._jitter_camera()
+            self.camera = DepthCamera(self.scene, self.config.scene.camera, seed=self.seed)
         self.grasped = []
         self.grasp_point = None
         self.q = np.array(self.config.robot.home, dtype=np.float64)
         self._park_tool()
         self._place_tool()
         mujoco.mj_forward(self.scene.model, self.data)
+        if self.config.viewpoints != "fixed":
+            self.draw_viewpoint(self.config.envelope)
         self.settle(self.config.settle_time)
         return self.observe()
 
@@ -177,6 +211,58 @@ class SimWorld:
         q = np.empty(4)
         mujoco.mju_mulQuat(q, dq, m.cam_quat[cid].copy())  # rotate about a world axis
         m.cam_quat[cid] = q
+
+    def draw_viewpoint(self, envelope: CameraEnvelope) -> Viewpoint:
+        """Put the camera at a pose drawn from `envelope` (seeded by `viewpoint_seed`, else the
+        reset seed), drawing
+        again while the view is degenerate; every rejected draw is recorded in
+        `viewpoint_redraws`. Raises after `envelope.max_draws` degenerate draws."""
+        envelope.validate()
+        m, d = self._require()
+        cid = self.scene.camera_id
+        v = self.scene.mesh.vertices
+        lo, hi = v.min(axis=0), v.max(axis=0)
+        centre = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, hi[2] / 3])
+        length = float(hi[1] - lo[1])
+        base = self.config.scene.camera
+        self.viewpoint_redraws = []
+        seed = self.seed if self.config.viewpoint_seed is None else self.config.viewpoint_seed
+        for k in range(envelope.max_draws):
+            rng = np.random.default_rng(np.random.SeedSequence(int(seed), spawn_key=(0xE7E, k)))
+            vp = sample_viewpoint(
+                envelope, centre, rng, beyond=self.config.viewpoints == "beyond-envelope"
+            )
+            xy = look_at_xyaxes(np.array(vp.position), np.array(vp.target), None, vp.roll_deg)
+            rot = np.stack([xy[:3], xy[3:], np.cross(xy[:3], xy[3:])], axis=1)
+            quat = np.empty(4)
+            mujoco.mju_mat2Quat(quat, rot.ravel())
+            m.cam_pos[cid], m.cam_quat[cid], m.cam_fovy[cid] = vp.position, quat, vp.fovy
+            m.cam_sensorsize[cid] = 0.0  # field-of-view mode, whatever the configured camera
+            cam = replace(
+                base,
+                position=vp.position,
+                target=vp.target,
+                roll_deg=vp.roll_deg,
+                fovy=vp.fovy,
+                width=vp.width,
+                height=vp.height,
+                **dict.fromkeys(("fx", "fy", "cx", "cy", "preset", "quaternion", "matrix"), None),
+                **dict.fromkeys(("pose_file", "up", "jitter_mm", "jitter_deg"), None),
+            )
+            if self.camera is not None:
+                self.camera.close()
+            self.camera = DepthCamera(self.scene, cam, seed=self.seed)
+            mujoco.mj_forward(m, d)
+            frame = self.camera.capture(d)
+            why = degenerate_reason(envelope, int(frame.mask.sum()), frame.cloud, length)
+            if why is None:
+                self.viewpoint = vp
+                return vp
+            self.viewpoint_redraws.append(why)
+        raise RuntimeError(
+            f"camera_envelope: {envelope.max_draws} draws in a row saw the object badly "
+            f"(last: {self.viewpoint_redraws[-1]}); widen the envelope or check the object"
+        )
 
     def _park_tool(self) -> None:
         """Start the tool high above the free end, out of the object."""
