@@ -528,9 +528,10 @@ def check_options(cfg: Any, prefix: str = "") -> None:
         raise ValueError(errors[0])
 
 
-def option_errors(cfg: Any, prefix: str = "") -> list[str]:
-    """Every failed option check of `cfg`, one line each (see `check_options`)."""
-    errors: list[str] = []
+def declared_options(cfg: Any, prefix: str = "") -> list[tuple[str, Any, OptionCheck, type, str]]:
+    """(option as typed, value, check, owner class, field) of every checked option of `cfg`,
+    nested configs included (their options named as tyro names them)."""
+    out: list[tuple[str, Any, OptionCheck, type, str]] = []
     cls = type(cfg)
     marks = _field_marks(cls)
     for f in dataclasses.fields(cfg):
@@ -538,12 +539,20 @@ def option_errors(cfg: Any, prefix: str = "") -> list[str]:
         omit, positional = marks.get(f.name, (False, False))
         if dataclasses.is_dataclass(value) and not isinstance(value, type):
             sub = prefix if omit else f"{prefix}{f.name.replace('_', '-')}."
-            errors += option_errors(value, sub)
+            out += declared_options(value, sub)
             continue
         check = declared_check(cls, f.name)
-        if check is None or value is None:
+        if check is not None:
+            out.append((_option_name(prefix, f.name, positional), value, check, cls, f.name))
+    return out
+
+
+def option_errors(cfg: Any, prefix: str = "") -> list[str]:
+    """Every failed option check of `cfg`, one line each (see `check_options`)."""
+    errors = []
+    for option, value, check, _, _ in declared_options(cfg, prefix):
+        if value is None:
             continue
-        option = _option_name(prefix, f.name, positional)
         if isinstance(check, Range):
             msg = _check_range(option, value, check)
         else:
