@@ -168,6 +168,7 @@ option_checks(
     regrasps=Range(ge=0, le=1000),
     regrasp_radius_mm=Range(ge=0, le=10_000),
     tolerances=Range(gt=0, le=10),
+    camera_poses=Range(ge=0, le=100_000),
 )
 """`evaluate generalization`'s checks, declared by name: its module parses with tyro itself,
 so the CLI applies them (`cli._CHECKED_HERE`)."""

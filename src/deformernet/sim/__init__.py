@@ -31,7 +31,10 @@ mujoco.set_mju_user_warning(_mujoco_warning)
 # them for every command that nests these configs.
 from deformernet.config import (  # noqa: E402
     COORDINATE,
+    COUNT,
+    FRACTION,
     POSITIVE,
+    SEED,
     TIME_S,
     Range,
     option_checks,
@@ -85,4 +88,20 @@ option_checks(
     max_vertex_speed=POSITIVE,
     cloud_points=Range(ge=8, le=1_000_000),
     max_grasp_distance=Range(gt=0, le=1),
+    viewpoint_seed=SEED,
+)
+option_checks(
+    "deformernet.sim.viewpoints.CameraEnvelope",
+    azimuth_deg=Range(ge=-360, le=360),
+    elevation_deg=Range(ge=-90, le=90),
+    distance=Range(gt=0, le=20),
+    target_offset_mm=Range(ge=0, le=1000),
+    roll_deg=Range(ge=-360, le=360),
+    preset_scale=Range(gt=0, le=16),
+    fovy_deg=Range(gt=0, lt=180),
+    plain_size=Range(ge=8, le=4096),
+    preset_fraction=FRACTION,
+    min_object_pixels=Range(ge=0, le=100_000_000),
+    min_visible_length=FRACTION,
+    max_draws=COUNT,
 )
