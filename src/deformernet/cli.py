@@ -228,10 +228,6 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if cmd.config is not None and _asks_help(rest):
             command_help(name, rest)  # prints the help and exits, as the command's main would
-        if name in _CHECKED_HERE:
-            from deformernet.config import parse_command
-
-            parse_command(command_config(name), rest, name)  # option checks, before any work
         getattr(importlib.import_module(cmd.module), cmd.func)(rest)
     except (ValueError, OSError, RuntimeError) as exc:
         # OSError covers FileNotFoundError, FileExistsError, PermissionError, disk full ...
@@ -263,20 +259,12 @@ def config_class(name: str) -> type:
     return getattr(importlib.import_module(module), cls)
 
 
-_CHECKED_HERE = {"evaluate generalization": "deformernet.evaluation.config"}
-"""Commands whose module parses its options with tyro itself rather than `parse_command`:
-the CLI checks their options first (`config.check_options`), with the checks declared in the
-module named here."""
-
-
 def command_config(name: str) -> type:
     """The config dataclass of command `name`, its option checks declared (`option_checks`)."""
     cmd = COMMANDS[name]
     spec = cmd.config or cmd.parsed
     if spec is None:
         raise KeyError(f"{name}: no config class is listed")
-    if name in _CHECKED_HERE:
-        importlib.import_module(_CHECKED_HERE[name])
     module, _, cls = spec.partition(":")
     return getattr(importlib.import_module(module), cls)
 

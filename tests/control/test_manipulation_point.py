@@ -228,8 +228,8 @@ def test_bad_inputs_fail_clearly(tmp_path: Path) -> None:
     reg = load_regression_selector(tiny_regressor(tmp_path))
     with pytest.raises(ValueError, match="goal cloud: 1 of 100 points are NaN"):
         reg.select(MPInputs(pts, bad, pts))
-    with pytest.raises(ValueError, match="at least 16"):
-        reg.select(MPInputs(pts[:5], pts, pts))
+    with pytest.raises(ValueError, match="initial cloud: has 5 distinct points.*at least 64"):
+        reg.select(MPInputs(pts[:5], pts, pts))  # the same check as predict and servo
     kp = load_keypoint_selector(tiny_keypoint_model(tmp_path))
     with pytest.raises(ValueError, match="no pixel is on the object"):
         kp.select(MPInputs(pts, pts, pts, np.zeros((32, 32, 3)), np.zeros((32, 32, 3))))
@@ -257,12 +257,8 @@ def test_auto_uses_a_model_and_never_the_oracle(tmp_path: Path, monkeypatch) -> 
     sel, method, note = resolve_selector("auto", "box", 5, keypoint_checkpoint=kp)
     assert method == "keypoint" and isinstance(sel, KeypointSelector) and "keypoint" in note
     # With nothing shipped and nothing given, auto refuses and names the oracle as an option.
-    for name in (
-        "shipped_predictor_checkpoint",
-        "shipped_keypoint_checkpoint",
-        "shipped_regressor_checkpoint",
-    ):
-        monkeypatch.setattr(mp_module, name, lambda shape, stiffness_kpa: None)
+    monkeypatch.setattr(mp_module, "shipped_checkpoint", lambda shape, k, kind: None)
+    monkeypatch.setattr(mp_module, "shipped_generalist", lambda kind: None)
     with pytest.raises(FileNotFoundError, match="no grasp model for cylinder 5 kPa.*--mp-method"):
         resolve_selector("auto", "cylinder", 5)
     reg = tiny_regressor(tmp_path)
@@ -274,6 +270,27 @@ def test_auto_uses_a_model_and_never_the_oracle(tmp_path: Path, monkeypatch) -> 
     assert sel is None and method == "oracle"
     with pytest.raises(FileNotFoundError, match="no regressor for cylinder 5 kPa"):
         resolve_selector("regression", "cylinder", 5)
+
+
+def test_auto_is_the_dense_predictor_for_every_type_and_the_generalist_for_given_objects(
+    monkeypatch,
+) -> None:
+    import deformernet.control.manipulation_point as mp_module
+    from deformernet.models.zoo import shipped_generalist
+
+    generalist = shipped_generalist("mp_predictor")
+    for shape, k in (("box", 5), ("cylinder", 1), ("hemisphere", 10)):
+        # box 5 kPa ships a regressor too: auto no longer prefers it (it cannot re-grasp)
+        method, req = mp_module.auto_method(mp_module.SelectorRequest(shape, k))
+        assert method == "predictor" and req.predictor_checkpoint == generalist
+    own = Path("/models/box_5kpa_predictor")
+    monkeypatch.setattr(
+        mp_module, "shipped_checkpoint", lambda s, k, kind: own if kind == "mp_predictor" else None
+    )
+    _, req = mp_module.auto_method(mp_module.SelectorRequest("box", 5))
+    assert req.predictor_checkpoint == own  # the type's own predictor, for the primitive
+    _, req = mp_module.auto_method(mp_module.SelectorRequest("box", 5, generic=True))
+    assert req.predictor_checkpoint == generalist  # --object given: the generalist serves it
 
 
 # -- regressor data and training, select-mp ---------------------------------------------------

@@ -552,3 +552,44 @@ def test_old_primitive_datasets_still_open_and_resume(tmp_path: Path) -> None:
         np.testing.assert_array_equal(after[1]["ck"][k], v)  # byte-identical data
     assert ObjectSpec.from_dict(after[1]["object"]) == ObjectSpec.from_dict(before[1]["object"])
     TrajectoryStore(root).pair_table()
+
+
+def test_drawn_camera_poses_are_recorded_per_pair_and_summarized(tmp_path):
+    """With --world.viewpoints envelope every pair records the camera it was drawn with; the
+    chunk index reads it back, and meta.json summarizes the poses and the refused draws."""
+    from deformernet.data.format import read_chunk_index
+    from deformernet.sim.viewpoints import CameraEnvelope
+
+    world = WorldConfig(
+        hold_time=0.2,
+        settle_time=0.5,
+        viewpoints="envelope",
+        envelope=CameraEnvelope(min_object_pixels=2500),
+    )
+    with pytest.raises(ValueError, match="--organized-size: drawn cameras"):
+        tiny(tmp_path / "bad", world=world).validate()
+    root = run_generate(tiny(tmp_path / "ds", world=world, organized_size=0, pairs=3))
+    chunks = [read_chunk_index(p) for p in list_chunks(root).values()]
+    vps = [c.viewpoint for c in chunks]
+    assert all(v is not None for v in vps) and len({json.dumps(v) for v in vps}) == 3
+    # the recorded camera is the one the world draws again from the pair's seed
+    from deformernet.sim.objects import ObjectSpec
+    from deformernet.sim.world import SimWorld
+
+    c = chunks[0]
+    with h5py.File(c.path) as f:
+        seed = int(f.attrs["world_seed"])
+    again = SimWorld(world)
+    try:
+        again.reset(ObjectSpec.from_dict(c.object), seed)
+        assert again.viewpoint.to_dict() == c.viewpoint
+        assert again.viewpoint_redraws == c.viewpoint_redraws
+    finally:
+        again.close()
+    meta = json.loads((root / "meta.json").read_text())
+    summary = meta["viewpoints"]
+    assert summary["mode"] == "envelope" and summary["pairs_with_drawn_camera"] == 3
+    assert summary["redraws"] == sum(len(c.viewpoint_redraws) for c in chunks)
+    lo, hi = world.envelope.elevation_deg
+    assert lo <= summary["elevation_deg"]["min"] <= summary["elevation_deg"]["max"] <= hi
+    assert [o["viewpoint"] for o in meta["objects"]] == vps

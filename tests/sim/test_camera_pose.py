@@ -138,3 +138,16 @@ def test_bad_camera_options_name_themselves(tmp_path: Path) -> None:
     for cam, msg in cases:
         with pytest.raises(ValueError, match=msg):
             cam.validate()
+
+
+@pytest.mark.parametrize(
+    ("kw", "message"),
+    [
+        ({"position": (float("nan"), 0.0, 0.3)}, "camera.position: contains NaN"),
+        ({"target": (0.0, float("inf"), 0.0)}, "camera.target: contains NaN"),
+        ({"matrix": (float("nan"),) + (0.0,) * 15}, "camera.matrix: contains NaN"),
+    ],
+)
+def test_nan_or_inf_in_a_camera_pose_is_named_as_such(kw, message):
+    with pytest.raises(ValueError, match=message):
+        CameraConfig(**kw).validate()

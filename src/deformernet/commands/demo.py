@@ -80,7 +80,9 @@ def run_demo(cfg: DemoConfig, policy: object | None = None) -> dict:
         policy, source = load_policy(path), str(path)
     from deformernet.control.manipulation_point import resolve_grasp  # torch: lazy
 
-    selector, _, mp_note = resolve_grasp(cfg.grasp, cfg.shape, cfg.stiffness, cfg.seed)
+    selector, _, mp_note = resolve_grasp(
+        cfg.grasp, cfg.shape, cfg.stiffness, cfg.seed, generic=cfg.obj.object is not None
+    )
     cfg.out.mkdir(parents=True, exist_ok=True)
     save_resolved_config(cfg.out, cfg)
     world = SimWorld(cfg.world)

@@ -307,7 +307,9 @@ def _sim_setup(cfg: ServoCommandConfig):
     goal_view = goal.observation
     from deformernet.control.manipulation_point import MPInputs, resolve_grasp  # torch: lazy
 
-    selector, method, note = resolve_grasp(cfg.grasp, cfg.shape, cfg.stiffness, cfg.seed)
+    selector, method, note = resolve_grasp(
+        cfg.grasp, cfg.shape, cfg.stiffness, cfg.seed, generic=cfg.obj.object is not None
+    )
     grasp = goal_point
     if selector is not None:  # re-grasp where the selector chose, from the rest state
         selection = selector.select(

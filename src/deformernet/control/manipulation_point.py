@@ -37,6 +37,7 @@ import torch
 from deformernet.control.config import GraspModels
 from deformernet.geometry import check_cloud
 from deformernet.geometry.sampling import resample_order_free
+from deformernet.geometry.validation import check_object_cloud
 from deformernet.models.checkpoint import load_mp_regressor
 from deformernet.models.config import PREDICTOR_ROLE
 from deformernet.models.grasp import (
@@ -150,6 +151,9 @@ class SelectorRequest:
     predictor_checkpoint: str | os.PathLike[str] | None = None
     top_m: int | None = None
     seed: int = 0
+    generic: bool = False
+    """The object is a family or mesh the user gave (`--object`), not the `shape` primitive:
+    `auto` then uses the generalist models, not the ones shipped for `shape`."""
 
 
 # -- shared pieces -----------------------------------------------------------------------------
@@ -192,8 +196,8 @@ class KeypointSelector:
     def select(self, inputs: MPInputs) -> MPSelection:
         _one_point_only(inputs, self.method)
         cand = check_candidates(inputs.candidates)
-        init_c = check_cloud(inputs.initial_cloud, "initial cloud", min_points=1)
-        goal_c = check_cloud(inputs.goal_cloud, "goal cloud", min_points=1)
+        init_c = check_object_cloud(inputs.initial_cloud, "initial cloud")
+        goal_c = check_object_cloud(inputs.goal_cloud, "goal cloud")
         size = self.model.cfg.image_size
         org_a = _organized(inputs.initial_organized, init_c, self.view, size, "initial")
         org_b = _organized(inputs.goal_organized, goal_c, self.view, size, "goal")
@@ -230,8 +234,9 @@ class KeypointSelector:
 
 
 def prepare_cloud(cloud: object, num_points: int, name: str) -> np.ndarray:
-    """Validated, FPS-resampled float32 (num_points, 3) cloud (order-free start, >= 16 points)."""
-    return resample_order_free(cloud, num_points, name=name)
+    """Validated (an object cloud in metres: finite, distinct points, a plausible extent),
+    FPS-resampled float32 (num_points, 3) cloud (order-free start)."""
+    return resample_order_free(check_object_cloud(cloud, name), num_points, name=name)
 
 
 class RegressionSelector:
@@ -473,11 +478,14 @@ def auto_method(req: SelectorRequest) -> tuple[str, SelectorRequest]:
     """What `auto` picks: (method, the request with the chosen model filled in); never the
     oracle, which is chosen only by name.
 
-    A model given by the caller (dense predictor, then keypoint model, then regressor), else
-    one shipped for the object type (predictor, keypoint model, regressor: box 5 kPa has a
-    regressor, measured closer to the oracle there than the generalist), else the shipped
-    generalist predictor, which covers every object; with none of them it is an error that says
-    how to add one or to name the oracle.
+    A model given by the caller (dense predictor, then keypoint model, then regressor), else the
+    dense predictor shipped for the object type, else the shipped generalist dense predictor,
+    which covers every object. Shipped keypoint models and regressors are used only when named
+    (`--mp-method keypoint|regression`): the regressor cannot re-grasp and, measured on fresh
+    seeds outside the training sizes and from other camera poses, fell far behind the dense
+    predictor (docs/manipulation_point.md). With `req.generic` (the user gave an object family
+    or a mesh) the type's own shipped models are skipped: the generalist serves the object.
+    With no model at all it is an error that says how to add one or to name the oracle.
     """
     shape, k = req.shape, req.stiffness_kpa
     given = [
@@ -485,12 +493,8 @@ def auto_method(req: SelectorRequest) -> tuple[str, SelectorRequest]:
         ("keypoint", req.keypoint_checkpoint),
         ("regression", req.regressor_checkpoint),
     ]
-    shipped = [  # the object type's own models first, then the generalist predictor
-        ("predictor", shipped_checkpoint(shape, k, "mp_predictor")),
-        ("keypoint", shipped_keypoint_checkpoint(shape, k)),
-        ("regression", shipped_regressor_checkpoint(shape, k)),
-        ("predictor", shipped_predictor_checkpoint(shape, k)),
-    ]
+    own = None if req.generic else shipped_checkpoint(shape, k, "mp_predictor")
+    shipped = [("predictor", own), ("predictor", shipped_generalist("mp_predictor"))]
     found = next(((m, c) for m, c in given + shipped if c is not None), None)
     if found is None:
         raise FileNotFoundError(
@@ -526,6 +530,7 @@ def resolve_selector(
     top_m: int | None = None,
     seed: int = 0,
     predictor_checkpoint: str | os.PathLike[str] | None = None,
+    generic: bool = False,
 ) -> tuple[Selector | None, str, str]:
     """(selector or None for the oracle, the method used, a one-line note for results files).
 
@@ -541,6 +546,7 @@ def resolve_selector(
         predictor_checkpoint,
         top_m,
         seed,
+        generic,
     )
     selector, method, note = build_selector(method, req)
     if isinstance(selector, OracleSelector) and selector.point is None:
@@ -549,10 +555,16 @@ def resolve_selector(
 
 
 def resolve_grasp(
-    grasp: GraspModels, shape: str, stiffness_kpa: int, seed: int = 0, method: str | None = None
+    grasp: GraspModels,
+    shape: str,
+    stiffness_kpa: int,
+    seed: int = 0,
+    method: str | None = None,
+    generic: bool = False,
 ) -> tuple[Selector | None, str, str]:
     """`resolve_selector` for a command's grasp block (`--mp-method` and its models); `method`
-    overrides the block's own (a `GraspModels` block has none: `evaluate mp` names each)."""
+    overrides the block's own (a `GraspModels` block has none: `evaluate mp` names each);
+    `generic`: the object is one the user gave (`--object`), served by the generalist models."""
     return resolve_selector(
         method if method is not None else getattr(grasp, "mp_method", AUTO),
         shape,
@@ -562,6 +574,7 @@ def resolve_grasp(
         grasp.mp_top_m,
         seed,
         predictor_checkpoint=grasp.mp_predictor,
+        generic=generic,
     )
 
 

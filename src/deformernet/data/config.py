@@ -305,6 +305,12 @@ class GenerateConfig:
             )
         cam = self.world.scene.camera
         cam.validate()
+        if self.world.viewpoints != "fixed" and self.organized_size:
+            raise ValueError(
+                f"--organized-size: drawn cameras (--world.viewpoints {self.world.viewpoints}) "
+                "change the image size per pair, so organized clouds cannot be pooled to one "
+                "size; pass --organized-size 0"
+            )
         if self.organized_size < 0 or (
             self.organized_size
             and (cam.width % self.organized_size or cam.height % self.organized_size)

@@ -41,7 +41,7 @@ import hashlib
 import json
 import os
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -109,6 +109,9 @@ def write_chunk(root: str | os.PathLike[str], result: dict[str, Any]) -> Path:
             f.attrs["failures"] = json.dumps(result["failures"])
             f.attrs["compute_seconds"] = float(result["compute_seconds"])
             f.attrs["world_seed"] = int(result["world_seed"])
+            if result.get("viewpoint") is not None:  # a drawn camera (fixed cameras: no attrs)
+                f.attrs["viewpoint"] = json.dumps(result["viewpoint"])
+                f.attrs["viewpoint_redraws"] = json.dumps(list(result["viewpoint_redraws"]))
             ck = f.create_group("checkpoints")
             for k, v in result["checkpoints"].items():
                 _dataset(ck, k, v)
@@ -167,6 +170,11 @@ class ChunkIndex:
     """Side of the stored organized cloud; 0 when none was stored."""
     has_material: bool = False
     """Whether checkpoints/material (per-pixel rest positions) was stored."""
+    viewpoint: dict | None = None
+    """The camera drawn for this pair (`sim.viewpoints.Viewpoint.to_dict()`); None when the
+    data used the configured camera."""
+    viewpoint_redraws: list[str] = field(default_factory=list)
+    """Why each degenerate camera draw of this pair was refused before the kept one."""
 
     @property
     def n_checkpoints(self) -> int:
@@ -254,6 +262,8 @@ def read_chunk_index(
             obj = json.loads(f.attrs["object"])
             failures = json.loads(f.attrs["failures"])
             seconds = float(f.attrs["compute_seconds"])
+            viewpoint = json.loads(f.attrs["viewpoint"]) if "viewpoint" in f.attrs else None
+            redraws = json.loads(f.attrs.get("viewpoint_redraws", "[]"))
     except CorruptChunkError:
         raise
     except (OSError, KeyError, ValueError, TypeError) as exc:
@@ -288,6 +298,8 @@ def read_chunk_index(
         n_points=int(cloud_shape[1]),
         organized_size=org,
         has_material=has_material,
+        viewpoint=viewpoint,
+        viewpoint_redraws=list(redraws),
     )
 
 

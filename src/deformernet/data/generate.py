@@ -16,6 +16,7 @@ import multiprocessing as mp
 import os
 import sys
 import time
+from collections import Counter
 from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
@@ -300,6 +301,25 @@ def mix_summary(cfg: GenerateConfig, chunks: list[ChunkIndex]) -> dict[str, Any]
     }
 
 
+def viewpoint_summary(cfg: GenerateConfig, chunks: list[ChunkIndex]) -> dict[str, Any]:
+    """meta.json's `viewpoints`: how the camera was placed, the ranges the drawn poses covered,
+    the intrinsics drawn, and every degenerate draw refused (count and reasons)."""
+    drawn = [c.viewpoint for c in chunks if c.viewpoint is not None]
+    out: dict[str, Any] = {"mode": cfg.world.viewpoints, "pairs_with_drawn_camera": len(drawn)}
+    if cfg.world.viewpoints != "fixed":
+        out["envelope"] = to_dict(cfg.world.envelope)
+    if drawn:
+        for key in ("azimuth_deg", "elevation_deg", "distance", "roll_deg", "fovy"):
+            vals = [float(v[key]) for v in drawn]
+            out[key] = {"min": min(vals), "max": max(vals), "mean": sum(vals) / len(vals)}
+        out["intrinsics"] = dict(Counter(str(v["intrinsics"]) for v in drawn))
+        out["resolutions"] = dict(Counter(f"{v['width']}x{v['height']}" for v in drawn))
+    reasons = [r for c in chunks for r in c.viewpoint_redraws]
+    out["redraws"] = len(reasons)
+    out["redraw_reasons"] = reasons[:20]
+    return out
+
+
 def _finalize(
     root: Path,
     cfg: GenerateConfig,
@@ -339,6 +359,8 @@ def _finalize(
     }
     if cfg.mix.enabled:
         meta["mix"] = mix_summary(cfg, chunks)
+    if cfg.world.viewpoints != "fixed" or any(c.viewpoint for c in chunks):
+        meta["viewpoints"] = viewpoint_summary(cfg, chunks)
     meta.update(
         status="complete" if complete else "incomplete",
         updated=_now(),
@@ -347,7 +369,14 @@ def _finalize(
         cloud_points=chunks[0].n_points if chunks else None,
         organized_size=chunks[0].organized_size if chunks else None,
         compute_seconds_total=float(sum(c.compute_seconds for c in chunks)),
-        objects=[{"pair": c.pair_index, **c.object} for c in chunks],
+        objects=[
+            {
+                "pair": c.pair_index,
+                **c.object,
+                **({"viewpoint": c.viewpoint} if c.viewpoint else {}),
+            }
+            for c in chunks
+        ],
         failures=failures,
         chunks=[
             {

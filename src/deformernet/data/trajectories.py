@@ -332,6 +332,8 @@ def _run_attempt(
         "spawn_key": [pair_index, attempt],
         "world_seed": world_seed,
         "object": params.to_dict(),
+        "viewpoint": None if world.viewpoint is None else world.viewpoint.to_dict(),
+        "viewpoint_redraws": list(world.viewpoint_redraws),
         "grasp": {
             "manipulation_point": point,
             "tool_position": grasp_tool,

@@ -153,22 +153,3 @@ class SelectMPConfig:
 
 
 __all__ = ["MPEvalConfig", "ModelErrorConfig", "SCALES", "SelectMPConfig"]
-
-
-option_checks(
-    "deformernet.evaluation.generalization.GeneralizationConfig",
-    stiffness=STIFFNESS_KPA,
-    out=OUT_DIR,
-    view_out=OUT_FILE,
-    objects_inside=Range(ge=0, le=1_000_000),
-    objects_outside=Range(ge=0, le=1_000_000),
-    goals_per_object=COUNT,
-    seed=SEED,
-    target_vertices=TARGET_VERTICES,
-    regrasps=Range(ge=0, le=1000),
-    regrasp_radius_mm=Range(ge=0, le=10_000),
-    tolerances=Range(gt=0, le=10),
-    camera_poses=Range(ge=0, le=100_000),
-)
-"""`evaluate generalization`'s checks, declared by name: its module parses with tyro itself,
-so the CLI applies them (`cli._CHECKED_HERE`)."""

@@ -9,7 +9,7 @@ Shared by every evaluation command so that methods compare on identical goals. W
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
@@ -48,6 +48,9 @@ class GoalEpisode:
     mp_method: str = "oracle"
     selection: MPSelection | None = None
     """What the selector chose and why (None: the oracle point)."""
+    oracle_start_state: dict | None = None
+    """Grasped at the point that made the goal (the oracle's start; evaluations that report
+    the oracle beside the chosen grasp servo from it too)."""
 
     @property
     def mp_error_mm(self) -> float:
@@ -138,6 +141,7 @@ def goal_episodes(
     target_vertices: int = 500,
     mp_selector: Selector | None = None,
     objects: ObjectOptions | None = None,
+    skip: Callable[[int, int], bool] | None = None,
 ) -> Iterator[GoalEpisode]:
     """Yield episodes object by object; each goal has its own manipulation point and target.
 
@@ -146,6 +150,10 @@ def goal_episodes(
     Seeds come from (seed, inside, object, goal) so every method sees the same goals. The goal
     is made by grasping the oracle point; with `mp_selector`, the episode then re-grasps the
     point the selector picks from the initial and goal clouds (starting from the rest state).
+
+    `skip(object_index, goal_index)` True leaves that goal out (a resumed evaluation's finished
+    rows); the others are the same goals as without it, and an object whose goals are all
+    skipped is not simulated.
     """
     for i in range(n_objects):
         ss = np.random.SeedSequence(seed, spawn_key=(int(inside), i))
@@ -153,11 +161,16 @@ def goal_episodes(
         params = (objects or ObjectOptions()).sample(
             shape, stiffness_kpa, inside, rng, target_vertices
         )
-        initial = world.reset(params, seed=int(rng.integers(2**31)))
+        world_seed = int(rng.integers(2**31))
+        if skip is not None and all(skip(i, g) for g in range(goals_per_object)):
+            continue
+        initial = world.reset(params, seed=world_seed)
         rest = world.get_state()
         candidates = graspable_points(world)
         m = target_offset_range(params)
         for g in range(goals_per_object):
+            if skip is not None and skip(i, g):
+                continue
             grng = np.random.default_rng(
                 np.random.SeedSequence(seed, spawn_key=(int(inside), i, g))
             )
@@ -176,6 +189,7 @@ def goal_episodes(
                 goal_organized=goal.organized,
                 candidates=candidates,
                 grasp_point=goal.manipulation_point.copy(),
+                oracle_start_state=goal.start_state,
             )
             if mp_selector is not None:
                 ep.selection = mp_selector.select(ep.mp_inputs())

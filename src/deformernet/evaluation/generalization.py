@@ -10,6 +10,7 @@ is flagged: the loop stopped as soon as it got below its own tolerance (docs/ser
 
 from __future__ import annotations
 
+import copy
 import json
 import time
 from dataclasses import dataclass, field
@@ -19,7 +20,21 @@ from typing import Literal
 import numpy as np
 from tqdm import tqdm
 
-from deformernet.config import atomic_write_text, command_line, save_resolved_config, write_csv
+from deformernet.config import (
+    COUNT,
+    OUT_DIR,
+    OUT_FILE,
+    SEED,
+    STIFFNESS_KPA,
+    TARGET_VERTICES,
+    Range,
+    atomic_write_text,
+    command_line,
+    option_checks,
+    parse_command,
+    save_resolved_config,
+    write_csv,
+)
 from deformernet.control.config import GraspArgs, GraspChoice
 from deformernet.control.servo import ServoConfig, ShapeServo
 from deformernet.evaluation.episodes import goal_episodes, regrasp_elsewhere
@@ -57,10 +72,29 @@ EPISODE_FIELDS = (
     "mp_method",
     "grasp_attempts",
     "first_final_chamfer_paper",
+    "oracle_final_chamfer_paper",
+    "camera_pose",
     "object",
 )
 
+POSE_SEED_KEY = 0xCA7
+"""Spawn key of the evaluation's camera-pose seeds (training draws use the reset seeds)."""
 
+
+@option_checks(
+    stiffness=STIFFNESS_KPA,
+    out=OUT_DIR,
+    view_out=OUT_FILE,
+    objects_inside=Range(ge=0, le=1_000_000),
+    objects_outside=Range(ge=0, le=1_000_000),
+    goals_per_object=COUNT,
+    seed=SEED,
+    target_vertices=TARGET_VERTICES,
+    regrasps=Range(ge=0, le=1000),
+    regrasp_radius_mm=Range(gt=0, le=10_000),
+    tolerances=Range(gt=0, le=10),
+    camera_poses=Range(ge=0, le=100_000),
+)
 @dataclass
 class GeneralizationConfig(ViewOptions):
     """Evaluate a checkpoint on goals it has never seen, inside and outside its training range."""
@@ -101,6 +135,16 @@ class GeneralizationConfig(ViewOptions):
     of the predictor's training target, sigma 10 mm)."""
     tolerances: tuple[float, ...] = TOLERANCES
     """chamfer_paper tolerances the summary reports success at (from each final chamfer)."""
+    camera_poses: int = 0
+    """0: the configured camera (`--world.viewpoints`, `--world.scene.camera.*`). N >= 1: N
+    camera poses drawn from the envelope (`--world.envelope.*`, docs/objects.md) with seeds
+    that no training run used, each evaluated on its own goals; results per pose and overall."""
+    beyond_envelope: bool = False
+    """With --camera-poses: draw each pose outside the envelope (elevation, distance or field of
+    view beyond it) instead of inside."""
+    oracle_beside: bool = False
+    """Also servo every goal from the grasp that made it (the oracle, simulation only) and
+    record it beside the chosen grasp's result (`oracle_*` columns, `oracle_success`)."""
     servo: ServoConfig = field(default_factory=ServoConfig)
     """`--servo.success-chamfer-paper` is the loop's own tolerance (it stops below it); run it
     at 0.1 for a meaningful success rate at 0.1."""
@@ -173,6 +217,8 @@ def run_generalization(
     n_in, n_out, n_goals = _counts(cfg)
     check_output_dir(cfg.out)
     check_view_options(cfg)
+    check_camera_poses(cfg)
+    check_resumable(cfg)
     if policies is None:
         from deformernet.models.policy import load_policy
 
@@ -190,81 +236,58 @@ def run_generalization(
 
     for s, k in types:
         selectors[_type_name(s, k)], _, mp_notes[_type_name(s, k)] = resolve_grasp(
-            cfg.grasp, s, k, cfg.seed
+            cfg.grasp, s, k, cfg.seed, generic=cfg.obj.object is not None
         )
-    world = SimWorld(cfg.world)
+    world = SimWorld(copy.deepcopy(cfg.world))  # the poses below change its camera settings
     viewer = make_viewer(cfg, "generalization")
-    episodes: list[dict] = []
-    total = len(types) * (n_in + n_out) * n_goals
+    store = EpisodeStore(cfg.out / "episodes")
+    poses = pose_plan(cfg)
+    total = len(types) * (n_in + n_out) * n_goals * len(poses)
     bar = tqdm(total=total, desc="episodes", disable=not cfg.progress, unit="ep")
     t_all = time.perf_counter()
-    for shape, stiffness in types:
-        name = _type_name(shape, stiffness)
-        servo = ShapeServo(
-            policies[name], SimRobot(world), SimCamera(world), cfg.servo, observer=viewer
-        )
-        for inside, n_obj in ((True, n_in), (False, n_out)):
-            for ep in goal_episodes(
-                world,
-                shape,
-                stiffness,
-                inside,
-                n_obj,
-                n_goals,
-                cfg.seed,
-                cfg.target_vertices,
-                mp_selector=selectors[name],
-                objects=cfg.obj,
-            ):
-                selector = selectors[name]
-                rec = servo.run(ep.goal_cloud)
-                below = bool(rec.chamfer_paper[0] < loop_tol)
-                first, first_error, records = rec, ep.mp_error_mm, [rec]
-                tried = [ep.grasp_point]
-                while (
-                    not rec.success
-                    and not below
-                    and len(records) <= cfg.regrasps
-                    and getattr(selector, "ranks", False)
-                    and regrasp_elsewhere(world, ep, selector, tried, cfg.regrasp_radius_mm / 1e3)
+    for pose, goal_seed, view_seed in poses:
+        if pose is not None:
+            world.config.viewpoints = "beyond-envelope" if cfg.beyond_envelope else "envelope"
+            world.config.viewpoint_seed = view_seed
+        for shape, stiffness in types:
+            name = _type_name(shape, stiffness)
+            servo = ShapeServo(
+                policies[name], SimRobot(world), SimCamera(world), cfg.servo, observer=viewer
+            )
+            for inside, n_obj in ((True, n_in), (False, n_out)):
+
+                def done(i: int, g: int, at=(pose, name, inside)) -> bool:
+                    return store.has(episode_key(*at, i, g))
+
+                bar.update(sum(done(i, g) for i in range(n_obj) for g in range(n_goals)))
+                for ep in goal_episodes(
+                    world,
+                    shape,
+                    stiffness,
+                    inside,
+                    n_obj,
+                    n_goals,
+                    goal_seed,
+                    cfg.target_vertices,
+                    mp_selector=selectors[name],
+                    objects=cfg.obj,
+                    skip=done,
                 ):
-                    tried.append(ep.grasp_point)
-                    rec = servo.run(ep.goal_cloud)
-                    records.append(rec)
-                row = {
-                    "object_type": name,
-                    "shape": shape,
-                    "stiffness_kpa": stiffness,
-                    "inside": inside,
-                    "object_index": ep.object_index,
-                    "goal_index": ep.goal_index,
-                    **rec.summary(),
-                    "initial_chamfer_paper": first.chamfer_paper[0],
-                    "initial_chamfer_mm": first.chamfer_mm[0],
-                    "steps": sum(r.steps for r in records),
-                    "seconds": sum(r.seconds for r in records),
-                    # a goal that starts below the loop's tolerance is no success of the loop
-                    "start_below_tol": below,
-                    "success": bool(rec.success and not below),
-                    "young_pa": ep.params.young,
-                    "dims": ep.params.dims,
-                    "manipulation_point": ep.manipulation_point.tolist(),
-                    "mp_method": ep.mp_method,
-                    "grasp_point": ep.grasp_point.tolist(),
-                    "mp_error_mm": ep.mp_error_mm,
-                    "grasp_attempts": len(records),
-                    "grasp_points": [p.tolist() for p in tried],
-                    "first_final_chamfer_paper": first.chamfer_paper[-1],
-                    "first_stop_reason": first.stop_reason,
-                    "first_mp_error_mm": first_error,
-                    "timings_s": {
-                        k: sum(r.timings.get(k, 0.0) for r in records) for k in rec.timings
-                    },
-                    "object": ep.params.label,
-                }
-                episodes.append(row)
-                bar.update(1)
-                bar.set_postfix(final_mm=f"{row['final_chamfer_mm']:.1f}")
+                    row = {
+                        "object_type": name,
+                        "shape": shape,
+                        "stiffness_kpa": stiffness,
+                        "inside": inside,
+                        **_run_episode(cfg, world, servo, selectors[name], ep, loop_tol),
+                        "camera_pose": pose,
+                    }
+                    if world.viewpoint is not None:
+                        row["viewpoint"] = world.viewpoint.to_dict()
+                        row["viewpoint_redraws"] = list(world.viewpoint_redraws)
+                    store.put(episode_key(pose, name, inside, ep.object_index, ep.goal_index), row)
+                    bar.update(1)
+                    bar.set_postfix(final_mm=f"{row['final_chamfer_mm']:.1f}")
+    episodes = [store.get(k) for k in store.keys_in_order(_plan_keys(cfg, types, poses))]
     bar.close()
     world.close()
     if viewer is not None:
@@ -288,11 +311,187 @@ def run_generalization(
         "tolerances": list(tolerances),
         "tolerance_note": tolerance_note(loop_tol, tolerances),
         "summary": summarize(episodes, loop_tol, tolerances),
+        "camera_poses": cfg.camera_poses,
+        "beyond_envelope": cfg.beyond_envelope,
+        "summary_by_pose": summarize_poses(episodes, loop_tol, tolerances),
+        "oracle_beside": summarize_oracle(episodes, tolerances) if cfg.oracle_beside else None,
         "episodes": episodes,
         "wall_seconds": time.perf_counter() - t_all,
     }
     write_results(cfg.out, results)
     return results
+
+
+def _run_episode(
+    cfg: GeneralizationConfig,
+    world: SimWorld,
+    servo: ShapeServo,
+    selector: object,
+    ep: object,
+    loop_tol: float,
+) -> dict:
+    """Servo one goal from the chosen grasp (re-grasping after a miss when the method ranks
+    points) and, with `oracle_beside`, from the grasp that made it; one results row."""
+    rec = servo.run(ep.goal_cloud)
+    below = bool(rec.chamfer_paper[0] < loop_tol)
+    first, first_error, records = rec, ep.mp_error_mm, [rec]
+    tried = [ep.grasp_point]
+    while (
+        not rec.success
+        and not below
+        and len(records) <= cfg.regrasps
+        and getattr(selector, "ranks", False)
+        and regrasp_elsewhere(world, ep, selector, tried, cfg.regrasp_radius_mm / 1e3)
+    ):
+        tried.append(ep.grasp_point)
+        rec = servo.run(ep.goal_cloud)
+        records.append(rec)
+    row = {
+        "object_index": ep.object_index,
+        "goal_index": ep.goal_index,
+        **rec.summary(),
+        "initial_chamfer_paper": first.chamfer_paper[0],
+        "initial_chamfer_mm": first.chamfer_mm[0],
+        "steps": sum(r.steps for r in records),
+        "seconds": sum(r.seconds for r in records),
+        # a goal that starts below the loop's tolerance is no success of the loop
+        "start_below_tol": below,
+        "success": bool(rec.success and not below),
+        "young_pa": ep.params.young,
+        "dims": ep.params.dims,
+        "manipulation_point": ep.manipulation_point.tolist(),
+        "mp_method": ep.mp_method,
+        "grasp_point": ep.grasp_point.tolist(),
+        "mp_error_mm": ep.mp_error_mm,
+        "grasp_attempts": len(records),
+        "grasp_points": [p.tolist() for p in tried],
+        "first_final_chamfer_paper": first.chamfer_paper[-1],
+        "first_stop_reason": first.stop_reason,
+        "first_mp_error_mm": first_error,
+        "timings_s": {k: sum(r.timings.get(k, 0.0) for r in records) for k in rec.timings},
+        "object": ep.params.label,
+    }
+    if cfg.oracle_beside:
+        world.set_state(ep.oracle_start_state)
+        orec = servo.run(ep.goal_cloud)
+        row["oracle_final_chamfer_paper"] = orec.chamfer_paper[-1]
+        row["oracle_final_chamfer_mm"] = orec.chamfer_mm[-1]
+        row["oracle_success"] = bool(orec.success and not below)
+    return row
+
+
+def pose_plan(cfg: GeneralizationConfig) -> list[tuple[int | None, int, int | None]]:
+    """(pose index or None, goal seed, camera seed) per camera pose of the run: one entry with
+    the configured camera, or `camera_poses` poses, each with its own goals and camera seed
+    (drawn from `seed` under a key no training draw uses)."""
+    if cfg.camera_poses == 0:
+        return [(None, cfg.seed, None)]
+    plan = []
+    for p in range(cfg.camera_poses):
+        ss = np.random.SeedSequence(cfg.seed, spawn_key=(POSE_SEED_KEY, p))
+        goal_seed, view_seed = (int(v) for v in ss.generate_state(2))
+        plan.append((p, goal_seed, view_seed))
+    return plan
+
+
+def episode_key(pose: int | None, object_type: str, inside: bool, i: int, g: int) -> str:
+    """The name of one episode's row file: pose, object type, inside/outside, object, goal."""
+    where = "" if pose is None else f"pose{pose}-"
+    return f"{where}{object_type}-{'inside' if inside else 'outside'}-o{i}-g{g}"
+
+
+def _plan_keys(cfg: GeneralizationConfig, types: list, poses: list) -> list[str]:
+    n_in, n_out, n_goals = _counts(cfg)
+    return [
+        episode_key(pose, _type_name(s, k), inside, i, g)
+        for pose, _, _ in poses
+        for s, k in types
+        for inside, n in ((True, n_in), (False, n_out))
+        for i in range(n)
+        for g in range(n_goals)
+    ]
+
+
+class EpisodeStore:
+    """Finished rows of one evaluation, one JSON file each, written atomically: a rerun of the
+    same command skips them (an interrupted run resumes where it stopped)."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+
+    def _path(self, key: str) -> Path:
+        return self.folder / f"{key}.json"
+
+    def has(self, key: str) -> bool:
+        return self._path(key).is_file()
+
+    def put(self, key: str, row: dict) -> None:
+        atomic_write_text(self._path(key), json.dumps(row) + "\n")
+
+    def get(self, key: str) -> dict:
+        return json.loads(self._path(key).read_text())
+
+    def keys_in_order(self, planned: list[str]) -> list[str]:
+        return [k for k in planned if self.has(k)]
+
+
+RESUME_IGNORED = ("progress", "out", "view", "view_out")
+"""Options that may change between an interrupted run and its resumption."""
+
+
+def check_resumable(cfg: GeneralizationConfig) -> None:
+    """Refuse an --out whose finished episodes came from another evaluation (any option other
+    than RESUME_IGNORED differs); record this run's options for the next resumption."""
+    from deformernet.config import to_dict
+
+    mine = {k: v for k, v in to_dict(cfg).items() if k not in RESUME_IGNORED}
+    mark = Path(cfg.out) / "episodes" / "evaluation.json"
+    if mark.is_file():
+        theirs = json.loads(mark.read_text())
+        diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
+        if diff:
+            raise ValueError(
+                f"--out {cfg.out}: holds finished episodes of another evaluation (it differs in "
+                f"{', '.join(diff)}); choose another --out or delete {mark.parent}"
+            )
+        return
+    mark.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(mark, json.dumps(mine, indent=1) + "\n")
+
+
+def summarize_poses(episodes: list[dict], loop_tol: float, tolerances: tuple[float, ...]) -> dict:
+    """Per camera pose (when the run drew poses): success at each tolerance inside and outside
+    the training sizes, the viewpoint, and how many draws were refused as degenerate."""
+    out: dict[str, dict] = {}
+    for pose in dict.fromkeys(e.get("camera_pose") for e in episodes):
+        if pose is None:
+            continue
+        sel = [e for e in episodes if e.get("camera_pose") == pose]
+        entry: dict = {"viewpoint": sel[0].get("viewpoint")}
+        entry["redraws"] = sum(len(e.get("viewpoint_redraws", [])) for e in sel)
+        for side, inside in (("inside", True), ("outside", False)):
+            part = [e for e in sel if e["inside"] == inside]
+            entry[side] = {f"{t:g}": success_at(part, t, loop_tol) for t in tolerances}
+        out[str(pose)] = entry
+    return out
+
+
+def summarize_oracle(episodes: list[dict], tolerances: tuple[float, ...]) -> dict:
+    """Chosen grasp against the oracle's on the same goals, inside and outside, at each t."""
+    out: dict[str, dict] = {}
+    for side, inside in (("inside", True), ("outside", False)):
+        part = [e for e in episodes if e["inside"] == inside and "oracle_final_chamfer_paper" in e]
+        row = {}
+        for t in tolerances:
+            ev = [e for e in part if e["initial_chamfer_paper"] >= t]
+            row[f"{t:g}"] = {
+                "evaluated": len(ev),
+                "chosen": sum(e["final_chamfer_paper"] < t for e in ev),
+                "oracle": sum(e["oracle_final_chamfer_paper"] < t for e in ev),
+            }
+        out[side] = row
+    return out
 
 
 def check_regrasp(regrasps: int, radius_mm: float) -> None:
@@ -301,6 +500,22 @@ def check_regrasp(regrasps: int, radius_mm: float) -> None:
         raise ValueError(f"regrasps: must be a whole number >= 0, got {regrasps!r}")
     if not (isinstance(radius_mm, (int, float)) and np.isfinite(radius_mm) and radius_mm > 0):
         raise ValueError(f"regrasp_radius_mm: must be a positive number, got {radius_mm!r}")
+
+
+def check_camera_poses(cfg: GeneralizationConfig) -> None:
+    """--camera-poses is a whole number >= 0, --beyond-envelope needs it, and drawn poses need
+    a valid envelope; one line naming the option."""
+    n = cfg.camera_poses
+    if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+        raise ValueError(f"--camera-poses: must be a whole number >= 0, got {n!r}")
+    if cfg.beyond_envelope and n == 0:
+        raise ValueError("--beyond-envelope: needs --camera-poses N (N >= 1)")
+    if n and cfg.world.viewpoints != "fixed":
+        raise ValueError(
+            "--camera-poses: draws its own poses; leave --world.viewpoints at fixed with it"
+        )
+    if n:
+        cfg.world.envelope.validate()
 
 
 def tolerance_note(loop_tol: float, tolerances: tuple[float, ...]) -> str:
@@ -453,9 +668,7 @@ def format_table(summary: dict, tolerances: tuple[float, ...] | list[float]) -> 
 
 
 def main(argv: list[str] | None = None) -> None:
-    import tyro
-
-    cfg = tyro.cli(GeneralizationConfig, args=argv, description=GeneralizationConfig.__doc__)
+    cfg = parse_command(GeneralizationConfig, argv, "evaluate generalization")
     res = run_generalization(cfg)
     print(f"manipulation point: {res['manipulation_point']}")
     print(format_table(res["summary"], res["tolerances"]))

@@ -17,6 +17,7 @@ import numpy as np
 import tyro
 
 from deformernet.geometry.mesh_io import quat_to_matrix
+from deformernet.geometry.validation import check_vector
 from deformernet.sim.noise import DepthNoiseConfig
 from deformernet.sim.objects import ObjectSpec, TetMesh, build_mesh
 
@@ -208,10 +209,12 @@ def camera_pose(cam: CameraConfig) -> tuple[np.ndarray, np.ndarray]:
             m = np.asarray(cam.matrix, dtype=np.float64).reshape(4, 4)
         else:
             m = read_pose_file(cam.pose_file)
+        if not np.isfinite(m).all():
+            raise ValueError(f"camera.{what}: contains NaN or infinity")
         if not np.allclose(m[3], [0, 0, 0, 1]):
             raise ValueError(f"camera.{what}: the last row must be 0 0 0 1")
         return m[:3, 3].copy(), _check_rotation(m[:3, :3], what) @ flip
-    pos = np.asarray(cam.position, dtype=np.float64)
+    pos = check_vector(cam.position, "camera.position")
     if cam.quaternion is not None:
         q = np.asarray(cam.quaternion, dtype=np.float64)
         if q.shape != (4,) or not np.isfinite(q).all() or np.linalg.norm(q) < 1e-9:
@@ -236,8 +239,8 @@ def look_at_xyaxes(
 ) -> np.ndarray:
     """MuJoCo camera x and y axes for a camera at `position` looking at `target` (z up unless
     `up` is given), turned by `roll_deg` about the viewing axis."""
-    f = np.asarray(target, float) - np.asarray(position, float)
-    if not np.isfinite(f).all() or np.linalg.norm(f) < 1e-9:
+    f = check_vector(target, "camera.target") - check_vector(position, "camera.position")
+    if np.linalg.norm(f) < 1e-9:
         raise ValueError("camera.target: must differ from camera.position")
     f /= np.linalg.norm(f)
     upv = np.array([0.0, 0.0, 1.0]) if up is None else np.asarray(up, dtype=np.float64)

@@ -130,7 +130,8 @@ class Viewpoint:
     """The preset whose field of view and aspect were drawn, or 'fovy'."""
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """JSON-ready (tuples as lists), as datasets and results files store it."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
 
 
 def _outside(rng: np.random.Generator, lo: float, hi: float, below: float, above: float) -> float:
