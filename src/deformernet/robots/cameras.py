@@ -25,6 +25,7 @@ from typing import Any, Literal
 import numpy as np
 
 from deformernet.config import OUT_DIR, OUT_FILE, TIME_S, Range, option_checks, parse_command
+from deformernet.geometry import fuse_clouds
 from deformernet.geometry.io import CloudData, Intrinsics, depth_to_cloud
 from deformernet.perception.segmentation import SegmentationConfig, segment_object
 from deformernet.robots.calibration import Calibration, check_transform, transform_points
@@ -217,6 +218,29 @@ class DepthCamera(ABC):
 
     def close(self) -> None:  # noqa: B027 - optional hook; devices override it
         """Release the device (nothing to do for recorded frames)."""
+
+
+class FusedCamera:
+    """Two (or more) calibrated cameras as one: each segments its own view in the world frame
+    (its calibration), and `object_cloud` fuses the views before the policy samples them
+    (`geometry.fuse_clouds`), so the same models serve one view or several."""
+
+    def __init__(self, cameras: list[Any]) -> None:
+        if len(cameras) < 2:
+            raise ValueError(f"FusedCamera: needs at least two cameras, got {len(cameras)}")
+        self.cameras = list(cameras)
+
+    def object_cloud(self) -> np.ndarray:
+        views = [cam.object_cloud() for cam in self.cameras]
+        names = [f"camera {i} ({type(c).__name__})" for i, c in enumerate(self.cameras)]
+        fused = fuse_clouds(views, names)
+        if not len(fused):
+            raise RuntimeError("FusedCamera: no camera sees the object")
+        return fused
+
+    def close(self) -> None:
+        for cam in self.cameras:
+            cam.close()
 
 
 class RecordedCamera(DepthCamera):

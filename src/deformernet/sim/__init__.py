@@ -57,6 +57,7 @@ option_checks(
     grasp_solimp=Range(gt=0, le=1),
     friction=Range(ge=0, le=10),
 )
+option_checks("deformernet.sim.scene.SceneConfig", cameras=Range(ge=1, le=2))
 option_checks(
     "deformernet.sim.scene.CameraConfig",
     position=COORDINATE,

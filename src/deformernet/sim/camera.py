@@ -28,9 +28,13 @@ class CameraFrame:
 class DepthCamera:
     """Renders the scene headless on the CPU (MUJOCO_GL=egl or osmesa) and unprojects depth."""
 
-    def __init__(self, scene: BuiltScene, config: CameraConfig, seed: int = 0) -> None:
+    def __init__(
+        self, scene: BuiltScene, config: CameraConfig, seed: int = 0, camera_id: int | None = None
+    ) -> None:
         self.scene = scene
         self.config = config
+        self.camera_id = scene.camera_id if camera_id is None else int(camera_id)
+        """Which of the scene's cameras this one renders (default the first)."""
         self.noise = None if config.noise is None else DepthNoise(config.noise, seed)
         self.renderer = mujoco.Renderer(scene.model, config.height, config.width)
         h, w = config.height, config.width
@@ -46,7 +50,7 @@ class DepthCamera:
         if self.config.fx is not None:
             return self.config.intrinsics()
         h, w = self.config.height, self.config.width
-        f = 0.5 * h / np.tan(np.deg2rad(self.scene.model.cam_fovy[self.scene.camera_id]) / 2)
+        f = 0.5 * h / np.tan(np.deg2rad(self.scene.model.cam_fovy[self.camera_id]) / 2)
         return f, f, w / 2, h / 2
 
     def close(self) -> None:
@@ -55,12 +59,12 @@ class DepthCamera:
     def render_rgb(self, data: mujoco.MjData) -> np.ndarray:
         self.renderer.disable_depth_rendering()
         self.renderer.disable_segmentation_rendering()
-        self.renderer.update_scene(data, self.scene.camera_id)
+        self.renderer.update_scene(data, self.camera_id)
         return self.renderer.render().copy()
 
     def project(self, data: mujoco.MjData, points: np.ndarray) -> np.ndarray:
         """Pixel coordinates (u = column, v = row) of world points; NaN behind the camera."""
-        cam = self.scene.camera_id
+        cam = self.camera_id
         rot = data.cam_xmat[cam].reshape(3, 3)
         local = (np.asarray(points, dtype=np.float64) - data.cam_xpos[cam]) @ rot
         fx, fy, cx, cy = self.intrinsics
@@ -84,7 +88,7 @@ class DepthCamera:
         the renderer lacks the context attributes the single pass reads.
         """
         r = self.renderer
-        r.update_scene(data, self.scene.camera_id)
+        r.update_scene(data, self.camera_id)
         if single_pass and self._can_single_pass():
             depth, segid, lut = self._render_single_pass(r)
             return depth, lut[segid]
@@ -156,13 +160,13 @@ class DepthCamera:
         `render_depth_and_segmentation`)."""
         flex = int(mujoco.mjtObj.mjOBJ_FLEX)
         if single_pass and self._can_single_pass():
-            self.renderer.update_scene(data, self.scene.camera_id)
+            self.renderer.update_scene(data, self.camera_id)
             depth, segid, lut = self._render_single_pass(self.renderer)
             is_flex = ((lut[:, 1] == flex) & (lut[:, 0] == self.scene.flex_id))[segid]
         else:
             depth, seg = self.render_depth_and_segmentation(data, single_pass)
             is_flex = (seg[..., 1] == flex) & (seg[..., 0] == self.scene.flex_id)
-        cam = self.scene.camera_id
+        cam = self.camera_id
         rot = data.cam_xmat[cam].reshape(3, 3)
         pos = data.cam_xpos[cam]
         if self.noise is not None:  # sensor noise model (sim/noise.py), off by default

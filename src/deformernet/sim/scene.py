@@ -24,6 +24,7 @@ from deformernet.sim.objects import ObjectSpec, TetMesh, build_mesh
 OBJECT_NAME = "object"
 TOOL_BODY = "tool"
 CAMERA_NAME = "depth_cam"
+SECOND_CAMERA_NAME = "depth_cam_2"
 
 
 @dataclass
@@ -225,10 +226,21 @@ def camera_pose(cam: CameraConfig) -> tuple[np.ndarray, np.ndarray]:
     return pos, np.stack([x, y, np.cross(x, y)], axis=1)
 
 
+def _second_camera() -> CameraConfig:
+    """The default second view: the first camera's pose mirrored across the object's long axis."""
+    return CameraConfig(position=(-0.24, -0.27, 0.27))
+
+
 @dataclass
 class SceneConfig:
     sim: SimConfig = field(default_factory=SimConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
+    cameras: int = 1
+    """1: one depth camera; 2: also `camera2`, its object cloud fused with the first's (both in
+    the world frame) before sampling, as `robots.cameras.FusedCamera` fuses two calibrated
+    devices."""
+    camera2: CameraConfig = field(default_factory=_second_camera)
+    """The second camera (used with `cameras` 2)."""
 
 
 def look_at_xyaxes(
@@ -257,7 +269,7 @@ def look_at_xyaxes(
     return np.concatenate([x, y])
 
 
-def _camera_xml(cam: CameraConfig) -> str:
+def _camera_xml(cam: CameraConfig, name: str = CAMERA_NAME) -> str:
     """The camera element: the original look-at string for the default pose and intrinsics."""
     plain = all(
         getattr(cam, k) is None
@@ -266,13 +278,13 @@ def _camera_xml(cam: CameraConfig) -> str:
     if plain:
         xy = look_at_xyaxes(np.array(cam.position), np.array(cam.target))
         return (
-            f'<camera name="{CAMERA_NAME}" pos="{" ".join(map(str, cam.position))}"\n'
+            f'<camera name="{name}" pos="{" ".join(map(str, cam.position))}"\n'
             f'            xyaxes="{" ".join(f"{v:.6f}" for v in xy)}" fovy="{cam.fovy}"/>'
         )
     pos, rot = camera_pose(cam)
     xy = np.concatenate([rot[:, 0], rot[:, 1]])
     attrs = (
-        f'name="{CAMERA_NAME}" pos="{" ".join(f"{v:.9g}" for v in pos)}" '
+        f'name="{name}" pos="{" ".join(f"{v:.9g}" for v in pos)}" '
         f'xyaxes="{" ".join(f"{v:.9f}" for v in xy)}"'
     )
     if cam.fx is None:
@@ -303,6 +315,8 @@ class BuiltScene:
     tool_mocap: int
     camera_id: int
     table_geom: int
+    second_camera_id: int | None = None
+    """The second camera's id (SceneConfig.cameras 2), else None."""
 
 
 def _flexcomp_xml(mesh: TetMesh, params: ObjectSpec, sim: SimConfig) -> str:
@@ -335,12 +349,20 @@ def build_scene(
     sim, cam = cfg.sim, cfg.camera
     mesh = build_mesh(params) if mesh is None else mesh
     cam.validate()
+    if cfg.cameras not in (1, 2):
+        raise ValueError(f"--world.scene.cameras: 1 or 2, got {cfg.cameras!r}")
+    if cfg.cameras == 2:
+        cfg.camera2.validate()
+        w = max(cam.width, cfg.camera2.width)
+        h = max(cam.height, cfg.camera2.height)
+    else:
+        w, h = cam.width, cam.height
     g = " ".join(str(v) for v in sim.gravity)
     xml = f"""
 <mujoco model="deformernet">
   <option timestep="{sim.timestep}" integrator="discrete" solver="{sim.solver}"
           tolerance="{sim.tolerance}" iterations="{sim.iterations}" gravity="{g}"/>
-  <visual><global offwidth="{max(640, cam.width)}" offheight="{max(480, cam.height)}"/>
+  <visual><global offwidth="{max(640, w)}" offheight="{max(480, h)}"/>
     <quality shadowsize="2048"/></visual>
   <asset>
     <texture name="grid" type="2d" builtin="checker" rgb1="0.82 0.82 0.80" rgb2="0.72 0.72 0.70"
@@ -352,6 +374,7 @@ def build_scene(
     <light pos="-0.4 0.4 0.8" dir="0.4 -0.4 -1" diffuse="0.3 0.3 0.3" castshadow="false"/>
     <geom name="table" type="plane" size="0.6 0.6 0.01" material="table" friction="{sim.friction}"/>
     {_camera_xml(cam)}
+    {_camera_xml(cfg.camera2, SECOND_CAMERA_NAME) if cfg.cameras == 2 else ""}
     <body name="{TOOL_BODY}" mocap="true" pos="0 0 0.3">
       <geom name="tool_shaft" type="capsule" fromto="0 0 0.012 0 0 0.35" size="0.0042"
             rgba="0.25 0.25 0.28 1" contype="0" conaffinity="0"/>
@@ -409,4 +432,9 @@ def build_scene(
         tool_mocap=int(model.body_mocapid[tool_body]),
         camera_id=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, CAMERA_NAME),
         table_geom=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "table"),
+        second_camera_id=(
+            mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, SECOND_CAMERA_NAME)
+            if cfg.cameras == 2
+            else None
+        ),
     )

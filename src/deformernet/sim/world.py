@@ -13,7 +13,7 @@ from typing import Literal
 import mujoco
 import numpy as np
 
-from deformernet.geometry import resample_cloud
+from deformernet.geometry import fuse_clouds, resample_cloud
 from deformernet.geometry.validation import check_vector
 from deformernet.sim.camera import DepthCamera
 from deformernet.sim.objects import ObjectSpec
@@ -139,6 +139,12 @@ class SimWorld:
             )
         if self.config.viewpoints != "fixed":
             self.config.envelope.validate()
+            if self.config.scene.cameras != 1:
+                raise ValueError(
+                    "--world.scene.cameras 2: the two cameras are the configured ones; a drawn "
+                    "camera (--world.viewpoints envelope) replaces only one, use --world.scene."
+                    "cameras 1 with it"
+                )
         cp = self.config.control_period
         if cp is not None and not (isinstance(cp, int | float) and math.isfinite(cp) and cp > 0):
             raise ValueError(f"control_period: must be positive seconds or None, got {cp!r}")
@@ -147,6 +153,8 @@ class SimWorld:
         self.scene: BuiltScene | None = None
         self.data: mujoco.MjData | None = None
         self.camera: DepthCamera | None = None
+        self.camera2: DepthCamera | None = None
+        """The second camera (`scene.cameras` 2), fused into every observation."""
         self.q = np.array(self.config.robot.home, dtype=np.float64)
         self.grasped: list[int] = []
         self.grasp_point: np.ndarray | None = None
@@ -185,6 +193,13 @@ class SimWorld:
         if self.config.viewpoints == "fixed":
             self._jitter_camera()
             self.camera = DepthCamera(self.scene, self.config.scene.camera, seed=self.seed)
+            if self.scene.second_camera_id is not None:
+                self.camera2 = DepthCamera(
+                    self.scene,
+                    self.config.scene.camera2,
+                    seed=self.seed + 1,
+                    camera_id=self.scene.second_camera_id,
+                )
         self.grasped = []
         self.grasp_point = None
         self.q = np.array(self.config.robot.home, dtype=np.float64)
@@ -271,9 +286,10 @@ class SimWorld:
         self.q = self.controller.inverse_kinematics(np.array([0.0, free_end * 0.5, top + 0.08]))
 
     def close(self) -> None:
-        if self.camera is not None:
-            self.camera.close()
-            self.camera = None
+        for cam in (self.camera, self.camera2):
+            if cam is not None:
+                cam.close()
+        self.camera = self.camera2 = None
 
     def __del__(self) -> None:  # renderer contexts are a finite resource
         try:
@@ -633,6 +649,8 @@ class SimWorld:
         self.update_positions()
         frame = self.camera.capture(d)
         raw = frame.cloud
+        if self.camera2 is not None:  # two calibrated views: one cloud before sampling
+            raw = fuse_clouds([raw, self.camera2.capture(d).cloud])
         if raw.shape[0] < 16:
             raise RuntimeError(
                 f"camera sees only {raw.shape[0]} object points; check the camera pose"
