@@ -7,7 +7,7 @@ import pytest
 
 from deformernet.geometry import fuse_clouds
 from deformernet.sim.objects import ObjectOptions
-from deformernet.sim.scene import CameraConfig, SceneConfig
+from deformernet.sim.scene import CameraConfig, SceneConfig, SecondCameraConfig
 from deformernet.sim.world import SimWorld, WorldConfig
 
 
@@ -41,7 +41,9 @@ def test_two_calibrated_views_fuse_onto_the_true_surface_within_a_millimetre():
         fused = obs.raw_cloud.astype(np.float64)
         verts = obs.surface_vertices
         mirror = SimWorld(
-            WorldConfig(scene=SceneConfig(camera=CameraConfig(position=(-0.24, -0.27, 0.27))))
+            WorldConfig(
+                scene=SceneConfig(camera=CameraConfig(position=SecondCameraConfig().position))
+            )
         )
         b = mirror.reset(params, seed=1).raw_cloud.astype(np.float64)
         mirror.close()

@@ -226,9 +226,17 @@ def camera_pose(cam: CameraConfig) -> tuple[np.ndarray, np.ndarray]:
     return pos, np.stack([x, y, np.cross(x, y)], axis=1)
 
 
-def _second_camera() -> CameraConfig:
-    """The default second view: the first camera's pose mirrored across the object's long axis."""
-    return CameraConfig(position=(-0.24, -0.27, 0.27))
+@dataclass
+class SecondCameraConfig(CameraConfig):
+    """A second depth camera: the same options as the first (without the first's short
+    `--camera-jitter-*` aliases); by default the first's pose mirrored across the object's long
+    axis."""
+
+    position: tuple[float, float, float] = (-0.24, -0.27, 0.27)
+    jitter_mm: float | None = None
+    """Per-episode random camera offset: each axis U(-j, j) mm, seeded by the episode seed."""
+    jitter_deg: float | None = None
+    """Per-episode random rotation about a random axis, U(-j, j) degrees, seeded."""
 
 
 @dataclass
@@ -239,7 +247,7 @@ class SceneConfig:
     """1: one depth camera; 2: also `camera2`, its object cloud fused with the first's (both in
     the world frame) before sampling, as `robots.cameras.FusedCamera` fuses two calibrated
     devices."""
-    camera2: CameraConfig = field(default_factory=_second_camera)
+    camera2: SecondCameraConfig = field(default_factory=SecondCameraConfig)
     """The second camera (used with `cameras` 2)."""
 
 
