@@ -36,6 +36,12 @@ COMMANDS: dict[str, Command] = {
         "the main job: servo an object to unseen goal shapes with a shipped model",
         parsed="deformernet.commands.demo:DemoConfig",
     ),
+    "adapt": Command(
+        "deformernet.commands.adapt",
+        "main",
+        "fine-tune the shipped models to your object and camera pose; before/after table",
+        parsed="deformernet.commands.adapt:AdaptConfig",
+    ),
     "show-object": Command(
         "deformernet.commands.show_object",
         "main",
