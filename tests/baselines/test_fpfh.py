@@ -111,11 +111,12 @@ def test_train_fpfh_tiny_and_checkpoint_round_trip(tmp_path):
     assert np.isfinite(m["best_val_rmse_mm"]) and np.isfinite(m["train_rmse_mm"])
     hist = m["history"]
     assert hist[-1]["train_mse_mm2"] < hist[0]["train_mse_mm2"]  # it fits its training data
-    saved = json.loads((tmp_path / "run" / "model" / "config.json").read_text())
-    assert saved["format"] == "deformernet-fpfh-mlp" and saved["pca_dim"] == 30
-    model = FpfhModel.load(tmp_path / "run" / "model")
+    saved = json.loads((tmp_path / "run" / "best" / "config.json").read_text())
+    assert saved["format"] == "deformernet-fpfh-mlp" and saved["architecture"]["pca_dim"] == 30
+    model = FpfhModel.from_pretrained(tmp_path / "run")  # a run folder: its best/
     assert model.pca_components.shape == (30, DescriptorConfig().dim)
-    policy = load_fpfh_policy(tmp_path / "run" / "model")
+    assert model.pca.components.dtype == torch.float64  # the PCA basis stays float64 on disk
+    policy = load_fpfh_policy(tmp_path / "run" / "best")
     from deformernet.training.synthetic import SyntheticPairDataset
 
     item = SyntheticPairDataset(24, seed=0)[0]
@@ -124,6 +125,6 @@ def test_train_fpfh_tiny_and_checkpoint_round_trip(tmp_path):
     assert dx.shape == (3,) and np.isfinite(dx).all()
     np.testing.assert_allclose(dx, policy(item["cloud"].numpy(), item["goal"].numpy()))
     with pytest.raises(ValueError, match="role is 'fpfh'.*'rl' folder"):
-        from deformernet.baselines.rl import load_agent
+        from deformernet.baselines.rl import ActorCritic
 
-        load_agent(tmp_path / "run" / "model")
+        ActorCritic.from_pretrained(tmp_path / "run" / "best")

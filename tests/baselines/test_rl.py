@@ -18,7 +18,6 @@ from deformernet.baselines.rl import (
     PPOConfig,
     RLPolicy,
     gae,
-    load_agent,
     load_rl_policy,
     main_train_rl,
     relabel,
@@ -188,10 +187,10 @@ def test_train_rl_command_smoke_on_shapeservo_v0(tmp_path):
     row = metrics["updates"][0]
     assert all(np.isfinite(row[k]) for k in ("policy_loss", "value_loss", "mean_return"))
     assert row["mean_return"] < 0  # rewards are -chamfer_paper
-    model, config = load_agent(out / "model")
-    assert config["max_action"] == pytest.approx(0.02)
+    model = ActorCritic.from_pretrained(out / "last")
+    assert model.info["max_action"] == pytest.approx(0.02)
     assert model.cfg.encoder.num_points == 64
-    policy = load_rl_policy(out)  # the run folder (its model/ is found)
+    policy = load_rl_policy(out)  # the run folder (its last/ is found)
     cloud = np.random.default_rng(1).uniform(0, 0.05, (1024, 3))
     policy.set_goal(cloud + 0.01)
     dx = policy.predict(cloud)

@@ -9,8 +9,7 @@ import pytest
 import torch
 
 from deformernet.commands.export_model import ExportConfig, export_model
-from deformernet.models.checkpoint import load_checkpoint
-from deformernet.models.deformernet import DeformerNetConfig
+from deformernet.models.deformernet import DeformerNet, DeformerNetConfig
 from deformernet.models.pointconv import EncoderConfig
 from deformernet.training.config import TrainConfig
 from deformernet.training.train import run_training
@@ -56,8 +55,9 @@ def test_card_keeps_only_its_own_object_type(run: Path, tmp_path: Path) -> None:
     assert set(card["evaluation"]["summary"]) == {"cylinder_5kpa/inside", "cylinder_5kpa/outside"}
     assert card["evaluation"]["manipulation_point"] == "oracle: B"
     assert card["training"]["initialised_from"] is None
-    a, _ = load_checkpoint(run / "best")
-    b, config = load_checkpoint(dest)
+    a = DeformerNet.from_pretrained(run / "best")
+    b = DeformerNet.from_pretrained(dest)
+    config = b.info
     assert config["dtype"] == "float16"
     for va, vb in zip(a.state_dict().values(), b.state_dict().values(), strict=True):
         if va.is_floating_point():

@@ -32,13 +32,12 @@ def centroid_policy(current, goal):
 @pytest.fixture(scope="module")
 def tiny_checkpoint(tmp_path_factory):
     """A real (untrained, tiny) DeformerNet checkpoint written by the training code."""
-    from deformernet.models.checkpoint import save_checkpoint
     from deformernet.models.deformernet import DeformerNet, DeformerNetConfig
     from deformernet.models.pointconv import EncoderConfig
 
     enc = EncoderConfig(num_points=128, npoints=(32, 8), nsamples=(8, 8), mlps=((8,), (16,), (16,)))
     model = DeformerNet(DeformerNetConfig(encoder=enc, head=(16,)))
-    return save_checkpoint(tmp_path_factory.mktemp("ckpt") / "run", model)
+    return model.save_pretrained(tmp_path_factory.mktemp("ckpt") / "run")
 
 
 def test_predict_prints_json_with_a_real_checkpoint(tmp_path, tiny_checkpoint, capsys):

@@ -28,14 +28,12 @@ from deformernet.control.manipulation_point import (
     shipped_regressor_checkpoint,
     snap_to_candidates,
 )
-from deformernet.models.checkpoint import save_checkpoint
-from deformernet.models.deformernet import DeformerNet, DeformerNetConfig
+from deformernet.models.deformernet import DeformerNet, DeformerNetConfig, MPRegressor
 from deformernet.models.keypoints import (
     KeypointConfig,
     KeypointNet,
     PinholeView,
     organize_cloud,
-    save_keypoint_checkpoint,
 )
 from deformernet.models.pointconv import EncoderConfig
 
@@ -73,14 +71,13 @@ def box(rng: np.random.Generator, lift: float = 0.0, n: int = 6000) -> np.ndarra
 def tiny_keypoint_model(tmp_path: Path, seed: int = 0) -> Path:
     torch.manual_seed(seed)
     cfg = KeypointConfig(num_keypoints=8, image_size=32, widths=(8, 16), center=(0, 0, 0.03))
-    return save_keypoint_checkpoint(tmp_path / "kp", KeypointNet(cfg), {"camera": to_dict(VIEW)})
+    return KeypointNet(cfg).save_pretrained(tmp_path / "kp", {"camera": to_dict(VIEW)})
 
 
 def tiny_regressor(tmp_path: Path, seed: int = 0) -> Path:
     torch.manual_seed(seed)
-    model = DeformerNet(DeformerNetConfig(encoder=TINY_ENCODER, head=(16,)))
-    info = {"role": "manipulation-point-regressor", "labels": {"scale_from_metres": 1000.0}}
-    return save_checkpoint(tmp_path / "reg", model, info)
+    model = MPRegressor(DeformerNetConfig(encoder=TINY_ENCODER, head=(16,)))
+    return model.save_pretrained(tmp_path / "reg", {"labels": {"scale_from_metres": 1000.0}})
 
 
 # -- the heuristic ---------------------------------------------------------------------------
@@ -241,7 +238,7 @@ def test_bad_inputs_fail_clearly(tmp_path: Path) -> None:
         load_keypoint_selector(tmp_path / "reg")
     with pytest.raises(ValueError, match="role is 'keypoints'.*'mp_regressor' folder"):
         load_regression_selector(tmp_path / "kp")
-    plain = save_checkpoint(tmp_path / "plain", DeformerNet(DeformerNetConfig(TINY_ENCODER)))
+    plain = DeformerNet(DeformerNetConfig(TINY_ENCODER)).save_pretrained(tmp_path / "plain")
     with pytest.raises(ValueError, match="role is 'deformernet'.*'mp_regressor' folder"):
         load_regression_selector(plain)
     with pytest.raises(ValueError, match="mp_method"):
@@ -371,13 +368,12 @@ def test_regressor_init_starts_from_a_displacement_model(
     tiny_box_data: Path, tmp_path: Path
 ) -> None:
     """--init adopts the checkpoint's (non-default) architecture and starts from its weights."""
-    from deformernet.models.checkpoint import load_checkpoint
     from deformernet.training.mp_regressor import main as train_main
 
     torch.manual_seed(3)
     encoder = dataclasses.replace(TINY_ENCODER, num_points=1024)  # the dataset's clouds
     source = DeformerNet(DeformerNetConfig(encoder=encoder, head=(16,)))
-    src = save_checkpoint(tmp_path / "displacement_model", source, {})
+    src = source.save_pretrained(tmp_path / "displacement_model")
     run = tmp_path / "reg_init"
     train_main(
         ["--data", str(tiny_box_data), "--out", str(run), "--init", str(src), "--epochs", "1"]
@@ -387,13 +383,11 @@ def test_regressor_init_starts_from_a_displacement_model(
     assert resolved["init"] == str(src)
     assert resolved["model"]["head"] == [16]
     assert resolved["model"]["encoder"]["npoints"] == [64, 16]
-    trained, _ = load_checkpoint(run / "last", role="mp_regressor")
+    trained = MPRegressor.from_pretrained(run / "last")
     for name, value in source.state_dict().items():  # lr 1e-12: one step leaves the weights
         torch.testing.assert_close(trained.state_dict()[name], value, rtol=0, atol=1e-6)
-    wide = save_checkpoint(
-        tmp_path / "six_outputs",
-        DeformerNet(DeformerNetConfig(encoder=encoder, head=(16,), out_dim=6)),
-        {},
+    wide = DeformerNet(DeformerNetConfig(encoder=encoder, head=(16,), out_dim=6)).save_pretrained(
+        tmp_path / "six_outputs"
     )
     with pytest.raises(ValueError, match="6 outputs, need 3"):
         train_main(

@@ -9,10 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from deformernet.baselines.fpfh import DescriptorConfig, FpfhMlp, FpfhModel
-from deformernet.baselines.rl import ActorCritic, ActorCriticConfig, save_agent
+from deformernet.baselines.fpfh import DescriptorConfig, FpfhMlp, FpfhModel, FpfhModelConfig
+from deformernet.baselines.rl import ActorCritic, ActorCriticConfig
 from deformernet.evaluation.baselines import BaselinesConfig, main, run_baselines
-from deformernet.models.checkpoint import save_checkpoint
 from deformernet.models.deformernet import DeformerNet, DeformerNetConfig
 from deformernet.models.pointconv import EncoderConfig
 
@@ -28,18 +27,18 @@ def _tmp_cwd(tmp_path, monkeypatch):
 def _models(tmp_path):
     """Small, untrained but real checkpoints of the three learned methods."""
     torch.manual_seed(0)
-    dn = save_checkpoint(
+    dn = DeformerNet(DeformerNetConfig(encoder=TINY, head=(32,))).save_pretrained(
         tmp_path / "dn",
-        DeformerNet(DeformerNetConfig(encoder=TINY, head=(32,))),
         {"labels": {"units": "mm", "scale_from_metres": 1000.0}},
     )
     desc = DescriptorConfig()
     rng = np.random.default_rng(0)
     comps = np.linalg.qr(rng.normal(size=(desc.dim, 5)))[0].T
-    fpfh = FpfhModel(desc, np.zeros(desc.dim), comps, np.ones(5), FpfhMlp(5, (8,)), (8,))
-    fp = fpfh.save(tmp_path / "fpfh" / "model")
+    arch = FpfhModelConfig(desc, 5, (8,))
+    fpfh = FpfhModel.fitted(arch, np.zeros(desc.dim), comps, np.ones(5), FpfhMlp(5, (8,)))
+    fp = fpfh.save_pretrained(tmp_path / "fpfh" / "best")
     ac = ActorCritic(ActorCriticConfig(encoder=TINY, head=(32,), shared_encoder=True))
-    save_agent(tmp_path / "rl" / "model", ac, 0.02)
+    ac.save_pretrained(tmp_path / "rl" / "last", {"max_action": 0.02})
     return dn, fp.parent, tmp_path / "rl"
 
 

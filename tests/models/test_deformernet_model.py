@@ -12,9 +12,6 @@ import torch
 
 from deformernet.models.checkpoint import (
     MODEL_FILE,
-    export_checkpoint,
-    load_checkpoint,
-    save_checkpoint,
 )
 from deformernet.models.deformernet import DeformerNet, DeformerNetConfig
 from deformernet.models.policy import DeformerNetPolicy, load_policy
@@ -36,9 +33,8 @@ def pair() -> dict[str, torch.Tensor]:
 
 @pytest.fixture(scope="module")
 def ckpt(tmp_path_factory: pytest.TempPathFactory, model: DeformerNet) -> Path:
-    return save_checkpoint(
+    return model.save_pretrained(
         tmp_path_factory.mktemp("ckpt") / "best",
-        model,
         {"labels": {"units": "mm", "scale_from_metres": 1000.0}, "metrics": {"val_rmse_mm": 1.0}},
     )
 
@@ -114,7 +110,8 @@ def test_model_module_does_not_import_mujoco() -> None:
 def test_checkpoint_roundtrip_is_bit_identical(
     model: DeformerNet, ckpt: Path, pair: dict[str, torch.Tensor]
 ) -> None:
-    loaded, config = load_checkpoint(ckpt)
+    loaded = DeformerNet.from_pretrained(ckpt)
+    config = loaded.info
     assert config["parameters"] == ORIGINAL_PARAMETERS
     assert (ckpt / MODEL_FILE).stat().st_mode & 0o777 == 0o644  # readable by others
     assert config["architecture"]["encoder"]["npoints"] == [512, 128]
@@ -135,7 +132,7 @@ def test_checkpoint_rebuilds_a_non_default_architecture(tmp_path: Path) -> None:
         encoder=EncoderConfig(num_points=256, npoints=(64, 16), nsamples=(8, 8)), head=(32, 16)
     )
     m = DeformerNet(cfg)
-    loaded, _ = load_checkpoint(save_checkpoint(tmp_path / "c", m))
+    loaded = DeformerNet.from_pretrained(m.save_pretrained(tmp_path / "c"))
     assert loaded.cfg == cfg
     assert loaded.num_parameters == m.num_parameters
 
@@ -148,7 +145,7 @@ def test_truncated_weights_fail_naming_the_file(ckpt: Path, tmp_path: Path) -> N
     data = (bad / MODEL_FILE).read_bytes()
     (bad / MODEL_FILE).write_bytes(data[: len(data) // 2])
     with pytest.raises(ValueError, match=str(bad / MODEL_FILE)):
-        load_checkpoint(bad)
+        DeformerNet.from_pretrained(bad)
     with pytest.raises(ValueError, match="truncated or foreign"):
         load_policy(bad)
 
@@ -162,30 +159,31 @@ def test_foreign_files_fail_clearly(ckpt: Path, tmp_path: Path) -> None:
     shutil.copytree(ckpt, pickled)
     torch.save({"weights": torch.zeros(3)}, pickled / MODEL_FILE)  # a pickle, never read
     with pytest.raises(ValueError, match=str(pickled / MODEL_FILE)):
-        load_checkpoint(pickled)
+        DeformerNet.from_pretrained(pickled)
 
     other = tmp_path / "other_safetensors"
     shutil.copytree(ckpt, other)
     save_file({"conv.weight": torch.zeros(2, 2)}, str(other / MODEL_FILE))
-    with pytest.raises(ValueError, match="not a DeformerNet checkpoint"):
-        load_checkpoint(other)
+    with pytest.raises(ValueError, match="not a deformernet-checkpoint file"):
+        DeformerNet.from_pretrained(other)
 
     foreign_cfg = tmp_path / "foreign_cfg"
     shutil.copytree(ckpt, foreign_cfg)
     (foreign_cfg / "config.json").write_text('{"model_type": "bert"}')
     with pytest.raises(ValueError, match=str(foreign_cfg / "config.json")):
-        load_checkpoint(foreign_cfg)
+        DeformerNet.from_pretrained(foreign_cfg)
 
     with pytest.raises(FileNotFoundError, match="no such"):
-        load_checkpoint(tmp_path / "missing")
+        DeformerNet.from_pretrained(tmp_path / "missing")
 
 
 def test_fp16_checkpoint_loads_into_fp32(
     model: DeformerNet, ckpt: Path, tmp_path: Path, pair: dict[str, torch.Tensor]
 ) -> None:
-    half = export_checkpoint(ckpt, tmp_path / "half")
+    half = DeformerNet.from_pretrained(ckpt).save_pretrained(tmp_path / "half", dtype=torch.float16)
     assert (half / MODEL_FILE).stat().st_size < 0.6 * (ckpt / MODEL_FILE).stat().st_size
-    loaded, config = load_checkpoint(half)
+    loaded = DeformerNet.from_pretrained(half)
+    config = loaded.info
     assert config["dtype"] == "float16"
     assert all(p.dtype == torch.float32 for p in loaded.parameters())
     with torch.no_grad():

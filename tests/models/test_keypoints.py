@@ -23,9 +23,7 @@ from deformernet.models.keypoints import (
 from deformernet.training.keypoints import (
     OrganizedPairs,
     correspondence_loss,
-    load_keypoint_model,
     main,
-    save_keypoint_checkpoint,
 )
 
 torch.set_num_threads(1)
@@ -166,22 +164,23 @@ def test_bad_inputs_fail_clearly() -> None:
 def test_checkpoint_round_trip_and_damaged_files(tmp_path: Path) -> None:
     torch.manual_seed(3)
     net = KeypointNet(KeypointConfig(**TINY, scale=0.05))
-    save_keypoint_checkpoint(tmp_path / "kp", net, {"camera": {"fovy": 55.0}})
-    loaded, config = load_keypoint_model(tmp_path / "kp")
+    net.save_pretrained(tmp_path / "kp", {"camera": {"fovy": 55.0}})
+    loaded = KeypointNet.from_pretrained(tmp_path / "kp")
+    config = loaded.info
     src, _ = synthetic_pairs(1)
     with torch.no_grad():
         torch.testing.assert_close(loaded.keypoints(src), net.eval().keypoints(src))
     assert config["format"] == "deformernet-keypoints" and config["camera"]["fovy"] == 55.0
     with pytest.raises(FileNotFoundError, match="nope"):
-        load_keypoint_model(tmp_path / "nope")
+        KeypointNet.from_pretrained(tmp_path / "nope")
     weights = tmp_path / "kp" / "model.safetensors"
     weights.write_bytes(weights.read_bytes()[:100])
     with pytest.raises(ValueError, match="safetensors"):
-        load_keypoint_model(tmp_path / "kp")
+        KeypointNet.from_pretrained(tmp_path / "kp")
     cfg = tmp_path / "kp" / "config.json"
     cfg.write_text(json.dumps({"format": "something-else"}))
-    with pytest.raises(ValueError, match="not a keypoint-model config"):
-        load_keypoint_model(tmp_path / "kp")
+    with pytest.raises(ValueError, match="not a model config"):
+        KeypointNet.from_pretrained(tmp_path / "kp")
 
 
 def test_material_images_name_the_rest_position_of_what_each_pixel_sees(
@@ -283,7 +282,7 @@ def test_train_keypoints_command(tiny_box_data: Path, tmp_path: Path, capsys) ->
     assert m["val_mp_error_mm"] >= 0 and m["val_random_mp_error_mm"] > 0
     rows = (run / "metrics.csv").read_text().strip().splitlines()
     assert len(rows) == 3 and rows[0].startswith("epoch,lr,train_loss,val_loss")
-    model, _ = load_keypoint_model(run)  # a run folder resolves to its best/
+    model = KeypointNet.from_pretrained(run)  # a run folder resolves to its best/
     assert model.cfg.image_size == 32
     with pytest.raises(FileExistsError, match="already holds"):
         main(args)

@@ -30,14 +30,12 @@ from deformernet.control.manipulation_point import (
 )
 from deformernet.control.servo import ToolTargetOracle
 from deformernet.evaluation.generalization import GeneralizationConfig
-from deformernet.models.checkpoint import save_checkpoint
 from deformernet.models.config import MPPredictorConfig
-from deformernet.models.deformernet import DeformerNet, DeformerNetConfig
+from deformernet.models.deformernet import DeformerNetConfig, MPRegressor
 from deformernet.models.keypoints import (
     KeypointConfig,
     KeypointNet,
     PinholeView,
-    save_keypoint_checkpoint,
 )
 from deformernet.models.mp_predictor import MPPredictor
 from deformernet.models.pointconv import EncoderConfig
@@ -54,19 +52,11 @@ def models(tmp_path: Path) -> dict[str, Path]:
     """A tiny keypoint model, regressor and dense predictor, as the trainers write them."""
     torch.manual_seed(0)
     kp_cfg = KeypointConfig(num_keypoints=8, image_size=32, widths=(8, 16), center=(0, 0, 0.03))
-    kp = save_keypoint_checkpoint(
-        tmp_path / "kp", KeypointNet(kp_cfg), {"camera": to_dict(PinholeView())}
+    kp = KeypointNet(kp_cfg).save_pretrained(tmp_path / "kp", {"camera": to_dict(PinholeView())})
+    reg = MPRegressor(DeformerNetConfig(encoder=TINY_ENCODER, head=(16,))).save_pretrained(
+        tmp_path / "reg", {"labels": {"scale_from_metres": 1000.0}}
     )
-    reg = save_checkpoint(
-        tmp_path / "reg",
-        DeformerNet(DeformerNetConfig(encoder=TINY_ENCODER, head=(16,))),
-        {"role": "mp_regressor", "labels": {"scale_from_metres": 1000.0}},
-    )
-    pred = save_checkpoint(
-        tmp_path / "pred",
-        MPPredictor(MPPredictorConfig(encoder=TINY_ENCODER)),
-        {"role": "mp_predictor"},
-    )
+    pred = MPPredictor(MPPredictorConfig(encoder=TINY_ENCODER)).save_pretrained(tmp_path / "pred")
     return {"keypoint": kp, "regression": reg, "predictor": pred}
 
 

@@ -14,10 +14,10 @@ from deformernet.baselines.rl import load_rl_policy
 from deformernet.cli import main
 from deformernet.control.manipulation_point import load_regression_selector
 from deformernet.geometry.io import write_cloud
-from deformernet.models.checkpoint import folder_role, load_checkpoint, save_checkpoint
-from deformernet.models.deformernet import DeformerNet, DeformerNetConfig
-from deformernet.models.keypoints import load_keypoint_model
+from deformernet.models.deformernet import DeformerNet, DeformerNetConfig, MPRegressor
+from deformernet.models.keypoints import KeypointNet
 from deformernet.models.policy import load_policy
+from deformernet.models.pretrained import PRETRAINED, PretrainedModel
 from deformernet.models.zoo import assets_dir
 
 SHIPPED_MODEL = assets_dir() / "models" / "box_5kpa"
@@ -47,40 +47,50 @@ def test_a_regressor_is_not_a_servo_model_and_the_other_way_round() -> None:
 
 @pytest.mark.parametrize(
     "loader, wanted",
-    [(load_keypoint_model, "keypoints"), (load_fpfh_policy, "fpfh"), (load_rl_policy, "rl")],
+    [
+        (KeypointNet.from_pretrained, "keypoints"),
+        (load_fpfh_policy, "fpfh"),
+        (load_rl_policy, "rl"),
+    ],
 )
 def test_other_loaders_name_both_roles(loader, wanted) -> None:
     with pytest.raises(ValueError, match=rf"role is 'deformernet'.*'{wanted}' folder"):
         loader(SHIPPED_MODEL)
 
 
-def test_old_folders_without_the_field_get_their_role_inferred(tmp_path: Path) -> None:
-    for src, legacy in ((SHIPPED_MODEL, None), (SHIPPED_REGRESSOR, "manipulation-point-regressor")):
-        dst = tmp_path / src.parent.name
-        shutil.copytree(src, dst)
-        cfg = json.loads((dst / "config.json").read_text())
-        cfg.pop("role")
-        if legacy:
-            cfg["role"] = legacy  # what train-mp-regressor wrote before roles were unified
-        (dst / "config.json").write_text(json.dumps(cfg))
-    assert (
-        folder_role(json.loads((tmp_path / "models" / "config.json").read_text())) == "deformernet"
+def test_a_folder_without_a_role_is_refused_by_name(tmp_path: Path) -> None:
+    """Every shipped folder carries its role; a config without one is named, not guessed."""
+    dst = tmp_path / "models"
+    shutil.copytree(SHIPPED_MODEL, dst)
+    cfg = json.loads((dst / "config.json").read_text())
+    cfg.pop("role")
+    (dst / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(ValueError, match=r"config.json: not a model config.*no `role`"):
+        load_policy(dst)
+
+
+def test_save_pretrained_writes_the_class_identity(tmp_path: Path) -> None:
+    cfg = DeformerNetConfig()
+    DeformerNet(cfg).save_pretrained(tmp_path / "a")
+    saved = json.loads((tmp_path / "a" / "config.json").read_text())
+    assert (saved["role"], saved["format"], saved["model"]) == (
+        "deformernet",
+        "deformernet-checkpoint",
+        "DeformerNet",
     )
-    load_policy(tmp_path / "models")
-    load_regression_selector(tmp_path / "mp_regressor")
-    with pytest.raises(ValueError, match="role is 'mp_regressor'"):
-        load_policy(tmp_path / "mp_regressor")
+    MPRegressor(cfg).save_pretrained(tmp_path / "b")
+    assert MPRegressor.from_pretrained(tmp_path / "b").info["role"] == "mp_regressor"
+    with pytest.raises(ValueError, match="info may not set"):
+        DeformerNet(cfg).save_pretrained(tmp_path / "c", {"role": "mp_regressor"})
 
 
-def test_save_checkpoint_writes_the_role(tmp_path: Path) -> None:
-    model = DeformerNet(DeformerNetConfig())
-    save_checkpoint(tmp_path / "a", model)
-    assert json.loads((tmp_path / "a" / "config.json").read_text())["role"] == "deformernet"
-    save_checkpoint(tmp_path / "b", model, {"role": "mp_regressor"})
-    _, cfg = load_checkpoint(tmp_path / "b", role="mp_regressor")
-    assert cfg["role"] == "mp_regressor"
-    with pytest.raises(ValueError, match="unknown checkpoint role"):
-        save_checkpoint(tmp_path / "c", model, {"role": "sphere"})
+def test_the_base_builds_the_type_a_folder_names() -> None:
+    """`PretrainedModel.from_pretrained` dispatches on the role through the one registry."""
+    assert isinstance(PretrainedModel.from_pretrained(SHIPPED_REGRESSOR), MPRegressor)
+    model = PretrainedModel.from_pretrained(SHIPPED_MODEL)
+    assert type(model) is DeformerNet and model.info["role"] == "deformernet"
+    for role, cls in PRETRAINED.items():
+        assert cls.role == role and issubclass(cls, PretrainedModel)
 
 
 def test_predict_with_a_regressor_checkpoint_is_one_clear_line(tmp_path: Path, capsys) -> None:

@@ -15,14 +15,16 @@ import pytest
 from deformernet.config import from_dict
 from deformernet.data.generate import GenerateConfig, run_generate
 from deformernet.evaluation.model_error import heldout_error
-from deformernet.models.checkpoint import read_checkpoint_config
+from deformernet.models.checkpoint import resolve_pretrained
+from deformernet.models.pretrained import read_pretrained_config
 from deformernet.models.zoo import shipped_checkpoint
 
 HELD_OUT_SEED = 4242
 
 
 def _training_data_config(checkpoint: Path) -> GenerateConfig:
-    return from_dict(GenerateConfig, read_checkpoint_config(checkpoint)["data"]["generate_config"])
+    config = read_pretrained_config(resolve_pretrained(checkpoint))
+    return from_dict(GenerateConfig, config["data"]["generate_config"])
 
 
 @pytest.mark.slow

@@ -190,26 +190,26 @@ def test_overfitting_a_handful_of_examples_halves_the_loss(
 
 
 def test_other_roles_are_refused(tiny_box_data: Path, tmp_path: Path, monkeypatch) -> None:
-    from deformernet.models.checkpoint import load_init_model, save_checkpoint
+    from deformernet.models.deformernet import DEFORMERNET_ROLES, DeformerNet
     from deformernet.models.policy import load_policy
 
     reg = tiny_regressor(tmp_path)
     with pytest.raises(ValueError, match="role is 'mp_regressor'.*'mp_predictor' folder"):
         load_predictor_selector(reg)
-    pred = save_checkpoint(tmp_path / "p", MPPredictor(TINY), {"role": "mp_predictor"})
+    pred = MPPredictor(TINY).save_pretrained(tmp_path / "p")
     with pytest.raises(ValueError, match="role is 'mp_predictor'.*'mp_regressor' folder"):
         load_regression_selector(pred)
     with pytest.raises(ValueError, match="role is 'mp_predictor'.*'deformernet' folder"):
         load_policy(pred)
     with pytest.raises(ValueError, match="role is 'mp_predictor'"):
-        load_init_model(pred)
+        DeformerNet.from_pretrained(pred, roles=DEFORMERNET_ROLES)  # what --init of train takes
     from deformernet.models import zoo
 
     monkeypatch.setattr(zoo, "assets_dir", lambda: tmp_path / "no_assets")
     assert shipped_predictor_checkpoint("box", 5) is None  # nothing shipped there
     with pytest.raises(FileNotFoundError, match="--mp-predictor"):
         resolve_selector("predictor", "box", 5)
-    with pytest.raises(FileNotFoundError, match="no such checkpoint"):
+    with pytest.raises(FileNotFoundError, match="nowhere: no such"):
         train_mp_predictor(_train_cfg(tiny_box_data, tmp_path / "r", init="nowhere"))
 
 
@@ -220,10 +220,9 @@ def test_evaluate_mp_runs_the_predictor_method(tmp_path: Path, monkeypatch) -> N
         run_mp_evaluation,
         unavailable_methods,
     )
-    from deformernet.models.checkpoint import save_checkpoint
 
     torch.manual_seed(0)
-    pred = save_checkpoint(tmp_path / "p", MPPredictor(TINY), {"role": "mp_predictor"})
+    pred = MPPredictor(TINY).save_pretrained(tmp_path / "p")
     cfg = MPEvalConfig(
         out=tmp_path / "ev",
         objects=1,
@@ -252,17 +251,16 @@ def test_evaluate_mp_runs_the_predictor_method(tmp_path: Path, monkeypatch) -> N
 def test_init_takes_the_encoder_of_a_displacement_model(
     tiny_box_data: Path, tmp_path: Path
 ) -> None:
-    from deformernet.models.checkpoint import save_checkpoint
     from deformernet.models.deformernet import DeformerNet, DeformerNetConfig
-    from deformernet.training.mp_predictor import load_mp_predictor
 
     torch.manual_seed(3)
     enc = dataclasses.replace(TINY_ENCODER, num_points=1024, mlps=((16,), (24,), (40,)))
     source = DeformerNet(DeformerNetConfig(encoder=enc, head=(16,)))
-    src = save_checkpoint(tmp_path / "displacement_model", source, {})
+    src = source.save_pretrained(tmp_path / "displacement_model")
     cfg = _train_cfg(tiny_box_data, tmp_path / "init", init=str(src), epochs=1, lr=1e-12)
     run = train_mp_predictor(dataclasses.replace(cfg, max_steps_per_epoch=1))
-    model, config = load_mp_predictor(run / "last")
+    model = MPPredictor.from_pretrained(run / "last")
+    config = model.info
     assert model.cfg.encoder == enc and config["architecture"]["encoder"]["mlps"][2] == [40]
     for name, value in source.encoder.state_dict().items():  # lr 1e-12: one step leaves them
         torch.testing.assert_close(model.encoder.state_dict()[name], value, rtol=0, atol=1e-6)
@@ -271,15 +269,13 @@ def test_init_takes_the_encoder_of_a_displacement_model(
 def test_init_from_a_predictor_fine_tunes_the_whole_model(
     tiny_box_data: Path, tmp_path: Path
 ) -> None:
-    from deformernet.training.mp_predictor import load_mp_predictor
-
     first = train_mp_predictor(
         _train_cfg(tiny_box_data, tmp_path / "first", epochs=1, max_steps_per_epoch=1)
     )
-    source, _ = load_mp_predictor(first / "last")
+    source = MPPredictor.from_pretrained(first / "last")
     cfg = _train_cfg(tiny_box_data, tmp_path / "tuned", init=str(first), epochs=1, lr=1e-12)
     run = train_mp_predictor(dataclasses.replace(cfg, max_steps_per_epoch=1))
-    model, _ = load_mp_predictor(run / "last")
+    model = MPPredictor.from_pretrained(run / "last")
     assert model.cfg == source.cfg
     for name, value in source.state_dict().items():  # lr 1e-12: one step leaves every weight
         torch.testing.assert_close(model.state_dict()[name], value, rtol=0, atol=1e-6)

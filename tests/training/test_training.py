@@ -15,7 +15,6 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from deformernet.models.checkpoint import load_checkpoint
 from deformernet.models.deformernet import DeformerNet, DeformerNetConfig
 from deformernet.models.pointconv import EncoderConfig
 from deformernet.models.policy import load_policy
@@ -171,8 +170,8 @@ def test_resume_continues_from_the_last_epoch(tmp_path: Path) -> None:
     interrupted = run_training(_cfg(tmp_path / "resumed", epochs=1))
     resumed = run_training(_cfg(tmp_path / "resumed", epochs=3, resume=True))
     assert resumed == interrupted
-    a, _ = load_checkpoint(straight / "last")
-    b, _ = load_checkpoint(resumed / "last")
+    a = DeformerNet.from_pretrained(straight / "last")
+    b = DeformerNet.from_pretrained(resumed / "last")
     for (ka, va), (kb, vb) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
         assert ka == kb and torch.equal(va, vb), ka
     rows = (resumed / "metrics.csv").read_text().strip().splitlines()[1:]
@@ -184,7 +183,7 @@ def test_resume_continues_from_the_last_epoch(tmp_path: Path) -> None:
     assert summary["resumed_from_epoch"] == 1
     # Resuming a finished run trains nothing and changes nothing.
     run_training(_cfg(tmp_path / "resumed", epochs=3, resume=True))
-    c, _ = load_checkpoint(resumed / "last")
+    c = DeformerNet.from_pretrained(resumed / "last")
     assert all(
         torch.equal(x, y)
         for x, y in zip(b.state_dict().values(), c.state_dict().values(), strict=True)
@@ -276,8 +275,9 @@ def test_init_fine_tunes_from_a_checkpoint_and_adopts_its_architecture(tmp_path:
     tuned = run_training(
         _cfg(tmp_path / "tuned", epochs=1, init=str(source), lr=1e-9, model=DeformerNetConfig())
     )
-    a, _ = load_checkpoint(source / "best")
-    b, config = load_checkpoint(tuned / "last")
+    a = DeformerNet.from_pretrained(source / "best")
+    b = DeformerNet.from_pretrained(tuned / "last")
+    config = b.info
     assert config["architecture"]["encoder"]["num_points"] == 128
     diffs = [
         (va - vb).abs().max().item()
@@ -286,7 +286,7 @@ def test_init_fine_tunes_from_a_checkpoint_and_adopts_its_architecture(tmp_path:
     ]
     assert max(diffs) < 1e-5  # a 1e-9 learning rate leaves the loaded weights in place
     moved = run_training(_cfg(tmp_path / "moved", epochs=1, init=str(source), lr=1e-2))
-    c, _ = load_checkpoint(moved / "last")
+    c = DeformerNet.from_pretrained(moved / "last")
     assert any(
         not torch.equal(va, vc)
         for va, vc in zip(a.state_dict().values(), c.state_dict().values(), strict=True)

@@ -2,9 +2,9 @@
 
 `FpfhTrainConfig` (`deformernet train-fpfh`) with the `DescriptorConfig` it holds,
 `TrainRLConfig` (`deformernet train-rl`) with `PPOConfig`, `ActorCriticConfig` and the
-`BaselineTask` every baseline shares. Model checkpoints store `DescriptorConfig` and
-`ActorCriticConfig` by field. This module is all that those commands' `--help` loads;
-`baselines.fpfh`, `baselines.rl` and `baselines.task` re-export its names.
+`BaselineTask` every baseline shares. Model folders store `FpfhModelConfig` (with its
+`DescriptorConfig`) and `ActorCriticConfig` by field. This module is all that those commands'
+`--help` loads; `baselines.fpfh`, `baselines.rl` and `baselines.task` re-export its names.
 """
 
 from __future__ import annotations
@@ -89,6 +89,24 @@ class DescriptorConfig:
 
 
 @option_checks(
+    pca_dim=COUNT,
+    hidden=COUNT,
+    label_scale=POSITIVE,
+)
+@dataclass(frozen=True)
+class FpfhModelConfig:
+    """Architecture of a trained FPFH baseline (config.json's `architecture`)."""
+
+    descriptor: DescriptorConfig = field(default_factory=DescriptorConfig)
+    pca_dim: int = 30
+    """PCA dimensions the descriptor is projected to"""
+    hidden: tuple[int, ...] = (128, 64)
+    """hidden widths of the MLP on the PCA-feature difference"""
+    label_scale: float = 1000.0
+    """MLP outputs per metre of displacement (1000: millimetres)"""
+
+
+@option_checks(
     val_fraction=Range(ge=0, lt=1),
     seed=SEED,
     pca_dim=COUNT,
@@ -111,7 +129,7 @@ class FpfhTrainConfig:
     """dataset folder written by `deformernet generate` (the one DeformerNet trained on), or
     `synthetic:N` for N generated smoke-test pairs (as `deformernet train`)"""
     out: Path
-    """run folder: model/ (checkpoint), metrics.json, resolved_config.json"""
+    """run folder: best/ (the model), metrics.json, resolved_config.json"""
     val_fraction: float = 0.1
     seed: int = 0
     """split and initialisation seed (the split matches `deformernet train` with the same seed)"""
@@ -201,7 +219,7 @@ class TrainRLConfig:
     """Train the PPO + hindsight-relabelling baseline (see the README, "Baselines")."""
 
     out: Path
-    """run folder: model/ (checkpoint), metrics.json, resolved_config.json"""
+    """run folder: last/ (the model), metrics.json, resolved_config.json"""
     env: Literal["task", "shape-servo"] = "task"
     """task: the baselines' fixed box and grasp, new goal each episode; shape-servo: the
     registered deformernet/ShapeServo-v0 (a new object every episode)"""

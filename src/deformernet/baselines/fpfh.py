@@ -27,7 +27,6 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -36,21 +35,19 @@ import torch
 from scipy.spatial import cKDTree
 from torch import nn
 
-from deformernet.baselines._io import read_folder, write_folder
-from deformernet.baselines.config import FPFH_BINS, DescriptorConfig, FpfhTrainConfig
-from deformernet.config import (
-    atomic_write_text,
-    from_dict,
-    parse_command,
-    save_resolved_config,
-    to_dict,
+from deformernet.baselines.config import (
+    FPFH_BINS,
+    DescriptorConfig,
+    FpfhModelConfig,
+    FpfhTrainConfig,
 )
+from deformernet.config import atomic_write_text, parse_command, save_resolved_config, to_dict
 from deformernet.data.dataset import PairDataset, open_pair_datasets
 from deformernet.geometry import check_cloud, resample_cloud
 from deformernet.geometry.sampling import centroid_farthest_index
+from deformernet.models.pretrained import PretrainedModel, register_pretrained
 from deformernet.training.synthetic import SyntheticPairDataset
 
-FORMAT = "deformernet-fpfh-mlp"
 SUBHIST = 11
 FPFH_TOTAL = 200.0
 """Sum of each 11-bin sub-histogram of one point's FPFH in open3d (weighted part + own SPFH)."""
@@ -229,69 +226,70 @@ class FpfhMlp(nn.Module):
         return self.net(x)
 
 
-@dataclass
-class FpfhModel:
+class _Tensors(nn.Module):
+    """Named float64 buffers (the PCA basis, the input scale) saved with the model."""
+
+    def __init__(self, **shapes: tuple[int, ...]) -> None:
+        super().__init__()
+        for name, shape in shapes.items():
+            self.register_buffer(name, torch.zeros(shape, dtype=torch.float64))
+
+
+@register_pretrained
+class FpfhModel(PretrainedModel):
     """Everything a run needs: descriptor settings, PCA basis, input scaling and the MLP."""
 
-    descriptor: DescriptorConfig
-    pca_mean: np.ndarray
-    pca_components: np.ndarray
-    input_scale: np.ndarray
-    mlp: FpfhMlp
-    hidden: tuple[int, ...]
-    label_scale: float = 1000.0
+    config_class = FpfhModelConfig
+    role = "fpfh"
+    format = "deformernet-fpfh-mlp"
+    format_version = 1
+    description = "an FPFH + MLP baseline (`deformernet train-fpfh`)"
+    cfg: FpfhModelConfig
+
+    def __init__(self, cfg: FpfhModelConfig | None = None) -> None:
+        super().__init__(cfg)
+        d, k = self.cfg.descriptor.dim, self.cfg.pca_dim
+        self.mlp = FpfhMlp(k, self.cfg.hidden)
+        self.pca = _Tensors(mean=(d,), components=(k, d))
+        self.input = _Tensors(scale=(k,))
+
+    @classmethod
+    def fitted(
+        cls,
+        cfg: FpfhModelConfig,
+        pca_mean: np.ndarray,
+        pca_components: np.ndarray,
+        input_scale: np.ndarray,
+        mlp: FpfhMlp,
+    ) -> FpfhModel:
+        """A model from a fitted PCA basis, input scale and trained MLP."""
+        model = cls(cfg)
+        model.mlp.load_state_dict(mlp.state_dict())
+        model.pca.mean.copy_(torch.from_numpy(np.asarray(pca_mean, np.float64)))
+        model.pca.components.copy_(torch.from_numpy(np.asarray(pca_components, np.float64)))
+        model.input.scale.copy_(torch.from_numpy(np.asarray(input_scale, np.float64)))
+        return model.eval()
+
+    @property
+    def descriptor(self) -> DescriptorConfig:
+        return self.cfg.descriptor
+
+    @property
+    def pca_components(self) -> np.ndarray:
+        return self.pca.components.numpy()
 
     def project(self, descriptors: np.ndarray) -> np.ndarray:
-        return (np.asarray(descriptors, np.float64) - self.pca_mean) @ self.pca_components.T
+        mean, comps = self.pca.mean.numpy(), self.pca_components
+        return (np.asarray(descriptors, np.float64) - mean) @ comps.T
 
     def features(self, goal_pca: np.ndarray, current_pca: np.ndarray) -> np.ndarray:
-        return (np.asarray(goal_pca) - np.asarray(current_pca)) / self.input_scale
+        return (np.asarray(goal_pca) - np.asarray(current_pca)) / self.input.scale.numpy()
 
     @torch.no_grad()
     def predict_from_pca(self, goal_pca: np.ndarray, current_pca: np.ndarray) -> np.ndarray:
         x = torch.as_tensor(self.features(goal_pca, current_pca), dtype=torch.float32)
-        out = self.mlp.eval()(x.reshape(-1, x.shape[-1])).double().numpy() / self.label_scale
-        return out.reshape(*np.shape(goal_pca)[:-1], 3)
-
-    def save(self, directory: str | Path, info: dict[str, Any] | None = None) -> Path:
-        tensors = {f"mlp.{k}": v for k, v in self.mlp.state_dict().items()}
-        tensors["pca.mean"] = torch.from_numpy(self.pca_mean.astype(np.float64))
-        tensors["pca.components"] = torch.from_numpy(self.pca_components.astype(np.float64))
-        tensors["input.scale"] = torch.from_numpy(self.input_scale.astype(np.float64))
-        config = {
-            "model": "FpfhMlp",
-            "descriptor": to_dict(self.descriptor),
-            "pca_dim": int(self.pca_components.shape[0]),
-            "hidden": list(self.hidden),
-            "label_scale": self.label_scale,
-            "labels": {"units": "m", "scale_from_metres": self.label_scale},
-            **(info or {}),
-        }
-        return write_folder(directory, tensors, config, FORMAT)
-
-    @classmethod
-    def load(cls, directory: str | Path) -> FpfhModel:
-        tensors, config = read_folder(directory, FORMAT)
-        try:
-            desc = from_dict(DescriptorConfig, config["descriptor"])
-            hidden = tuple(int(h) for h in config["hidden"])
-            pca_dim = int(config["pca_dim"])
-            mlp = FpfhMlp(pca_dim, hidden)
-            mlp.load_state_dict(
-                {k[4:]: v.float() for k, v in tensors.items() if k.startswith("mlp.")}
-            )
-            comps = tensors["pca.components"].double().numpy()
-            mean = tensors["pca.mean"].double().numpy()
-            scale = tensors["input.scale"].double().numpy()
-        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-            raise ValueError(
-                f"{directory}: FPFH checkpoint does not fit its config ({exc})"
-            ) from exc
-        if comps.shape != (pca_dim, desc.dim) or mean.shape != (desc.dim,):
-            raise ValueError(
-                f"{directory}: PCA basis {comps.shape} does not match descriptor dim {desc.dim}"
-            )
-        return cls(desc, mean, comps, scale, mlp.eval(), hidden, float(config["label_scale"]))
+        out = self.mlp.eval()(x.reshape(-1, x.shape[-1])).double().numpy()
+        return (out / self.cfg.label_scale).reshape(*np.shape(goal_pca)[:-1], 3)
 
 
 class FpfhPolicy:
@@ -321,7 +319,8 @@ class FpfhPolicy:
 
 
 def load_fpfh_policy(path: str | Path) -> FpfhPolicy:
-    return FpfhPolicy(FpfhModel.load(path))
+    """The `train-fpfh` model `path` names (a run folder, its best/) as a servo policy."""
+    return FpfhPolicy(FpfhModel.from_pretrained(path))
 
 
 # -- training -----------------------------------------------------------------------------------
@@ -444,7 +443,8 @@ def train_fpfh(cfg: FpfhTrainConfig) -> dict[str, Any]:
             best_state = {k: v.clone() for k, v in mlp.state_dict().items()}
     mlp.load_state_dict(best_state)
     mlp.eval()
-    model = FpfhModel(cfg.descriptor, mean, comps, scale, mlp, tuple(cfg.hidden), cfg.label_scale)
+    arch = FpfhModelConfig(cfg.descriptor, cfg.pca_dim, tuple(cfg.hidden), cfg.label_scale)
+    model = FpfhModel.fitted(arch, mean, comps, scale, mlp)
     mean_label = ytr_t.mean(0)
     metrics = {
         "train_pairs": len(xtr),
@@ -464,7 +464,9 @@ def train_fpfh(cfg: FpfhTrainConfig) -> dict[str, Any]:
         "seconds": time.perf_counter() - t0,
         "history": history,
     }
-    model.save(cfg.out / "model", {"training_data": summary, "metrics": _no_history(metrics)})
+    labels = {"units": "m", "scale_from_metres": cfg.label_scale}
+    info = {"labels": labels, "training_data": summary, "metrics": _no_history(metrics)}
+    model.save_pretrained(cfg.out / "best", info)
     atomic_write_text(cfg.out / "metrics.json", json.dumps(to_dict(metrics), indent=2) + "\n")
     return metrics
 

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -40,33 +40,32 @@ import torch
 from gymnasium import spaces
 from torch import Tensor, nn
 
-from deformernet.baselines._io import read_folder, write_folder
 from deformernet.baselines.config import ActorCriticConfig, PPOConfig, TrainRLConfig
 from deformernet.baselines.config import small_encoder as small_encoder  # re-exported
 from deformernet.baselines.task import TaskServoEnv
-from deformernet.config import (
-    atomic_write_text,
-    from_dict,
-    parse_command,
-    save_resolved_config,
-    to_dict,
-)
+from deformernet.config import atomic_write_text, parse_command, save_resolved_config, to_dict
 from deformernet.data.dataset import open_pair_datasets
 from deformernet.envs.shape_servo import ShapeServoConfig
 from deformernet.geometry import chamfer_paper
 from deformernet.geometry.sampling import resample_order_free
 from deformernet.models.deformernet import DeformerNet, DeformerNetConfig
 from deformernet.models.pointconv import CloudGeometry, stack_geometry
+from deformernet.models.pretrained import PretrainedModel, register_pretrained
 
-FORMAT = "deformernet-ppo-her"
 
-
-class ActorCritic(nn.Module):
+@register_pretrained
+class ActorCritic(PretrainedModel):
     """Actor: DeformerNet with 3 outputs (action mean); critic: DeformerNet with 1 (value)."""
 
+    config_class = ActorCriticConfig
+    role = "rl"
+    format = "deformernet-ppo-her"
+    format_version = 1
+    description = "a PPO + HER baseline (`deformernet train-rl`)"
+    cfg: ActorCriticConfig
+
     def __init__(self, cfg: ActorCriticConfig | None = None) -> None:
-        super().__init__()
-        self.cfg = cfg or ActorCriticConfig()
+        super().__init__(cfg)
         self.actor = DeformerNet(DeformerNetConfig(self.cfg.encoder, self.cfg.head, 3))
         self.critic = DeformerNet(DeformerNetConfig(self.cfg.encoder, self.cfg.head, 1))
         if self.cfg.shared_encoder:
@@ -79,6 +78,19 @@ class ActorCritic(nn.Module):
     @property
     def num_points(self) -> int:
         return self.cfg.encoder.num_points
+
+    def tensors_to_save(self) -> dict[str, Tensor]:
+        """One copy of a shared encoder (safetensors refuses aliased tensors)."""
+        state = super().tensors_to_save()
+        if self.cfg.shared_encoder:
+            state = {k: v for k, v in state.items() if not k.startswith("critic.encoder.")}
+        return state
+
+    def load_saved_tensors(self, tensors: Mapping[str, Tensor], where: Path) -> None:
+        if self.cfg.shared_encoder:
+            shared = {k: v for k, v in tensors.items() if k.startswith("actor.encoder.")}
+            tensors = {**tensors, **{"critic." + k[len("actor.") :]: v for k, v in shared.items()}}
+        super().load_saved_tensors(tensors, where)
 
     def prepare(self, cloud: object) -> Tensor:
         """One cloud as the network's input [P, 3]: FPS with an order-free start, float32."""
@@ -392,39 +404,10 @@ class RLPolicy:
         return self._act(self._input(current), self._input(goal))
 
 
-def save_agent(
-    directory: str | Path, model: ActorCritic, max_action: float, info: dict | None = None
-) -> Path:
-    config = {
-        "model": "ActorCritic",
-        "architecture": to_dict(model.cfg),
-        "max_action": float(max_action),
-        "parameters": int(sum(p.numel() for p in model.parameters())),
-        **(info or {}),
-    }
-    state = model.state_dict()
-    if model.cfg.shared_encoder:  # one copy of the shared encoder (safetensors refuses aliases)
-        state = {k: v for k, v in state.items() if not k.startswith("critic.encoder.")}
-    return write_folder(directory, state, config, FORMAT)
-
-
-def load_agent(directory: str | Path) -> tuple[ActorCritic, dict[str, Any]]:
-    tensors, config = read_folder(directory, FORMAT)
-    try:
-        model = ActorCritic(from_dict(ActorCriticConfig, config["architecture"]))
-        if model.cfg.shared_encoder:
-            tensors = dict(tensors)
-            for k in [k for k in tensors if k.startswith("actor.encoder.")]:
-                tensors["critic." + k.removeprefix("actor.")] = tensors[k]
-        model.load_state_dict(tensors)
-    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
-        raise ValueError(f"{directory}: PPO checkpoint does not fit its config ({exc})") from exc
-    return model.eval(), config
-
-
-def load_rl_policy(directory: str | Path) -> RLPolicy:
-    model, config = load_agent(directory)
-    return RLPolicy(model, float(config["max_action"]))
+def load_rl_policy(path: str | Path) -> RLPolicy:
+    """The `train-rl` agent `path` names (a run folder, its last/) as a servo policy."""
+    model = ActorCritic.from_pretrained(path)
+    return RLPolicy(model, float(model.info["max_action"]))
 
 
 def rollout_returns(
@@ -497,12 +480,8 @@ def train_rl(cfg: TrainRLConfig, env: gym.Env | None = None) -> dict[str, Any]:
         "updates": log.updates,
         "episode_returns": log.episode_returns,
     }
-    save_agent(
-        cfg.out / "model",
-        model,
-        amax,
-        {"training": {k: v for k, v in metrics.items() if k not in ("updates", "episode_returns")}},
-    )
+    training = {k: v for k, v in metrics.items() if k not in ("updates", "episode_returns")}
+    model.save_pretrained(cfg.out / "last", {"max_action": amax, "training": training})
     atomic_write_text(cfg.out / "metrics.json", json.dumps(to_dict(metrics), indent=2) + "\n")
     return metrics
 
@@ -512,5 +491,5 @@ def main_train_rl(argv: list[str] | None = None) -> None:
     m = train_rl(cfg)
     print(
         f"PPO+HER: {m['env_steps']} env steps, {m['episodes']} episodes, {m['seconds']:.0f} s; "
-        f"wrote {cfg.out}/model"
+        f"wrote {cfg.out}/last"
     )

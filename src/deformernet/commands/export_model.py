@@ -196,31 +196,19 @@ def _evaluation_card(res: dict, name: str) -> dict:
 def export_model(cfg: ExportConfig) -> Path:
     import torch
 
-    from deformernet.models.checkpoint import (
-        folder_role,
-        load_checkpoint,
-        read_checkpoint_config,
-        resolve_run_dir,
-        save_checkpoint,
-    )
-    from deformernet.models.config import PREDICTOR_ROLE, REGRESSOR_ROLE
+    from deformernet.models.pretrained import IDENTITY_KEYS, PretrainedModel
     from deformernet.models.zoo import asset_path
-    from deformernet.training.mp_predictor import load_mp_predictor
 
-    role = folder_role(read_checkpoint_config(resolve_run_dir(cfg.run / "best"), None))
-    if role == PREDICTOR_ROLE:
-        model, config = load_mp_predictor(cfg.run / "best")
-        kind = "mp_predictor"
-    else:
-        model, config = load_checkpoint(cfg.run / "best", role=None)
-        kind = "mp_regressor" if folder_role(config) == REGRESSOR_ROLE else "models"
+    model = PretrainedModel.from_pretrained(cfg.run / "best")
+    if model.shipped is None:
+        raise ValueError(f"{cfg.run}: a {model.role!r} model does not ship with the package")
     name = cfg.object_type or f"{cfg.shape}_{cfg.stiffness}kpa"
-    dest = cfg.dest or asset_path(kind, name)
-    skip = {"format", "format_version", "model", "architecture", "parameters", "dtype"}
-    info = {k: v for k, v in config.items() if k not in skip}
+    dest = cfg.dest or asset_path(model.shipped, name)
+    skip = {*IDENTITY_KEYS, "parameters", "dtype"}
+    info = {k: v for k, v in model.info.items() if k not in skip}
     info["exported_from"] = cfg.run.name
     info["model_card"] = model_card(cfg)
-    return save_checkpoint(dest, model, info, dtype=torch.float16)
+    return model.save_pretrained(dest, info, dtype=torch.float16)
 
 
 def main(argv: list[str] | None = None) -> None:

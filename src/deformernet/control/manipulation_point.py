@@ -38,8 +38,7 @@ from deformernet.control.config import GraspModels
 from deformernet.geometry import check_cloud
 from deformernet.geometry.sampling import resample_order_free
 from deformernet.geometry.validation import check_object_cloud
-from deformernet.models.checkpoint import load_mp_regressor
-from deformernet.models.config import PREDICTOR_ROLE
+from deformernet.models.deformernet import MPRegressor
 from deformernet.models.grasp import (
     candidates_from_cloud,
     check_candidates,
@@ -54,10 +53,9 @@ from deformernet.models.keypoints import (
     PinholeView,
     camera_view,
     check_organized,
-    load_keypoint_model,
     organize_cloud,
 )
-from deformernet.models.mp_predictor import load_mp_predictor
+from deformernet.models.mp_predictor import MPPredictor
 from deformernet.models.zoo import shipped_checkpoint, shipped_generalist
 
 
@@ -433,23 +431,22 @@ def load_keypoint_selector(
     path: str | os.PathLike[str], top_m: int | None = None, device: str = "cpu"
 ) -> KeypointSelector:
     """A KeypointSelector from a `train-keypoints` run or model folder (with its camera)."""
-    model, config = load_keypoint_model(path, device)
-    return KeypointSelector(model, top_m, camera_view(config))
+    model = KeypointNet.from_pretrained(path, device)
+    return KeypointSelector(model, top_m, camera_view(model.info))
 
 
 def load_regression_selector(
     path: str | os.PathLike[str], device: str = "cpu"
 ) -> RegressionSelector:
     """A RegressionSelector from a `train-mp-regressor` run or model folder."""
-    model, config = load_mp_regressor(path, device)
-    scale = float(config.get("labels", {}).get("scale_from_metres", 1000.0))
+    model = MPRegressor.from_pretrained(path, device)
+    scale = float(model.info.get("labels", {}).get("scale_from_metres", 1000.0))
     return RegressionSelector(model, scale)
 
 
 def load_predictor_selector(path: str | os.PathLike[str], device: str = "cpu") -> PredictorSelector:
     """A PredictorSelector from a `train-mp-predictor` run or checkpoint folder."""
-    model, _ = load_mp_predictor(path, device)
-    return PredictorSelector(model)
+    return PredictorSelector(MPPredictor.from_pretrained(path, device))
 
 
 ORACLE_NOTE = "oracle: the manipulation point that generated the goal"
@@ -589,7 +586,6 @@ __all__ = [
     "MPSelection",
     "NoPointLeft",
     "OracleSelector",
-    "PREDICTOR_ROLE",
     "PredictorSelector",
     "RandomSelector",
     "RegressionSelector",

@@ -74,9 +74,9 @@ class BaselinesConfig:
     checkpoint: Path | None = None
     """DeformerNet model folder; None uses the shipped model for the task's shape/stiffness"""
     fpfh_checkpoint: Path | None = None
-    """run folder (or its model/) of `deformernet train-fpfh`; needed for method fpfh"""
+    """run folder (or its best/) of `deformernet train-fpfh`; needed for method fpfh"""
     rl_checkpoint: Path | None = None
-    """run folder (or its model/) of `deformernet train-rl`; needed for method rl"""
+    """run folder (or its last/) of `deformernet train-rl`; needed for method rl"""
     scale: Literal["quick", "default", "paper"] = "quick"
     """quick: 2 goals, RRT capped at 50 samples and 20 s per goal (about a minute); default: 3
     goals, RRT capped at 200 samples and 120 s per goal (the results in docs/baselines.md, minutes);
@@ -153,7 +153,7 @@ def load_policies(
 
             path = resolve_checkpoint(cfg.checkpoint, cfg.task.shape, cfg.task.stiffness_kpa)
         else:
-            from deformernet.baselines._io import resolve_model_dir
+            from deformernet.models.checkpoint import resolve_pretrained
 
             run = {"fpfh": cfg.fpfh_checkpoint, "rl": cfg.rl_checkpoint}[m]
             if run is None:
@@ -161,7 +161,7 @@ def load_policies(
                     f"{m}: pass --{m}-checkpoint RUN (train one with `{_TRAIN_HINT[m]}`) or "
                     f"leave {m} out of --methods"
                 )
-            path = resolve_model_dir(run)
+            path = resolve_pretrained(run)
         from deformernet.models.policy import make_policy
 
         out[m] = (make_policy(m, path), str(path))

@@ -17,7 +17,7 @@ from torch.utils.data import DataLoader
 from deformernet.config import parse_command, save_json, save_resolved_config
 from deformernet.data.dataset import PairDataset, TrajectoryStore
 from deformernet.evaluation.config import ModelErrorConfig
-from deformernet.models.checkpoint import load_checkpoint
+from deformernet.models.deformernet import DeformerNet
 from deformernet.models.zoo import resolve_checkpoint
 from deformernet.training.config import TrainConfig
 from deformernet.training.precompute import GeometryCache, collate_pairs
@@ -35,7 +35,8 @@ def heldout_error(
         raise ValueError(f"split: {split!r}; choose all or val")
     if not Path(data).exists():
         raise FileNotFoundError(f"{data}: no such dataset folder")
-    model, config = load_checkpoint(checkpoint)
+    model = DeformerNet.from_pretrained(checkpoint)
+    config = model.info
     stats = config.get("data", {}).get("label_stats", {}).get("train", {})
     if "mean" not in stats:
         raise ValueError(f"{checkpoint}: its config.json has no training label mean")

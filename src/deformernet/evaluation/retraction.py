@@ -72,11 +72,12 @@ PolicyName = Literal["model", "oracle", "normal"]
 
 
 def resolve_tissue_checkpoint(checkpoint: Path | None) -> Path:
-    """`--checkpoint` when given, else the shipped tissue model; says how to make one if absent."""
+    """`--checkpoint` when given (anything `resolve_pretrained` takes), else the shipped tissue
+    model; says how to make one if absent."""
     if checkpoint is not None:
-        if not Path(checkpoint).exists():
-            raise FileNotFoundError(f"--checkpoint {checkpoint}: no such checkpoint folder")
-        return Path(checkpoint)
+        from deformernet.models.checkpoint import resolve_pretrained
+
+        return resolve_pretrained(checkpoint, "models")
     if (TISSUE_MODEL_DIR / "model.safetensors").is_file():
         return TISSUE_MODEL_DIR
     raise FileNotFoundError(

@@ -14,11 +14,6 @@ from dataclasses import dataclass, field
 
 from deformernet.config import COORDINATE, COUNT, POSITIVE, Range, option_checks
 
-REGRESSOR_ROLE = "mp_regressor"
-"""config.json `role` of a manipulation-point regressor (`deformernet train-mp-regressor`)."""
-PREDICTOR_ROLE = "mp_predictor"
-"""config.json `role` of a dense manipulation-point predictor (`deformernet train-mp-predictor`)."""
-
 
 @option_checks(
     num_points=Range(ge=8, le=1_000_000),

@@ -2,7 +2,11 @@
 
 The goal's encoding does not change during a servo run, so the public API separates the two
 halves: `encode(cloud)` once for the goal, then `forward_from_features(encode(current), goal)`
-per step. Plain `nn.Module`, no global state, no simulator imports.
+per step. No global state, no simulator imports.
+
+The manipulation-point regressor (`MPRegressor`) is the same network trained for another job
+(point - centroid of the initial cloud): its own role, so neither loads where the other is
+asked for.
 """
 
 from __future__ import annotations
@@ -11,20 +15,27 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from deformernet.models.config import DeformerNetConfig
-from deformernet.models.pointconv import (
-    CloudGeometry,
-    PointConvEncoder,
-    count_parameters,
-    xavier_init_,
-)
+from deformernet.models.pointconv import CloudGeometry, PointConvEncoder, xavier_init_
+from deformernet.models.pretrained import PretrainedModel, register_pretrained
+
+DEFORMERNET_FORMAT = "deformernet-checkpoint"
+"""Format tag of the PointConv models' folders (servo model, regressor, dense predictor)."""
 
 
-class DeformerNet(nn.Module):
+@register_pretrained
+class DeformerNet(PretrainedModel):
     """(current cloud, goal cloud) [B, N, 3] in metres -> displacement [B, 3] in label units."""
 
+    config_class = DeformerNetConfig
+    role = "deformernet"
+    format = DEFORMERNET_FORMAT
+    format_version = 1
+    description = "a DeformerNet shape-servo model (`deformernet train`)"
+    shipped = "models"
+    cfg: DeformerNetConfig
+
     def __init__(self, cfg: DeformerNetConfig | None = None) -> None:
-        super().__init__()
-        self.cfg = cfg or DeformerNetConfig()
+        super().__init__(cfg)
         self.encoder = PointConvEncoder(self.cfg.encoder)
         widths = (self.cfg.encoder.out_dim, *self.cfg.head)
         self.head = nn.ModuleList(
@@ -33,10 +44,6 @@ class DeformerNet(nn.Module):
         self.head_norms = nn.ModuleList(nn.GroupNorm(1, b) for b in self.cfg.head)
         self.out = nn.Linear(widths[-1], self.cfg.out_dim)
         xavier_init_(self)
-
-    @property
-    def num_parameters(self) -> int:
-        return count_parameters(self)
 
     def enable_compile(self, enabled: bool = True, dynamic: bool | None = None) -> str | None:
         """Run the encoder layers through torch.compile (inductor on the CPU), or back eagerly.
@@ -89,4 +96,25 @@ class DeformerNet(nn.Module):
         return self.forward_from_features(current_feat, goal_feat)
 
 
-__all__ = ["DeformerNet", "DeformerNetConfig"]
+@register_pretrained
+class MPRegressor(DeformerNet):
+    """DeformerNet trained to regress the manipulation point: (initial cloud, goal cloud) ->
+    point - centroid(initial) [B, 3] in label units (`deformernet train-mp-regressor`)."""
+
+    role = "mp_regressor"
+    description = "a manipulation-point regressor (`deformernet train-mp-regressor`)"
+    shipped = "mp_regressor"
+    config_class = DeformerNetConfig
+    format = DEFORMERNET_FORMAT
+
+
+DEFORMERNET_ROLES = (DeformerNet.role, MPRegressor.role)
+"""The roles with DeformerNet's architecture (what `--init` of a DeformerNet-shaped run takes)."""
+
+
+__all__ = [
+    "DEFORMERNET_ROLES",
+    "DeformerNet",
+    "DeformerNetConfig",
+    "MPRegressor",
+]

@@ -19,18 +19,16 @@ the surrounding object pixels, or the nearest object pixel when none of the four
 object. `organize_cloud` rebuilds an organized image from an unorganized cloud through the
 training camera's pinhole model, for clouds read from files.
 
-Checkpoint folders (`save_keypoint_checkpoint`, `load_keypoint_model`) go through the generic
-pair of `models.checkpoint` (format `deformernet-keypoints`, role `keypoints`); config.json also
-records the training camera (`camera_view`), so clouds read from files can be organized.
+`KeypointNet` is a `PretrainedModel` (format `deformernet-keypoints`, role `keypoints`):
+`KeypointNet.from_pretrained(spec)` / `save_pretrained(dir, info)`; config.json also records
+the training camera (`camera_view`), so clouds read from files can be organized.
 
 Pure torch + numpy: no simulator import (docs/design.md 1).
 """
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -38,14 +36,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from deformernet.config import to_dict
-from deformernet.models.checkpoint import from_pretrained, resolve_run_dir, save_pretrained
 from deformernet.models.config import KeypointConfig
-
-KEYPOINT_FORMAT = "deformernet-keypoints"
-"""config.json `format` (and safetensors metadata) of a keypoint-model folder."""
-KEYPOINT_FORMAT_VERSION = 1
-KEYPOINT_ROLE = "keypoints"
+from deformernet.models.pretrained import PretrainedModel, register_pretrained
 
 # -- organized images (numpy) --------------------------------------------------------------------
 
@@ -296,14 +288,21 @@ class TransportOutput:
     extras: dict[str, Tensor] = field(default_factory=dict)
 
 
-class KeypointNet(nn.Module):
+@register_pretrained
+class KeypointNet(PretrainedModel):
     """Transporter on organized clouds [B, H, W, 3] (metres, zero off the object)."""
 
+    config_class = KeypointConfig
+    role = "keypoints"
+    format = "deformernet-keypoints"
+    format_version = 1
+    description = "a keypoint network (`deformernet train-keypoints`)"
+    shipped = "keypoints"
+    cfg: KeypointConfig
     IN_CHANNELS = 4
 
     def __init__(self, cfg: KeypointConfig | None = None) -> None:
-        super().__init__()
-        self.cfg = cfg or KeypointConfig()
+        super().__init__(cfg)
         w = tuple(self.cfg.widths)
         self.feature_encoder = _Encoder(self.IN_CHANNELS, w)
         self.keypoint_encoder = _Encoder(self.IN_CHANNELS, w)
@@ -317,10 +316,6 @@ class KeypointNet(nn.Module):
         self.register_buffer(
             "center", torch.tensor(self.cfg.center, dtype=torch.float32), persistent=False
         )
-
-    @property
-    def num_parameters(self) -> int:
-        return sum(p.numel() for p in self.parameters())
 
     def preprocess(self, organized: Tensor) -> Tensor:
         """[B, S, S, 3] world xyz (zeros off the object) -> [B, 4, S, S] normalised xyz + mask."""
@@ -407,39 +402,6 @@ def normalisation_from_images(images: np.ndarray) -> tuple[tuple[float, float, f
 # -- checkpoint folders --------------------------------------------------------------------------
 
 
-def save_keypoint_checkpoint(
-    directory: str | os.PathLike[str], model: KeypointNet, info: dict[str, Any] | None = None
-) -> Path:
-    """Write model.safetensors + config.json atomically (the DeformerNet checkpoint scheme)."""
-    config = {
-        "format": KEYPOINT_FORMAT,
-        "format_version": KEYPOINT_FORMAT_VERSION,
-        "model": "KeypointNet",
-        "architecture": to_dict(model.cfg),
-        "parameters": model.num_parameters,
-        **dict(info or {}),
-        "role": KEYPOINT_ROLE,
-    }
-    return save_pretrained(directory, model.state_dict(), config)
-
-
-def load_keypoint_model(
-    path: str | os.PathLike[str], device: str | torch.device = "cpu"
-) -> tuple[KeypointNet, dict[str, Any]]:
-    """Rebuild a KeypointNet from a run or checkpoint folder; damaged or foreign files (another
-    role: named) raise ValueError."""
-    model, config = from_pretrained(
-        KeypointNet,
-        KeypointConfig,
-        resolve_run_dir(path),
-        KEYPOINT_FORMAT,
-        KEYPOINT_ROLE,
-        "keypoint-model",
-        KEYPOINT_FORMAT_VERSION,
-    )
-    return model.to(device).eval(), config
-
-
 def camera_view(config: dict[str, Any]) -> PinholeView | None:
     """The training camera recorded in a keypoint checkpoint's config.json (None if absent)."""
     cam = config.get("camera")
@@ -450,9 +412,6 @@ def camera_view(config: dict[str, Any]) -> PinholeView | None:
 
 
 __all__ = [
-    "KEYPOINT_FORMAT",
-    "KEYPOINT_FORMAT_VERSION",
-    "KEYPOINT_ROLE",
     "KeypointConfig",
     "KeypointNet",
     "PinholeView",
@@ -460,11 +419,9 @@ __all__ = [
     "camera_view",
     "check_organized",
     "keypoint_positions",
-    "load_keypoint_model",
     "normalisation_from_images",
     "object_mask",
     "organize_cloud",
     "pool_to_size",
     "sample_at",
-    "save_keypoint_checkpoint",
 ]

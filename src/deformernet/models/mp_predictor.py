@@ -14,36 +14,25 @@ best-scoring graspable one. Here:
 * each point's feature is joined with the global goal-minus-initial feature and a per-point MLP
   gives one logit per point ([B, N]); a softmax over the points is the predicted distribution.
 
-`load_mp_predictor` rebuilds one from a `train-mp-predictor` folder (the DeformerNet checkpoint
-format with `role: mp_predictor`, through `models.checkpoint.from_pretrained`).
+`MPPredictor.from_pretrained` rebuilds one from a `train-mp-predictor` folder (the DeformerNet
+checkpoint format with `role: mp_predictor`).
 
-Plain `nn.Module`; no global state. Point-order invariant up to float rounding (the encoder is
+No global state. Point-order invariant up to float rounding (the encoder is
 exactly invariant; interpolation and GroupNorm sums depend on the order at rounding level).
 """
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
-from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from deformernet.models.checkpoint import (
-    FORMAT,
-    FORMAT_VERSION,
-    from_pretrained,
-    resolve_run_dir,
-)
-from deformernet.models.config import PREDICTOR_ROLE, MPPredictorConfig
-from deformernet.models.pointconv import (
-    CloudGeometry,
-    PointConvEncoder,
-    count_parameters,
-    xavier_init_,
-)
+from deformernet.models.config import MPPredictorConfig
+from deformernet.models.deformernet import DEFORMERNET_FORMAT
+from deformernet.models.pointconv import CloudGeometry, PointConvEncoder, xavier_init_
+from deformernet.models.pretrained import PretrainedModel, register_pretrained
 
 _EPS_SQ = 1e-10
 """added to squared distances (m^2) before inverting: a point on a centre takes its features"""
@@ -89,12 +78,20 @@ def interpolate_features(
     return (source_features[bi, idx] * w.unsqueeze(-1).to(source_features.dtype)).sum(2)
 
 
-class MPPredictor(nn.Module):
+@register_pretrained
+class MPPredictor(PretrainedModel):
     """(initial cloud, goal cloud) [B, N, 3] in metres -> a logit per initial point [B, N]."""
 
+    config_class = MPPredictorConfig
+    role = "mp_predictor"
+    format = DEFORMERNET_FORMAT
+    format_version = 1
+    description = "a dense manipulation-point predictor (`deformernet train-mp-predictor`)"
+    shipped = "mp_predictor"
+    cfg: MPPredictorConfig
+
     def __init__(self, cfg: MPPredictorConfig | None = None) -> None:
-        super().__init__()
-        self.cfg = cfg or MPPredictorConfig()
+        super().__init__(cfg)
         enc = self.cfg.encoder
         self.encoder = PointConvEncoder(enc)
         # Skip widths per level, coarse to fine: layer features, then the input points' xyz.
@@ -109,10 +106,6 @@ class MPPredictor(nn.Module):
         self.head = _PointwiseMLP((coarse + enc.out_dim, *self.cfg.head))
         self.out = nn.Linear((self.cfg.head or (coarse + enc.out_dim,))[-1], 1)
         xavier_init_(self)
-
-    @property
-    def num_parameters(self) -> int:
-        return count_parameters(self)
 
     def compute_geometry(self, cloud: Tensor) -> CloudGeometry:
         """Coordinate-only geometry of a cloud batch (what the training cache precomputes)."""
@@ -153,23 +146,4 @@ class MPPredictor(nn.Module):
         return self.out(h).squeeze(-1)
 
 
-def load_mp_predictor(
-    path: str | os.PathLike[str], device: str | torch.device = "cpu"
-) -> tuple[MPPredictor, dict[str, Any]]:
-    """(model, config.json) from a `train-mp-predictor` run or checkpoint folder.
-
-    A folder with another role (a regressor, a servo model, ...) is refused by name.
-    """
-    model, config = from_pretrained(
-        MPPredictor,
-        MPPredictorConfig,
-        resolve_run_dir(path),
-        FORMAT,
-        PREDICTOR_ROLE,
-        "DeformerNet checkpoint",
-        FORMAT_VERSION,
-    )
-    return model.to(device).eval(), config
-
-
-__all__ = ["MPPredictor", "MPPredictorConfig", "interpolate_features", "load_mp_predictor"]
+__all__ = ["MPPredictor", "MPPredictorConfig", "interpolate_features"]

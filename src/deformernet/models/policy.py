@@ -26,7 +26,6 @@ import numpy as np
 import torch
 
 from deformernet.geometry.sampling import resample_order_free
-from deformernet.models.checkpoint import load_checkpoint
 from deformernet.models.deformernet import DeformerNet
 
 MIN_POINTS = 64
@@ -92,13 +91,14 @@ class DeformerNetPolicy:
 def load_policy(
     path: str | os.PathLike[str], device: str | torch.device = "cpu"
 ) -> DeformerNetPolicy:
-    """Load a checkpoint folder (or its model.safetensors / config.json) as a policy.
+    """A DeformerNet servo model as a policy: `path` is anything `DeformerNet.from_pretrained`
+    takes (`shipped:<name>`, a run folder, its best/ or last/, a model folder or its files).
 
     Float16-stored weights are cast to float32. A truncated, foreign or mismatched file raises
-    ValueError naming it; a missing one FileNotFoundError.
+    ValueError naming it; a folder of another role too; a missing one FileNotFoundError.
     """
-    model, config = load_checkpoint(path, device=device)
-    labels = config.get("labels", {})
+    model = DeformerNet.from_pretrained(path, device=device)
+    labels = model.info.get("labels", {})
     scale = float(labels.get("scale_from_metres", 1000.0)) if isinstance(labels, dict) else 1000.0
     return DeformerNetPolicy(model, label_scale=scale, device=device)
 
@@ -135,17 +135,17 @@ class PolicyEntry:
 POLICIES: dict[str, PolicyEntry] = {
     "deformernet": PolicyEntry(
         "deformernet.models.policy:load_policy",
-        "a checkpoint folder (or its model.safetensors / config.json)",
+        "`shipped:<name>`, a run folder, its best/ or last/, or a model folder",
         "DeformerNet (`deformernet train`)",
     ),
     "fpfh": PolicyEntry(
         "deformernet.baselines.fpfh:load_fpfh_policy",
-        "a `train-fpfh` run folder or its model/",
+        "a `train-fpfh` run folder or its best/",
         "FPFH descriptor + MLP baseline (Hu et al. 2019)",
     ),
     "rl": PolicyEntry(
         "deformernet.baselines.rl:load_rl_policy",
-        "a `train-rl` run folder or its model/",
+        "a `train-rl` run folder or its last/",
         "PPO + HER baseline",
     ),
     "oracle": PolicyEntry(

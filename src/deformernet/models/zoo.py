@@ -5,6 +5,7 @@ from __future__ import annotations
 from importlib import resources
 from pathlib import Path
 
+from deformernet.models.checkpoint import resolve_pretrained
 from deformernet.sim.objects import check_shape
 
 
@@ -40,21 +41,14 @@ def shipped_generalist(kind: str = "models") -> Path | None:
 
 
 def resolve_checkpoint(checkpoint: Path | str | None, shape: str, stiffness_kpa: int) -> Path:
-    """`--checkpoint` when given (a folder, or `shipped:<name>` such as `shipped:box_5kpa` for
-    a per-type model), else the shipped generalist, else the model shipped for the object type;
-    a clear error when none exists.
+    """The servo model folder for an object type: `--checkpoint` when given (anything
+    `resolve_pretrained` takes: `shipped:<name>` such as `shipped:box_5kpa`, a run folder, a
+    model folder), else the shipped generalist, else the model shipped for the object type; a
+    clear error when none exists.
 
     Without a checkpoint, an unknown object type is named as such (not "no model ships")."""
     if checkpoint is not None:
-        text = str(checkpoint)
-        if text.startswith("shipped:"):
-            path = asset_path("models", text.removeprefix("shipped:"))
-            if not (path / "model.safetensors").is_file():
-                raise FileNotFoundError(f"{text}: no such shipped model (looked in {path})")
-            return path
-        if not Path(checkpoint).exists():
-            raise FileNotFoundError(f"{checkpoint}: no such checkpoint")
-        return Path(checkpoint)
+        return resolve_pretrained(checkpoint, "models")
     check_shape(shape)
     shipped = shipped_generalist("models") or shipped_checkpoint(shape, stiffness_kpa)
     if shipped is None:

@@ -19,10 +19,9 @@ are unchanged: clouds only. `--init RUN` fine-tunes an earlier keypoint run.
 
 A run folder holds `best/` and `last/` (each `model.safetensors` + `config.json`, written
 atomically, no pickle), `metrics.csv` and `resolved_config.json`. config.json also records the
-camera the data was rendered with, so `select-mp` can organize clouds read from files. The
-folder I/O (`save_keypoint_checkpoint`, `load_keypoint_model`, `camera_view`) lives in
-`models.keypoints` and is re-exported here; the grasp validation uses `models.grasp`, so this
-module never imports control/.
+camera the data was rendered with, so `select-mp` can organize clouds read from files
+(`models.keypoints.camera_view`). The grasp validation uses `models.grasp`, so this module
+never imports control/.
 """
 
 from __future__ import annotations
@@ -45,24 +44,18 @@ from torch.utils.data import DataLoader, Dataset
 
 from deformernet.config import parse_command, save_resolved_config, to_dict
 from deformernet.data.dataset import open_organized_datasets
-from deformernet.models.checkpoint import resolve_run_dir
 from deformernet.models.grasp import (
     candidates_from_cloud,
     default_top_m,
     keypoint_choice,
     snap_to_candidates,
 )
-from deformernet.models.keypoints import KEYPOINT_FORMAT as FORMAT
-from deformernet.models.keypoints import KEYPOINT_FORMAT_VERSION as FORMAT_VERSION
 from deformernet.models.keypoints import (
     KeypointNet,
     TransportOutput,
-    camera_view,
     check_organized,
-    load_keypoint_model,
     normalisation_from_images,
     sample_at,
-    save_keypoint_checkpoint,
 )
 from deformernet.training.config import KeypointTrainConfig
 from deformernet.training.mp_regressor import read_manipulation_point
@@ -257,7 +250,7 @@ def train_keypoints(cfg: KeypointTrainConfig) -> Path:
     arch = dataclasses.replace(cfg.model, center=center, scale=scale)
     init_model = None
     if cfg.init is not None:
-        init_model, _ = load_keypoint_model(cfg.init)
+        init_model = KeypointNet.from_pretrained(cfg.init)
         arch = cfg.model = init_model.cfg
     size = train_pairs.store.organized_size
     if size != arch.image_size:
@@ -350,8 +343,8 @@ def train_keypoints(cfg: KeypointTrainConfig) -> Path:
             score += cfg.correspondence_weight * corr_units
         if score < best:
             best = score
-            save_keypoint_checkpoint(run / "best", model, info)
-        save_keypoint_checkpoint(run / "last", model, info)
+            model.save_pretrained(run / "best", info)
+        model.save_pretrained(run / "last", info)
         rows.append(row)
         _write_csv(run / "metrics.csv", rows)
         val_txt = (
@@ -379,13 +372,7 @@ def main(argv: Sequence[str] | None = None) -> Path:
 
 
 __all__ = [
-    "FORMAT",
-    "FORMAT_VERSION",
     "KeypointTrainConfig",
-    "camera_view",
-    "load_keypoint_model",
     "main",
-    "resolve_run_dir",
-    "save_keypoint_checkpoint",
     "train_keypoints",
 ]

@@ -39,11 +39,7 @@ from deformernet.config import (
     utc_now,
     write_csv,
 )
-from deformernet.models.checkpoint import (
-    load_training_state,
-    resolve_checkpoint_dir,
-    save_checkpoint,
-)
+from deformernet.models.checkpoint import load_training_state, resolve_pretrained
 from deformernet.models.pointconv import CloudGeometry
 from deformernet.training.precompute import GeometryCache, GoalGroupedSampler, collate_pairs
 
@@ -430,7 +426,7 @@ def _run(task: TrainTask, ctx: Dist, command: str | None) -> Path:
     start_epoch, global_step = 0, 0
     best: dict[str, Any] = {}
     if resume:
-        last = resolve_checkpoint_dir(last_dir)
+        last = resolve_pretrained(last_dir)
         task.load_resume_weights(model, last)
         state = load_training_state(last, optimizer)
         scheduler.load_state_dict(state["scheduler"])
@@ -579,11 +575,10 @@ def _run(task: TrainTask, ctx: Dist, command: str | None) -> Path:
                 "provenance": prov.now(),
             }
             if improved:
-                save_checkpoint(best_dir, model, info)
+                model.save_pretrained(best_dir, info)
             if task.resumable:
-                save_checkpoint(
+                model.save_pretrained(
                     last_dir,
-                    model,
                     info,
                     optimizer=optimizer,
                     training_state={
@@ -594,7 +589,7 @@ def _run(task: TrainTask, ctx: Dist, command: str | None) -> Path:
                     },
                 )
             else:
-                save_checkpoint(last_dir, model, info)
+                model.save_pretrained(last_dir, info)
             rows.append(row)
             write_csv(csv_path, rows, task.csv_fields)
             if writer is not None:

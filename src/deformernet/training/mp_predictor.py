@@ -31,9 +31,9 @@ from torch import Tensor
 from torch.utils.data import DataLoader, Dataset
 
 from deformernet.config import command_line, parse_command, to_dict
-from deformernet.models.checkpoint import load_init_model, read_checkpoint_config, resolve_run_dir
-from deformernet.models.config import PREDICTOR_ROLE
-from deformernet.models.mp_predictor import MPPredictor, MPPredictorConfig, load_mp_predictor
+from deformernet.models.deformernet import DEFORMERNET_ROLES, DeformerNet
+from deformernet.models.mp_predictor import MPPredictor, MPPredictorConfig
+from deformernet.models.pretrained import PretrainedModel
 from deformernet.training.config import MPPredictorTrainConfig
 from deformernet.training.loop import TrainTask, run_task
 from deformernet.training.mp_regressor import open_mp_datasets
@@ -109,10 +109,10 @@ def _validate(
     }
 
 
-def _init_encoder(model_cfg: MPPredictorConfig, source: str) -> tuple[MPPredictorConfig, dict]:
-    """(the config with the source's encoder, the encoder's weights) from a DeformerNet folder."""
-
-    init = load_init_model(source)
+def _init_encoder(
+    model_cfg: MPPredictorConfig, init: DeformerNet, source: str
+) -> tuple[MPPredictorConfig, dict]:
+    """(the config with the DeformerNet's encoder, the encoder's weights)."""
     enc = init.cfg.encoder
     if len(enc.npoints) + 1 != len(model_cfg.fp):
         raise ValueError(
@@ -120,26 +120,6 @@ def _init_encoder(model_cfg: MPPredictorConfig, source: str) -> tuple[MPPredicto
             f"has {len(model_cfg.fp)} levels (need {len(enc.npoints) + 1})"
         )
     return dataclasses.replace(model_cfg, encoder=enc), init.encoder.state_dict()
-
-
-def _shipped_path(source: str, kind: str) -> str:
-    """`shipped:<name>` -> the package's assets/<kind>/<name>; anything else unchanged."""
-    from deformernet.models.zoo import asset_path  # zoo imports the simulator (mujoco)
-
-    if source.startswith("shipped:"):
-        return str(asset_path(kind, source.removeprefix("shipped:")))
-    return source
-
-
-def _is_predictor(source: str) -> bool:
-    """Whether --init names a predictor checkpoint (a shipped one, a run or a folder)."""
-    from deformernet.models.zoo import asset_path  # zoo imports the simulator (mujoco)
-
-    if source.startswith("shipped:"):
-        name = source.removeprefix("shipped:")
-        return (asset_path("mp_predictor", name) / "config.json").is_file()
-    config = read_checkpoint_config(resolve_run_dir(source), None)
-    return config.get("role") == PREDICTOR_ROLE
 
 
 class PredictorTask(TrainTask):
@@ -156,11 +136,13 @@ class PredictorTask(TrainTask):
     def build_model(self) -> MPPredictor:
         cfg = self.cfg
         encoder_state, full_state = None, None
-        if cfg.init is not None and _is_predictor(cfg.init):
-            init_model, _ = load_mp_predictor(_shipped_path(cfg.init, "mp_predictor"))
-            cfg.model, full_state = init_model.cfg, init_model.state_dict()
-        elif cfg.init is not None:
-            cfg.model, encoder_state = _init_encoder(cfg.model, cfg.init)
+        if cfg.init is not None:
+            roles = (MPPredictor.role, *DEFORMERNET_ROLES)  # shipped: mp_predictor/ first
+            init = PretrainedModel.from_pretrained(cfg.init, roles=roles)
+            if isinstance(init, MPPredictor):
+                cfg.model, full_state = init.cfg, init.state_dict()
+            else:
+                cfg.model, encoder_state = _init_encoder(cfg.model, init, cfg.init)
         model = MPPredictor(cfg.model)
         if encoder_state is not None:
             model.encoder.load_state_dict(encoder_state)
@@ -194,8 +176,6 @@ class PredictorTask(TrainTask):
 
     def info(self, summary: dict[str, Any], ctx: Any) -> dict[str, Any]:
         return {
-            "role": PREDICTOR_ROLE,
-            "model": "MPPredictor",
             "target": {
                 "quantity": "softmax over the initial points of -d^2 / (2 sigma^2), d: distance "
                 "to the manipulation point",
@@ -241,7 +221,6 @@ def main(argv: Sequence[str] | None = None) -> Path:
 __all__ = [
     "MPPredictorTrainConfig",
     "PredictorTask",
-    "load_mp_predictor",
     "main",
     "soft_cross_entropy",
     "soft_target",

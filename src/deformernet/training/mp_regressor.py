@@ -33,10 +33,7 @@ from torch.utils.data import ConcatDataset, DataLoader, Dataset
 
 from deformernet.config import command_line, parse_command, to_dict
 from deformernet.data.dataset import TrajectoryStore, split_trajectories
-from deformernet.models.checkpoint import load_init_model
-from deformernet.models.checkpoint import load_mp_regressor as load_mp_regressor
-from deformernet.models.config import REGRESSOR_ROLE
-from deformernet.models.deformernet import DeformerNet
+from deformernet.models.deformernet import DEFORMERNET_ROLES, DeformerNet, MPRegressor
 from deformernet.training.config import MPRegressorTrainConfig
 from deformernet.training.loop import TrainTask, run_task
 
@@ -214,12 +211,12 @@ class RegressorTask(TrainTask):
     fallback_key = "train_mse_mm2"
     cfg: MPRegressorTrainConfig
 
-    def build_model(self) -> DeformerNet:
+    def build_model(self) -> MPRegressor:
         cfg = self.cfg
         if cfg.init is None:
-            return DeformerNet(cfg.model)
-
-        model = load_init_model(cfg.init)
+            return MPRegressor(cfg.model)
+        source = DeformerNet.from_pretrained(cfg.init, roles=DEFORMERNET_ROLES)
+        model = MPRegressor.from_model(source)
         if model.cfg.out_dim != 3:
             raise ValueError(f"--init {cfg.init}: has {model.cfg.out_dim} outputs, need 3")
         cfg.model = model.cfg
@@ -248,7 +245,6 @@ class RegressorTask(TrainTask):
 
     def info(self, summary: dict[str, Any], ctx: Any) -> dict[str, Any]:
         return {
-            "role": REGRESSOR_ROLE,
             "labels": {
                 "quantity": "manipulation point - centroid(initial cloud)",
                 "units": "mm",

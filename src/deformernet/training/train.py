@@ -22,8 +22,7 @@ from torch.utils.data import DataLoader, Dataset, Subset
 
 from deformernet.config import command_line, parse_command, to_dict
 from deformernet.data.dataset import open_pair_datasets
-from deformernet.models.checkpoint import load_checkpoint, load_init_model
-from deformernet.models.deformernet import DeformerNet
+from deformernet.models.deformernet import DEFORMERNET_ROLES, DeformerNet
 from deformernet.training.config import TrainConfig
 from deformernet.training.loop import Dist as _Dist
 from deformernet.training.loop import (
@@ -160,7 +159,8 @@ class DisplacementTask(TrainTask):
     def build_model(self) -> DeformerNet:
         if self.cfg.init is None:
             return DeformerNet(self.cfg.model)
-        model = load_init_model(str(self.cfg.init))  # its architecture is the run's
+        source = DeformerNet.from_pretrained(self.cfg.init, roles=DEFORMERNET_ROLES)
+        model = DeformerNet.from_model(source)  # its architecture is the run's
         self.cfg.model = model.cfg
         return model
 
@@ -213,7 +213,7 @@ class DisplacementTask(TrainTask):
         return self.cfg.micro_batch or (8 if device.type == "cpu" else per_rank)
 
     def load_resume_weights(self, model: torch.nn.Module, last: Path) -> None:
-        loaded, _ = load_checkpoint(last)
+        loaded = DeformerNet.from_pretrained(last)
         if to_dict(loaded.cfg) != to_dict(self.cfg.model):
             raise ValueError(
                 f"{last}: its architecture differs from this run's --model settings; resume "
