@@ -124,12 +124,14 @@ class GeneralizationConfig(ViewOptions):
     """`--object ellipsoid` (or a mesh file ...) servoes that object with the `--shape` model."""
     grasp: GraspArgs = field(default_factory=GraspChoice)
     """Where the tool grasps (`--mp-method`, default auto: never the oracle) and its models."""
-    regrasps: int = 1
+    regrasps: int = 3
     """After a miss (the loop stopped at or above its tolerance), let go and grasp the method's
     next-best point at least --regrasp-radius-mm from those tried, up to this many times; the
     episode's result is its last attempt. Only the methods that rank points (predictor, random)
     re-grasp; the others have one point. 0: one grasp per goal (the paper's protocol). Every
-    row records its attempts and the first grasp's result."""
+    row records its attempts and the first grasp's result. Three: on development seeds a
+    third and fourth grasp saved large outside objects seen from unusual poses that one
+    re-grasp did not (docs/manipulation_point.md)."""
     regrasp_radius_mm: float = 25.0
     """No re-grasp lands within this distance of a point tried before (2.5 times the width
     of the predictor's training target, sigma 10 mm)."""
