@@ -14,6 +14,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from deformernet.config import COUNT, TIME_S, Range, option_checks
+from deformernet.control.fine import BroydenJacobian, FinePhaseConfig, ShapeFeature, dls_step
 from deformernet.geometry import chamfer_mm, chamfer_paper, check_cloud, resample_cloud
 from deformernet.robots.interface import Camera, Robot
 
@@ -46,6 +47,8 @@ class ServoConfig:
     max_action: float = 0.1
     """Each predicted displacement is clipped per axis to this (m), a safety bound."""
     cloud_points: int = 1024
+    fine: FinePhaseConfig = field(default_factory=FinePhaseConfig)
+    """The fine phase near the goal (`control.fine`; every option off by default)."""
 
 
 @dataclass
@@ -57,6 +60,8 @@ class EpisodeRecord:
     tool_path: list[np.ndarray] = field(default_factory=list)
     chamfer_paper: list[float] = field(default_factory=list)
     chamfer_mm: list[float] = field(default_factory=list)
+    phases: list[str] = field(default_factory=list)
+    """Per action: "fine" (made in the fine phase) or "coarse"."""
     stop_reason: str = ""
     success: bool = False
     seconds: float = 0.0
@@ -66,6 +71,10 @@ class EpisodeRecord:
     def steps(self) -> int:
         return len(self.actions)
 
+    @property
+    def fine_steps(self) -> int:
+        return self.phases.count("fine")
+
     def summary(self) -> dict[str, Any]:
         return {
             "initial_chamfer_paper": self.chamfer_paper[0],
@@ -73,6 +82,7 @@ class EpisodeRecord:
             "initial_chamfer_mm": self.chamfer_mm[0],
             "final_chamfer_mm": self.chamfer_mm[-1],
             "steps": self.steps,
+            "fine_steps": self.fine_steps,
             "seconds": self.seconds,
             "stop_reason": self.stop_reason,
             "success": self.success,
@@ -188,8 +198,15 @@ class ShapeServo:
         goal_cloud: np.ndarray,
         on_observation: Callable[[EpisodeRecord], None] | None = None,
     ) -> EpisodeRecord:
-        """Servo to `goal_cloud`; `on_observation(record)` runs after every observation (videos)."""
-        cfg = self.config
+        """Servo to `goal_cloud`; `on_observation(record)` runs after every observation (videos).
+
+        Below `fine.switch` x the tolerance the fine phase's options apply (`control.fine`):
+        the network's move blended with a Jacobian step, shrunk with the error, and stop rules
+        on the chamfer achieved; with every option off (the default) each step is the coarse
+        one: predict, stop if every axis is under `min_action`, clip, move.
+        """
+        cfg, fine = self.config, self.config.fine
+        tol = cfg.success_chamfer_paper
         goal = resample_cloud(check_cloud(goal_cloud, "goal cloud", 64), cfg.cloud_points)
         if hasattr(self.policy, "set_goal"):
             self.policy.set_goal(goal)
@@ -199,12 +216,17 @@ class ShapeServo:
         timings = {"observe_s": 0.0, "policy_s": 0.0, "move_s": 0.0}
         t0 = time.perf_counter()
         best, since_best = np.inf, 0
+        feature = ShapeFeature(goal, fine.jacobian_anchors) if fine.jacobian_weight > 0 else None
+        jacobian = BroydenJacobian(feature.target.size) if feature is not None else None
+        features: list[np.ndarray] = []
 
         def record(cloud: np.ndarray) -> None:
             rec.clouds.append(cloud)
             rec.tool_path.append(np.asarray(self.robot.tool_position(), dtype=np.float64))
             rec.chamfer_paper.append(chamfer_paper(goal, cloud))
             rec.chamfer_mm.append(chamfer_mm(goal, cloud))
+            if feature is not None:
+                features.append(feature(cloud))
             if self.observer is not None:
                 action = rec.actions[-1] if rec.actions else None
                 i = len(rec.clouds) - 1
@@ -215,14 +237,17 @@ class ShapeServo:
         record(self._observe(timings))
         while True:
             cp = rec.chamfer_paper[-1]
-            if cp < cfg.success_chamfer_paper:
+            if cp < tol:
                 rec.stop_reason, rec.success = "success", True
                 break
-            if cp < best - 1e-6:
+            in_fine = fine.active(cp, tol)
+            by_chamfer = in_fine and fine.chamfer_stop
+            improved = fine.improved(cp, best) if by_chamfer else cp < best - 1e-6
+            if improved:
                 best, since_best = cp, 0
             else:
                 since_best += 1
-            if since_best >= cfg.patience:
+            if since_best >= (fine.patience if by_chamfer else cfg.patience):
                 rec.stop_reason = "no_progress_chamfer"
                 break
             if rec.steps >= cfg.max_steps:
@@ -234,20 +259,40 @@ class ShapeServo:
             t = time.perf_counter()
             try:
                 dx = self._predict(rec.clouds[-1], goal)
-            except (ValueError, FloatingPointError) as exc:
+                if in_fine and jacobian is not None and feature is not None:
+                    dx = self._jacobian_blend(dx, jacobian, feature.target - features[-1])
+            except (ValueError, FloatingPointError) as exc:  # LinAlgError is a ValueError
                 rec.stop_reason = f"policy_error: {exc}"
                 break
             finally:
                 timings["policy_s"] += time.perf_counter() - t
-            if np.all(np.abs(dx) <= cfg.min_action):
+            if np.all(np.abs(dx) <= (fine.min_move if by_chamfer else cfg.min_action)):
                 rec.stop_reason = "no_progress_small_action"
                 break
+            if in_fine:
+                dx = dx * fine.step_scale(cp, tol)
             dx = np.clip(dx, -cfg.max_action, cfg.max_action)
             t = time.perf_counter()
             self.robot.move_tool(dx, cfg.move_time_limit_s)
             timings["move_s"] += time.perf_counter() - t
             rec.actions.append(dx)
+            rec.phases.append("fine" if in_fine else "coarse")
             record(self._observe(timings))
+            if jacobian is not None:  # the move as made (the tool may fall short of dx)
+                jacobian.update(rec.tool_path[-1] - rec.tool_path[-2], features[-1] - features[-2])
         rec.seconds = time.perf_counter() - t0
         rec.timings = timings
         return rec
+
+    def _jacobian_blend(
+        self, dx: np.ndarray, jacobian: BroydenJacobian, error: np.ndarray
+    ) -> np.ndarray:
+        """The network's move blended with the damped least-squares step on the episode's
+        Jacobian (the network's alone until `jacobian_min_moves` moves have updated it)."""
+        fine = self.config.fine
+        if jacobian.updates < fine.jacobian_min_moves:
+            return dx
+        step = dls_step(jacobian.J, error, fine.jacobian_damping)
+        step = np.clip(step, -fine.jacobian_max_step, fine.jacobian_max_step)
+        w = fine.jacobian_weight
+        return (1.0 - w) * dx + w * step
