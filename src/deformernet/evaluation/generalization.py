@@ -53,6 +53,10 @@ MP_NOTE = "oracle: the manipulation point that generated the goal"
 TOLERANCES = (0.1, 0.15, 0.2)
 """chamfer_paper tolerances the summary reports success at."""
 
+CURVE_TOLERANCES = (0.05, 0.1, 0.15, 0.2, 0.3, 0.4)
+"""The tolerances of the success-vs-tolerance table (`success_vs_tolerance` in results.json),
+read off the curve of `success_vs_tolerance.png` (0.05 to 0.4) as in the paper's figure."""
+
 EPISODE_FIELDS = (
     "object_type",
     "shape",
@@ -65,6 +69,7 @@ EPISODE_FIELDS = (
     "initial_chamfer_mm",
     "final_chamfer_mm",
     "steps",
+    "fine_steps",
     "seconds",
     "stop_reason",
     "start_below_tol",
@@ -549,12 +554,10 @@ def success_at(sel: list[dict], t: float, loop_tol: float) -> dict:
     }
 
 
-def summarize(
-    episodes: list[dict], loop_tol: float = 0.2, tolerances: tuple[float, ...] = TOLERANCES
-) -> dict:
-    """Per object type and inside/outside: medians, success at each tolerance (goals that
-    start below it left out and counted), steps and time."""
-    out: dict[str, dict] = {}
+def _groups(episodes: list[dict]) -> dict[str, list[dict]]:
+    """The episodes per object type (and object, when not the type's own shape) and
+    inside/outside, keyed `box_5kpa/inside`, in evaluation order."""
+    out: dict[str, list[dict]] = {}
     for ot in dict.fromkeys(e["object_type"] for e in episodes):  # in evaluation order
         for inside in (True, False):
             sel = [e for e in episodes if e["object_type"] == ot and e["inside"] == inside]
@@ -562,44 +565,91 @@ def summarize(
                 continue
             obj = sel[0].get("object", sel[0]["shape"])
             label = ot if obj == sel[0]["shape"] else f"{ot} on {obj}"
-            key = f"{label}/{'inside' if inside else 'outside'}"
-
-            def med(k: str, sel: list[dict] = sel) -> float:
-                return float(np.median([e[k] for e in sel]))
-
-            by_tol = {f"{t:g}": success_at(sel, t, loop_tol) for t in tolerances}
-            loop = success_at(sel, loop_tol, loop_tol)
-            # the same goals had the first grasp been the only one (rows without re-grasps
-            # or written before them: their final result)
-            firsts = [
-                {**e, "final_chamfer_paper": e.get("first_final_chamfer_paper",
-                                                   e["final_chamfer_paper"])}
-                for e in sel
-            ]  # fmt: skip
-            out[key] = {
-                "episodes": len(sel),
-                "start_below_tol": loop["start_below"],
-                "loop_tolerance_chamfer_paper": loop_tol,
-                "median_initial_chamfer_paper": med("initial_chamfer_paper"),
-                "median_final_chamfer_paper": med("final_chamfer_paper"),
-                "median_initial_chamfer_mm": med("initial_chamfer_mm"),
-                "median_final_chamfer_mm": med("final_chamfer_mm"),
-                "success": by_tol,
-                "success_rate_loop_tolerance": loop["success_rate"],
-                "success_first_grasp": {
-                    f"{t:g}": success_at(firsts, t, loop_tol)
-                    for t in sorted({*tolerances, loop_tol})
-                },  # fmt: skip
-                "regrasped": sum(1 for e in sel if e.get("grasp_attempts", 1) > 1),
-                "mp_methods": sorted({str(e.get("mp_method")) for e in sel}),
-                "mean_steps": float(np.mean([e["steps"] for e in sel])),
-                "mean_seconds": float(np.mean([e["seconds"] for e in sel])),
-            }
+            out[f"{label}/{'inside' if inside else 'outside'}"] = sel
     return out
 
 
+def _median(sel: list[dict], k: str) -> float | None:
+    values = [e[k] for e in sel if e.get(k) is not None]
+    return float(np.median(values)) if values else None
+
+
+def summarize(
+    episodes: list[dict], loop_tol: float = 0.2, tolerances: tuple[float, ...] = TOLERANCES
+) -> dict:
+    """Per object type and inside/outside: medians, success at each tolerance (goals that
+    start below it left out and counted), steps and time."""
+    out: dict[str, dict] = {}
+    for key, sel in _groups(episodes).items():
+
+        def med(k: str, sel: list[dict] = sel) -> float:
+            return float(np.median([e[k] for e in sel]))
+
+        by_tol = {f"{t:g}": success_at(sel, t, loop_tol) for t in tolerances}
+        loop = success_at(sel, loop_tol, loop_tol)
+        # the same goals had the first grasp been the only one (rows without re-grasps
+        # or written before them: their final result)
+        firsts = [
+            {**e, "final_chamfer_paper": e.get("first_final_chamfer_paper",
+                                               e["final_chamfer_paper"])}
+            for e in sel
+        ]  # fmt: skip
+        out[key] = {
+            "episodes": len(sel),
+            "start_below_tol": loop["start_below"],
+            "loop_tolerance_chamfer_paper": loop_tol,
+            "median_initial_chamfer_paper": med("initial_chamfer_paper"),
+            "median_final_chamfer_paper": med("final_chamfer_paper"),
+            "median_initial_chamfer_mm": med("initial_chamfer_mm"),
+            "median_final_chamfer_mm": med("final_chamfer_mm"),
+            "success": by_tol,
+            "success_rate_loop_tolerance": loop["success_rate"],
+            "success_first_grasp": {
+                f"{t:g}": success_at(firsts, t, loop_tol) for t in sorted({*tolerances, loop_tol})
+            },  # fmt: skip
+            "regrasped": sum(1 for e in sel if e.get("grasp_attempts", 1) > 1),
+            "mp_methods": sorted({str(e.get("mp_method")) for e in sel}),
+            "mean_steps": float(np.mean([e["steps"] for e in sel])),
+            "mean_seconds": float(np.mean([e["seconds"] for e in sel])),
+        }
+    return out
+
+
+def tolerance_table(
+    episodes: list[dict], loop_tol: float, tolerances: tuple[float, ...] = CURVE_TOLERANCES
+) -> dict:
+    """Success against tolerance as in the paper's figure, per group and over all episodes:
+    success at each t (`success_at`: goals starting below t left out and counted), and per
+    episode the median final chamfer_mm, steps, fine-phase steps and seconds, all at the loop's
+    own tolerance (a rate at t below it is marked: the loop stopped before trying)."""
+
+    def row(sel: list[dict]) -> dict:
+        return {
+            "episodes": len(sel),
+            "success": {f"{t:g}": success_at(sel, t, loop_tol) for t in tolerances},
+            "median_final_chamfer_mm": _median(sel, "final_chamfer_mm"),
+            "median_final_chamfer_paper": _median(sel, "final_chamfer_paper"),
+            "median_steps": _median(sel, "steps"),
+            "median_fine_steps": _median(sel, "fine_steps"),
+            "median_seconds": _median(sel, "seconds"),
+        }
+
+    groups = {key: row(sel) for key, sel in _groups(episodes).items()}
+    return {
+        "loop_tolerance_chamfer_paper": loop_tol,
+        "tolerances": list(tolerances),
+        "groups": groups,
+        "all": row(episodes),
+    }
+
+
 def write_results(out: Path, results: dict) -> None:
+    """results.json (with the success-vs-tolerance table added to `results` as
+    `success_vs_tolerance` when missing), results.csv and the two figures."""
     episodes = results["episodes"]
+    loop_tol = results.get("loop_tolerance_chamfer_paper", results.get("success_chamfer_paper"))
+    if "success_vs_tolerance" not in results and episodes and loop_tol is not None:
+        results["success_vs_tolerance"] = tolerance_table(episodes, float(loop_tol))
     atomic_write_text(out / "results.json", json.dumps(results, indent=2) + "\n")
     write_csv(out / "results.csv", episodes, EPISODE_FIELDS)
     groups = {}
@@ -618,7 +668,6 @@ def write_results(out: Path, results: dict) -> None:
         name = f"{e['object_type']} {'inside' if e['inside'] else 'outside'}"
         curves.setdefault(name, []).append(e["final_chamfer_paper"])
         starts.setdefault(name, []).append(e["initial_chamfer_paper"])
-    loop_tol = results.get("loop_tolerance_chamfer_paper", results.get("success_chamfer_paper"))
     success_curve(
         curves,
         np.round(np.arange(0.05, 0.4001, 0.025), 3),
@@ -669,12 +718,45 @@ def format_table(summary: dict, tolerances: tuple[float, ...] | list[float]) -> 
     return "\n".join(lines)
 
 
+def _value(v: float | None, fmt: str, width: int) -> str:
+    return f"{'-':>{width}s}" if v is None else f"{v:{width}{fmt}}"
+
+
+def format_tolerance_table(table: dict) -> str:
+    """`tolerance_table` as text: one row per group and one over all episodes."""
+    tols = [f"{t:g}" for t in table["tolerances"]]
+    loop = f"{table['loop_tolerance_chamfer_paper']:g}"
+    head = (
+        f"{'success vs tolerance':30s} {'n':>3s}  "
+        + "  ".join(f"{'@' + t:>13s}" for t in tols)
+        + f"  {'final mm':>8s} {'steps':>5s} {'fine':>4s} {'s/ep':>6s}"
+    )
+    rows = [*table["groups"].items(), ("all", table["all"])]
+    lines = [head]
+    for key, v in rows:
+        lines.append(
+            f"{key:30s} {v['episodes']:3d}  "
+            + "  ".join(_cell(v["success"][t]) for t in tols)
+            + f"  {_value(v['median_final_chamfer_mm'], '.2f', 8)}"
+            + f" {_value(v['median_steps'], '.1f', 5)} {_value(v['median_fine_steps'], '.1f', 4)}"
+            + f" {_value(v['median_seconds'], '.1f', 6)}"
+        )
+    lines.append(
+        f"@t: successes/evaluated rate (goals starting below t left out); * below the loop's "
+        f"tolerance {loop}, where it stopped before trying; final mm (chamfer_mm), steps, fine "
+        "(fine-phase steps) and s/ep: medians per episode"
+    )
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> None:
     cfg = parse_command(GeneralizationConfig, argv, "evaluate generalization")
     res = run_generalization(cfg)
     print(f"manipulation point: {res['manipulation_point']}")
     print(format_table(res["summary"], res["tolerances"]))
     print(res["tolerance_note"])
+    if "success_vs_tolerance" in res:
+        print(format_tolerance_table(res["success_vs_tolerance"]))
     print(
         f"wrote {cfg.out}/results.json, results.csv, final_chamfer_boxplot.png, "
         "success_vs_tolerance.png"
