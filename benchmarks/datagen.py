@@ -1,9 +1,8 @@
 """Data-generation throughput: trajectories per CPU-hour at the default mesh, 1 vs 2 workers.
 
 Runs the same small workload (default 4 pairs x 3 targets, ~500-vertex meshes) into fresh
-temporary folders: with the previous world settings (generic kinematics, fixed 0.5 s hold)
-in-process, then with `hold_until_still` in-process and with two spawned workers. Prints ONE
-JSON object, with the data statistics of the previous and current runs on the same seeds. CPU
+temporary folders with `hold_until_still`: in-process and with two spawned workers. Prints ONE
+JSON object, with the data statistics of the run. CPU
 time counts this process and its (joined) worker processes. On a machine shared with other
 jobs the wall-clock numbers (and so the speed-up) depend on the load, which is reported as
 `load_average_before`.
@@ -30,11 +29,8 @@ from _machine import machine  # noqa: E402
 from _report import add_out_option, emit  # noqa: E402
 from deformernet.data.config import GenerateConfig  # noqa: E402
 from deformernet.data.generate import run_generate  # noqa: E402
-from deformernet.sim.robot import PSMConfig  # noqa: E402
 from deformernet.sim.world import WorldConfig  # noqa: E402
 
-PREVIOUS_WORLD = WorldConfig(robot=PSMConfig(legacy_kinematics=True))
-"""The world as generated before the speed work: generic DH kinematics, full 0.5 s hold."""
 FAST_WORLD = WorldConfig(hold_until_still=True)
 """`--world.hold-until-still`: the hold ends once the object is at rest."""
 
@@ -96,7 +92,6 @@ def main() -> None:
     host = machine()
     tmp = Path(tempfile.mkdtemp(prefix="datagen_bench_"))
     try:
-        prev = _run(tmp / "prev", 1, args, PREVIOUS_WORLD)
         one = _run(tmp / "w1", 1, args, FAST_WORLD)
         two = _run(tmp / "w2", 2, args, FAST_WORLD)
         same = _same_clouds(tmp / "w1", tmp / "w2")
@@ -120,19 +115,13 @@ def main() -> None:
         }
 
     out = {
-        "world": "hold_until_still=True (previous: legacy kinematics, fixed 0.5 s hold)",
+        "world": "hold_until_still=True",
         "trajectories_per_cpu_hour": round(n / one["cpu"] * 3600, 1),
         "speedup_2_workers": round(one["wall"] / two["wall"], 3),
         "trajectories_per_wall_hour_1_worker": round(n / one["wall"] * 3600, 1),
         "trajectories_per_wall_hour_2_workers": round(per_wall_2, 1),
         "projected_hours_3000_trajectories_2_workers": round(3000 / per_wall_2, 3),
         "goal_3000_in_1h_on_2_cores_met": bool(3000 / per_wall_2 <= 1.0),
-        "previous": {
-            "cpu_seconds_per_trajectory": round(prev["cpu"] / n, 3),
-            "wall_seconds_1_worker": round(prev["wall"], 2),
-            **stats(prev),
-        },
-        "vs_previous": {"cpu_seconds_per_trajectory": round(prev["cpu"] / one["cpu"], 3)},
         "data_statistics": stats(one),
         "cpu_seconds_per_trajectory": round(one["cpu"] / n, 3),
         "sim_cpu_seconds_per_trajectory": round(sim_cpu / n, 3),

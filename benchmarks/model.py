@@ -14,20 +14,9 @@
   encoding it for every pair, the same batches alternated.
 * *_1thread: the same with torch.set_num_threads(1) (on this 2-core machine one thread
   was as fast or faster for batch 1: each op is too small to split well).
-* previous / vs_previous: training with the first GroupNorm as a separate pass
-  (`PointConvSetAbstraction.fuse_norm = False`), alternated with the current path in this run;
-  vs_previous = current / previous samples per second. (Inference is unchanged: the folded
-  norm only runs with gradients on.) Also the batch-1 geometry and cached-goal step with the
-  previous geometry (the tensor path on the CPU: one exact cdist, numpy argpartition) against
-  the current CPU path (pairwise kernel + KD-tree), alternated call by call; the speedups are
-  previous ms / current ms.
 * --compile: also torch.compile (inductor) the encoder layers; reports the one-off compile
   seconds and the compiled figures (adds a few minutes on 2 cores; the inductor cache in
   /tmp makes a second run much faster). Without a C++ compiler it reports why and skips.
-* fused_layers: the cached-goal step with the sampled layers' fused inference kernel
-  (`models.fused`, the default with numba) against their tensor path
-  (`PointConvSetAbstraction.fused_inference = False`), alternated in blocks of 10 calls;
-  `speedup` = tensor ms / fused ms.
 * omp_wait_policy: OMP_WAIT_POLICY as this process started (torch reads it once, at import).
   wait_policy: the cached-goal step and the training rate measured in child processes (this
   script with --quick), alternately with OMP_WAIT_POLICY unset (libgomp's default: worker
@@ -44,8 +33,8 @@
 * roofline: what the hardware allows. `train_gflop_per_sample` and
   `forward_gflop_per_cloud` are the matrix-product FLOPs (matmul, bmm, addmm, baddbmm, conv;
   backward included) that torch's `FlopCounterMode` counts in one training step of batch 32
-  (per sample) and in one cached-goal step on the tensor path (per current cloud; the fused
-  kernel does fewer). They are set against this machine's rate on a large square fp32 matmul
+  (per sample) and in one cached-goal step with numba's fused kernel off (per current cloud;
+  the kernel does fewer). They are set against this machine's rate on a large square fp32 matmul
   (`machine.sgemm_gflops*`, the better of 1 thread and all: the practical peak, measured here):
   `train_gflops` is the rate the training steps above reach; `train_bar_gflops` (40 samples/s
   x FLOPs per sample) is the rate the training bar needs before any memory traffic, norm or
@@ -75,18 +64,16 @@ import time
 
 import torch
 
-from _fused_ab import fused_and_tensor_ms
 from _machine import machine
 from _report import add_out_option, emit
 from _timing import median_ms
 from _training import matmul_flops, train_samples_per_s
-from deformernet.models import pointconv
+from deformernet.models import fused
 from deformernet.models.deformernet import DeformerNet
 from deformernet.models.onnx_runtime import (
     OnnxDeformerNetPolicy,
     onnxruntime_unavailable_reason,
 )
-from deformernet.models.pointconv import PointConvSetAbstraction
 from deformernet.models.policy import DeformerNetPolicy
 from deformernet.training.config import TrainConfig
 from deformernet.training.precompute import GeometryCache, collate_pairs
@@ -124,12 +111,13 @@ def _roofline(model, policy, cur, batch, cfg, micro, rate, sgemm) -> dict[str, f
         / batch["cloud"].shape[0]
     )
     model.eval()
-    PointConvSetAbstraction.fused_inference = False
+    available = fused.available
+    fused.available = lambda: False  # count the products the kernel folds away too
     try:
         with torch.no_grad():
             per_cloud = matmul_flops(lambda: policy.predict(cur))
     finally:
-        PointConvSetAbstraction.fused_inference = True
+        fused.available = available
         model.train()
     return {
         "train_gflop_per_sample": round(per_sample / 1e9, 3),
@@ -184,51 +172,6 @@ def _onnx_ab(model, cur, goal, repeats: int) -> dict[str, object]:  # type: igno
             out[tag][f"onnx_{k}thread_vs_eager"] = round(med["eager"] / med[f"onnx_{k}thread"], 3)
     torch.set_num_threads(threads)
     return out
-
-
-def _geometry_ab(model, policy, cur, x, repeats: int) -> dict[str, dict[str, float]]:  # type: ignore[no-untyped-def]
-    """Geometry and the cached-goal step, CPU path (pairwise kernel + KD-tree) vs the previous
-    one (the tensor path: one exact cdist, numpy argpartition), alternated call by call."""
-    host_path = pointconv._host_geometry
-
-    def previous(pts, host, order, cfg):  # type: ignore[no-untyped-def]
-        return pointconv._tensor_geometry(torch.from_numpy(pts), host, order, cfg)
-
-    times: dict[str, list[float]] = {k: [] for k in ("geo", "geo_prev", "step", "step_prev")}
-    for i in range(repeats + 3):
-        for key, fn, path in (
-            ("geo", lambda: model.compute_geometry(x), host_path),
-            ("geo_prev", lambda: model.compute_geometry(x), previous),
-            ("step", lambda: policy.predict(cur), host_path),
-            ("step_prev", lambda: policy.predict(cur), previous),
-        ):
-            pointconv._host_geometry = path
-            t0 = time.perf_counter()
-            fn()
-            if i >= 3:
-                times[key].append((time.perf_counter() - t0) * 1000)
-    pointconv._host_geometry = host_path
-    med = {k: statistics.median(v) for k, v in times.items()}
-    return {
-        "previous": {
-            "geometry_b1_ms": round(med["geo_prev"], 2),
-            "forward_b1_cached_goal_ms": round(med["step_prev"], 2),
-        },
-        "vs_previous": {
-            "geometry_b1_speedup": round(med["geo_prev"] / med["geo"], 3),
-            "forward_b1_cached_goal_speedup": round(med["step_prev"] / med["step"], 3),
-        },
-    }
-
-
-def _fused_ab(policy, cur, repeats: int) -> dict[str, float]:  # type: ignore[no-untyped-def]
-    """Cached-goal step with the fused inference kernel and with the tensor path, in blocks."""
-    ms = fused_and_tensor_ms(policy, cur, blocks=max(2, repeats // 10))
-    return {
-        "forward_b1_cached_goal_ms": round(ms[True], 2),
-        "tensor_path_ms": round(ms[False], 2),
-        "speedup": round(ms[False] / ms[True], 3),
-    }
 
 
 def _wait_policy_ab(args) -> dict[str, object]:  # type: ignore[no-untyped-def]
@@ -356,8 +299,6 @@ def main() -> None:
     )
     x = data[0]["cloud"][None]
     result["geometry_b1_ms"] = round(_median_ms(lambda: model.compute_geometry(x), args.repeats), 2)
-    ab = _geometry_ab(model, policy, cur, x, args.repeats)
-    result["fused_layers"] = _fused_ab(policy, cur, args.repeats)
     threads = torch.get_num_threads()
     if threads > 1:
         torch.set_num_threads(1)
@@ -383,22 +324,12 @@ def main() -> None:
         result["forward_b32_ms"] = round(_median_ms(fwd, max(3, args.repeats // 6), 1), 1)
     result["forward_b32_includes_geometry"] = False
 
-    # Training, as `deformernet train` runs on the CPU. The current path and the previous one
-    # (first norm as its own pass) alternate, so both see the same load.
+    # Training, as `deformernet train` runs on the CPU.
     tune_malloc()
     model.train()
     cfg = TrainConfig(data="synthetic:64", out="unused")  # type: ignore[arg-type]
     batches = [collate_pairs([cache[i] for i in range(a, a + 32)]) for a in (0, 32)]
-
-    def fold(on: bool):  # type: ignore[no-untyped-def]
-        return lambda: setattr(PointConvSetAbstraction, "fuse_norm", on)
-
-    rates = _alternated_rates(
-        model,
-        {"current": (batches, cfg, fold(True)), "previous": (batches, cfg, fold(False))},
-        args,
-    )
-    PointConvSetAbstraction.fuse_norm = True
+    rate = _alternated_rates(model, {"current": (batches, cfg, lambda: None)}, args)["current"]
     # Goal-grouped batches (`--pairs-per-goal 4`): every goal shared by 4 consecutive pairs, as
     # one trajectory's checkpoints share its final shape; the same batches with each shared goal
     # encoded once per micro-batch (goal_key) and with every pair's goal encoded (no key).
@@ -415,7 +346,6 @@ def main() -> None:
         "each_goal_encoded_per_pair": round(every, 2),
         "vs_each_goal_encoded": round(once / every, 3),
     }
-    rate = rates["current"]
     result["roofline"] = _roofline(
         model,
         policy,
@@ -426,17 +356,10 @@ def main() -> None:
         rate,
         max(host["sgemm_gflops"], host["sgemm_gflops_1thread"]),
     )
-    previous = {"train_samples_per_s": round(rates["previous"], 2)}
     result["train_samples_per_s"] = round(rate, 2)
     result["train_batch"] = 32
     result["train_micro_batch"] = args.micro_batch
     result["train_dtype"] = "float32"
-    previous.update(ab["previous"])
-    result["previous"] = previous
-    result["vs_previous"] = {
-        "train_samples_per_s": round(rate / previous["train_samples_per_s"], 3),
-        **ab["vs_previous"],
-    }
 
     if args.compile:
         model.eval()

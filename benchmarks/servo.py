@@ -1,12 +1,8 @@
 """Servo-step cost split into its parts, and seconds per episode, with the shipped box model.
 
 Prints one JSON object: {"step_ms": {"capture" (render, segment, unproject), "fps", "network",
-"controller", "physics"}, "episode_s", ..., "previous": {...}, "vs_previous": {...}}. The same
-seeded episode runs twice in this process: with the previous paths (generic DH kinematics, two
-renders per observation, a fixed 0.5 s hold, the encoder's tensor path instead of its fused
-inference kernel) and with the current defaults plus `hold_until_still`, so the ratios are
-measured under the same load; the FPS, the same code in both, is measured once and not given
-a ratio. OpenMP's wait policy is the environment's (reported as
+"controller", "physics"}, "episode_s", ...}, from one seeded episode with the default world
+plus `hold_until_still`. OpenMP's wait policy is the environment's (reported as
 `omp_wait_policy`): unset, as `deformernet` commands run, libgomp's threads spin briefly
 between operations, which the batch-1 network needs (benchmarks/model.py measures both).
 Goal on a 2-core CPU: <= 30 ms per step for everything but physics, controller <= 5 ms.
@@ -23,18 +19,15 @@ import time
 
 import torch
 
-from _fused_ab import fused_and_tensor_ms
 from _machine import machine
 from _report import add_out_option, emit
 from _timing import median_ms
 from deformernet.control.servo import ServoConfig, ShapeServo
 from deformernet.evaluation.episodes import goal_episodes
 from deformernet.geometry import resample_cloud
-from deformernet.models.pointconv import PointConvSetAbstraction
 from deformernet.models.policy import load_policy
 from deformernet.models.zoo import resolve_checkpoint
 from deformernet.robots.sim import SimCamera, SimRobot
-from deformernet.sim.robot import PSMConfig
 from deformernet.sim.world import SimWorld, WorldConfig
 
 
@@ -43,33 +36,28 @@ def timed(fn, n: int = 20) -> float:  # type: ignore[no-untyped-def]
     return median_ms(fn, n)
 
 
-def measure(previous: bool, steps: int, policy, seed: int, fps: float | None = None) -> dict:  # type: ignore[no-untyped-def]
-    """One path's step costs and episode. `fps`: the FPS ms measured by the other path's call
-    (both paths run the same FPS code, so it is measured once and shared)."""
-    cfg = WorldConfig(robot=PSMConfig(legacy_kinematics=previous), hold_until_still=not previous)
+def measure(steps: int, policy, seed: int) -> dict:  # type: ignore[no-untyped-def]
+    """The step costs and the episode."""
+    cfg = WorldConfig(hold_until_still=True)
     world = SimWorld(cfg)
     ep = next(goal_episodes(world, "box", 5, True, 1, 1, seed=seed))
     policy.set_goal(ep.goal_cloud)
     d = world.data
-    single = not previous
-    render = timed(lambda: world.camera.render_depth_and_segmentation(d, single_pass=single))
-    capture = timed(lambda: world.camera.capture(d, single_pass=single))  # render + unproject
+    render = timed(lambda: world.camera.render_depth_and_segmentation(d))
+    capture = timed(lambda: world.camera.capture(d))  # render + unproject
     raw = world.camera.capture(d).cloud
-    if fps is None:
-        fps = timed(lambda: resample_cloud(raw, 1024))
+    fps = timed(lambda: resample_cloud(raw, 1024))
     cloud = resample_cloud(raw, 1024)
-    network = fused_and_tensor_ms(policy, cloud)[not previous]
+    network = timed(lambda: policy.predict(cloud))
 
     world.set_state(ep.start_state)
     world.timing = {"controller_s": 0.0, "physics_s": 0.0}
-    # Every step runs (no early stop), so both paths execute the same number of actions.
+    # Every step runs (no early stop): `steps` actions.
     scfg = ServoConfig(max_steps=steps, success_chamfer_paper=0.0, min_action=0.0, patience=steps)
     servo = ShapeServo(policy, SimRobot(world), SimCamera(world), scfg)
-    PointConvSetAbstraction.fused_inference = not previous
     t = time.perf_counter()
     rec = servo.run(ep.goal_cloud)
     episode_s = time.perf_counter() - t
-    PointConvSetAbstraction.fused_inference = True
     n = max(rec.steps, 1)
     step_ms = {
         "capture": round(capture, 2),
@@ -86,12 +74,7 @@ def measure(previous: bool, steps: int, policy, seed: int, fps: float | None = N
         "episode_s": round(episode_s, 2),
         "episode_steps": rec.steps,
         "episode_chamfer_mm": [round(rec.chamfer_mm[0], 2), round(rec.chamfer_mm[-1], 2)],
-        "world": {
-            "legacy_kinematics": previous,
-            "hold_until_still": cfg.hold_until_still,
-            "single_pass_render": single,
-            "fused_inference": not previous,
-        },
+        "world": {"hold_until_still": cfg.hold_until_still},
     }
 
 
@@ -105,26 +88,14 @@ def main() -> None:
     load = os.getloadavg()
     host = machine()
     policy = load_policy(resolve_checkpoint(None, "box", 5))
-    old = measure(True, args.steps, policy, args.seed)
     compile_note = None
     if args.compile:
         compile_note = policy.model.enable_compile()  # None, or why it runs eagerly
-    new = measure(False, args.steps, policy, args.seed, fps=old["step_ms"]["fps"])
+    new = measure(args.steps, policy, args.seed)
     compiled = policy.model.encoder.compiled
-    ratio = {
-        k: round(old["step_ms"][k] / new["step_ms"][k], 2)
-        for k in new["step_ms"]
-        if new["step_ms"][k] > 0 and k != "fps"
-    }
-    ratio["step_ms_without_physics"] = round(
-        old["step_ms_without_physics"] / new["step_ms_without_physics"], 2
-    )
-    ratio["episode_s"] = round(old["episode_s"] / new["episode_s"], 2)
     emit(
         {
             **new,
-            "previous": old,
-            "vs_previous": ratio,
             "compiled": bool(compiled and compiled.active),
             "compile_s": round(compiled.compile_seconds, 1) if compiled else None,
             "compile_fallback": compile_note,
@@ -133,8 +104,7 @@ def main() -> None:
             "load_average_before": [round(x, 2) for x in load],
             "machine": host,
             "note": "controller and physics are per servo step (each executes one action: "
-            "up to 1.5 s of motion plus a hold of at most 0.5 s at 5 ms steps); the "
-            "speed-ups are previous / current, measured back to back in this process",
+            "up to 1.5 s of motion plus a hold of at most 0.5 s at 5 ms steps)",
         },
         args.out,
     )

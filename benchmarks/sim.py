@@ -2,9 +2,7 @@
 family (ellipsoid, capsule, blob), ms per observation.
 
 Prints one JSON object. Targets on a 2-core machine: <= 3 s per trajectory, <= 10 ms per
-observation (render + segment + cloud + FPS). `observation_ms_previous` is the same observation
-with the previous two-render capture, measured in this run (`observation_vs_previous` = the
-ratio).
+observation (render + segment + cloud + FPS).
 `observation_parts_ms.fps_ms` is the repo's FPS (the exact blocked kernel when numba is
 installed, see `geometry.sampling`), `fps_ms_open3d` open3d's own FPS on the same clouds,
 alternated call by call with it; `observation_ms_open3d_fps` = the observation with open3d's
@@ -62,7 +60,6 @@ def main() -> None:
     world = SimWorld()
     traj, verts, obs_ms, parts = {}, {}, [], {"render_ms": [], "fps_ms": [], "fps_ms_open3d": []}
     fps_equal = True
-    previous = []  # the same observation with the two-render capture (the previous path)
     for shape in SHAPES:
         rng = np.random.default_rng(0)
         params = sample_object(shape, 5, True, rng)
@@ -84,11 +81,6 @@ def main() -> None:
         for _ in range(n):
             frame = world.camera.capture(world.data)
         parts["render_ms"].append((time.perf_counter() - t) / n * 1000)
-        t = time.perf_counter()
-        for _ in range(n):
-            world.camera.capture(world.data, single_pass=False)
-        two_pass = (time.perf_counter() - t) / n * 1000
-        previous.append(obs_ms[-1] - parts["render_ms"][-1] + two_pass)
         cloud = frame.cloud
         fps_equal &= bool(
             np.array_equal(resample_cloud(cloud, 1024), _open3d_resample(cloud, 1024))
@@ -110,8 +102,6 @@ def main() -> None:
             "trajectory_cpu_s": {**traj, **family_traj},
             "observation_ms": round(float(np.mean(obs_ms)), 2),
             "observation_parts_ms": {k: round(float(np.mean(v)), 2) for k, v in parts.items()},
-            "observation_ms_previous": round(float(np.mean(previous)), 2),
-            "observation_vs_previous": round(float(np.mean(previous) / np.mean(obs_ms)), 3),
             "observation_ms_open3d_fps": round(
                 float(np.mean(obs_ms) - np.mean(parts["fps_ms"]) + np.mean(parts["fps_ms_open3d"])),
                 2,

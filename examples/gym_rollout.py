@@ -2,7 +2,7 @@
 
     python examples/gym_rollout.py [--episodes 1] [--steps 4] [--seed 1]
 
-Importing `deformernet` registers the environments. Each observation holds the current cloud,
+Importing `deformernet.envs` registers the environments. Each observation holds the current cloud,
 the goal cloud and the tool position; the action is the tool's displacement in metres.
 """
 
@@ -12,7 +12,7 @@ import argparse
 
 import gymnasium as gym
 
-import deformernet
+import deformernet.envs  # noqa: F401  (registers the environments)
 from deformernet.models.zoo import resolve_checkpoint
 
 

@@ -8,8 +8,8 @@ import pytest
 
 from deformernet.data.config import GenerateConfig
 from deformernet.data.generate import run_generate
-from deformernet.sim.robot import PSMConfig
 from deformernet.sim.world import WorldConfig
+from tests.sim.dh_reference import dh_kinematics
 
 
 def generate(out: Path, world: WorldConfig) -> dict:
@@ -30,10 +30,10 @@ def generate(out: Path, world: WorldConfig) -> dict:
 def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("speed_data")
     base = {"hold_time": 0.2, "settle_time": 0.5}
+    with dh_kinematics():  # in-process (one worker): the generic DH kinematics
+        previous = generate(root / "prev", WorldConfig(**base))
     return {
-        "previous": generate(
-            root / "prev", WorldConfig(robot=PSMConfig(legacy_kinematics=True), **base)
-        ),
+        "previous": previous,
         "closed_form": generate(root / "fast", WorldConfig(**base)),
         "hold_until_still": generate(root / "still", WorldConfig(hold_until_still=True, **base)),
     }

@@ -7,7 +7,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 from gymnasium.wrappers import TimeLimit
 
-import deformernet  # noqa: F401  (registers the envs)
+import deformernet.envs  # noqa: F401  (registers the envs)
 from deformernet.envs.retraction import RetractionEnv, RetractionEnvConfig
 from deformernet.envs.shape_servo import ShapeServoConfig, ShapeServoEnv
 
@@ -68,10 +68,11 @@ def _run(code: str) -> str:
 
 
 @pytest.mark.parametrize(
-    "imports", ["import deformernet, gymnasium as gym", "import gymnasium as gym, deformernet"]
+    "imports",
+    ["import deformernet.envs, gymnasium as gym", "import gymnasium as gym, deformernet.envs"],
 )
-def test_import_deformernet_registers_both_envs_with_their_time_limit(imports):
-    """`import deformernet` is enough for gym.make, in either import order, without mujoco."""
+def test_import_of_the_envs_registers_both_with_their_time_limit(imports):
+    """`import deformernet.envs` is enough for gym.make, in either order, without mujoco."""
     out = _run(
         f"import sys; {imports}; "
         "print(gym.spec('deformernet/ShapeServo-v0').max_episode_steps, "
@@ -83,7 +84,7 @@ def test_import_deformernet_registers_both_envs_with_their_time_limit(imports):
 
 
 def test_import_deformernet_alone_loads_neither_gymnasium_nor_numpy():
-    """The registration waits for gymnasium's own import (the CLI's --help stays instant)."""
+    """Only `deformernet.envs` registers (the CLI's --help stays instant)."""
     assert (
         _run("import sys, deformernet; print(sorted(set(sys.modules) & {'gymnasium', 'numpy'}))")
         == "[]"

@@ -10,6 +10,7 @@ from deformernet.models import fused
 from deformernet.models.config import DeformerNetConfig, EncoderConfig
 from deformernet.models.deformernet import DeformerNet
 from deformernet.models.pointconv import PointConvSetAbstraction, compute_geometry
+from tests.models.pointconv_reference import reference_forward
 
 pytestmark = pytest.mark.skipif(not fused.available(), reason="needs numba (the fast extra)")
 
@@ -45,29 +46,28 @@ def test_kernel_equals_gather_norm_relu(dtype, n, s, k, c) -> None:
     torch.testing.assert_close(one[0], got[1], rtol=tol, atol=tol)
 
 
-def _encode(model: DeformerNet, x: torch.Tensor, fused_on: bool) -> torch.Tensor:
-    PointConvSetAbstraction.fused_inference = fused_on
-    try:
-        with torch.no_grad():
-            return model.encoder(x, compute_geometry(x, model.cfg.encoder))
-    finally:
-        PointConvSetAbstraction.fused_inference = True
+def _encode(model: DeformerNet, x: torch.Tensor, reference: bool = False) -> torch.Tensor:
+    """The encoder's inference output; `reference`: through the plain-torch layers."""
+    with pytest.MonkeyPatch.context() as mp, torch.no_grad():
+        if reference:
+            mp.setattr(PointConvSetAbstraction, "forward", reference_forward)
+        return model.encoder(x, compute_geometry(x, model.cfg.encoder))
 
 
-def test_encoder_with_the_kernel_equals_the_tensor_path(monkeypatch) -> None:
+def test_encoder_with_the_kernel_equals_the_plain_layers(monkeypatch) -> None:
     torch.manual_seed(0)
     model = DeformerNet().double().eval()
     x = (torch.rand(2, 1024, 3, dtype=torch.float64) * torch.tensor([0.2, 0.1, 0.05])).double()
     calls = []
     kernel = fused.first_conv_norm_relu
     monkeypatch.setattr(fused, "first_conv_norm_relu", lambda *a: calls.append(1) or kernel(*a))
-    got = _encode(model, x, True)
+    got = _encode(model, x)
     assert len(calls) == 2  # both sampled layers, not the group-all one
-    ref = _encode(model, x, False)
+    ref = _encode(model, x, reference=True)
     assert len(calls) == 2
     torch.testing.assert_close(got, ref, rtol=1e-12, atol=1e-12)
     model32 = model.float()
-    got32 = _encode(model32, x.float(), True)
+    got32 = _encode(model32, x.float())
     assert len(calls) == 4
     assert (got32.double() - ref).abs().max() <= 1e-4 * ref.abs().max()
     # training (gradients on) never takes the kernel
@@ -78,14 +78,14 @@ def test_encoder_with_the_kernel_equals_the_tensor_path(monkeypatch) -> None:
 
 def test_without_numba_the_tensor_path_runs(monkeypatch) -> None:
     torch.manual_seed(1)
-    model = DeformerNet().eval()
-    x = torch.rand(1, 1024, 3) * 0.1
-    ref = _encode(model, x, False)
+    model = DeformerNet().double().eval()
+    x = torch.rand(1, 1024, 3, dtype=torch.float64) * 0.1
+    ref = _encode(model, x, reference=True)
     monkeypatch.setattr(fused, "available", lambda: False)
     monkeypatch.setattr(
         fused, "first_conv_norm_relu", lambda *a: pytest.fail("kernel used without numba")
     )
-    assert torch.equal(_encode(model, x, True), ref)
+    torch.testing.assert_close(_encode(model, x), ref, rtol=1e-12, atol=1e-12)
 
 
 def test_encoder_without_xyz_features_uses_the_kernel_too() -> None:
@@ -94,5 +94,5 @@ def test_encoder_without_xyz_features_uses_the_kernel_too() -> None:
     model = DeformerNet(cfg).double().eval()
     x = torch.rand(1, 1024, 3, dtype=torch.float64) * 0.1
     torch.testing.assert_close(
-        _encode(model, x, True), _encode(model, x, False), rtol=1e-12, atol=1e-12
+        _encode(model, x), _encode(model, x, reference=True), rtol=1e-12, atol=1e-12
     )

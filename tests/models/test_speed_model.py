@@ -1,4 +1,5 @@
-"""Model speed-ups: the folded first norm and torch.compile keep the network's function."""
+"""Model speed-ups: the folded first norm, the fused kernel and torch.compile keep the network's
+function (checked against the plain-torch layer of `tests.models.pointconv_reference`)."""
 
 import shutil
 
@@ -17,6 +18,7 @@ from deformernet.models.zoo import shipped_checkpoint
 from deformernet.training.config import TrainConfig
 from deformernet.training.synthetic import SyntheticPairDataset
 from deformernet.training.train import run_training
+from tests.models.pointconv_reference import reference_forward
 
 
 def clouds(n: int) -> torch.Tensor:
@@ -24,13 +26,11 @@ def clouds(n: int) -> torch.Tensor:
     return torch.stack([ds[i]["cloud"] for i in range(n)])
 
 
-def encode_both(model, x, geom):  # type: ignore[no-untyped-def]
-    PointConvSetAbstraction.fuse_norm = False
-    try:
-        ref = model.encode(x, geom)
-    finally:
-        PointConvSetAbstraction.fuse_norm = True
-    return ref, model.encode(x, geom)
+def plain(fn, *args):  # type: ignore[no-untyped-def]
+    """`fn(*args)` with every PointConv layer run by the plain-torch reference."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(PointConvSetAbstraction, "forward", reference_forward)
+        return fn(*args)
 
 
 @pytest.mark.parametrize("in_features", [0, 3])
@@ -47,13 +47,11 @@ def test_folded_norm_is_the_same_layer_in_float64(in_features, group_all):
     centers = torch.stack([torch.randperm(n)[:s] for _ in range(b)])
     neighbors = torch.randint(0, n, (b, s, k))
     args = (xyz, feats, dens) if group_all else (xyz, feats, dens, centers, neighbors)
-    PointConvSetAbstraction.fuse_norm = False
-    try:
-        ref = layer(*args)[1]
-    finally:
-        PointConvSetAbstraction.fuse_norm = True
-    got = layer(*args)[1]
+    ref = reference_forward(layer, *args)[1]
+    got = layer(*args)[1]  # gradients on: the folded path
     torch.testing.assert_close(got, ref, rtol=1e-11, atol=1e-11)
+    with torch.no_grad():  # the separate norm pass, or the fused kernel of sampled layers
+        torch.testing.assert_close(layer(*args)[1], ref, rtol=1e-11, atol=1e-11)
 
 
 def test_folded_norm_gradients_match():
@@ -62,12 +60,14 @@ def test_folded_norm_gradients_match():
     x = clouds(2).double()
     geom = model.compute_geometry(x).to(dtype=torch.float64)
     grads = []
-    for fused in (False, True):
-        PointConvSetAbstraction.fuse_norm = fused
+
+    def backward() -> None:
         model.zero_grad()
         model.encode(x, geom).square().sum().backward()
         grads.append([p.grad.clone() for p in model.encoder.parameters()])
-    PointConvSetAbstraction.fuse_norm = True
+
+    plain(backward)
+    backward()
     for a, b in zip(*grads, strict=True):
         torch.testing.assert_close(b, a, rtol=1e-8, atol=1e-10)
 
@@ -77,14 +77,11 @@ def test_folded_norm_float32_matches_within_float32_noise():
     model = DeformerNet().eval()
     x = clouds(3)
     geom = model.compute_geometry(x)
-    ref, got = (t.detach() for t in encode_both(model, x, geom))  # grad on: the folded path
-    PointConvSetAbstraction.fuse_norm = False
-    try:
-        with torch.no_grad():
-            exact = model.double().encode(x.double(), geom.to(dtype=torch.float64))
-    finally:
-        PointConvSetAbstraction.fuse_norm = True
-        model.float()
+    ref = plain(model.encode, x, geom).detach()
+    got = model.encode(x, geom).detach()  # grad on: the folded path
+    with torch.no_grad():
+        exact = plain(model.double().encode, x.double(), geom.to(dtype=torch.float64))
+    model.float()
     scale = exact.abs().max()
     # The folded statistics are computed in float64: no further from float64 than before.
     assert (got.double() - exact).abs().max() / scale < 5e-6
@@ -100,18 +97,8 @@ def test_shipped_checkpoints_load_and_predict_the_same(name):
     cur, goal = ds[0]["cloud"][None], ds[1]["goal"][None]
     with torch.no_grad():  # inference: the fused kernel where numba is installed
         infer = model(cur, goal)
-        PointConvSetAbstraction.fused_inference = False
-        try:
-            infer_tensor = model(cur, goal)  # the separate tensor passes
-        finally:
-            PointConvSetAbstraction.fused_inference = True
-    PointConvSetAbstraction.fuse_norm = False
-    try:
-        ref = model(cur, goal).detach()
-    finally:
-        PointConvSetAbstraction.fuse_norm = True
+        ref = plain(model, cur, goal)
     got = model(cur, goal).detach()  # gradients on: the folded training path
-    assert torch.equal(infer_tensor, ref)
     tol = 1e-4 * max(ref.abs().max().item(), 1e-3)
     assert (got - ref).abs().max() <= tol
     assert (infer - ref).abs().max() <= tol

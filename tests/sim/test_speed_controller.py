@@ -1,32 +1,40 @@
-"""The closed-form PSM kinematics and controller against the generic DH path they replace."""
+"""The closed-form PSM kinematics and controller against the generic DH path they replace
+(`tests.sim.dh_reference`)."""
 
 import numpy as np
 import pytest
 
-from deformernet.sim.robot import PSM, PSMConfig, ResolvedRateController
+from deformernet.sim.robot import PSM, ResolvedRateController
+from tests.sim.dh_reference import dh_kinematics
+
+
+def dh(fn, *args):  # type: ignore[no-untyped-def]
+    """`fn(*args)` on the generic DH path (a controller method looks its kinematics up then)."""
+    with dh_kinematics():
+        return fn(*args)
 
 
 @pytest.fixture
 def pair():
-    fast, legacy = PSM(), PSM(PSMConfig(legacy_kinematics=True))
-    return fast, legacy, ResolvedRateController(fast), ResolvedRateController(legacy)
+    fast = PSM()
+    return fast, ResolvedRateController(fast)
 
 
 def test_closed_form_tip_and_jacobian_match_the_dh_products(pair):
-    fast, legacy, _, _ = pair
+    fast, _ = pair
     rng = np.random.default_rng(0)
     for i in range(300):
         q = rng.uniform(fast.lower, fast.upper)
         if i % 2:
             q[3:] = 0.0  # the wrist at home, as the controller uses it
-        np.testing.assert_allclose(fast.tip_position(q), legacy.tip_position(q), atol=1e-14)
+        np.testing.assert_allclose(fast.tip_position(q), fast.forward(q)[:3, 3], atol=1e-14)
         np.testing.assert_allclose(
-            fast.position_jacobian(q), legacy.position_jacobian(q), atol=1e-13
+            fast.position_jacobian(q), fast.position_jacobian_dh(q), atol=1e-13
         )
 
 
 def test_controller_step_matches_the_generic_solve(pair):
-    fast, _, cf, cl = pair
+    fast, cf = pair
     rng = np.random.default_rng(1)
     for i in range(300):
         q = rng.uniform(fast.lower, fast.upper)
@@ -35,18 +43,21 @@ def test_controller_step_matches_the_generic_solve(pair):
             j = int(rng.integers(3))
             q[j] = fast.upper[j] if i % 2 else fast.lower[j]
         target = fast.tip_position(q) + rng.normal(0.0, 0.05, 3)
-        np.testing.assert_allclose(cf.step(q, target, 0.005), cl.step(q, target, 0.005), atol=1e-12)
         np.testing.assert_allclose(
-            cf.joint_velocity(q, target), cl.joint_velocity(q, target), atol=1e-9
+            cf.step(q, target, 0.005), dh(cf.step, q, target, 0.005), atol=1e-12
+        )
+        np.testing.assert_allclose(
+            cf.joint_velocity(q, target), dh(cf.joint_velocity, q, target), atol=1e-9
         )
 
 
 def test_fast_controller_reaches_target_within_tolerance_and_limits(pair):
-    fast, legacy, cf, cl = pair
+    fast, cf = pair
     q0 = np.array(fast.config.home)
     target = fast.tip_position(q0) + np.array([0.03, 0.03, -0.028])
     ends = []
-    for psm, ctrl in ((fast, cf), (legacy, cl)):
+
+    def reach(psm, ctrl):  # type: ignore[no-untyped-def]
         q, prev, n = q0.copy(), q0.copy(), 0
         while n < 2000 and not np.all(np.abs(psm.tip_position(q) - target) <= 0.003):
             q = ctrl.step(q, target, 0.005)
@@ -56,6 +67,9 @@ def test_fast_controller_reaches_target_within_tolerance_and_limits(pair):
             prev = q.copy()
         assert n < 2000
         ends.append((n, q))
+
+    reach(fast, cf)
+    dh(reach, fast, cf)
     assert ends[0][0] == ends[1][0]  # the same number of control periods
     np.testing.assert_allclose(ends[0][1], ends[1][1], atol=1e-10)
     # The path is a straight line: every tip lies on the segment start -> target.
@@ -69,7 +83,7 @@ def test_fast_controller_reaches_target_within_tolerance_and_limits(pair):
 
 
 def test_fast_controller_saturates_at_the_insertion_limit(pair):
-    fast, _, cf, _ = pair
+    fast, cf = pair
     q = np.array(fast.config.home)
     target = fast.rcm_position() + np.array([0.0, 0.0, -1.0])
     for _ in range(3000):

@@ -6,8 +6,8 @@ import pytest
 from deformernet.data.config import GenerateConfig, config_differences, data_fields
 from deformernet.geometry import resample_cloud
 from deformernet.sim.objects import ObjectParams
-from deformernet.sim.robot import PSMConfig
 from deformernet.sim.world import SimWorld, WorldConfig
+from tests.sim.dh_reference import dh_kinematics
 
 BOX = {"width": 0.08, "length": 0.18, "thickness": 0.03}
 PARAMS = ObjectParams(dims=BOX, young=5000.0, target_vertices=150)
@@ -28,7 +28,9 @@ def run_move(cfg: WorldConfig, delta=(0.0, 0.02, 0.04)):
 
 @pytest.fixture(scope="module")
 def legacy_run():
-    return run_move(WorldConfig(robot=PSMConfig(legacy_kinematics=True)))
+    """The move on the generic DH kinematics (the reference of the closed form)."""
+    with dh_kinematics():
+        return run_move(WorldConfig())
 
 
 def test_single_pass_render_equals_the_two_renders():
@@ -84,9 +86,6 @@ def test_new_world_fields_keep_old_datasets_resumable(tmp_path):
     old = dict(new, world=dict(new["world"]))
     for key in ("hold_until_still", "control_period"):
         old["world"].pop(key)
-    old["world"]["robot"] = {
-        k: v for k, v in old["world"]["robot"].items() if k != "legacy_kinematics"
-    }
     assert config_differences(old, new) == []
     # Turning a data-changing fast mode on is a difference: resume refuses, naming the field.
     fast = GenerateConfig(out=tmp_path, world=WorldConfig(hold_until_still=True)).resolved()

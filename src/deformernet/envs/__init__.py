@@ -1,8 +1,12 @@
-"""Gymnasium environments, registered on `import deformernet`.
+"""Gymnasium environments, registered with `gymnasium.register` when this package is imported.
 
-`gym.make("deformernet/ShapeServo-v0")` and `gym.make("deformernet/Retraction-v0")` work once
-`deformernet` is imported. The registry holds entry-point strings, so the simulator (mujoco)
-loads only when an environment is made. Both are registered with `max_episode_steps` (their
+    import gymnasium as gym
+    import deformernet.envs  # registers deformernet/ShapeServo-v0 and deformernet/Retraction-v0
+    env = gym.make("deformernet/ShapeServo-v0")
+
+or, without the import, `gym.make("deformernet.envs:deformernet/ShapeServo-v0")` (Gymnasium
+imports the module before the id). The registry holds entry-point strings, so the simulator
+(mujoco) loads only when an environment is made. Both are registered with `max_episode_steps` (their
 configs' default `max_steps`), so `gym.make` wraps them in the usual `TimeLimit`.
 """
 

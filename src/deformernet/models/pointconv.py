@@ -337,20 +337,18 @@ _NARROW = 8  # input features up to this width are gathered raw (see forward)
 
 
 class PointConvSetAbstraction(nn.Module):
-    """One PointConv density set-abstraction layer (sampled, or group-all when `group_all`)."""
+    """One PointConv density set-abstraction layer (sampled, or group-all when `group_all`).
 
-    fuse_norm: bool = True
-    """When gradients are on (training), fold the first GroupNorm into the first conv for narrow
-    inputs (`_first_conv_norm_relu`): measured ~1.2x more training samples/s on 2 cores. Under
-    no_grad the separate passes stay (the folded form measured ~4 % slower there), as they do
-    with False (the previous path, kept for benchmarks and tests)."""
+    Three paths for the first conv + GroupNorm + ReLU, one function (float rounding aside;
+    tests/models/test_fused.py and test_speed_model.py check each against a plain reference):
 
-    fused_inference: bool = True
-    """Under no_grad on the CPU with numba, a sampled layer with a one-width MLP computes its
-    first conv, GroupNorm and ReLU with the kernel of `models.fused` (one pass that writes the
-    [S*K, C] features, statistics from the input points; faster batch-1 steps,
-    docs/performance.md). False keeps the tensor path (the benchmarks' previous path, the
-    tests' reference)."""
+    * training (gradients on), narrow inputs: the norm folded into the conv
+      (`_first_conv_norm_relu`, ~1.2x the training samples/s on 2 cores);
+    * inference on the CPU with numba, sampled layers with a one-width MLP: the kernel of
+      `models.fused` (one pass that writes the [S*K, C] features; faster batch-1 steps);
+    * otherwise the conv, then the norm as its own pass (under no_grad the folded form measured
+      ~4 % slower). docs/performance.md has the measurements.
+    """
 
     def __init__(
         self,
@@ -447,10 +445,9 @@ class PointConvSetAbstraction(nn.Module):
         return grouped.addmm_(flat_off.to(dt), w_xyz.t().to(dt))
 
     def _fused_ok(self, xyz: Tensor) -> bool:
-        """Whether this call takes the fused inference kernel (see `fused_inference`)."""
+        """Whether this call takes the fused inference kernel (see the class docstring)."""
         return (
-            self.fused_inference
-            and not torch.is_grad_enabled()
+            not torch.is_grad_enabled()
             and not self.group_all
             and len(self.mlp) == 1
             and xyz.device.type == "cpu"
@@ -484,7 +481,7 @@ class PointConvSetAbstraction(nn.Module):
     ) -> tuple[Tensor, Tensor]:
         """xyz [B, N, 3], features [B, N, C] -> (new_xyz [B, S, 3], new_features [B, S, C'])."""
         b = xyz.shape[0]
-        fold = self.fuse_norm and torch.is_grad_enabled()
+        fold = torch.is_grad_enabled()
         inv_density = (1.0 / density.to(xyz.dtype)).unsqueeze(-1)  # [B, N, 1]
         if self.group_all:
             new_xyz = xyz.mean(dim=1, keepdim=True)  # the original centres group-all on the mean
@@ -693,11 +690,6 @@ def xavier_init_(module: nn.Module) -> None:
                 nn.init.zeros_(m.bias)
 
 
-def count_parameters(module: nn.Module) -> int:
-    """Number of trainable parameters."""
-    return sum(p.numel() for p in module.parameters() if p.requires_grad)
-
-
 __all__ = [
     "CloudGeometry",
     "CompiledFunction",
@@ -710,7 +702,6 @@ __all__ = [
     "cat_geometry",
     "compute_geometry",
     "original_linear_weight",
-    "count_parameters",
     "stack_geometry",
     "unbatch_geometry",
     "xavier_init_",

@@ -75,10 +75,6 @@ class PSMConfig:
     max_tool_speed: float = 0.1
     """Commanded tool speed limit (m/s)."""
     home: tuple[float, float, float, float, float, float] = (0.0, 0.0, 0.12, 0.0, 0.0, 0.0)
-    legacy_kinematics: bool = False
-    """Use the generic 4x4 DH products for the tip and the controller (the pre-speed-up path,
-    kept for benchmarks); False uses the closed form for the yaw/pitch/insertion joints, which
-    gives the same values to float64 rounding."""
 
 
 def rpy_matrix(rpy: tuple[float, float, float]) -> np.ndarray:
@@ -199,22 +195,20 @@ class PSM:
         return self.link_frames(q)[-1]
 
     def tip_position(self, q: np.ndarray) -> np.ndarray:
-        if self.config.legacy_kinematics:
-            return self.forward(q)[:3, 3]
+        """World tip position, in closed form (equals `forward(q)` to float64 rounding)."""
         q = self.check_joints(q)
         return np.array(self.base_to_world(self.tip_and_jacobian_base(q)[0]))
 
     def position_jacobian(self, q: np.ndarray) -> np.ndarray:
-        """Analytic 3x6 Jacobian of the tip position with respect to the joints."""
-        if self.config.legacy_kinematics:
-            return self.position_jacobian_legacy(q)
-        jac = self.position_jacobian_legacy(q)
+        """Analytic 3x6 Jacobian of the tip position with respect to the joints: the closed
+        form for the yaw/pitch/insertion columns, the DH frame products for the wrist."""
+        jac = self.position_jacobian_dh(q)
         q = self.check_joints(q)
         _, cols = self.tip_and_jacobian_base(q)
         jac[:, :3] = self.base[:3, :3] @ np.array(cols).T
         return jac
 
-    def position_jacobian_legacy(self, q: np.ndarray) -> np.ndarray:
+    def position_jacobian_dh(self, q: np.ndarray) -> np.ndarray:
         """The Jacobian from the generic frame products (all six columns)."""
         frames = self.link_frames(q)
         p = frames[-1][:3, 3]
@@ -241,7 +235,7 @@ class ResolvedRateController:
 
     def _fast(self) -> bool:
         cfg = self.psm.config
-        return not cfg.legacy_kinematics and tuple(cfg.controlled_joints) == (0, 1, 2)
+        return tuple(cfg.controlled_joints) == (0, 1, 2)
 
     def joint_velocity(self, q: np.ndarray, target: np.ndarray) -> np.ndarray:
         q = self.psm.check_joints(q)

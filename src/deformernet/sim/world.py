@@ -353,26 +353,7 @@ class SimWorld:
         m, d = self._require()
         self._placed_q = self.q.copy()
         self._plan = []
-        if not self.psm.config.legacy_kinematics:
-            self._place_tool_closed_form(d)
-            return
-        tip = self.psm.forward(self.q)
-        mid = self.scene.tool_mocap
-        d.mocap_pos[mid] = tip[:3, 3]
-        axis = tip[:3, 3] - self.psm.rcm_position()
-        axis /= np.linalg.norm(axis) + 1e-12
-        # Body frame: z points from the tip back up the shaft toward the RCM; the shaft and jaw
-        # geoms (scene.py) lie along +z, so the instrument enters from the RCM like the real one.
-        z = -axis
-        x = np.cross([0.0, 1.0, 0.0], z)
-        if np.linalg.norm(x) < 1e-6:
-            x = np.cross([1.0, 0.0, 0.0], z)
-        x /= np.linalg.norm(x)
-        y = np.cross(z, x)
-        rot = np.stack([x, y, z], axis=1)
-        quat = np.empty(4)
-        mujoco.mju_mat2Quat(quat, rot.ravel())
-        d.mocap_quat[mid] = quat
+        self._place_tool_closed_form(d)
 
     def _place_tool_closed_form(self, d: mujoco.MjData) -> None:
         """`_place_tool`'s pose from the closed-form tip, in scalar maths (runs every step)."""
