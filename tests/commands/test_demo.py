@@ -24,11 +24,10 @@ def test_demo_one_goal_end_to_end(tmp_path, capsys):
     ):
         assert k in g
     assert g["final_chamfer_mm"] < g["initial_chamfer_mm"]
-    assert g["mp_method"] in ("keypoint", "regression", "oracle")
     assert res["manipulation_point"].startswith(g["mp_method"])
-    # The grasp is chosen from the two views by the shipped regressor: close to the point that
-    # made the goal, and the table shows how close.
-    assert g["mp_method"] == "regression" and g["mp_error_mm"] < 30.0
+    # The grasp is chosen from the two views by the shipped dense predictor (never the oracle):
+    # close to the point that made the goal, and the table shows how close.
+    assert g["mp_method"] == "predictor" and g["mp_error_mm"] < 30.0
     assert "grasp error mm" in capsys.readouterr().out
     assert (out / "episode.gif").stat().st_size > 0
     assert (out / "goal_0_before_after.png").stat().st_size > 0

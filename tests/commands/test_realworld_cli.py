@@ -191,9 +191,9 @@ def test_servo_in_simulation_with_segmentation(tmp_path):
     seg = res["segmentation"]["last_observation"]
     assert seg["removed"]["table"] > 10 * seg["object_points"]  # the raw scene was segmented
     assert res["goal"].startswith("generated")
-    # The grasp is chosen from the clouds (the box 5 kPa regressor), not the goal's own point.
+    # The grasp is chosen from the clouds (the dense predictor), not the goal's own point.
     mp = res["manipulation_point"]
-    assert mp["mp_method"] == "regression" and np.isfinite(mp["mp_error_mm"])
+    assert mp["mp_method"] == "predictor" and np.isfinite(mp["mp_error_mm"])
 
 
 def test_user_class_errors_and_the_driver_template(tmp_path):

@@ -47,3 +47,25 @@ def test_object_options_validate_and_a_new_off_group_does_not_block_resume(tmp_p
         GenerateConfig(out=tmp_path / "d", obj=ObjectOptions(object="blob")).resolved()
     )
     assert config_differences(old, blob) == ["obj: '<absent>' -> " + repr(blob["obj"])]
+
+
+def test_datasets_outlive_options_added_or_removed_while_off(tmp_path):
+    """A dataset written before the camera envelope and the second camera existed, and with an
+    option since removed (left off), resumes under today's defaults without a difference; a
+    drawn camera is a difference."""
+    import copy
+
+    from deformernet.data.config import GenerateConfig, config_differences, data_fields
+    from deformernet.sim.world import WorldConfig
+
+    new = data_fields(GenerateConfig(out=tmp_path / "d"))
+    assert "viewpoints" not in new["world"] and "camera2" not in new["world"]["scene"]
+    old = copy.deepcopy(new)
+    old["world"]["robot"]["legacy_kinematics"] = False  # removed since, was off
+    assert config_differences(old, new) == []
+    drawn = data_fields(
+        GenerateConfig(
+            out=tmp_path / "d", organized_size=0, world=WorldConfig(viewpoints="envelope")
+        )
+    )
+    assert any("viewpoints" in d for d in config_differences(old, drawn))

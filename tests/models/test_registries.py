@@ -140,12 +140,7 @@ def test_the_oracle_is_chosen_only_by_name(models: dict[str, Path], monkeypatch)
         only = {k: (v if k == given else None) for k, v in models.items()}
         sel, method, _ = build_selector("auto", _request(only))
         assert method == given and not isinstance(sel, OracleSelector)
-    for name in (
-        "shipped_checkpoint",
-        "shipped_keypoint_checkpoint",
-        "shipped_regressor_checkpoint",
-        "shipped_predictor_checkpoint",
-    ):
+    for name in ("shipped_checkpoint", "shipped_generalist"):
         monkeypatch.setattr(mp_module, name, lambda *args: None)
     empty = dataclasses.replace(
         _request(models),

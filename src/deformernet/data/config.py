@@ -355,9 +355,17 @@ def _example_dims(family: str) -> dict[str, float]:
 
 def data_fields(cfg: GenerateConfig) -> dict[str, Any]:
     """The part of a resolved config that determines the data (compared on resume). The `mix`
-    block is left out while it is off (it then changes nothing), so datasets written before it
-    existed resume unchanged."""
+    block is left out while it is off (it then changes nothing), and so are the drawn-camera
+    settings with a fixed camera and the second camera's with one camera, so datasets written
+    before they existed resume unchanged."""
     d = to_dict(cfg)
+    world = d.get("world", {})
+    if cfg.world.viewpoints == "fixed":  # the configured camera: the envelope changes nothing
+        for k in ("viewpoints", "envelope", "viewpoint_seed"):
+            world.pop(k, None)
+    if cfg.world.scene.cameras == 1:  # one camera: the second's settings change nothing
+        for k in ("cameras", "camera2"):
+            world.get("scene", {}).pop(k, None)
     return {
         k: v
         for k, v in d.items()
@@ -369,14 +377,14 @@ def config_differences(old: dict[str, Any], new: dict[str, Any], prefix: str = "
     """Human-readable 'field: old -> new' lines between two (nested) config dicts.
 
     A field the old config did not have yet and the new one leaves at None or False (how new
-    options arrive: off, i.e. the old behaviour) is not a difference, so datasets outlive new
-    options.
+    options arrive: off, i.e. the old behaviour) is not a difference, nor is a field that was
+    off in the old config and no longer exists, so datasets outlive added and removed options.
     """
     out = []
     for k in sorted(set(old) | set(new)):
         a, b = old.get(k, "<absent>"), new.get(k, "<absent>")
-        if a == "<absent>" and _is_off(b):
-            continue
+        if (a == "<absent>" and _is_off(b)) or (b == "<absent>" and _is_off(a)):
+            continue  # an option added since, or removed since, left off
         if isinstance(a, dict) and isinstance(b, dict):
             out += config_differences(a, b, f"{prefix}{k}.")
         elif a != b:

@@ -188,7 +188,6 @@ def _type_name(shape: str, stiffness: int) -> str:
 def _checkpoints(cfg: GeneralizationConfig, types: list[tuple[str, int]]) -> dict[str, Path]:
     """Model folder per object type: --checkpoint (one for every type, or one per type in
     order), else --models-dir, else shipped (the generalist when it ships)."""
-    from deformernet.models.checkpoint import resolve_run_dir
     from deformernet.models.zoo import resolve_checkpoint
 
     if cfg.checkpoint and len(cfg.checkpoint) not in (1, len(types)):
@@ -204,7 +203,7 @@ def _checkpoints(cfg: GeneralizationConfig, types: list[tuple[str, int]]) -> dic
         if given is None and cfg.models_dir is not None:
             candidate = Path(cfg.models_dir) / _type_name(s, k)
             given = candidate if candidate.exists() else None
-        paths[_type_name(s, k)] = resolve_run_dir(resolve_checkpoint(given, s, k))
+        paths[_type_name(s, k)] = resolve_checkpoint(given, s, k)
     return paths
 
 

@@ -113,11 +113,6 @@ def resolve_pretrained(spec: str | os.PathLike[str], kind: str | Sequence[str] =
     raise FileNotFoundError(f"{p}: no such checkpoint (model folder, run folder or shipped:NAME)")
 
 
-def resolve_run_dir(path: str | os.PathLike[str]) -> Path:
-    """`resolve_pretrained(path)` for a folder of the DeformerNet servo model."""
-    return resolve_pretrained(path, "models")
-
-
 def write_folder(
     directory: str | os.PathLike[str],
     tensors: Mapping[str, torch.Tensor],
@@ -223,7 +218,6 @@ __all__ = [
     "optimizer_writer",
     "replace_dir",
     "resolve_pretrained",
-    "resolve_run_dir",
     "save_tensors",
     "write_folder",
 ]
