@@ -310,6 +310,28 @@ def test_above_the_switch_distance_the_coarse_rules_apply(monkeypatch):
     assert rec.stop_reason == "success" and rec.phases == ["coarse", "fine", "fine"]
 
 
+def test_return_to_best_goes_back_to_where_the_best_shape_was_seen(monkeypatch):
+    fine = FinePhaseConfig(chamfer_stop=True, patience=2, return_to_best=True)
+    rec, world = scripted(monkeypatch, [0.15, 0.12, 0.13, 0.14, 0.09], fine=fine)
+    assert rec.stop_reason == "success" and rec.success and rec.steps == 4
+    assert rec.phases == ["fine", "fine", "fine", "return"]
+    np.testing.assert_allclose(world.moves[-1], -0.004)  # from 3 moves of 2 mm back to 1
+    np.testing.assert_allclose(rec.tool_path[-1], rec.tool_path[1])
+    # back, but not below the tolerance: the stop reason stays, the result is the last shape
+    rec, _ = scripted(monkeypatch, [0.15, 0.12, 0.13, 0.14, 0.125], fine=fine)
+    assert rec.stop_reason == "no_progress_chamfer" and not rec.success
+    assert rec.chamfer_paper[-1] == 0.125 and rec.phases[-1] == "return"
+
+
+def test_return_to_best_stays_when_the_best_is_the_last_or_above_the_switch(monkeypatch):
+    fine = FinePhaseConfig(return_to_best=True)
+    rec, _ = scripted(monkeypatch, [0.15], fine=fine)  # small move: stops at its best
+    assert rec.stop_reason == "no_progress_small_action" and rec.steps == 0
+    chamfers = [0.5, 0.4, 0.45, 0.46, 0.47]  # best 0.4: above 2 x 0.1, a coarse shape
+    rec, _ = scripted(monkeypatch, chamfers, move=0.01, fine=fine)
+    assert rec.stop_reason == "no_progress_chamfer" and "return" not in rec.phases
+
+
 # -- shrinking steps -----------------------------------------------------------------------
 
 

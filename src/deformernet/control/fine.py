@@ -10,7 +10,12 @@ phase may, each behind its own option (all off by default: the loop is then unch
   episode's own moves (`jacobian_weight`; `BroydenJacobian`, `ShapeFeature`, `dls_step`);
 * shrink the move with the remaining error (`step_shrink`, `step_scale`);
 * stop on the chamfer actually achieved instead of the size of the predicted move
-  (`chamfer_stop`: moves below `min_action` are made while chamfer_paper keeps improving).
+  (`chamfer_stop`: moves below `min_action` are made while chamfer_paper keeps improving);
+* end at the best shape seen rather than the last (`return_to_best`).
+
+A move is only as fine as the arm's controller: the simulator's stops within
+`WorldConfig.move_tolerance` (3 mm per axis) of its target, so a smaller move is not made at
+all there (`--world.move-tolerance`; docs/servoing.md).
 """
 
 from __future__ import annotations
@@ -75,11 +80,17 @@ class FinePhaseConfig:
     """With chamfer_stop: an observation improves when chamfer_paper < (1 - this) x the best."""
     min_move: float = 0.0005
     """With chamfer_stop: a move whose every axis is at most this (m) still stops the loop."""
+    return_to_best: bool = False
+    """When the loop stops for want of progress and its best observation was in the fine phase
+    and not the last, move the tool back to where that observation was taken and observe once
+    more (one extra step, "return"); the episode's result is that last observation."""
 
     @property
     def enabled(self) -> bool:
         """Whether any fine-phase option is on (else the loop is the coarse loop throughout)."""
-        return self.jacobian_weight > 0 or self.step_shrink or self.chamfer_stop
+        return (
+            self.jacobian_weight > 0 or self.step_shrink or self.chamfer_stop or self.return_to_best
+        )
 
     def active(self, chamfer: float, tolerance: float) -> bool:
         """Whether an observation at `chamfer` (chamfer_paper) is in the fine phase."""

@@ -61,7 +61,8 @@ class EpisodeRecord:
     chamfer_paper: list[float] = field(default_factory=list)
     chamfer_mm: list[float] = field(default_factory=list)
     phases: list[str] = field(default_factory=list)
-    """Per action: "fine" (made in the fine phase) or "coarse"."""
+    """Per action: "coarse", "fine" (made in the fine phase) or "return" (back to the best
+    observation's tool position, `FinePhaseConfig.return_to_best`)."""
     stop_reason: str = ""
     success: bool = False
     seconds: float = 0.0
@@ -272,17 +273,30 @@ class ShapeServo:
             if in_fine:
                 dx = dx * fine.step_scale(cp, tol)
             dx = np.clip(dx, -cfg.max_action, cfg.max_action)
-            t = time.perf_counter()
-            self.robot.move_tool(dx, cfg.move_time_limit_s)
-            timings["move_s"] += time.perf_counter() - t
-            rec.actions.append(dx)
-            rec.phases.append("fine" if in_fine else "coarse")
+            self._move(dx, "fine" if in_fine else "coarse", rec, timings)
             record(self._observe(timings))
             if jacobian is not None:  # the move as made (the tool may fall short of dx)
                 jacobian.update(rec.tool_path[-1] - rec.tool_path[-2], features[-1] - features[-2])
+        if fine.return_to_best and rec.stop_reason.startswith("no_progress"):
+            i = int(np.argmin(rec.chamfer_paper))
+            if i < len(rec.clouds) - 1 and fine.active(rec.chamfer_paper[i], tol):
+                back = np.clip(
+                    rec.tool_path[i] - rec.tool_path[-1], -cfg.max_action, cfg.max_action
+                )
+                self._move(back, "return", rec, timings)
+                record(self._observe(timings))
+                if rec.chamfer_paper[-1] < tol:
+                    rec.stop_reason, rec.success = "success", True
         rec.seconds = time.perf_counter() - t0
         rec.timings = timings
         return rec
+
+    def _move(self, dx: np.ndarray, phase: str, rec: EpisodeRecord, timings: dict) -> None:
+        t = time.perf_counter()
+        self.robot.move_tool(dx, self.config.move_time_limit_s)
+        timings["move_s"] += time.perf_counter() - t
+        rec.actions.append(dx)
+        rec.phases.append(phase)
 
     def _jacobian_blend(
         self, dx: np.ndarray, jacobian: BroydenJacobian, error: np.ndarray
