@@ -22,6 +22,7 @@ from deformernet.cli import COMMANDS, command_config
 from deformernet.config import OutputPath, Range, declared_options, parse_command
 
 REQUIRED = {
+    "adapt": ["--out", "{tmp}/adapt"],
     "generate": ["--out", "{tmp}/gen"],
     "data show": ["{tmp}/data"],
     "train": ["--data", "{tmp}/data", "--out", "{tmp}/run"],

@@ -27,7 +27,7 @@ from deformernet.config import (
 )
 from deformernet.control.config import GraspArgs, GraspChoice
 from deformernet.control.servo import ServoConfig, ShapeServo
-from deformernet.evaluation.episodes import goal_episodes
+from deformernet.evaluation.episodes import goal_episodes, servo_with_regrasps
 from deformernet.evaluation.view import ViewOptions, check_view_options, make_viewer
 from deformernet.geometry.validation import check_output_dir
 from deformernet.robots.sim import SimCamera, SimRobot
@@ -38,6 +38,8 @@ from deformernet.sim.world import SimWorld, WorldConfig
 @option_checks(
     stiffness=STIFFNESS_KPA,
     goals=Range(ge=1, le=100_000),
+    regrasps=Range(ge=0, le=1000),
+    regrasp_radius_mm=Range(gt=0, le=10_000),
     seed=SEED,
     target_vertices=TARGET_VERTICES,
     out=OUT_DIR,
@@ -60,6 +62,11 @@ class DemoConfig(ViewOptions):
     grasp: GraspArgs = field(default_factory=GraspChoice)
     """Where the tool grasps (`--mp-method`, default auto: never the oracle) and its models."""
     servo: ServoConfig = field(default_factory=lambda: ServoConfig(max_steps=10))
+    regrasps: int = 3
+    """After a miss, let go and grasp the method's next-best point at least
+    --regrasp-radius-mm from those tried, up to this many times (as `evaluate generalization`
+    does); 0: one grasp per goal."""
+    regrasp_radius_mm: float = 25.0
     world: WorldConfig = field(default_factory=WorldConfig)
 
 
@@ -103,10 +110,29 @@ def run_demo(cfg: DemoConfig, policy: object | None = None) -> dict:
         objects=cfg.obj,
     )
     for k, ep in enumerate(tqdm(episodes, total=cfg.goals, desc="goals", unit="goal")):
-        rec, frames = record_episode(world, servo, ep.goal_cloud)
+        frames: list[np.ndarray] = []
+
+        def attempt(ep=ep, frames=frames):  # one servo run, its frames kept for the pictures
+            rec, shots = record_episode(world, servo, ep.goal_cloud)
+            frames.extend(shots)
+            return rec
+
+        records, _, _ = servo_with_regrasps(
+            world,
+            attempt,
+            ep,
+            selector,
+            cfg.regrasps,
+            cfg.regrasp_radius_mm / 1e3,
+            float(cfg.servo.success_chamfer_paper),
+        )
+        rec = records[-1]
         if k == 0:
             write_animation(frames + frames[-1:] * 2, cfg.out / "episode.gif", 2.0)
-        s = rec.summary()
+        s = {**rec.summary(), "initial_chamfer_paper": records[0].chamfer_paper[0]}
+        s["initial_chamfer_mm"] = records[0].chamfer_mm[0]
+        s["steps"] = sum(r.steps for r in records)
+        s["seconds"] = sum(r.seconds for r in records)
         iio.imwrite(
             cfg.out / f"goal_{k}_before_after.png",
             np.concatenate([frames[0], frames[-1]], axis=1),
@@ -119,6 +145,7 @@ def run_demo(cfg: DemoConfig, policy: object | None = None) -> dict:
                 "manipulation_point": ep.manipulation_point.tolist(),
                 "grasp_point": ep.grasp_point.tolist(),
                 "mp_error_mm": ep.mp_error_mm,
+                "grasp_attempts": len(records),
             }
         )
     world.close()
@@ -141,14 +168,16 @@ def run_demo(cfg: DemoConfig, policy: object | None = None) -> dict:
 def format_table(result: dict) -> str:
     head = (
         f"{'goal':>4} {'initial mm':>10} {'final mm':>9} {'initial paper':>13} "
-        f"{'final paper':>11} {'grasp error mm':>14} {'steps':>5} {'seconds':>7}  stop"
+        f"{'final paper':>11} {'grasp error mm':>14} {'grasps':>6} {'steps':>5} "
+        f"{'seconds':>7}  stop"
     )
     lines = [head, "-" * len(head)]
     for r in result["goals"]:
         lines.append(
             f"{r['goal']:>4} {r['initial_chamfer_mm']:>10.2f} {r['final_chamfer_mm']:>9.2f} "
             f"{r['initial_chamfer_paper']:>13.3f} {r['final_chamfer_paper']:>11.3f} "
-            f"{r.get('mp_error_mm', 0.0):>14.1f} {r['steps']:>5} {r['seconds']:>7.1f}  "
+            f"{r.get('mp_error_mm', 0.0):>14.1f} {r.get('grasp_attempts', 1):>6} {r['steps']:>5} "
+            f"{r['seconds']:>7.1f}  "
             f"{r['stop_reason']}"
         )
     return "\n".join(lines)

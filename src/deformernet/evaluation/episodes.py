@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -128,6 +128,40 @@ def regrasp_elsewhere(
         return False
     ep.grasp_point, ep.start_state = grasp_from_rest(world, ep, ep.selection.point)
     return True
+
+
+def servo_with_regrasps(
+    world: SimWorld,
+    run: Callable[[], Any],
+    ep: GoalEpisode,
+    selector: Selector | None,
+    regrasps: int,
+    radius: float,
+    loop_tol: float,
+) -> tuple[list[Any], list[np.ndarray], bool]:
+    """Servo `ep` with `run()` (one servo run from the current grasp, returning its record);
+    after a miss, when the selector ranks points, let go and grasp its next-best point at least
+    `radius` (m) from those tried (`regrasp_elsewhere`), up to `regrasps` times.
+
+    Returns (every attempt's record, the points grasped, whether the goal started below the
+    loop's tolerance). A goal that starts below it is never re-grasped (nothing to do). The
+    decision reads the final cloud against the goal only, so it is no oracle.
+    """
+    rec = run()
+    below = bool(rec.chamfer_paper[0] < loop_tol)
+    records, tried = [rec], [ep.grasp_point]
+    while (
+        not rec.success
+        and not below
+        and len(records) <= regrasps
+        and selector is not None
+        and getattr(selector, "ranks", False)
+        and regrasp_elsewhere(world, ep, selector, tried, radius)
+    ):
+        tried.append(ep.grasp_point)
+        rec = run()
+        records.append(rec)
+    return records, tried, below
 
 
 def goal_episodes(

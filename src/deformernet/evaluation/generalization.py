@@ -37,7 +37,7 @@ from deformernet.config import (
 )
 from deformernet.control.config import GraspArgs, GraspChoice
 from deformernet.control.servo import ServoConfig, ShapeServo
-from deformernet.evaluation.episodes import goal_episodes, regrasp_elsewhere
+from deformernet.evaluation.episodes import goal_episodes, servo_with_regrasps
 from deformernet.evaluation.plots import box_plot, success_curve
 from deformernet.evaluation.view import ViewOptions, check_view_options, make_viewer
 from deformernet.geometry.validation import check_output_dir
@@ -338,20 +338,17 @@ def _run_episode(
 ) -> dict:
     """Servo one goal from the chosen grasp (re-grasping after a miss when the method ranks
     points) and, with `oracle_beside`, from the grasp that made it; one results row."""
-    rec = servo.run(ep.goal_cloud)
-    below = bool(rec.chamfer_paper[0] < loop_tol)
-    first, first_error, records = rec, ep.mp_error_mm, [rec]
-    tried = [ep.grasp_point]
-    while (
-        not rec.success
-        and not below
-        and len(records) <= cfg.regrasps
-        and getattr(selector, "ranks", False)
-        and regrasp_elsewhere(world, ep, selector, tried, cfg.regrasp_radius_mm / 1e3)
-    ):
-        tried.append(ep.grasp_point)
-        rec = servo.run(ep.goal_cloud)
-        records.append(rec)
+    first_error = ep.mp_error_mm
+    records, tried, below = servo_with_regrasps(
+        world,
+        lambda: servo.run(ep.goal_cloud),
+        ep,
+        selector,
+        cfg.regrasps,
+        cfg.regrasp_radius_mm / 1e3,
+        loop_tol,
+    )
+    first, rec = records[0], records[-1]
     row = {
         "object_index": ep.object_index,
         "goal_index": ep.goal_index,
