@@ -184,3 +184,22 @@ def test_defaults_of_every_command_pass_the_checks(tmp_path, monkeypatch):
         except (TypeError, ValueError):
             continue  # required fields that are not paths: covered by the fuzz suite's argv
         check_options(cfg)
+
+
+@pytest.mark.parametrize(
+    ("argv", "says"),
+    [
+        (["evaluate", "generalization", "--seed", "nan"], "--seed: invalid literal"),
+        (["demo", "--bogus", "1"], "Unrecognized options: --bogus"),
+        (["train-keypoints", "--data", "d", "--out", "o", "--model.num-keypoints", "0"],
+         "num_keypoints: must be >= 1, got 0"),
+    ],
+)  # fmt: skip
+def test_a_value_the_parser_refuses_is_one_line_and_exit_2(argv, says, capsys):
+    from deformernet.cli import main
+
+    with pytest.raises(SystemExit) as stop:
+        main(argv)
+    assert stop.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and says in err[0] and err[0].startswith("deformernet ")

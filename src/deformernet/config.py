@@ -9,10 +9,13 @@ This module holds only the shared machinery, so configs stay the single source o
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import io
 import json
 import math
 import os
+import sys
 import tempfile
 import types
 import typing
@@ -100,14 +103,47 @@ def parse_command(
     """
     import tyro  # ~0.1 s: paid by the commands, not by modules that only need the JSON helpers
 
-    cfg = tyro.cli(
-        cls,
-        args=None if argv is None else list(argv),
-        prog=f"deformernet {name}",
-        description=description or cls.__doc__,
-    )
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(captured):
+            cfg = tyro.cli(
+                cls,
+                args=None if argv is None else list(argv),
+                prog=f"deformernet {name}",
+                description=description or cls.__doc__,
+            )
+    except SystemExit as exc:
+        if exc.code not in (0, None):  # a parse error: tyro's box as one line, exit 2
+            print(f"deformernet {name}: error: {parse_error_line(captured.getvalue())}",
+                  file=sys.stderr)  # fmt: skip
+            raise SystemExit(2) from None
+        sys.stderr.write(captured.getvalue())
+        raise
+    sys.stderr.write(captured.getvalue())  # warnings, if any, still reach the user
     check_options(cfg)
     return cfg
+
+
+_BOX = " \t│┃║╭╮╰╯├┤─━═|"
+
+
+def parse_error_line(text: str) -> str:
+    """One line from tyro's error box: its message up to the first rule (the help that follows
+    is what `--help` prints), without the box's title; 'Error parsing X: why' becomes 'X: why'."""
+    body: list[str] = []
+    for raw in text.splitlines():
+        if raw.lstrip().startswith("╭"):  # the top border carries the title
+            continue
+        inner = raw.strip().strip("│┃║").strip()
+        line = raw.strip(_BOX)
+        if raw.lstrip().startswith(("├", "╰")) or (inner and set(inner) <= set("─━═ ")):
+            if body:
+                break
+            continue
+        if line:
+            body.append(line)
+    msg = " ".join(body).removeprefix("Error parsing ") or "could not parse the options"
+    return f"{msg} (see --help)"
 
 
 def fsync_dir(path: str | os.PathLike[str]) -> None:
