@@ -57,5 +57,20 @@ def test_nan_policy_is_caught_and_reported(setup):
 def test_bad_goal_fails_clearly(setup):
     world, *_ = setup
     servo = ShapeServo(lambda c, g: np.zeros(3), SimRobot(world), SimCamera(world))
-    with pytest.raises(ValueError, match="goal cloud: has 10 points, at least 64"):
+    with pytest.raises(ValueError, match=r"goal cloud: has 1 distinct points \(10 in all\)"):
         servo.run(np.zeros((10, 3)))
+
+
+def test_a_goal_in_millimetres_or_of_one_repeated_point_is_refused_by_the_python_api():
+    """The same object-cloud check as predict, servo and select-mp, before any move."""
+
+    class Unused:
+        def __getattr__(self, name):
+            raise AssertionError("the robot or camera was used before the goal was checked")
+
+    servo = ShapeServo(lambda c, g: np.zeros(3), Unused(), Unused(), ServoConfig())
+    rng = np.random.default_rng(0)
+    with pytest.raises(ValueError, match="goal cloud: spans .* millimetres"):
+        servo.run(rng.uniform(0, 100, (500, 3)))  # a 10 cm object written in mm
+    with pytest.raises(ValueError, match="goal cloud: has 1 distinct points"):
+        servo.run(np.tile([[0.01, 0.02, 0.03]], (1024, 1)))

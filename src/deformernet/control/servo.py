@@ -16,6 +16,7 @@ import numpy as np
 from deformernet.config import COUNT, TIME_S, Range, option_checks
 from deformernet.control.fine import BroydenJacobian, FinePhaseConfig, ShapeFeature, dls_step
 from deformernet.geometry import chamfer_mm, chamfer_paper, check_cloud, resample_cloud
+from deformernet.geometry.validation import check_object_cloud
 from deformernet.robots.interface import Camera, Robot
 
 
@@ -208,7 +209,7 @@ class ShapeServo:
         """
         cfg, fine = self.config, self.config.fine
         tol = cfg.success_chamfer_paper
-        goal = resample_cloud(check_cloud(goal_cloud, "goal cloud", 64), cfg.cloud_points)
+        goal = resample_cloud(check_object_cloud(goal_cloud, "goal cloud"), cfg.cloud_points)
         if hasattr(self.policy, "set_goal"):
             self.policy.set_goal(goal)
         if self.observer is not None:
