@@ -156,9 +156,9 @@ def test_ctrl_c_on_generate_is_one_line_and_resumable(tmp_path, capsys, monkeypa
     "module",
     [
         "deformernet.commands.realworld",  # predict, servo
-        "deformernet.data.generate",
+        "deformernet.commands.generate",
         "deformernet.commands.show_object",
-        "deformernet.evaluation.robustness",
+        "deformernet.commands.evaluate_robustness",
         "deformernet.commands.video",  # servo-video
     ],
 )

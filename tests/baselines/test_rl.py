@@ -19,11 +19,11 @@ from deformernet.baselines.rl import (
     RLPolicy,
     gae,
     load_rl_policy,
-    main_train_rl,
     relabel,
     rollout_returns,
     train_ppo,
 )
+from deformernet.commands.train_rl import main as main_train_rl
 from deformernet.geometry import chamfer_paper
 from deformernet.geometry.sampling import resample_order_free
 from deformernet.models.pointconv import EncoderConfig

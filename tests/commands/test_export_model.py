@@ -87,7 +87,7 @@ def test_retraction_results_and_bad_files(run: Path, tmp_path: Path) -> None:
 
 
 def test_card_states_the_recorded_command_hardware_and_data_command(tmp_path: Path) -> None:
-    from deformernet.training.train import main_train
+    from deformernet.commands.train import main as main_train
 
     data = tmp_path / "ds"
     data.mkdir()

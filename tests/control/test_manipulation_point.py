@@ -325,10 +325,10 @@ def test_regressor_examples_pair_the_initial_view_with_every_later_shape(
 def test_train_regressor_then_select_mp_from_files(
     tiny_box_data: Path, tmp_path: Path, capsys
 ) -> None:
+    from deformernet.commands.select_mp import main as main_select
+    from deformernet.commands.train_mp_regressor import main as train_main
     from deformernet.data.dataset import TrajectoryStore
-    from deformernet.evaluation.manipulation_point import main_select
     from deformernet.geometry.io import read_cloud, write_cloud
-    from deformernet.training.mp_regressor import main as train_main
 
     run = tmp_path / "reg_run"
     train_main(
@@ -368,7 +368,7 @@ def test_regressor_init_starts_from_a_displacement_model(
     tiny_box_data: Path, tmp_path: Path
 ) -> None:
     """--init adopts the checkpoint's (non-default) architecture and starts from its weights."""
-    from deformernet.training.mp_regressor import main as train_main
+    from deformernet.commands.train_mp_regressor import main as train_main
 
     torch.manual_seed(3)
     encoder = dataclasses.replace(TINY_ENCODER, num_points=1024)  # the dataset's clouds

@@ -12,6 +12,7 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
+from deformernet.commands.data_show import main as main_data_show
 from deformernet.data.config import GenerateConfig
 from deformernet.data.dataset import (
     TrajectoryStore,
@@ -21,7 +22,6 @@ from deformernet.data.dataset import (
 )
 from deformernet.data.format import CorruptChunkError, chunk_path
 from deformernet.data.generate import run_generate
-from deformernet.data.show import main_data_show
 from deformernet.sim.world import WorldConfig
 
 

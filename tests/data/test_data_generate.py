@@ -18,13 +18,13 @@ import numpy as np
 import pytest
 import tyro
 
+from deformernet.commands.generate import main as main_generate
 from deformernet.config import from_dict, load_json, to_dict
 from deformernet.data.config import GenerateConfig, displacement_bound
 from deformernet.data.format import CorruptChunkError, chunk_path, list_chunks
 from deformernet.data.generate import (
     ConfigMismatchError,
     GenerationFailed,
-    main_generate,
     run_generate,
 )
 from deformernet.data.trajectories import (
@@ -356,7 +356,7 @@ def _alive(pid: int) -> bool:
 def test_sigkill_mid_run_then_resume(tmp_path: Path) -> None:
     out = tmp_path / "ds"
     cmd = [
-        sys.executable, "-m", "deformernet.data.generate", "--out", str(out),
+        sys.executable, "-m", "deformernet.cli", "generate", "--out", str(out),
         "--pairs", "4", "--targets", "2", *TINY_ARGS,
     ]  # fmt: skip
     # The killed run uses two worker processes; the resume runs in-process (a runtime option).

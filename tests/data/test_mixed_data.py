@@ -11,6 +11,7 @@ import pytest
 import tyro
 
 import deformernet.data.generate as gen_mod
+from deformernet.commands.generate import main as main_generate
 from deformernet.data.config import GenerateConfig, MixConfig, config_differences, data_fields
 from deformernet.data.format import chunk_path, list_chunks
 from deformernet.data.generate import ConfigMismatchError, run_generate
@@ -192,7 +193,7 @@ def test_mix_options_validate_with_one_clear_line(tmp_path: Path) -> None:
         with pytest.raises(ValueError, match=msg):
             GenerateConfig(out=tmp_path, mix=mix, **kw).resolved()
     with pytest.raises(SystemExit, match="mix.families: unknown family"):
-        gen_mod.main_generate(["--out", str(tmp_path / "x"), "--mix.families", "box", "cube"])
+        main_generate(["--out", str(tmp_path / "x"), "--mix.families", "box", "cube"])
     assert not (tmp_path / "x").exists()
 
 

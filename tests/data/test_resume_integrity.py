@@ -9,9 +9,10 @@ from pathlib import Path
 import h5py
 import pytest
 
+from deformernet.commands.generate import main as main_generate
 from deformernet.data.config import GenerateConfig
 from deformernet.data.format import CorruptChunkError, chunk_path, file_sha256
-from deformernet.data.generate import main_generate, run_generate
+from deformernet.data.generate import run_generate
 from deformernet.sim.world import WorldConfig
 
 

@@ -11,7 +11,8 @@ import torch
 
 from deformernet.baselines.fpfh import DescriptorConfig, FpfhMlp, FpfhModel, FpfhModelConfig
 from deformernet.baselines.rl import ActorCritic, ActorCriticConfig
-from deformernet.evaluation.baselines import BaselinesConfig, main, run_baselines
+from deformernet.commands.evaluate_baselines import main
+from deformernet.evaluation.baselines import BaselinesConfig, run_baselines
 from deformernet.models.deformernet import DeformerNet, DeformerNetConfig
 from deformernet.models.pointconv import EncoderConfig
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deformernet.evaluation.manipulation_point import main_select
+from deformernet.commands.select_mp import main as main_select
 from deformernet.geometry.io import write_cloud
 
 

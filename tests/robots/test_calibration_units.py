@@ -7,9 +7,10 @@ import json
 import numpy as np
 import pytest
 
+from deformernet.commands.calibrate import main as main_calibrate
+from deformernet.commands.capture import main as main_capture
 from deformernet.geometry.io import write_cloud
-from deformernet.robots.calibration import Calibration, main_calibrate
-from deformernet.robots.cameras import main_capture
+from deformernet.robots.calibration import Calibration
 
 
 def _pairs(tmp_path, scale=1.0):

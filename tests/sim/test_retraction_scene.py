@@ -123,7 +123,8 @@ def test_retraction_env_passes_check_env():
 
 
 def test_evaluate_and_retract_commands_with_the_oracle(tmp_path):
-    from deformernet.evaluation.retraction import main_evaluate, main_retract
+    from deformernet.commands.evaluate_retraction import main as main_evaluate
+    from deformernet.commands.retract import main as main_retract
 
     out = tmp_path / "eval"
     main_evaluate(
@@ -157,15 +158,17 @@ def test_evaluate_and_retract_commands_with_the_oracle(tmp_path):
 
 
 def test_model_policy_without_a_model_says_how_to_make_one(tmp_path, monkeypatch):
+    from deformernet.commands.evaluate_retraction import main as main_evaluate
+    from deformernet.commands.retract import main as main_retract
     from deformernet.evaluation import retraction as ev
 
     monkeypatch.setattr(ev, "TISSUE_MODEL_DIR", tmp_path / "tissue")
     with pytest.raises(FileNotFoundError, match="deformernet generate .*--dims width 0.15"):
-        ev.main_evaluate(["--planes", "1", "--out", str(tmp_path / "e")])
+        main_evaluate(["--planes", "1", "--out", str(tmp_path / "e")])
     with pytest.raises(FileNotFoundError, match="no such checkpoint"):
-        ev.main_retract(["--checkpoint", str(tmp_path / "nope"), "--out", str(tmp_path / "r.gif")])
+        main_retract(["--checkpoint", str(tmp_path / "nope"), "--out", str(tmp_path / "r.gif")])
     with pytest.raises(ValueError, match="normal .* is zero"):
-        ev.main_retract(["--plane", "0 0 0 1", "--policy", "oracle"])
+        main_retract(["--plane", "0 0 0 1", "--policy", "oracle"])
 
 
 def test_the_shipped_tissue_model_retracts_past_random_planes(tmp_path):

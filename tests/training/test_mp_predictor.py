@@ -95,10 +95,10 @@ def _train_cfg(data: Path, out: Path, **kw) -> MPPredictorTrainConfig:
 def test_train_writes_a_predictor_checkpoint_the_selector_loads(
     tiny_box_data: Path, tmp_path: Path, monkeypatch
 ) -> None:
+    from deformernet.commands.select_mp import main as main_select
+    from deformernet.commands.train_mp_predictor import main as train_main
     from deformernet.data.dataset import TrajectoryStore
-    from deformernet.evaluation.manipulation_point import main_select
     from deformernet.geometry.io import write_cloud
-    from deformernet.training.mp_predictor import main as train_main
 
     run = tmp_path / "pred"
     train_main(

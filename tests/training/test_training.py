@@ -15,13 +15,14 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from deformernet.commands.train import main as main_train
 from deformernet.models.deformernet import DeformerNet, DeformerNetConfig
 from deformernet.models.pointconv import EncoderConfig
 from deformernet.models.policy import load_policy
 from deformernet.training.config import TrainConfig
 from deformernet.training.precompute import GeometryCache, collate_pairs
 from deformernet.training.synthetic import SyntheticPairDataset
-from deformernet.training.train import main_train, run_training, train_step
+from deformernet.training.train import run_training, train_step
 
 TINY = DeformerNetConfig(
     encoder=EncoderConfig(
@@ -243,7 +244,7 @@ def test_torchrun_two_processes_end_with_identical_weights(tmp_path: Path, extra
     torchrun = Path(sys.executable).with_name("torchrun")
     cmd = [
         str(torchrun), "--nproc_per_node", "2", "--master-port", str(_free_port()),
-        "-m", "deformernet.training.train", "--data", "synthetic:40", "--out", str(out),
+        "-m", "deformernet.commands.train", "--data", "synthetic:40", "--out", str(out),
         "--epochs", "2", "--batch-size", "8", "--no-progress",
         "--model.encoder.num-points", "128", "--model.encoder.npoints", "32", "8",
         "--model.encoder.nsamples", "8", "8", "--model.head", "32", "16", "8",

@@ -41,7 +41,7 @@ from deformernet.baselines.config import (
     FpfhModelConfig,
     FpfhTrainConfig,
 )
-from deformernet.config import atomic_write_text, parse_command, save_resolved_config, to_dict
+from deformernet.config import atomic_write_text, save_resolved_config, to_dict
 from deformernet.data.dataset import PairDataset, open_pair_datasets
 from deformernet.geometry import check_cloud, resample_cloud
 from deformernet.geometry.sampling import centroid_farthest_index
@@ -473,14 +473,3 @@ def train_fpfh(cfg: FpfhTrainConfig) -> dict[str, Any]:
 
 def _no_history(m: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in m.items() if k != "history"}
-
-
-def main_train_fpfh(argv: list[str] | None = None) -> None:
-    cfg = parse_command(FpfhTrainConfig, argv, "train-fpfh")
-    m = train_fpfh(cfg)
-    print(
-        f"FPFH baseline: {m['train_pairs']} train / {m['val_pairs']} val pairs, "
-        f"val RMSE {m['best_val_rmse_mm']:.2f} mm (predicting the mean: "
-        f"{m['val_rmse_mm_predicting_train_mean']:.2f} mm), "
-        f"{m['descriptor_ms_per_cloud']:.1f} ms per descriptor; wrote {cfg.out}/model"
-    )

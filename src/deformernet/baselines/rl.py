@@ -43,7 +43,7 @@ from torch import Tensor, nn
 from deformernet.baselines.config import ActorCriticConfig, PPOConfig, TrainRLConfig
 from deformernet.baselines.config import small_encoder as small_encoder  # re-exported
 from deformernet.baselines.task import TaskServoEnv
-from deformernet.config import atomic_write_text, parse_command, save_resolved_config, to_dict
+from deformernet.config import atomic_write_text, save_resolved_config, to_dict
 from deformernet.data.dataset import open_pair_datasets
 from deformernet.envs.shape_servo import ShapeServoConfig
 from deformernet.geometry import chamfer_paper
@@ -484,12 +484,3 @@ def train_rl(cfg: TrainRLConfig, env: gym.Env | None = None) -> dict[str, Any]:
     model.save_pretrained(cfg.out / "last", {"max_action": amax, "training": training})
     atomic_write_text(cfg.out / "metrics.json", json.dumps(to_dict(metrics), indent=2) + "\n")
     return metrics
-
-
-def main_train_rl(argv: list[str] | None = None) -> None:
-    cfg = parse_command(TrainRLConfig, argv, "train-rl")
-    m = train_rl(cfg)
-    print(
-        f"PPO+HER: {m['env_steps']} env steps, {m['episodes']} episodes, {m['seconds']:.0f} s; "
-        f"wrote {cfg.out}/last"
-    )

@@ -1,3 +1,5 @@
-"""User-facing commands that are not experiments: demo, show-object, predict, servo,
-servo-video and export-model. Each is a config dataclass and a run function; `cli.py` names
-them."""
+"""Every `deformernet` subcommand, one module per command (`deformernet evaluate mp` is
+`commands/evaluate_mp.py`). Each holds the command's `main(argv)`: it parses the command's
+config dataclass (`deformernet.config.parse_command`), calls the library function that does the
+work and prints the summary; `cli.py` names them. The commands that are not experiments (demo,
+adapt, show-object, predict, servo, servo-video, export-model) keep their config here too."""

@@ -25,7 +25,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from deformernet.config import load_json, parse_command, save_json, save_resolved_config, to_dict
+from deformernet.config import load_json, save_json, save_resolved_config, to_dict
 from deformernet.data.config import GenerateConfig, config_differences, data_fields
 from deformernet.data.format import (
     CHUNK_DIR,
@@ -496,22 +496,3 @@ def _generate_locked(root: Path, cfg: GenerateConfig) -> Path:
             + f". {root} is incomplete; fix the cause and run the same command again."
         )
     return root
-
-
-def main_generate(argv: list[str] | None = None) -> Path:
-    """CLI entry (`deformernet generate`), generated from GenerateConfig by tyro."""
-    cfg = parse_command(
-        GenerateConfig,
-        argv,
-        "generate",
-        "Generate DeformerNet training trajectories for one object type, or for "
-        "several (--mix.families).",
-    )
-    try:
-        return run_generate(cfg)
-    except (ValueError, CorruptChunkError, FileNotFoundError, GenerationFailed) as exc:
-        raise SystemExit(f"deformernet generate: error: {exc}") from exc
-
-
-if __name__ == "__main__":
-    main_generate()

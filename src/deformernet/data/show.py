@@ -12,10 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-from deformernet.config import parse_command
 from deformernet.data.config import ShowConfig
 from deformernet.data.dataset import TrajectoryStore
-from deformernet.data.format import CorruptChunkError
 
 
 def show_dataset(cfg: ShowConfig) -> Path:
@@ -87,16 +85,4 @@ def show_dataset(cfg: ShowConfig) -> Path:
     return out
 
 
-def main_data_show(argv: list[str] | None = None) -> Path:
-    """CLI entry (`deformernet data show PATH --out PNG`)."""
-    cfg = parse_command(ShowConfig, argv, "data show")
-    try:
-        return show_dataset(cfg)
-    except (ValueError, FileNotFoundError, CorruptChunkError) as exc:
-        raise SystemExit(f"deformernet data show: error: {exc}") from exc
-
-
-__all__ = ["ShowConfig", "main_data_show", "show_dataset"]
-
-if __name__ == "__main__":
-    main_data_show()
+__all__ = ["ShowConfig", "show_dataset"]

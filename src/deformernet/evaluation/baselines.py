@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,7 +31,6 @@ from deformernet.config import (
     Range,
     atomic_write_text,
     option_checks,
-    parse_command,
     save_resolved_config,
     to_dict,
     write_csv,
@@ -359,15 +357,3 @@ def write_outputs(out: Path, results: dict) -> None:
         "Baselines: success rate vs tolerance (one box, one grasp)",
         out / "success_vs_tolerance.png",
     )
-
-
-def main(argv: list[str] | None = None) -> None:
-    cfg = parse_command(BaselinesConfig, argv, "evaluate baselines")
-    res = run_baselines(cfg)
-    for m, why in res["methods_left_out"].items():
-        print(f"left out {m}: {why}", file=sys.stderr)
-    print(compute_table(res), end="")
-    for m, v in res["methods"].items():
-        rates = ", ".join(f"{k}: {r:.0%}" for k, r in list(v["success_by_tolerance"].items())[::4])
-        print(f"{m:12s} success by chamfer_paper tolerance  {rates}")
-    print(f"wrote {cfg.out}/results.json, results.csv, compute_time.md, success_vs_tolerance.png")

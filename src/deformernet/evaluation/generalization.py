@@ -31,7 +31,6 @@ from deformernet.config import (
     atomic_write_text,
     command_line,
     option_checks,
-    parse_command,
     save_resolved_config,
     write_csv,
 )
@@ -743,17 +742,3 @@ def format_tolerance_table(table: dict) -> str:
         "(fine-phase steps) and s/ep: medians per episode"
     )
     return "\n".join(lines)
-
-
-def main(argv: list[str] | None = None) -> None:
-    cfg = parse_command(GeneralizationConfig, argv, "evaluate generalization")
-    res = run_generalization(cfg)
-    print(f"manipulation point: {res['manipulation_point']}")
-    print(format_table(res["summary"], res["tolerances"]))
-    print(res["tolerance_note"])
-    if "success_vs_tolerance" in res:
-        print(format_tolerance_table(res["success_vs_tolerance"]))
-    print(
-        f"wrote {cfg.out}/results.json, results.csv, final_chamfer_boxplot.png, "
-        "success_vs_tolerance.png"
-    )

@@ -15,7 +15,6 @@ median final chamfer_mm and the median distance of the grasped point to the orac
 from __future__ import annotations
 
 import json
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -25,7 +24,6 @@ import numpy as np
 from deformernet.config import (
     atomic_write_text,
     command_line,
-    parse_command,
     save_resolved_config,
     write_csv,
 )
@@ -302,29 +300,6 @@ def run_mp_evaluation(
     return results
 
 
-def main_evaluate(argv: list[str] | None = None) -> dict[str, Any]:
-    """CLI entry (`deformernet evaluate mp ...`)."""
-    cfg = parse_command(MPEvalConfig, argv, "evaluate mp")
-    res = run_mp_evaluation(cfg)
-    for m, why in res["methods_left_out"].items():
-        print(f"left out {m}: {why}", file=sys.stderr)
-
-    def fmt(x: float | None) -> str:
-        return "-" if x is None else f"{x:.2f}"
-
-    for m, v in res["methods"].items():
-        print(
-            f"{m:10s} n={v['episodes']:3d}  success {fmt(v['success_rate'])}  "
-            f"final chamfer_mm {fmt(v['median_final_chamfer_mm'])}  "
-            f"grasp error {fmt(v['median_mp_error_mm'])} mm"
-        )
-    print(
-        f"wrote {cfg.out}/results.json, results.csv, final_chamfer_by_method.png, "
-        "mp_error_by_method.png"
-    )
-    return res
-
-
 # -- select-mp -----------------------------------------------------------------------------------
 
 
@@ -462,29 +437,10 @@ def plot_selection(path: Path, inputs: MPInputs, selection: MPSelection) -> Path
     return path
 
 
-def main_select(argv: list[str] | None = None) -> dict[str, Any]:
-    """CLI entry (`deformernet select-mp ...`): the point as JSON on stdout."""
-    cfg = parse_command(SelectMPConfig, argv, "select-mp")
-    selection, inputs = select_from_files(cfg)
-    out = selection.to_dict()
-    out["manipulation_point_mm"] = [1000 * float(x) for x in selection.point]
-    out["candidates"] = int(len(inputs.candidates))
-    out["fixed_side"] = cfg.fixed_side
-    if inputs.exclude is not None:
-        out["excluded"] = inputs.exclude.tolist()
-        out["exclude_radius_mm"] = inputs.exclude_radius * 1e3
-    if cfg.picture is not None:
-        out["picture"] = str(plot_selection(cfg.picture, inputs, selection))
-    print(json.dumps(out))
-    return out
-
-
 __all__ = [
     "DisplacementOracle",
     "MPEvalConfig",
     "SelectMPConfig",
-    "main_evaluate",
-    "main_select",
     "plot_selection",
     "run_mp_evaluation",
     "select_from_files",

@@ -7,18 +7,14 @@ check bounds. Use a dataset generated with a seed the training data did not use.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch.utils.data import DataLoader
 
-from deformernet.config import parse_command, save_json, save_resolved_config
 from deformernet.data.dataset import PairDataset, TrajectoryStore
-from deformernet.evaluation.config import ModelErrorConfig
 from deformernet.models.deformernet import DeformerNet
-from deformernet.models.zoo import resolve_checkpoint
 from deformernet.training.config import TrainConfig
 from deformernet.training.precompute import GeometryCache, collate_pairs
 from deformernet.training.train import evaluate, single_process
@@ -71,23 +67,3 @@ def heldout_error(
         "train_data_seed": config.get("data", {}).get("generate_config", {}).get("seed"),
         **metrics,
     }
-
-
-def main(argv: list[str] | None = None) -> dict[str, Any]:
-
-    cfg = parse_command(ModelErrorConfig, argv, "evaluate model")
-    checkpoint = resolve_checkpoint(cfg.checkpoint, cfg.shape, cfg.stiffness)
-    result = heldout_error(checkpoint, cfg.data, cfg.batch_size, cfg.split)
-    same_seed = result["data_seed"] is not None and result["data_seed"] == result["train_data_seed"]
-    if cfg.split == "all" and same_seed:
-        print("warning: the dataset was generated with the training data's seed; it is not "
-              "held out (--split val keeps the checkpoint's validation trajectories)")  # fmt: skip
-    if cfg.split == "val" and not same_seed:
-        print("warning: --split val on data from another seed: these trajectories are not the "
-              "checkpoint's validation split")  # fmt: skip
-    if cfg.out is not None:
-        Path(cfg.out).mkdir(parents=True, exist_ok=True)
-        save_resolved_config(cfg.out, cfg)
-        save_json(Path(cfg.out) / "model_error.json", result)
-    print(json.dumps(result, indent=2))
-    return result

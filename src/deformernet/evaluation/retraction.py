@@ -28,7 +28,6 @@ from deformernet.config import (
     atomic_write_text,
     command_line,
     option_checks,
-    parse_command,
     save_resolved_config,
 )
 from deformernet.control.retraction import (
@@ -244,18 +243,6 @@ def _episode(
     return s
 
 
-def main_retract(argv: list[str] | None = None) -> None:
-    """CLI entry: `deformernet retract --plane "nx ny nz d" [--out retraction.gif] ...`."""
-    cfg = parse_command(RetractConfig, argv, "retract")
-    s = retract(cfg)
-    print(
-        f"wrote {cfg.out}: {'success' if s['success'] else 'failure'} after {s['rounds']} rounds "
-        f"({s['steps']} steps, {s['seconds']:.0f} s); {100 * s['fraction_beyond']:.1f}% of the "
-        f"tissue beyond the plane, kidney exposure {s['initial_kidney_exposure']:.2f} -> "
-        f"{s['kidney_exposure']:.2f}"
-    )
-
-
 # ----------------------------------------------------------------------------------------------
 # deformernet evaluate retraction
 # ----------------------------------------------------------------------------------------------
@@ -400,13 +387,3 @@ def summarise(episodes: list[dict[str, Any]]) -> dict[str, Any]:
         "mean_seconds_per_plane": float(np.mean([e["seconds"] for e in episodes])) if n else None,
         "by_family": by_family,
     }
-
-
-def main_evaluate(argv: list[str] | None = None) -> None:
-    """CLI entry: `deformernet evaluate retraction [--planes 100] [--policy oracle] ...`."""
-    cfg = parse_command(EvaluateRetractionConfig, argv, "evaluate retraction")
-    r = evaluate_retraction(cfg)
-    print(
-        f"wrote {cfg.out / 'results.json'}: success {100 * r['success_rate']:.0f}% of "
-        f"{r['planes']} planes, {r['mean_seconds_per_plane']:.1f} s per plane"
-    )

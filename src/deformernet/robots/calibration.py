@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from deformernet.config import OUT_FILE, Range, atomic_write_text, option_checks, parse_command
+from deformernet.config import OUT_FILE, Range, atomic_write_text, option_checks
 from deformernet.geometry.validation import UNITS_HINT, check_camera_translation
 
 CALIBRATION_VERSION = 1
@@ -278,25 +278,11 @@ def run_calibrate(cfg: CalibrateConfig) -> Calibration:
     return cal
 
 
-def main_calibrate(argv: list[str] | None = None) -> None:
-    cfg = parse_command(CalibrateConfig, argv, "calibrate")
-    cal = run_calibrate(cfg)
-    r = cal.residual_mm
-    print(
-        f"camera_to_robot from {cal.pairs} pairs: residual mean {r['mean']:.2f} mm, "
-        f"max {r['max']:.2f} mm, rms {r['rms']:.2f} mm"
-    )
-    if cal.table_plane is not None:
-        print(f"table plane (robot frame): {np.round(cal.table_plane, 5).tolist()}")
-    print(f"wrote {cfg.out}")
-
-
 __all__ = [
     "CalibrateConfig",
     "Calibration",
     "calibrate_from_pairs",
     "check_transform",
-    "main_calibrate",
     "read_pairs",
     "rigid_transform",
     "table_plane",

@@ -24,7 +24,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from deformernet.config import OUT_DIR, OUT_FILE, TIME_S, Range, option_checks, parse_command
+from deformernet.config import OUT_DIR, OUT_FILE, TIME_S, Range, option_checks
 from deformernet.geometry import fuse_clouds
 from deformernet.geometry.io import CloudData, Intrinsics, depth_to_cloud
 from deformernet.perception.segmentation import SegmentationConfig, segment_object
@@ -485,13 +485,6 @@ def capture(cfg: CaptureConfig) -> CloudData:
     return cloud
 
 
-def main_capture(argv: list[str] | None = None) -> None:
-    cfg = parse_command(CaptureConfig, argv, "capture")
-    cloud = capture(cfg)
-    frame = "robot" if cfg.calibration is not None else "camera"
-    print(f"wrote {cfg.out}: {len(cloud)} points ({frame} frame)")
-
-
 __all__ = [
     "BUILTIN_CAMERAS",
     "CaptureConfig",
@@ -503,7 +496,6 @@ __all__ = [
     "SensorConfig",
     "capture",
     "frame_segmentation",
-    "main_capture",
     "make_camera",
     "require_extra",
     "unproject_depth",

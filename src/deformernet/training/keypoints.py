@@ -32,7 +32,6 @@ import math
 import os
 import sys
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -42,7 +41,7 @@ import torch
 from torch import Tensor
 from torch.utils.data import DataLoader, Dataset
 
-from deformernet.config import parse_command, save_resolved_config, to_dict
+from deformernet.config import save_resolved_config, to_dict
 from deformernet.data.dataset import open_organized_datasets
 from deformernet.models.grasp import (
     candidates_from_cloud,
@@ -363,16 +362,7 @@ def train_keypoints(cfg: KeypointTrainConfig) -> Path:
     return run
 
 
-def main(argv: Sequence[str] | None = None) -> Path:
-    """CLI entry (`deformernet train-keypoints ...`)."""
-    cfg = parse_command(KeypointTrainConfig, argv, "train-keypoints")
-    run = train_keypoints(cfg)
-    print(f"wrote {run}/best, {run}/last, {run}/metrics.csv")
-    return run
-
-
 __all__ = [
     "KeypointTrainConfig",
-    "main",
     "train_keypoints",
 ]

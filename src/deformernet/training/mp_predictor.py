@@ -22,7 +22,6 @@ Output: `best/`, `last/` (checkpoint folders with `role: mp_predictor` in config
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +29,7 @@ import torch
 from torch import Tensor
 from torch.utils.data import DataLoader, Dataset
 
-from deformernet.config import command_line, parse_command, to_dict
+from deformernet.config import to_dict
 from deformernet.models.deformernet import DEFORMERNET_ROLES, DeformerNet
 from deformernet.models.mp_predictor import MPPredictor, MPPredictorConfig
 from deformernet.models.pretrained import PretrainedModel
@@ -210,18 +209,9 @@ def train_mp_predictor(cfg: MPPredictorTrainConfig, command: str | None = None) 
     return run_task(PredictorTask(cfg), command)
 
 
-def main(argv: Sequence[str] | None = None) -> Path:
-    """CLI entry (`deformernet train-mp-predictor ...`)."""
-    cfg = parse_command(MPPredictorTrainConfig, argv, "train-mp-predictor")
-    run = train_mp_predictor(cfg, command_line("train-mp-predictor", argv))
-    print(f"wrote {run}/best, {run}/last, {run}/metrics.csv")
-    return run
-
-
 __all__ = [
     "MPPredictorTrainConfig",
     "PredictorTask",
-    "main",
     "soft_cross_entropy",
     "soft_target",
     "train_mp_predictor",

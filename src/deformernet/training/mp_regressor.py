@@ -31,7 +31,7 @@ import torch
 from torch import Tensor
 from torch.utils.data import ConcatDataset, DataLoader, Dataset
 
-from deformernet.config import command_line, parse_command, to_dict
+from deformernet.config import to_dict
 from deformernet.data.dataset import TrajectoryStore, split_trajectories
 from deformernet.models.deformernet import DEFORMERNET_ROLES, DeformerNet, MPRegressor
 from deformernet.training.config import MPRegressorTrainConfig
@@ -272,19 +272,10 @@ def train_mp_regressor(cfg: MPRegressorTrainConfig, command: str | None = None) 
     return run_task(RegressorTask(cfg), command)
 
 
-def main(argv: Sequence[str] | None = None) -> Path:
-    """CLI entry (`deformernet train-mp-regressor ...`)."""
-    cfg = parse_command(MPRegressorTrainConfig, argv, "train-mp-regressor")
-    run = train_mp_regressor(cfg, command_line("train-mp-regressor", argv))
-    print(f"wrote {run}/best, {run}/last, {run}/metrics.csv")
-    return run
-
-
 __all__ = [
     "ManipulationPointPairs",
     "MPRegressorTrainConfig",
     "RegressorTask",
-    "main",
     "open_mp_datasets",
     "read_manipulation_point",
     "train_mp_regressor",

@@ -1,7 +1,7 @@
 """`deformernet train`: single-process or torchrun (DistributedDataParallel) training.
 
     deformernet train --data DATA --out RUN [--epochs 150] [--device cuda] [--resume]
-    torchrun --nproc_per_node 2 -m deformernet.training.train --data DATA --out RUN
+    torchrun --nproc_per_node 2 -m deformernet.commands.train --data DATA --out RUN
 
 Loss: MSE on the tool displacement in millimetres (labels in metres x `label_scale`). Each epoch
 ends with validation, a CSV row, TensorBoard scalars and two checkpoint folders: `last/`
@@ -11,7 +11,6 @@ ends with validation, a CSV row, TensorBoard scalars and two checkpoint folders:
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +19,7 @@ import torch.distributed as dist
 from torch import Tensor
 from torch.utils.data import DataLoader, Dataset, Subset
 
-from deformernet.config import command_line, parse_command, to_dict
+from deformernet.config import to_dict
 from deformernet.data.dataset import open_pair_datasets
 from deformernet.models.deformernet import DEFORMERNET_ROLES, DeformerNet
 from deformernet.training.config import TrainConfig
@@ -250,23 +249,13 @@ def run_training(cfg: TrainConfig, command: str | None = None) -> Path:
     return run_task(DisplacementTask(cfg), command)
 
 
-def main_train(argv: Sequence[str] | None = None) -> Path:
-    """CLI entry (`deformernet train ...`): parse `TrainConfig` with tyro and train."""
-    cfg = parse_command(TrainConfig, argv, "train")
-    return run_training(cfg, command_line("train", argv))
-
-
 __all__ = [
     "DisplacementTask",
     "TrainConfig",
     "cpu_has_native_bf16",
     "evaluate",
-    "main_train",
     "run_training",
     "single_process",
     "train_step",
     "tune_malloc",
 ]
-
-if __name__ == "__main__":
-    main_train()

@@ -1,0 +1,26 @@
+"""`deformernet evaluate generalization`: servo to unseen goals inside and outside the training
+range; results, box plot, success-vs-tolerance curve."""
+
+from __future__ import annotations
+
+from deformernet.config import parse_command
+from deformernet.evaluation.generalization import (
+    GeneralizationConfig,
+    format_table,
+    format_tolerance_table,
+    run_generalization,
+)
+
+
+def main(argv: list[str] | None = None) -> None:
+    cfg = parse_command(GeneralizationConfig, argv, "evaluate generalization")
+    res = run_generalization(cfg)
+    print(f"manipulation point: {res['manipulation_point']}")
+    print(format_table(res["summary"], res["tolerances"]))
+    print(res["tolerance_note"])
+    if "success_vs_tolerance" in res:
+        print(format_tolerance_table(res["success_vs_tolerance"]))
+    print(
+        f"wrote {cfg.out}/results.json, results.csv, final_chamfer_boxplot.png, "
+        "success_vs_tolerance.png"
+    )
