@@ -30,9 +30,10 @@ from deformernet.models.config import DeformerNetConfig, EncoderConfig
 from deformernet.models.deformernet import DeformerNet
 from deformernet.models.policy import DeformerNetPolicy
 from deformernet.training.config import TrainConfig
+from deformernet.training.loop import tune_malloc
 from deformernet.training.precompute import GeometryCache, collate_pairs
 from deformernet.training.synthetic import SyntheticPairDataset
-from deformernet.training.train import train_step, tune_malloc
+from deformernet.training.train import train_step
 
 BASE = EncoderConfig()
 VARIANTS = {

@@ -76,13 +76,10 @@ from deformernet.models.onnx_runtime import (
 )
 from deformernet.models.policy import DeformerNetPolicy
 from deformernet.training.config import TrainConfig
+from deformernet.training.loop import cpu_has_native_bf16, tune_malloc
 from deformernet.training.precompute import GeometryCache, collate_pairs
 from deformernet.training.synthetic import SyntheticPairDataset
-from deformernet.training.train import (
-    cpu_has_native_bf16,
-    train_step,
-    tune_malloc,
-)
+from deformernet.training.train import train_step
 
 WAIT_POLICY = os.environ.get("OMP_WAIT_POLICY") or "unset (libgomp default)"
 

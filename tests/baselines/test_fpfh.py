@@ -9,12 +9,10 @@ import numpy as np
 import pytest
 import torch
 
+from deformernet.baselines.config import FPFH_BINS, DescriptorConfig, FpfhTrainConfig
 from deformernet.baselines.fpfh import (
-    FPFH_BINS,
     FPFH_TOTAL,
-    DescriptorConfig,
     FpfhModel,
-    FpfhTrainConfig,
     aggregate_fpfh,
     cloud_descriptor,
     estimate_normals,

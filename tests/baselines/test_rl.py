@@ -11,11 +11,10 @@ import pytest
 import torch
 from gymnasium import spaces
 
+from deformernet.baselines.config import ActorCriticConfig, PPOConfig
 from deformernet.baselines.rl import (
     ActorCritic,
-    ActorCriticConfig,
     Episode,
-    PPOConfig,
     RLPolicy,
     gae,
     load_rl_policy,
@@ -26,7 +25,7 @@ from deformernet.baselines.rl import (
 from deformernet.commands.train_rl import main as main_train_rl
 from deformernet.geometry import chamfer_paper
 from deformernet.geometry.sampling import resample_order_free
-from deformernet.models.pointconv import EncoderConfig
+from deformernet.models.config import EncoderConfig
 
 TINY = EncoderConfig(num_points=64, npoints=(32, 8), nsamples=(8, 8), mlps=((16,), (32,), (64,)))
 
@@ -198,7 +197,8 @@ def test_train_rl_command_smoke_on_shapeservo_v0(tmp_path):
 
 
 def test_fixed_task_env_keeps_object_and_grasp_and_draws_new_goals():
-    from deformernet.baselines.task import BaselineTask, TaskServoEnv
+    from deformernet.baselines.config import BaselineTask
+    from deformernet.baselines.task import TaskServoEnv
     from deformernet.envs.shape_servo import ShapeServoConfig
 
     env = TaskServoEnv(BaselineTask(target_vertices=150), ShapeServoConfig(max_steps=2))

@@ -6,8 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from deformernet.baselines.config import BaselineTask
 from deformernet.baselines.rrt import JointSpaceRRT, RRTConfig, steer
-from deformernet.baselines.task import BaselineTask, make_goal, setup_task
+from deformernet.baselines.task import make_goal, setup_task
 from deformernet.geometry import chamfer_paper
 from deformernet.sim.goals import build_goal
 from deformernet.sim.robot import JOINT_UPPER

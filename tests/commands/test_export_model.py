@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from deformernet.commands.export_model import ExportConfig, export_model
-from deformernet.models.deformernet import DeformerNet, DeformerNetConfig
-from deformernet.models.pointconv import EncoderConfig
+from deformernet.models.config import DeformerNetConfig, EncoderConfig
+from deformernet.models.deformernet import DeformerNet
 from deformernet.training.config import TrainConfig
 from deformernet.training.train import run_training
 

@@ -32,8 +32,8 @@ def centroid_policy(current, goal):
 @pytest.fixture(scope="module")
 def tiny_checkpoint(tmp_path_factory):
     """A real (untrained, tiny) DeformerNet checkpoint written by the training code."""
-    from deformernet.models.deformernet import DeformerNet, DeformerNetConfig
-    from deformernet.models.pointconv import EncoderConfig
+    from deformernet.models.config import DeformerNetConfig, EncoderConfig
+    from deformernet.models.deformernet import DeformerNet
 
     enc = EncoderConfig(num_points=128, npoints=(32, 8), nsamples=(8, 8), mlps=((8,), (16,), (16,)))
     model = DeformerNet(DeformerNetConfig(encoder=enc, head=(16,)))

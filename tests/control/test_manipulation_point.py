@@ -19,23 +19,20 @@ from deformernet.control.manipulation_point import (
     OracleSelector,
     RandomSelector,
     RegressionSelector,
-    candidates_from_cloud,
-    fixed_side_mask,
-    keypoint_heuristic,
     load_keypoint_selector,
     load_regression_selector,
     resolve_selector,
     shipped_regressor_checkpoint,
+)
+from deformernet.models.config import DeformerNetConfig, EncoderConfig, KeypointConfig
+from deformernet.models.deformernet import DeformerNet, MPRegressor
+from deformernet.models.grasp import (
+    candidates_from_cloud,
+    fixed_side_mask,
+    keypoint_heuristic,
     snap_to_candidates,
 )
-from deformernet.models.deformernet import DeformerNet, DeformerNetConfig, MPRegressor
-from deformernet.models.keypoints import (
-    KeypointConfig,
-    KeypointNet,
-    PinholeView,
-    organize_cloud,
-)
-from deformernet.models.pointconv import EncoderConfig
+from deformernet.models.keypoints import KeypointNet, PinholeView, organize_cloud
 
 torch.set_num_threads(1)
 VIEW = PinholeView()
@@ -426,7 +423,8 @@ def test_generalization_grasps_the_selected_point(tmp_path: Path) -> None:
 
 def test_evaluate_mp_at_tiny_scale_writes_the_results(tmp_path: Path) -> None:
     from deformernet.control.servo import ServoConfig
-    from deformernet.evaluation.manipulation_point import MPEvalConfig, run_mp_evaluation
+    from deformernet.evaluation.config import MPEvalConfig
+    from deformernet.evaluation.manipulation_point import run_mp_evaluation
 
     seen: list[MPInputs] = []
     kp = load_keypoint_selector(tiny_keypoint_model(tmp_path))
@@ -491,7 +489,8 @@ def test_the_shipped_regressor_grasps_near_the_point_that_made_the_goal() -> Non
 def test_evaluate_mp_defaults_leave_out_methods_without_a_model(tmp_path: Path) -> None:
     """No --methods and no keypoint model anywhere: the keypoint method is left out and named."""
     from deformernet.control.servo import ServoConfig
-    from deformernet.evaluation.manipulation_point import MPEvalConfig, run_mp_evaluation
+    from deformernet.evaluation.config import MPEvalConfig
+    from deformernet.evaluation.manipulation_point import run_mp_evaluation
 
     cfg = MPEvalConfig(
         out=tmp_path / "ev",

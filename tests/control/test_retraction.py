@@ -8,11 +8,11 @@ from deformernet.control.retraction import (
     Plane,
     Retraction,
     RetractionConfig,
-    ServoConfig,
     check_plane,
     infer_goal,
     sample_plane,
 )
+from deformernet.control.servo import ServoConfig
 
 
 def sheet(tilt_deg: float = 0.0, noise: float = 2e-4, seed: int = 0) -> np.ndarray:

@@ -9,12 +9,13 @@ import numpy as np
 import pytest
 import torch
 
-from deformernet.baselines.fpfh import DescriptorConfig, FpfhMlp, FpfhModel, FpfhModelConfig
-from deformernet.baselines.rl import ActorCritic, ActorCriticConfig
+from deformernet.baselines.config import ActorCriticConfig, DescriptorConfig, FpfhModelConfig
+from deformernet.baselines.fpfh import FpfhMlp, FpfhModel
+from deformernet.baselines.rl import ActorCritic
 from deformernet.commands.evaluate_baselines import main
 from deformernet.evaluation.baselines import BaselinesConfig, run_baselines
-from deformernet.models.deformernet import DeformerNet, DeformerNetConfig
-from deformernet.models.pointconv import EncoderConfig
+from deformernet.models.config import DeformerNetConfig, EncoderConfig
+from deformernet.models.deformernet import DeformerNet
 
 TINY = EncoderConfig(num_points=64, npoints=(32, 8), nsamples=(8, 8), mlps=((16,), (32,), (64,)))
 

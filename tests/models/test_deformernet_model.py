@@ -13,7 +13,8 @@ import torch
 from deformernet.models.checkpoint import (
     MODEL_FILE,
 )
-from deformernet.models.deformernet import DeformerNet, DeformerNetConfig
+from deformernet.models.config import DeformerNetConfig
+from deformernet.models.deformernet import DeformerNet
 from deformernet.models.policy import DeformerNetPolicy, load_policy
 from deformernet.training.synthetic import SyntheticPairDataset
 
@@ -126,7 +127,7 @@ def test_checkpoint_roundtrip_is_bit_identical(
 
 
 def test_checkpoint_rebuilds_a_non_default_architecture(tmp_path: Path) -> None:
-    from deformernet.models.pointconv import EncoderConfig
+    from deformernet.models.config import EncoderConfig
 
     cfg = DeformerNetConfig(
         encoder=EncoderConfig(num_points=256, npoints=(64, 16), nsamples=(8, 8)), head=(32, 16)

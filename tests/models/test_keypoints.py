@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 import torch
 
+from deformernet.commands.train_keypoints import main
+from deformernet.models.config import KeypointConfig
 from deformernet.models.keypoints import (
-    KeypointConfig,
     KeypointNet,
     PinholeView,
     check_organized,
@@ -20,11 +21,7 @@ from deformernet.models.keypoints import (
     pool_to_size,
     sample_at,
 )
-from deformernet.training.keypoints import (
-    OrganizedPairs,
-    correspondence_loss,
-    main,
-)
+from deformernet.training.keypoints import OrganizedPairs, correspondence_loss
 
 torch.set_num_threads(1)
 VIEW = PinholeView()

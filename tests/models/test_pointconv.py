@@ -7,11 +7,11 @@ import pytest
 import torch
 
 from deformernet.geometry import farthest_point_sample
-from deformernet.models.deformernet import DeformerNet, DeformerNetConfig
+from deformernet.models.config import DeformerNetConfig, EncoderConfig
+from deformernet.models.deformernet import DeformerNet
 from deformernet.models.pointconv import (
     CloudGeometry,
     DensityNet,
-    EncoderConfig,
     PointConvEncoder,
     PointConvSetAbstraction,
     compute_geometry,

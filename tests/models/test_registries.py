@@ -30,15 +30,15 @@ from deformernet.control.manipulation_point import (
 )
 from deformernet.control.servo import ToolTargetOracle
 from deformernet.evaluation.generalization import GeneralizationConfig
-from deformernet.models.config import MPPredictorConfig
-from deformernet.models.deformernet import DeformerNetConfig, MPRegressor
-from deformernet.models.keypoints import (
+from deformernet.models.config import (
+    DeformerNetConfig,
+    EncoderConfig,
     KeypointConfig,
-    KeypointNet,
-    PinholeView,
+    MPPredictorConfig,
 )
+from deformernet.models.deformernet import MPRegressor
+from deformernet.models.keypoints import KeypointNet, PinholeView
 from deformernet.models.mp_predictor import MPPredictor
-from deformernet.models.pointconv import EncoderConfig
 from deformernet.models.policy import POLICIES, ServoPolicy, make_policy, policy_entry
 
 torch.set_num_threads(1)

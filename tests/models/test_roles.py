@@ -14,7 +14,8 @@ from deformernet.baselines.rl import load_rl_policy
 from deformernet.cli import main
 from deformernet.control.manipulation_point import load_regression_selector
 from deformernet.geometry.io import write_cloud
-from deformernet.models.deformernet import DeformerNet, DeformerNetConfig, MPRegressor
+from deformernet.models.config import DeformerNetConfig
+from deformernet.models.deformernet import DeformerNet, MPRegressor
 from deformernet.models.keypoints import KeypointNet
 from deformernet.models.policy import load_policy
 from deformernet.models.pretrained import PRETRAINED, PretrainedModel

@@ -6,10 +6,10 @@ import shutil
 import pytest
 import torch
 
-from deformernet.models.deformernet import DeformerNet, DeformerNetConfig
+from deformernet.models.config import DeformerNetConfig, EncoderConfig
+from deformernet.models.deformernet import DeformerNet
 from deformernet.models.pointconv import (
     CompiledFunction,
-    EncoderConfig,
     PointConvSetAbstraction,
     compile_unavailable_reason,
 )

@@ -139,8 +139,9 @@ def test_crop_and_errors_name_the_step():
 
 def test_simulated_rgbd_scene_segments_like_the_mask():
     """The simulator as a raw RGB-D sensor: segmentation agrees with the render's object mask."""
-    from deformernet.perception.sim_scene import scene_cloud, sim_segmentation_config
+    from deformernet.perception.sim_scene import sim_segmentation_config
     from deformernet.sim.objects import ObjectParams
+    from deformernet.sim.scene_cloud import scene_cloud
     from deformernet.sim.world import SimWorld, WorldConfig
 
     world = SimWorld(WorldConfig(settle_time=0.3))

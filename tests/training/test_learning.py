@@ -13,7 +13,8 @@ from pathlib import Path
 import pytest
 
 from deformernet.config import from_dict
-from deformernet.data.generate import GenerateConfig, run_generate
+from deformernet.data.config import GenerateConfig
+from deformernet.data.generate import run_generate
 from deformernet.evaluation.model_error import heldout_error
 from deformernet.models.checkpoint import resolve_pretrained
 from deformernet.models.pretrained import read_pretrained_config
@@ -71,8 +72,7 @@ def test_heldout_error_rejects_bad_input(tmp_path: Path) -> None:
 def test_split_val_uses_exactly_the_checkpoints_validation_trajectories(tmp_path: Path) -> None:
     import json
 
-    from deformernet.models.deformernet import DeformerNetConfig
-    from deformernet.models.pointconv import EncoderConfig
+    from deformernet.models.config import DeformerNetConfig, EncoderConfig
     from deformernet.sim.world import WorldConfig
     from deformernet.training.config import TrainConfig
     from deformernet.training.train import run_training

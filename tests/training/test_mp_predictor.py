@@ -14,14 +14,14 @@ from deformernet.control.config import GraspModels
 from deformernet.control.manipulation_point import (
     MPInputs,
     PredictorSelector,
-    candidates_from_cloud,
-    fixed_side_mask,
     load_predictor_selector,
     load_regression_selector,
     resolve_selector,
     shipped_predictor_checkpoint,
 )
-from deformernet.models.mp_predictor import MPPredictor, MPPredictorConfig
+from deformernet.models.config import MPPredictorConfig
+from deformernet.models.grasp import candidates_from_cloud, fixed_side_mask
+from deformernet.models.mp_predictor import MPPredictor
 from deformernet.models.pointconv import PointConvEncoder
 from deformernet.training.config import MPPredictorTrainConfig
 from deformernet.training.mp_predictor import soft_cross_entropy, soft_target, train_mp_predictor
@@ -215,11 +215,8 @@ def test_other_roles_are_refused(tiny_box_data: Path, tmp_path: Path, monkeypatc
 
 def test_evaluate_mp_runs_the_predictor_method(tmp_path: Path, monkeypatch) -> None:
     from deformernet.control.servo import ServoConfig
-    from deformernet.evaluation.manipulation_point import (
-        MPEvalConfig,
-        run_mp_evaluation,
-        unavailable_methods,
-    )
+    from deformernet.evaluation.config import MPEvalConfig
+    from deformernet.evaluation.manipulation_point import run_mp_evaluation, unavailable_methods
 
     torch.manual_seed(0)
     pred = MPPredictor(TINY).save_pretrained(tmp_path / "p")
@@ -251,7 +248,8 @@ def test_evaluate_mp_runs_the_predictor_method(tmp_path: Path, monkeypatch) -> N
 def test_init_takes_the_encoder_of_a_displacement_model(
     tiny_box_data: Path, tmp_path: Path
 ) -> None:
-    from deformernet.models.deformernet import DeformerNet, DeformerNetConfig
+    from deformernet.models.config import DeformerNetConfig
+    from deformernet.models.deformernet import DeformerNet
 
     torch.manual_seed(3)
     enc = dataclasses.replace(TINY_ENCODER, num_points=1024, mlps=((16,), (24,), (40,)))

@@ -16,8 +16,8 @@ import torch
 from safetensors.torch import load_file
 
 from deformernet.commands.train import main as main_train
-from deformernet.models.deformernet import DeformerNet, DeformerNetConfig
-from deformernet.models.pointconv import EncoderConfig
+from deformernet.models.config import DeformerNetConfig, EncoderConfig
+from deformernet.models.deformernet import DeformerNet
 from deformernet.models.policy import load_policy
 from deformernet.training.config import TrainConfig
 from deformernet.training.precompute import GeometryCache, collate_pairs

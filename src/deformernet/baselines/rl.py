@@ -41,14 +41,14 @@ from gymnasium import spaces
 from torch import Tensor, nn
 
 from deformernet.baselines.config import ActorCriticConfig, PPOConfig, TrainRLConfig
-from deformernet.baselines.config import small_encoder as small_encoder  # re-exported
 from deformernet.baselines.task import TaskServoEnv
 from deformernet.config import atomic_write_text, save_resolved_config, to_dict
 from deformernet.data.dataset import open_pair_datasets
 from deformernet.envs.shape_servo import ShapeServoConfig
 from deformernet.geometry import chamfer_paper
 from deformernet.geometry.sampling import resample_order_free
-from deformernet.models.deformernet import DeformerNet, DeformerNetConfig
+from deformernet.models.config import DeformerNetConfig
+from deformernet.models.deformernet import DeformerNet
 from deformernet.models.pointconv import CloudGeometry, stack_geometry
 from deformernet.models.pretrained import PretrainedModel, register_pretrained
 

@@ -35,6 +35,7 @@ from deformernet.config import (
     TARGET_VERTICES,
     Range,
     atomic_write_text,
+    check_output_dir,
     option_checks,
     parse_command,
     save_resolved_config,
@@ -49,7 +50,6 @@ from deformernet.evaluation.generalization import (
     format_table,
     run_generalization,
 )
-from deformernet.geometry.validation import check_output_dir
 from deformernet.models.zoo import shipped_generalist
 from deformernet.robots.calibration import Calibration
 from deformernet.sim.objects import ObjectArgs, ObjectOptions, check_stiffness_class

@@ -21,6 +21,7 @@ from deformernet.config import (
     TARGET_VERTICES,
     Range,
     atomic_write_text,
+    check_output_dir,
     option_checks,
     parse_command,
     save_resolved_config,
@@ -29,7 +30,6 @@ from deformernet.control.config import GraspArgs, GraspChoice
 from deformernet.control.servo import ServoConfig, ShapeServo
 from deformernet.evaluation.episodes import goal_episodes, servo_with_regrasps
 from deformernet.evaluation.view import ViewOptions, check_view_options, make_viewer
-from deformernet.geometry.validation import check_output_dir
 from deformernet.robots.sim import SimCamera, SimRobot
 from deformernet.sim.objects import ObjectArgs, ObjectOptions, check_shape, check_stiffness_class
 from deformernet.sim.world import SimWorld, WorldConfig

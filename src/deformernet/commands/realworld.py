@@ -33,6 +33,7 @@ from deformernet.config import (
     TARGET_VERTICES,
     Range,
     atomic_write_text,
+    check_output_dir,
     option_checks,
     parse_command,
     save_resolved_config,
@@ -42,7 +43,7 @@ from deformernet.control.servo import EpisodeRecord, ServoConfig, ShapeServo
 from deformernet.evaluation.episodes import grasp_nearest, graspable_points
 from deformernet.evaluation.view import ViewOptions, check_view_options, make_viewer
 from deformernet.geometry.io import CloudData, Intrinsics, read_cloud, write_cloud
-from deformernet.geometry.validation import check_object_cloud, check_output_dir
+from deformernet.geometry.validation import check_object_cloud
 from deformernet.perception.segmentation import SegmentationConfig, segment_object
 from deformernet.robots.calibration import Calibration
 from deformernet.robots.cameras import (

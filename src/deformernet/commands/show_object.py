@@ -13,12 +13,12 @@ from deformernet.config import (
     STIFFNESS_KPA,
     TARGET_VERTICES,
     Range,
+    check_output_dir,
     option_checks,
     parse_command,
     save_json,
     save_resolved_config,
 )
-from deformernet.geometry.validation import check_output_dir
 from deformernet.sim.objects import ObjectArgs, ObjectOptions, check_shape, check_stiffness_class
 from deformernet.sim.world import SimWorld, WorldConfig
 

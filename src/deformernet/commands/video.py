@@ -14,6 +14,7 @@ from deformernet.config import (
     STIFFNESS_KPA,
     TARGET_VERTICES,
     Range,
+    check_output_file,
     option_checks,
     parse_command,
     save_json,
@@ -21,7 +22,6 @@ from deformernet.config import (
 )
 from deformernet.control.servo import EpisodeRecord, ServoConfig, ShapeServo
 from deformernet.evaluation.episodes import goal_episodes
-from deformernet.geometry.validation import check_output_file
 from deformernet.robots.sim import SimCamera, SimRobot
 from deformernet.sim.objects import ObjectArgs, ObjectOptions, check_shape, check_stiffness_class
 from deformernet.sim.world import SimWorld, WorldConfig

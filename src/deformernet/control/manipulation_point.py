@@ -40,12 +40,9 @@ from deformernet.geometry.sampling import resample_order_free
 from deformernet.geometry.validation import check_object_cloud
 from deformernet.models.deformernet import MPRegressor
 from deformernet.models.grasp import (
-    candidates_from_cloud,
     check_candidates,
     default_top_m,
-    fixed_side_mask,
     keypoint_choice,
-    keypoint_heuristic,
     snap_to_candidates,
 )
 from deformernet.models.keypoints import (
@@ -593,13 +590,7 @@ __all__ = [
     "SelectorRequest",
     "auto_method",
     "build_selector",
-    "candidates_from_cloud",
     "check_method",
-    "check_candidates",
-    "default_top_m",
-    "fixed_side_mask",
-    "keypoint_choice",
-    "keypoint_heuristic",
     "load_keypoint_selector",
     "load_predictor_selector",
     "load_regression_selector",
@@ -607,5 +598,4 @@ __all__ = [
     "shipped_keypoint_checkpoint",
     "shipped_predictor_checkpoint",
     "shipped_regressor_checkpoint",
-    "snap_to_candidates",
 ]

@@ -85,4 +85,4 @@ def show_dataset(cfg: ShowConfig) -> Path:
     return out
 
 
-__all__ = ["ShowConfig", "show_dataset"]
+__all__ = ["show_dataset"]

@@ -21,8 +21,9 @@ from typing import Any, Literal
 
 import numpy as np
 
+from deformernet.baselines.config import BaselineTask
 from deformernet.baselines.rrt import JointSpaceRRT, RRTConfig
-from deformernet.baselines.task import BaselineTask, make_goal, setup_task
+from deformernet.baselines.task import make_goal, setup_task
 from deformernet.config import (
     COUNT,
     OUT_DIR,
@@ -30,6 +31,7 @@ from deformernet.config import (
     THREADS,
     Range,
     atomic_write_text,
+    check_output_dir,
     option_checks,
     save_resolved_config,
     to_dict,
@@ -38,7 +40,6 @@ from deformernet.config import (
 from deformernet.control.servo import ServoConfig, ShapeServo
 from deformernet.evaluation.episodes import GoalEpisode
 from deformernet.geometry import chamfer_mm
-from deformernet.geometry.validation import check_output_dir
 from deformernet.robots.sim import SimCamera, SimRobot
 from deformernet.sim.world import SimWorld, WorldConfig
 

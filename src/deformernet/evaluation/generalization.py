@@ -29,6 +29,7 @@ from deformernet.config import (
     TARGET_VERTICES,
     Range,
     atomic_write_text,
+    check_output_dir,
     command_line,
     option_checks,
     save_resolved_config,
@@ -39,7 +40,6 @@ from deformernet.control.servo import ServoConfig, ShapeServo
 from deformernet.evaluation.episodes import goal_episodes, servo_with_regrasps
 from deformernet.evaluation.plots import box_plot, success_curve
 from deformernet.evaluation.view import ViewOptions, check_view_options, make_viewer
-from deformernet.geometry.validation import check_output_dir
 from deformernet.robots.sim import SimCamera, SimRobot
 from deformernet.sim.objects import ObjectArgs, ObjectOptions, check_shape, check_stiffness_class
 from deformernet.sim.world import SimWorld, WorldConfig

@@ -23,6 +23,7 @@ import numpy as np
 
 from deformernet.config import (
     atomic_write_text,
+    check_output_dir,
     command_line,
     save_resolved_config,
     write_csv,
@@ -31,7 +32,6 @@ from deformernet.control.manipulation_point import (
     METHODS,
     MPInputs,
     MPSelection,
-    candidates_from_cloud,
     load_keypoint_selector,
     load_predictor_selector,
     load_regression_selector,
@@ -41,7 +41,8 @@ from deformernet.control.manipulation_point import (
     shipped_regressor_checkpoint,
 )
 from deformernet.evaluation.config import SCALES, MPEvalConfig, SelectMPConfig
-from deformernet.geometry.validation import check_object_cloud, check_output_dir
+from deformernet.geometry.validation import check_object_cloud
+from deformernet.models.grasp import candidates_from_cloud
 from deformernet.models.keypoints import PinholeView
 
 EPISODE_FIELDS = (
@@ -439,8 +440,6 @@ def plot_selection(path: Path, inputs: MPInputs, selection: MPSelection) -> Path
 
 __all__ = [
     "DisplacementOracle",
-    "MPEvalConfig",
-    "SelectMPConfig",
     "plot_selection",
     "run_mp_evaluation",
     "select_from_files",

@@ -16,8 +16,9 @@ from torch.utils.data import DataLoader
 from deformernet.data.dataset import PairDataset, TrajectoryStore
 from deformernet.models.deformernet import DeformerNet
 from deformernet.training.config import TrainConfig
+from deformernet.training.loop import single_process
 from deformernet.training.precompute import GeometryCache, collate_pairs
-from deformernet.training.train import evaluate, single_process
+from deformernet.training.train import evaluate
 
 
 def heldout_error(

@@ -43,8 +43,8 @@ from deformernet.control.retraction import (
 )
 from deformernet.evaluation.view import ViewOptions, check_view_options, make_viewer
 from deformernet.robots.sim import SimCamera, SimRobot
+from deformernet.sim.objects import ASSETS
 from deformernet.sim.retraction_scene import (
-    ASSETS,
     kidney_exposure,
     pinned_positions,
     plane_overlay,

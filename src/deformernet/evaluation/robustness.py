@@ -35,13 +35,13 @@ from deformernet.config import (
     TARGET_VERTICES,
     Range,
     atomic_write_text,
+    check_output_dir,
     option_checks,
     save_resolved_config,
     write_csv,
 )
 from deformernet.control.servo import ServoConfig, ShapeServo
 from deformernet.geometry import chamfer_mm, chamfer_paper
-from deformernet.geometry.validation import check_output_dir
 from deformernet.robots.sim import SimCamera, SimRobot
 from deformernet.sim.goals import build_goal
 from deformernet.sim.noise import DepthNoise, DepthNoiseConfig

@@ -4,14 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from deformernet.config import check_output_dir, check_output_file
-
 __all__ = [
     "check_camera_translation",
     "check_cloud",
     "check_object_cloud",
-    "check_output_dir",
-    "check_output_file",
     "check_table_cloud",
     "check_vector",
 ]

@@ -115,6 +115,5 @@ DEFORMERNET_ROLES = (DeformerNet.role, MPRegressor.role)
 __all__ = [
     "DEFORMERNET_ROLES",
     "DeformerNet",
-    "DeformerNetConfig",
     "MPRegressor",
 ]

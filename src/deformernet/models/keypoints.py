@@ -412,7 +412,6 @@ def camera_view(config: dict[str, Any]) -> PinholeView | None:
 
 
 __all__ = [
-    "KeypointConfig",
     "KeypointNet",
     "PinholeView",
     "TransportOutput",

@@ -146,4 +146,4 @@ class MPPredictor(PretrainedModel):
         return self.out(h).squeeze(-1)
 
 
-__all__ = ["MPPredictor", "MPPredictorConfig", "interpolate_features"]
+__all__ = ["MPPredictor", "interpolate_features"]

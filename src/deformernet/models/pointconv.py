@@ -695,7 +695,6 @@ __all__ = [
     "CompiledFunction",
     "compile_unavailable_reason",
     "DensityNet",
-    "EncoderConfig",
     "PointConvEncoder",
     "PointConvSetAbstraction",
     "WeightNet",

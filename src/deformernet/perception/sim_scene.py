@@ -1,7 +1,7 @@
 """Segmenting the simulator's raw RGB-D scene cloud like a real sensor's (`--segment`).
 
 The scene cloud itself (table, tool, object, with colours and the ground-truth object label)
-is rendered by `deformernet.sim.scene_cloud` (re-exported here: `scene_cloud`, `MAX_DEPTH_M`);
+is rendered by `deformernet.sim.scene_cloud` (`scene_cloud`, `MAX_DEPTH_M`);
 this module only runs the real-sensor path, `segment_object`, on it. No mujoco import here.
 """
 
@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from deformernet.perception.segmentation import SegmentationConfig, segment_object
-from deformernet.sim.scene_cloud import MAX_DEPTH_M, scene_cloud
+from deformernet.sim.scene_cloud import scene_cloud
 
 if TYPE_CHECKING:
     from deformernet.sim.world import SimWorld
@@ -41,4 +41,4 @@ class SimSceneCamera:
         return seg.points
 
 
-__all__ = ["MAX_DEPTH_M", "SimSceneCamera", "scene_cloud", "sim_segmentation_config"]
+__all__ = ["SimSceneCamera", "sim_segmentation_config"]

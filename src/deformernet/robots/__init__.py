@@ -1,10 +1,6 @@
-"""The hardware boundary: the Robot/Camera protocols and their implementations.
+"""The hardware boundary: the Robot/Camera protocols (`interface`) and their implementations.
 
 `sim` (the simulator), `files` (replayed clouds), `cameras` (Azure Kinect, RealSense, recorded
 depth frames), `dvrk_ros` (a dVRK PSM over rosbridge), `calibration` (camera-to-robot); the
 hardware modules import their vendor libraries only when a device is opened.
 """
-
-from deformernet.robots.interface import Camera, Robot
-
-__all__ = ["Camera", "Robot"]

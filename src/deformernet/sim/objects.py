@@ -35,8 +35,6 @@ from deformernet.geometry.mesh_io import (
     place_vertices,
 )
 
-__all__ = ["MeshError", "TetMesh"]  # re-exported: the simulator's mesh type lives in geometry
-
 SHAPES = ("box", "cylinder", "hemisphere")
 """The paper's primitives (the shipped models are trained on these)."""
 NEW_FAMILIES = ("ellipsoid", "capsule", "blob")

@@ -28,16 +28,11 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from deformernet.geometry.mesh import MeshError
+from deformernet.geometry.mesh import MeshError, TetMesh
 from deformernet.geometry.mesh_io import load_surface
 from deformernet.sim.objects import (
-    ASSETS,
     KIDNEY_FILE,
-    TISSUE_DENSITY,
-    TISSUE_DIMS,
-    ObjectParams,
     ObjectSpec,
-    TetMesh,
     box_mesh,
     check_stiffness_class,
     sample_young,
@@ -398,13 +393,8 @@ def plane_overlay(world, normal: np.ndarray, d: float, box: tuple | None = None)
 
 
 __all__ = [
-    "ASSETS",
-    "KIDNEY_FILE",
-    "ObjectParams",
     "KidneyShape",
     "SCENE_BUILDER",
-    "TISSUE_DENSITY",
-    "TISSUE_DIMS",
     "build_retraction_scene",
     "kidney_exposure",
     "kidney_mesh",

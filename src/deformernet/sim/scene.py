@@ -16,10 +16,11 @@ import mujoco
 import numpy as np
 import tyro
 
+from deformernet.geometry.mesh import TetMesh
 from deformernet.geometry.mesh_io import quat_to_matrix
 from deformernet.geometry.validation import check_vector
 from deformernet.sim.noise import DepthNoiseConfig
-from deformernet.sim.objects import ObjectSpec, TetMesh, build_mesh
+from deformernet.sim.objects import ObjectSpec, build_mesh
 
 OBJECT_NAME = "object"
 TOOL_BODY = "tool"

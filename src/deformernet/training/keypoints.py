@@ -363,6 +363,5 @@ def train_keypoints(cfg: KeypointTrainConfig) -> Path:
 
 
 __all__ = [
-    "KeypointTrainConfig",
     "train_keypoints",
 ]

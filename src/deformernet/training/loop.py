@@ -648,5 +648,4 @@ __all__ = [
     "single_process",
     "to_device",
     "tune_malloc",
-    "write_csv",
 ]

@@ -30,8 +30,9 @@ from torch import Tensor
 from torch.utils.data import DataLoader, Dataset
 
 from deformernet.config import to_dict
+from deformernet.models.config import MPPredictorConfig
 from deformernet.models.deformernet import DEFORMERNET_ROLES, DeformerNet
-from deformernet.models.mp_predictor import MPPredictor, MPPredictorConfig
+from deformernet.models.mp_predictor import MPPredictor
 from deformernet.models.pretrained import PretrainedModel
 from deformernet.training.config import MPPredictorTrainConfig
 from deformernet.training.loop import TrainTask, run_task
@@ -210,7 +211,6 @@ def train_mp_predictor(cfg: MPPredictorTrainConfig, command: str | None = None) 
 
 
 __all__ = [
-    "MPPredictorTrainConfig",
     "PredictorTask",
     "soft_cross_entropy",
     "soft_target",

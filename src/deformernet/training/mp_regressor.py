@@ -274,7 +274,6 @@ def train_mp_regressor(cfg: MPRegressorTrainConfig, command: str | None = None) 
 
 __all__ = [
     "ManipulationPointPairs",
-    "MPRegressorTrainConfig",
     "RegressorTask",
     "open_mp_datasets",
     "read_manipulation_point",

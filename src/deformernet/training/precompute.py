@@ -20,12 +20,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
-from deformernet.models.pointconv import (
-    CloudGeometry,
-    EncoderConfig,
-    compute_geometry,
-    stack_geometry,
-)
+from deformernet.models.config import EncoderConfig
+from deformernet.models.pointconv import CloudGeometry, compute_geometry, stack_geometry
 
 
 def cloud_key(points: torch.Tensor) -> bytes:

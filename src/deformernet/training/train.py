@@ -27,13 +27,10 @@ from deformernet.training.loop import Dist as _Dist
 from deformernet.training.loop import (
     TrainTask,
     autocast,
-    cpu_has_native_bf16,
     optimizer_step,
     run_task,
-    single_process,
     slice_geometry,
     to_device,
-    tune_malloc,
 )
 from deformernet.training.precompute import distinct_goals
 from deformernet.training.synthetic import SyntheticPairDataset
@@ -251,11 +248,7 @@ def run_training(cfg: TrainConfig, command: str | None = None) -> Path:
 
 __all__ = [
     "DisplacementTask",
-    "TrainConfig",
-    "cpu_has_native_bf16",
     "evaluate",
     "run_training",
-    "single_process",
     "train_step",
-    "tune_malloc",
 ]
