@@ -1,6 +1,6 @@
 """Typed dataclass configs: JSON round-trip and the resolved-config file every run folder keeps.
 
-Each stage defines its own config dataclass next to its code (e.g. `sim.objects.ObjectParams`);
+Each stage defines its own config dataclass next to its code (e.g. `sim.objects.ObjectSpec`);
 where that code needs torch, the config lives in a torch-free `config` module of its package
 (`models.config`, `training.config`, `evaluation.config`, `baselines.config`), so a command's
 `--help` is instant. The CLI is generated from those dataclasses with tyro (`parse_command`).

@@ -182,7 +182,7 @@ class SimWorld:
         """
         if not isinstance(params, ObjectSpec):
             raise TypeError(
-                f"params: expected ObjectSpec (or ObjectParams), got {type(params).__name__}"
+                f"params: expected ObjectSpec, got {type(params).__name__}"
             )
         params.validate()
         self.close()

@@ -121,7 +121,7 @@ class TrainConfig:
     pairs_per_goal: int = 1
     """batches made of runs of up to this many pairs that share a goal cloud (one trajectory's
     checkpoints), each shared goal encoded once per chunk: fewer encoder passes per pair, at
-    the cost of less independent pairs in a batch (docs/speed.md); 1: pairs shuffled freely"""
+    the cost of less independent pairs in a batch (docs/performance.md); 1: pairs shuffled freely"""
     init: str | None = None
     """start from this checkpoint's weights (fine-tuning: a new optimizer and schedule); a run
     folder, its best/ or last/, or `shipped:box_5kpa`; the architecture comes from it"""
