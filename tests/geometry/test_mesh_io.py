@@ -153,7 +153,7 @@ def test_non_watertight_surface_is_refused(tmp_path: Path) -> None:
     v, f = _ellipsoid_surface(0.05, 0.03, 0.02)
     # Remove a band of faces: a hole too big for the repair to close.
     path = write_obj(tmp_path / "open.obj", v, f[40:])
-    with pytest.raises(MeshError, match="not watertight") as exc:
+    with pytest.raises(MeshError, match="holes too large to fill automatically") as exc:
         load_surface(path)
     assert "open.obj" in str(exc.value) and "\n" not in str(exc.value)
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import trimesh
 
@@ -43,3 +44,34 @@ def test_a_surface_too_coarse_to_simulate_is_refused_naming_the_file(tmp_path, n
         assert "subdivide" in str(exc)
         return
     assert len(vertices) >= TET_VERTEX_RANGE[0]  # simulated only at the documented minimum
+
+
+def _open_box(tmp_path, n_removed: int):
+    """A subdivided 10 x 14 x 3 cm box with its first `n_removed` faces cut out, as an STL."""
+    import trimesh
+
+    mesh = trimesh.creation.box(extents=(0.10, 0.14, 0.03)).subdivide().subdivide()
+    mesh.update_faces(np.arange(n_removed, len(mesh.faces)))
+    path = tmp_path / f"open_{n_removed}.stl"
+    mesh.export(path)
+    return path
+
+
+def test_a_repaired_mesh_says_what_was_repaired_in_one_line(tmp_path, capsys):
+    from deformernet.geometry.mesh_io import load_surface
+
+    path = _open_box(tmp_path, 1)  # one small triangle missing
+    v, f = load_surface(path)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"{path}: repaired:")
+    assert "faces added to fill holes" in err[0] and "duplicate vertices merged" in err[0]
+    assert len(f) >= 1 and np.isfinite(v).all()
+
+
+def test_a_mesh_with_a_large_hole_is_refused_not_filled(tmp_path, capsys):
+    from deformernet.geometry.mesh import MeshError
+    from deformernet.geometry.mesh_io import load_surface
+
+    with pytest.raises(MeshError, match=r"holes too large to fill|holes cover .* % of the surf"):
+        load_surface(_open_box(tmp_path, 40))  # a whole patch of one face gone
+    assert "repaired" not in capsys.readouterr().err

@@ -6,7 +6,9 @@ line naming it; placement on the table (long axis along +y) or by an explicit po
 from __future__ import annotations
 
 import math
+import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -103,12 +105,57 @@ def check_surface(vertices: np.ndarray, faces: np.ndarray, source: str) -> None:
         raise MeshError(f"{source}: surface is self-intersecting; repair it before meshing")
 
 
+MAX_FILLED_FRACTION = 0.02
+"""A surface whose holes would cover more than this share of its area is refused, not filled:
+the filled patch would be flat and the object's shape a guess."""
+
+
+def repair_surface(mesh: Any, source: str) -> str:
+    """Repair an open or inconsistently wound trimesh in place and say what was done in one line
+    on stderr (and return it): duplicate vertices merged, degenerate faces dropped, holes filled,
+    winding made consistent. Holes covering more than MAX_FILLED_FRACTION of the surface are
+    refused with a MeshError naming the file."""
+    import trimesh
+
+    n_vertices = len(mesh.vertices)
+    mesh.merge_vertices()
+    merged = n_vertices - len(mesh.vertices)
+    n_faces = len(mesh.faces)
+    mesh.update_faces(mesh.nondegenerate_faces())
+    dropped = n_faces - len(mesh.faces)
+    mesh.remove_unreferenced_vertices()
+    area, n_faces = float(mesh.area), len(mesh.faces)
+    trimesh.repair.fill_holes(mesh)
+    added = len(mesh.faces) - n_faces
+    filled = (float(mesh.area) - area) / max(float(mesh.area), 1e-30)
+    if filled > MAX_FILLED_FRACTION:
+        raise MeshError(
+            f"{source}: its holes cover {100 * filled:.1f} % of the surface (more than "
+            f"{100 * MAX_FILLED_FRACTION:g} % is not filled automatically); close them in a mesh "
+            "editor (e.g. MeshLab or Blender) first"
+        )
+    if not mesh.is_watertight:
+        open_edges = len(trimesh.grouping.group_rows(mesh.edges_sorted, require_count=1))
+        raise MeshError(
+            f"{source}: has holes too large to fill automatically ({open_edges} open edges "
+            "remain); close them in a mesh editor (e.g. MeshLab or Blender) first"
+        )
+    trimesh.repair.fix_winding(mesh)
+    line = (
+        f"{source}: repaired: {merged} duplicate vertices merged, {dropped} degenerate faces "
+        f"dropped, {added} faces added to fill holes ({100 * filled:.2f} % of the surface), "
+        "winding made consistent"
+    )
+    print(line, file=sys.stderr)
+    return line
+
+
 def load_surface(path: str | Path, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Vertices (m) and outward-wound triangles of a closed surface mesh file.
 
     A mesh that is already closed is kept as stored (vertex order included); otherwise it is
-    repaired (duplicate vertices merged, degenerate faces dropped, small holes filled, winding
-    made consistent) and must then be watertight.
+    repaired (`repair_surface`: one line says what was done; large holes are refused) and must
+    then be watertight.
     """
     import trimesh
 
@@ -123,11 +170,7 @@ def load_surface(path: str | Path, scale: float = 1.0) -> tuple[np.ndarray, np.n
         raise MeshError(f"{p}: holds no triangles")
     _check_count(len(mesh.vertices), SURFACE_VERTEX_RANGE, str(p), "surface")
     if not mesh.is_watertight or not mesh.is_winding_consistent:
-        mesh.merge_vertices()
-        mesh.update_faces(mesh.nondegenerate_faces())
-        mesh.remove_unreferenced_vertices()
-        trimesh.repair.fill_holes(mesh)
-        trimesh.repair.fix_winding(mesh)
+        repair_surface(mesh, str(p))
     v = np.asarray(mesh.vertices, dtype=np.float64) * float(scale)
     f = np.asarray(mesh.faces, dtype=np.int64)
     _check_finite(v, str(p))
