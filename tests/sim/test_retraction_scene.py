@@ -11,6 +11,7 @@ import deformernet.envs  # noqa: F401  (registers the envs)
 from deformernet.control.retraction import GoalPointOracle, Plane, Retraction
 from deformernet.robots.sim import SimCamera, SimRobot
 from deformernet.sim import retraction_scene as rs
+from deformernet.sim.objects import TISSUE_DIMS, ObjectParams
 from deformernet.sim.world import SimWorld
 
 TV = 200  # coarse tissue mesh for speed (~210 vertices)
@@ -43,11 +44,11 @@ def test_tissue_sampler():
     ps = [rs.sample_tissue(rng, stiffness_kpa=5) for _ in range(20)]
     youngs = np.array([p.young for p in ps])
     assert ((youngs > 3000) & (youngs < 7000)).all() and youngs.std() > 300
-    assert all(p.dims == rs.TISSUE_DIMS and p.density == 1000.0 for p in ps)
+    assert all(p.dims == TISSUE_DIMS and p.density == 1000.0 for p in ps)
     with pytest.raises(ValueError, match="unknown class"):
         rs.sample_tissue(rng, stiffness_kpa=7)
     with pytest.raises(ValueError, match="box flex"):
-        rs.tissue_mesh(rs.ObjectParams(shape="hemisphere", dims={"radius": 0.1}), rs.load_kidney())
+        rs.tissue_mesh(ObjectParams(shape="hemisphere", dims={"radius": 0.1}), rs.load_kidney())
 
 
 def test_tissue_rests_on_the_kidney(world):
