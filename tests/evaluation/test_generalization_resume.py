@@ -12,6 +12,8 @@ from deformernet.evaluation.generalization import (
     pose_plan,
     run_generalization,
 )
+from deformernet.sim.scene import SceneConfig
+from deformernet.sim.world import WorldConfig
 
 
 def _toward_goal_centroid(current, goal):
@@ -129,6 +131,10 @@ def test_camera_poses_are_drawn_from_fresh_seeds_and_reported_per_pose(tmp_path)
     [
         ({"camera_poses": -1}, "--camera-poses: must be"),
         ({"beyond_envelope": True}, "--beyond-envelope: needs --camera-poses"),
+        (
+            {"camera_poses": 2, "world": WorldConfig(scene=SceneConfig(cameras=2))},
+            "--camera-poses: draws one camera per pose",
+        ),
     ],
 )
 def test_bad_pose_options_fail_before_any_work(tmp_path, kw, match):

@@ -516,6 +516,10 @@ def check_camera_poses(cfg: GeneralizationConfig) -> None:
         raise ValueError(
             "--camera-poses: draws its own poses; leave --world.viewpoints at fixed with it"
         )
+    if n and cfg.world.scene.cameras != 1:
+        raise ValueError(
+            "--camera-poses: draws one camera per pose; use --world.scene.cameras 1 with it"
+        )
     if n:
         cfg.world.envelope.validate()
 
