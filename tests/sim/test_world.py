@@ -111,7 +111,7 @@ def test_bad_inputs_fail_clearly(world):
         world.move_tool([np.nan, 0.0, 0.0])
     with pytest.raises(ValueError, match="expected 3 numbers"):
         world.move_tool([0.0, 0.0])
-    with pytest.raises(TypeError, match="ObjectParams"):
+    with pytest.raises(TypeError, match="params: expected ObjectSpec, got dict"):
         world.reset({"shape": "box"})
 
 
