@@ -72,6 +72,15 @@ def test_an_interrupted_evaluation_resumes_with_the_same_results(tmp_path, monke
     assert no_time(resumed["summary"]) == no_time(whole["summary"])
 
 
+def test_a_run_that_failed_before_any_episode_can_be_rerun_with_other_options(tmp_path):
+    with pytest.raises(FileNotFoundError):
+        run_generalization(_cfg(tmp_path / "ev", checkpoint=(tmp_path / "typo",)))
+    res = run_generalization(
+        _cfg(tmp_path / "ev", goals_per_object=1), policies={"box": _toward_goal_centroid}
+    )
+    assert len(res["episodes"]) == 2
+
+
 def test_resuming_into_another_evaluations_folder_is_refused(tmp_path):
     run_generalization(
         _cfg(tmp_path / "ev", goals_per_object=1), policies={"box": _toward_goal_centroid}

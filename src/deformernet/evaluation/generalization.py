@@ -449,7 +449,8 @@ def check_resumable(cfg: GeneralizationConfig) -> None:
 
     mine = {k: v for k, v in to_dict(cfg).items() if k not in RESUME_IGNORED}
     mark = Path(cfg.out) / "episodes" / "evaluation.json"
-    if mark.is_file():
+    finished = mark.is_file() and any(p != mark for p in mark.parent.glob("*.json"))
+    if finished:
         theirs = json.loads(mark.read_text())
         diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
         if diff:
