@@ -181,9 +181,7 @@ class SimWorld:
         with a camera envelope, the camera is drawn from it (`draw_viewpoint`).
         """
         if not isinstance(params, ObjectSpec):
-            raise TypeError(
-                f"params: expected ObjectSpec, got {type(params).__name__}"
-            )
+            raise TypeError(f"params: expected ObjectSpec, got {type(params).__name__}")
         params.validate()
         self.close()
         self.seed = int(seed)
