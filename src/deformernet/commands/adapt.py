@@ -142,14 +142,6 @@ def bench_world(cfg: AdaptConfig) -> WorldConfig:
     return WorldConfig(scene=replace(WorldConfig().scene, camera=cam), hold_until_still=True)
 
 
-def _stage(out: Path, name: str) -> Path:
-    return Path(out) / name
-
-
-def _done(marker: Path) -> bool:
-    return marker.is_file()
-
-
 def run_adapt(cfg: AdaptConfig) -> dict:
     """Run (or resume) the five stages; returns adapt.json's content."""
     check_stiffness_class(cfg.stiffness)
@@ -173,7 +165,7 @@ def run_adapt(cfg: AdaptConfig) -> dict:
         hours[name] = (time.perf_counter() - t) / 3600
         return result
 
-    data_dir = _stage(out, "data")
+    data_dir = out / "data"
     gen = GenerateConfig(
         out=data_dir,
         shape=shape,
@@ -191,7 +183,7 @@ def run_adapt(cfg: AdaptConfig) -> dict:
     gen.validate()
     timed("data", lambda: run_generate(gen))
 
-    model_dir = _stage(out, "deformernet")
+    model_dir = out / "deformernet"
     train = TrainConfig(
         data=str(data_dir),
         out=model_dir,
@@ -206,11 +198,11 @@ def run_adapt(cfg: AdaptConfig) -> dict:
         tensorboard=False,
         progress=cfg.progress,
     )
-    if not _done(model_dir / "finished"):
+    if not (model_dir / "finished").is_file():
         timed("deformernet", lambda: run_training(train, command="deformernet adapt"))
         atomic_write_text(model_dir / "finished", "")
 
-    mp_dir = _stage(out, "mp_predictor")
+    mp_dir = out / "mp_predictor"
     mp = MPPredictorTrainConfig(
         data=(data_dir,),
         out=mp_dir,
@@ -223,13 +215,13 @@ def run_adapt(cfg: AdaptConfig) -> dict:
         max_steps_per_epoch=cfg.max_steps_per_epoch,
         progress=cfg.progress,
     )
-    if not _done(mp_dir / "finished"):
+    if not (mp_dir / "finished").is_file():
         timed("mp_predictor", lambda: train_mp_predictor(mp, command="deformernet adapt"))
         atomic_write_text(mp_dir / "finished", "")
 
     def evaluation(name: str, checkpoint: Path, predictor: Path) -> dict:
         ev = GeneralizationConfig(
-            out=_stage(out, name),
+            out=out / name,
             checkpoint=(checkpoint,),
             objects_inside=cfg.eval_objects,
             objects_outside=0,
