@@ -4,6 +4,7 @@ range; results, box plot, success-vs-tolerance curve."""
 from __future__ import annotations
 
 from deformernet.config import parse_command
+from deformernet.evaluation.error_sources import format_error_sources
 from deformernet.evaluation.generalization import (
     GeneralizationConfig,
     format_table,
@@ -20,6 +21,8 @@ def main(argv: list[str] | None = None) -> None:
     print(res["tolerance_note"])
     if "success_vs_tolerance" in res:
         print(format_tolerance_table(res["success_vs_tolerance"]))
+    if res.get("error_sources"):
+        print(format_error_sources(res["error_sources"]))
     print(
         f"wrote {cfg.out}/results.json, results.csv, final_chamfer_boxplot.png, "
         "success_vs_tolerance.png"

@@ -181,7 +181,8 @@ class ShapeServo:
         self.observer = observer
         """Told about every episode start and observation (a live 3D view); None: nothing."""
 
-    def _predict(self, current: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    def predict(self, current: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """The policy's move for `current` towards `goal` (m), checked: three finite values."""
         dx = np.asarray(policy_action(self.policy, current, goal), dtype=np.float64).reshape(-1)
         if dx.shape != (3,):
             raise ValueError(f"policy: returned {dx.size} values, expected a 3D displacement")
@@ -260,7 +261,7 @@ class ShapeServo:
                 break
             t = time.perf_counter()
             try:
-                dx = self._predict(rec.clouds[-1], goal)
+                dx = self.predict(rec.clouds[-1], goal)
                 if in_fine and jacobian is not None and feature is not None:
                     dx = self._jacobian_blend(dx, jacobian, feature.target - features[-1])
             except (ValueError, FloatingPointError) as exc:  # LinAlgError is a ValueError

@@ -48,6 +48,8 @@ class GoalEpisode:
     mp_method: str = "oracle"
     selection: MPSelection | None = None
     """What the selector chose and why (None: the oracle point)."""
+    goal_state: dict | None = None
+    """The goal's settled state (simulation only: diagnostics observe it again)."""
     oracle_start_state: dict | None = None
     """Grasped at the point that made the goal (the oracle's start; evaluations that report
     the oracle beside the chosen grasp servo from it too)."""
@@ -223,6 +225,7 @@ def goal_episodes(
                 goal_organized=goal.organized,
                 candidates=candidates,
                 grasp_point=goal.manipulation_point.copy(),
+                goal_state=goal.state,
                 oracle_start_state=goal.start_state,
             )
             if mp_selector is not None:

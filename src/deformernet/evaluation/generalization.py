@@ -38,6 +38,7 @@ from deformernet.config import (
 from deformernet.control.config import GraspArgs, GraspChoice
 from deformernet.control.servo import ServoConfig, ShapeServo
 from deformernet.evaluation.episodes import goal_episodes, servo_with_regrasps
+from deformernet.evaluation.error_sources import diagnose, summarize_error_sources
 from deformernet.evaluation.plots import box_plot, success_curve
 from deformernet.evaluation.view import ViewOptions, check_view_options, make_viewer
 from deformernet.robots.sim import SimCamera, SimRobot
@@ -77,6 +78,9 @@ EPISODE_FIELDS = (
     "grasp_attempts",
     "first_final_chamfer_paper",
     "oracle_final_chamfer_paper",
+    "miss_cause",
+    "reach_chamfer_paper",
+    "move_left_chamfer_paper",
     "camera_pose",
     "object",
 )
@@ -151,6 +155,11 @@ class GeneralizationConfig(ViewOptions):
     oracle_beside: bool = False
     """Also servo every goal from the grasp that made it (the oracle, simulation only) and
     record it beside the chosen grasp's result (`oracle_*` columns, `oracle_success`)."""
+    error_sources: bool = False
+    """With --mp-method oracle (simulation only): per episode, the model's error against the
+    true move still to go at every observation, the sensing floor, whether one straight tool
+    move reaches the goal, and the cause of each miss (`evaluation.error_sources`);
+    results.json `error_sources`."""
     servo: ServoConfig = field(default_factory=ServoConfig)
     """`--servo.success-chamfer-paper` is the loop's own tolerance (it stops below it); run it
     at 0.1 for a meaningful success rate at 0.1."""
@@ -224,6 +233,11 @@ def run_generalization(
     check_view_options(cfg)
     check_camera_poses(cfg)
     check_resumable(cfg)
+    if cfg.error_sources and cfg.grasp.mp_method != "oracle":
+        raise ValueError(
+            "--error-sources: needs --mp-method oracle (the move still to go is defined from "
+            f"the grasp that made the goal), got --mp-method {cfg.grasp.mp_method}"
+        )
     if policies is None:
         from deformernet.models.policy import load_policy
 
@@ -320,6 +334,7 @@ def run_generalization(
         "beyond_envelope": cfg.beyond_envelope,
         "summary_by_pose": summarize_poses(episodes, loop_tol, tolerances),
         "oracle_beside": summarize_oracle(episodes, tolerances) if cfg.oracle_beside else None,
+        "error_sources": summarize_error_sources(episodes, loop_tol) if cfg.error_sources else None,
         "episodes": episodes,
         "wall_seconds": time.perf_counter() - t_all,
     }
@@ -373,6 +388,19 @@ def _run_episode(
         "timings_s": {k: sum(r.timings.get(k, 0.0) for r in records) for k in rec.timings},
         "object": ep.params.label,
     }
+    if cfg.error_sources:
+        row.update(
+            diagnose(
+                servo,
+                world,
+                ep.goal_cloud,
+                ep.goal_state,
+                ep.goal_tool_position,
+                ep.oracle_start_state,
+                rec,
+                loop_tol,
+            )
+        )
     if cfg.oracle_beside:
         world.set_state(ep.oracle_start_state)
         orec = servo.run(ep.goal_cloud)
