@@ -47,7 +47,7 @@ def test_a_controller_that_never_moves_loses_every_goal_to_the_stop_rule(tmp_pat
     res = run_generalization(cfg, policies={"box": _still})
     for e in res["episodes"]:
         assert e["stop_reason"] == "no_progress_small_action"
-        (to_go, err), = e["model_error_steps"]  # one observation: the start
+        ((to_go, err),) = e["model_error_steps"]  # one observation: the start
         assert to_go > 3.0 and err == pytest.approx(to_go)  # the error is the whole move
         # the goal was made by one tool move from this start, so one move reproduces it
         assert e["reach_chamfer_paper"] < 0.5 * e["initial_chamfer_paper"]
