@@ -153,11 +153,14 @@ class TrajectoryStore:
             object=c.object,
         )
 
-    def pair_table(self, include_goal: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        """All pairs: rows (n, 5) = [chunk, row, goal_row, trajectory, pair_index], dx (n, 3)."""
+    def pair_table(
+        self, include_goal: bool = False, pairing: str = "final"
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """All pairs: rows (n, 5) = [chunk, row, goal_row, trajectory, pair_index], dx (n, 3);
+        `pairing` as in `data.format.pair_labels`."""
         tables, labels = [], []
         for ci, c in enumerate(self.chunks):
-            rows, dx = pair_labels(c, include_goal)
+            rows, dx = pair_labels(c, include_goal, pairing)
             extra = np.column_stack(
                 [np.full(len(rows), ci), rows, np.full(len(rows), c.pair_index)]
             )
@@ -274,11 +277,12 @@ def _open_split(
     split_by: str,
     include_goal: bool,
     cls: type[PairDataset],
+    pairing: str = "final",
 ) -> tuple[PairDataset, PairDataset, dict[str, Any]]:
     if split_by not in SPLIT_UNITS:
         raise ValueError(f"split_by: {split_by!r}; choose one of {SPLIT_UNITS}")
     store = TrajectoryStore(path)
-    rows, dx = store.pair_table(include_goal)
+    rows, dx = store.pair_table(include_goal, pairing)
     trajs = store.trajectory_indices()
     groups = None
     if split_by == "pair":
@@ -299,6 +303,7 @@ def _open_split(
         "seed": int(seed),
         "split_by": split_by,
         "include_goal": bool(include_goal),
+        "pairing": pairing,
         "cloud_points": int(store.chunks[0].n_points),
         "label_units": "m",
         "trajectories": {"train": int(len(train_t)), "val": int(len(val_t))},
@@ -317,15 +322,17 @@ def open_pair_datasets(
     *,
     split_by: str = "trajectory",
     include_goal: bool = False,
+    pairing: str = "final",
 ) -> tuple[Dataset, Dataset, dict]:
     """(train, val, summary) over a generated dataset folder; the trainer's entry point.
 
     Items are {"cloud": (1024, 3), "goal": (1024, 3), "dx": (3,)} float32 tensors (dx in m).
     The split is by trajectory (or by pair with split_by="pair", which also keeps each object in
     one split), shuffled with `seed`. `summary` is JSON-ready: counts, label statistics of each
-    split, the validation trajectories and the generating config.
+    split, the validation trajectories and the generating config. `pairing` "later" also pairs
+    each checkpoint with every later one of its trajectory (`data.format.pair_labels`).
     """
-    return _open_split(path, val_fraction, seed, split_by, include_goal, PairDataset)
+    return _open_split(path, val_fraction, seed, split_by, include_goal, PairDataset, pairing)
 
 
 def open_organized_datasets(

@@ -366,16 +366,35 @@ def label_stats_of(dx: np.ndarray) -> dict[str, Any]:
     }
 
 
-def pair_labels(chunk: ChunkIndex, include_goal: bool = False) -> tuple[np.ndarray, np.ndarray]:
+PAIRINGS = ("final", "later")
+"""How a trajectory's checkpoints pair: each with the final one (the paper's), or each with
+every later one (more pairs from the same simulation, the goals no longer only final shapes)."""
+
+
+def pair_labels(
+    chunk: ChunkIndex, include_goal: bool = False, pairing: str = "final"
+) -> tuple[np.ndarray, np.ndarray]:
     """(rows (n, 3) = [row, goal_row, trajectory], dx (n, 3)) of every pair in a chunk.
 
-    Each checkpoint pairs with its trajectory's final (goal) checkpoint; the goal itself pairs
-    with itself (dx = 0) only when `include_goal`.
+    `pairing` "final": each checkpoint pairs with its trajectory's final (goal) checkpoint;
+    "later": with every later checkpoint of its own trajectory (c (c - 1) / 2 pairs from c
+    checkpoints instead of c - 1). A pair never joins two trajectories, so a split by
+    trajectory keeps every pair on one side. The goal itself pairs with itself (dx = 0) only
+    when `include_goal`.
     """
+    if pairing not in PAIRINGS:
+        raise ValueError(f"pairing: {pairing!r}; choose one of {', '.join(PAIRINGS)}")
     rows, dxs = [], []
     for t, s, c in zip(chunk.traj_index, chunk.traj_start, chunk.traj_count, strict=True):
         goal = s + c - 1
-        r = np.arange(s, goal + 1 if include_goal else goal)
-        rows.append(np.stack([r, np.full_like(r, goal), np.full_like(r, t)], axis=1))
-        dxs.append(chunk.tool_position[goal] - chunk.tool_position[r])
+        if pairing == "final":
+            r = np.arange(s, goal + 1 if include_goal else goal)
+            g = np.full_like(r, goal)
+        else:
+            r, g = np.triu_indices(c, k=1)
+            r, g = r + s, g + s
+            if include_goal:
+                r, g = np.append(r, goal), np.append(g, goal)
+        rows.append(np.stack([r, g, np.full_like(r, t)], axis=1))
+        dxs.append(chunk.tool_position[g] - chunk.tool_position[r])
     return np.concatenate(rows), np.concatenate(dxs)
