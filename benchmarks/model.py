@@ -54,6 +54,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import resource
@@ -223,7 +224,7 @@ def _bf16_ab(model, policy, batches, cfg, cur, goal, args) -> dict[str, object]:
     """bf16 autocast against fp32, alternated: training samples/s (`--bf16` of `train`) and the
     cached-goal step; `emulated` says whether the CPU lacks native bf16 (then it is slower)."""
     model.train()
-    cfg16 = TrainConfig(data="synthetic:64", out="unused", bf16=True)  # type: ignore[arg-type]
+    cfg16 = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, bf16=True))
     rates = _alternated_rates(
         model, {"bf16": (batches, cfg16, lambda: None), "fp32": (batches, cfg, lambda: None)}, args
     )

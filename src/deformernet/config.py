@@ -79,16 +79,62 @@ def _build(tp: Any, value: Any) -> Any:
 
 
 def from_dict(cls: type[T], data: dict[str, Any]) -> T:
-    """Rebuild a dataclass from `to_dict` output; unknown keys are an error, not dropped."""
+    """Rebuild a dataclass from `to_dict` output; unknown keys are an error, not dropped.
+
+    A block nested without a prefix (`tyro.conf.OmitArgPrefixes`, e.g. a trainer's
+    `schedule`) also takes its fields from the top level, where configs written before the
+    block existed keep them (`{"epochs": 3}` as `{"schedule": {"epochs": 3}}`).
+    """
     if not isinstance(data, dict):
         raise ValueError(f"{cls.__name__}: expected a JSON object, got {type(data).__name__}")
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    if set(data) - names:
+        data = _nest_into_blocks(cls, data)
     unknown = set(data) - names
     if unknown:
         raise ValueError(f"{cls.__name__}: unknown field(s) {sorted(unknown)}")
     kwargs = {k: _build(hints[k], v) for k, v in data.items()}
     return cls(**kwargs)
+
+
+def _unprefixed_blocks(cls: type) -> dict[str, type]:
+    """field -> dataclass of each block of `cls` nested without a prefix."""
+    hints = typing.get_type_hints(cls)
+    return {
+        name: hints[name]
+        for name, (omit, _) in _field_marks(cls).items()
+        if omit and dataclasses.is_dataclass(hints.get(name))
+    }
+
+
+def _flat_names(cls: type) -> set[str]:
+    """The keys `cls` takes at its top level: its fields and those of its unprefixed blocks."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    for block in _unprefixed_blocks(cls).values():
+        names |= _flat_names(block)
+    return names
+
+
+def _nest_into_blocks(cls: type, data: dict[str, Any]) -> dict[str, Any]:
+    """`data` with the keys `cls` lacks moved into the unprefixed block that takes them, over
+    that block's default in `cls` (a trainer's own schedule, say)."""
+    own = {f.name: f for f in dataclasses.fields(cls)}
+    out = {k: v for k, v in data.items() if k in own}
+    stray = {k: v for k, v in data.items() if k not in own}
+    for name, block in _unprefixed_blocks(cls).items():
+        taken = {k: stray.pop(k) for k in list(stray) if k in _flat_names(block)}
+        if taken:
+            inner = out.get(name)
+            out[name] = {**(inner if isinstance(inner, dict) else _default(own[name])), **taken}
+    return {**out, **stray}
+
+
+def _default(f: dataclasses.Field) -> dict[str, Any]:
+    """A block field's default value as `to_dict` writes it ({} when it has none)."""
+    if f.default_factory is not dataclasses.MISSING:
+        return to_dict(f.default_factory())
+    return to_dict(f.default) if dataclasses.is_dataclass(f.default) else {}
 
 
 def parse_command(

@@ -22,6 +22,7 @@ from deformernet.baselines.fpfh import (
     load_fpfh_policy,
     train_fpfh,
 )
+from deformernet.training.config import Compute, Schedule
 
 
 def _surface(n: int, seed: int = 0) -> np.ndarray:
@@ -102,7 +103,10 @@ def test_pca_recovers_a_low_rank_basis():
 
 def test_train_fpfh_tiny_and_checkpoint_round_trip(tmp_path):
     cfg = FpfhTrainConfig(
-        data="synthetic:24", out=tmp_path / "run", epochs=20, batch_size=8, progress=False
+        data="synthetic:24",
+        out=tmp_path / "run",
+        schedule=Schedule(epochs=20, batch_size=8),
+        compute=Compute(threads=1, progress=False),
     )
     m = train_fpfh(cfg)
     assert m["train_pairs"] == 22 and m["val_pairs"] == 2

@@ -11,7 +11,7 @@ import torch
 from deformernet.commands.export_model import ExportConfig, export_model
 from deformernet.models.config import DeformerNetConfig, EncoderConfig
 from deformernet.models.deformernet import DeformerNet
-from deformernet.training.config import TrainConfig
+from deformernet.training.config import Compute, LoopOptions, Schedule, TrainConfig
 from deformernet.training.train import run_training
 
 TINY = DeformerNetConfig(
@@ -26,8 +26,9 @@ TINY = DeformerNetConfig(
 def run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("export") / "run"
     cfg = TrainConfig(
-        data="synthetic:16", out=out, epochs=1, batch_size=8, model=TINY, progress=False,
-        tensorboard=False,
+        data="synthetic:16", out=out, schedule=Schedule(epochs=1, batch_size=8), model=TINY,
+        compute=Compute(progress=False),
+        loop=LoopOptions(precompute_geometry=True, tune_malloc=True),
     )  # fmt: skip
     return run_training(cfg)
 

@@ -15,7 +15,7 @@ from deformernet.models.pointconv import (
 )
 from deformernet.models.policy import load_policy
 from deformernet.models.zoo import shipped_checkpoint
-from deformernet.training.config import TrainConfig
+from deformernet.training.config import Compute, LoopOptions, Schedule, TrainConfig
 from deformernet.training.synthetic import SyntheticPairDataset
 from deformernet.training.train import run_training
 from tests.models.pointconv_reference import reference_forward
@@ -184,12 +184,10 @@ def test_train_compile_option_without_compiler_trains_eagerly(tmp_path, monkeypa
     cfg = TrainConfig(
         data="synthetic:12",
         out=tmp_path / "run",
-        epochs=1,
-        batch_size=4,
+        schedule=Schedule(epochs=1, batch_size=4),
         model=tiny,
-        progress=False,
-        tensorboard=False,
-        compile=True,
+        compute=Compute(progress=False),
+        loop=LoopOptions(precompute_geometry=True, tune_malloc=True, compile=True),
     )
     with pytest.warns(UserWarning, match="unavailable"):
         run = run_training(cfg)

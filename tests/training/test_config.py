@@ -1,4 +1,4 @@
-"""The training configs share one set of schedule checks, each naming the bad option."""
+"""The trainers share one `Schedule` and its checks, each naming the bad option."""
 
 from __future__ import annotations
 
@@ -8,8 +8,10 @@ import pytest
 
 from deformernet.training.config import (
     KeypointTrainConfig,
+    LoopOptions,
     MPPredictorTrainConfig,
     MPRegressorTrainConfig,
+    Schedule,
     TrainConfig,
 )
 
@@ -26,11 +28,16 @@ BAD = [
 ]
 
 
-@pytest.mark.parametrize("cls", CONFIGS, ids=lambda c: c.__name__)
 @pytest.mark.parametrize(("name", "value"), BAD, ids=lambda v: str(v))
-def test_bad_schedule_is_rejected_by_name(cls: type, name: str, value: object) -> None:
+def test_bad_schedule_is_rejected_by_name(name: str, value: object) -> None:
     with pytest.raises(ValueError, match=f"^{name}: "):
-        cls(data="d", out=Path("o"), **{name: value})
+        Schedule(**{name: value}).validate()
+
+
+@pytest.mark.parametrize("cls", CONFIGS, ids=lambda c: c.__name__)
+def test_every_trainer_checks_its_schedule(cls: type) -> None:
+    with pytest.raises(ValueError, match="^epochs: "):
+        cls(data="d", out=Path("o"), schedule=Schedule(epochs=0))
 
 
 @pytest.mark.parametrize("cls", CONFIGS, ids=lambda c: c.__name__)
@@ -40,7 +47,7 @@ def test_defaults_pass(cls: type) -> None:
 
 def test_own_limits_stay() -> None:
     with pytest.raises(ValueError, match="^micro_batch: "):
-        TrainConfig(data="d", out=Path("o"), micro_batch=0)
+        TrainConfig(data="d", out=Path("o"), loop=LoopOptions(micro_batch=0))
     with pytest.raises(ValueError, match="^label_scale: "):
         MPRegressorTrainConfig(data="d", out=Path("o"), label_scale=0.0)
     with pytest.raises(ValueError, match="^max_val_examples: "):

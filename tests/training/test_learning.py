@@ -74,7 +74,7 @@ def test_split_val_uses_exactly_the_checkpoints_validation_trajectories(tmp_path
 
     from deformernet.models.config import DeformerNetConfig, EncoderConfig
     from deformernet.sim.world import WorldConfig
-    from deformernet.training.config import TrainConfig
+    from deformernet.training.config import Compute, LoopOptions, Schedule, TrainConfig
     from deformernet.training.train import run_training
 
     data = run_generate(
@@ -91,8 +91,10 @@ def test_split_val_uses_exactly_the_checkpoints_validation_trajectories(tmp_path
         head=(32, 16, 8),
     )
     run = run_training(
-        TrainConfig(data=str(data), out=tmp_path / "run", epochs=1, batch_size=4, model=tiny,
-                    val_fraction=0.34, progress=False, tensorboard=False)
+        TrainConfig(data=str(data), out=tmp_path / "run", model=tiny,
+                    schedule=Schedule(epochs=1, batch_size=4, val_fraction=0.34),
+                    compute=Compute(progress=False),
+                    loop=LoopOptions(precompute_geometry=True, tune_malloc=True))
     )  # fmt: skip
     config = json.loads((run / "best" / "config.json").read_text())
     val = heldout_error(run / "best", data, split="val")

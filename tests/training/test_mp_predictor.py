@@ -23,7 +23,7 @@ from deformernet.models.config import MPPredictorConfig
 from deformernet.models.grasp import candidates_from_cloud, fixed_side_mask
 from deformernet.models.mp_predictor import MPPredictor
 from deformernet.models.pointconv import PointConvEncoder
-from deformernet.training.config import MPPredictorTrainConfig
+from deformernet.training.config import Compute, MPPredictorTrainConfig
 from deformernet.training.mp_predictor import soft_cross_entropy, soft_target, train_mp_predictor
 from tests.control.test_manipulation_point import TINY_ENCODER, box, tiny_regressor
 
@@ -87,9 +87,18 @@ def test_soft_target_is_a_distribution_peaked_at_the_nearest_point() -> None:
         MPPredictorTrainConfig(data=Path("d"), out=Path("o"), sigma=-1.0)
 
 
-def _train_cfg(data: Path, out: Path, **kw) -> MPPredictorTrainConfig:
-    base = {"model": TINY_1024, "batch_size": 4, "progress": False, "val_fraction": 0.5}
-    return MPPredictorTrainConfig(data=data, out=out, **{**base, **kw})
+def _train_cfg(data: Path, out: Path, schedule: dict | None = None, **kw) -> MPPredictorTrainConfig:
+    """Batches of 4, half the pairs held out, no progress bars; `schedule` sets more of the
+    `Schedule` (over the predictor's own), `kw` the config's fields."""
+    own = MPPredictorTrainConfig(data=data, out=out).schedule
+    sch = {"batch_size": 4, "val_fraction": 0.5, **(schedule or {})}
+    return MPPredictorTrainConfig(
+        data=data,
+        out=out,
+        **{"model": TINY_1024, **kw},
+        schedule=dataclasses.replace(own, **sch),
+        compute=Compute(progress=False),
+    )
 
 
 def test_train_writes_a_predictor_checkpoint_the_selector_loads(
@@ -182,7 +191,9 @@ def test_overfitting_a_handful_of_examples_halves_the_loss(
 ) -> None:
     import csv
 
-    cfg = _train_cfg(tiny_box_data, tmp_path / "fit", val_fraction=0.0, epochs=12, lr=3e-3)
+    cfg = _train_cfg(
+        tiny_box_data, tmp_path / "fit", schedule={"val_fraction": 0.0, "epochs": 12, "lr": 3e-3}
+    )
     run = train_mp_predictor(cfg)
     rows = list(csv.DictReader(open(run / "metrics.csv")))
     kl = [float(r["train_kl"]) for r in rows]
@@ -255,8 +266,9 @@ def test_init_takes_the_encoder_of_a_displacement_model(
     enc = dataclasses.replace(TINY_ENCODER, num_points=1024, mlps=((16,), (24,), (40,)))
     source = DeformerNet(DeformerNetConfig(encoder=enc, head=(16,)))
     src = source.save_pretrained(tmp_path / "displacement_model")
-    cfg = _train_cfg(tiny_box_data, tmp_path / "init", init=str(src), epochs=1, lr=1e-12)
-    run = train_mp_predictor(dataclasses.replace(cfg, max_steps_per_epoch=1))
+    one_step = {"epochs": 1, "lr": 1e-12, "max_steps_per_epoch": 1}
+    cfg = _train_cfg(tiny_box_data, tmp_path / "init", init=str(src), schedule=one_step)
+    run = train_mp_predictor(cfg)
     model = MPPredictor.from_pretrained(run / "last")
     config = model.info
     assert model.cfg.encoder == enc and config["architecture"]["encoder"]["mlps"][2] == [40]
@@ -268,11 +280,14 @@ def test_init_from_a_predictor_fine_tunes_the_whole_model(
     tiny_box_data: Path, tmp_path: Path
 ) -> None:
     first = train_mp_predictor(
-        _train_cfg(tiny_box_data, tmp_path / "first", epochs=1, max_steps_per_epoch=1)
+        _train_cfg(
+            tiny_box_data, tmp_path / "first", schedule={"epochs": 1, "max_steps_per_epoch": 1}
+        )
     )
     source = MPPredictor.from_pretrained(first / "last")
-    cfg = _train_cfg(tiny_box_data, tmp_path / "tuned", init=str(first), epochs=1, lr=1e-12)
-    run = train_mp_predictor(dataclasses.replace(cfg, max_steps_per_epoch=1))
+    one_step = {"epochs": 1, "lr": 1e-12, "max_steps_per_epoch": 1}
+    cfg = _train_cfg(tiny_box_data, tmp_path / "tuned", init=str(first), schedule=one_step)
+    run = train_mp_predictor(cfg)
     model = MPPredictor.from_pretrained(run / "last")
     assert model.cfg == source.cfg
     for name, value in source.state_dict().items():  # lr 1e-12: one step leaves every weight

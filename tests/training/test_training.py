@@ -19,7 +19,7 @@ from deformernet.commands.train import main as main_train
 from deformernet.models.config import DeformerNetConfig, EncoderConfig
 from deformernet.models.deformernet import DeformerNet
 from deformernet.models.policy import load_policy
-from deformernet.training.config import TrainConfig
+from deformernet.training.config import Compute, LoopOptions, Schedule, TrainConfig
 from deformernet.training.precompute import GeometryCache, collate_pairs
 from deformernet.training.synthetic import SyntheticPairDataset
 from deformernet.training.train import run_training, train_step
@@ -33,18 +33,18 @@ TINY = DeformerNetConfig(
 CPU = torch.device("cpu")
 
 
-def _cfg(out: Path, **kw: object) -> TrainConfig:
-    base: dict[str, object] = {
-        "data": "synthetic:24",
-        "out": out,
-        "epochs": 2,
-        "batch_size": 8,
-        "model": TINY,
-        "progress": False,
-        "tensorboard": False,
-    }
-    base.update(kw)
-    return TrainConfig(**base)  # type: ignore[arg-type]
+def _cfg(
+    out: Path, epochs: int = 2, lr: float = 1e-3, loop: dict | None = None, **kw: object
+) -> TrainConfig:
+    """A tiny run: `epochs` of batches of 8 at `lr`, no progress bars nor TensorBoard; `loop`
+    sets `LoopOptions` fields (over `train`'s defaults), `kw` the config's own fields."""
+    base: dict[str, object] = {"data": "synthetic:24", "out": out, "model": TINY, **kw}
+    return TrainConfig(
+        **base,  # type: ignore[arg-type]
+        schedule=Schedule(epochs=epochs, batch_size=8, lr=lr),
+        compute=Compute(progress=False),
+        loop=LoopOptions(precompute_geometry=True, tune_malloc=True, **(loop or {})),
+    )
 
 
 def _batch(n: int, arch: DeformerNetConfig = TINY, seed: int = 0) -> dict[str, object]:
@@ -135,7 +135,7 @@ def test_overfitting_16_samples_full_architecture() -> None:
 
 
 def test_run_folder_contents(tmp_path: Path) -> None:
-    out = run_training(_cfg(tmp_path / "run", tensorboard=True))
+    out = run_training(_cfg(tmp_path / "run", loop={"tensorboard": True}))
     for sub in ("best", "last"):
         assert (out / sub / "model.safetensors").is_file()
         assert (out / sub / "config.json").is_file()
@@ -156,7 +156,7 @@ def test_run_folder_contents(tmp_path: Path) -> None:
     assert rows[0].startswith("epoch,lr,train_mse_mm2,val_mse_mm2") and len(rows) == 3
     assert list((out / "tensorboard").glob("events.out.tfevents.*"))
     resolved = json.loads((out / "resolved_config.json").read_text())
-    assert resolved["type"] == "TrainConfig" and resolved["config"]["epochs"] == 2
+    assert resolved["type"] == "TrainConfig" and resolved["config"]["schedule"]["epochs"] == 2
     summary = json.loads((out / "train_summary.json").read_text())
     assert summary["ranks_identical"] and summary["world_size"] == 1
     policy = load_policy(out / "best")
@@ -169,7 +169,7 @@ def test_run_folder_contents(tmp_path: Path) -> None:
 def test_resume_continues_from_the_last_epoch(tmp_path: Path) -> None:
     straight = run_training(_cfg(tmp_path / "straight", epochs=3))
     interrupted = run_training(_cfg(tmp_path / "resumed", epochs=1))
-    resumed = run_training(_cfg(tmp_path / "resumed", epochs=3, resume=True))
+    resumed = run_training(_cfg(tmp_path / "resumed", epochs=3, loop={"resume": True}))
     assert resumed == interrupted
     a = DeformerNet.from_pretrained(straight / "last")
     b = DeformerNet.from_pretrained(resumed / "last")
@@ -183,7 +183,7 @@ def test_resume_continues_from_the_last_epoch(tmp_path: Path) -> None:
     summary = json.loads((resumed / "train_summary.json").read_text())
     assert summary["resumed_from_epoch"] == 1
     # Resuming a finished run trains nothing and changes nothing.
-    run_training(_cfg(tmp_path / "resumed", epochs=3, resume=True))
+    run_training(_cfg(tmp_path / "resumed", epochs=3, loop={"resume": True}))
     c = DeformerNet.from_pretrained(resumed / "last")
     assert all(
         torch.equal(x, y)
@@ -193,13 +193,13 @@ def test_resume_continues_from_the_last_epoch(tmp_path: Path) -> None:
 
 def test_resume_guards(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match="no last/ checkpoint"):
-        run_training(_cfg(tmp_path / "empty", resume=True))
+        run_training(_cfg(tmp_path / "empty", loop={"resume": True}))
     run_training(_cfg(tmp_path / "run", epochs=1))
     with pytest.raises(FileExistsError, match="--resume"):
         run_training(_cfg(tmp_path / "run", epochs=1))
     other = DeformerNetConfig(encoder=TINY.encoder, head=(16, 8))
     with pytest.raises(ValueError, match="architecture differs"):
-        run_training(_cfg(tmp_path / "run", epochs=2, resume=True, model=other))
+        run_training(_cfg(tmp_path / "run", epochs=2, loop={"resume": True}, model=other))
 
 
 def test_cli_parses_train_config(tmp_path: Path) -> None:
@@ -212,7 +212,7 @@ def test_cli_parses_train_config(tmp_path: Path) -> None:
     ]  # fmt: skip
     run = main_train(argv)
     resolved = json.loads((run / "resolved_config.json").read_text())["config"]
-    assert resolved["lr"] == 0.002 and resolved["bf16"] is True
+    assert resolved["schedule"]["lr"] == 0.002 and resolved["loop"]["bf16"] is True
     assert resolved["model"]["encoder"]["npoints"] == [32, 8]
     config = json.loads((run / "best" / "config.json").read_text())
     assert np.isfinite(config["metrics"]["val_mse_mm2"])
@@ -295,7 +295,7 @@ def test_init_fine_tunes_from_a_checkpoint_and_adopts_its_architecture(tmp_path:
     with pytest.raises(FileNotFoundError):
         run_training(_cfg(tmp_path / "missing", init=str(tmp_path / "nope")))
     with pytest.raises(ValueError, match="exclude"):
-        _cfg(tmp_path / "both", init=str(source), resume=True)
+        _cfg(tmp_path / "both", init=str(source), loop={"resume": True})
 
 
 def _shared_goal_batch(n_goals: int, per_goal: int) -> dict[str, object]:
@@ -374,11 +374,11 @@ def test_goal_grouped_batches_keep_every_pair_once() -> None:
         GoalGroupedSampler(keys, 0, 8)
     for bad in (0, 9, True):
         with pytest.raises(ValueError, match="pairs_per_goal: must be a whole number"):
-            _cfg(Path("unused"), pairs_per_goal=bad)
+            _cfg(Path("unused"), loop={"pairs_per_goal": bad})
 
 
 def test_training_with_goal_grouped_batches_runs(tmp_path: Path) -> None:
-    out = run_training(_cfg(tmp_path / "run", pairs_per_goal=2, epochs=1))
+    out = run_training(_cfg(tmp_path / "run", loop={"pairs_per_goal": 2}, epochs=1))
     assert (out / "best" / "model.safetensors").is_file()
     resolved = json.loads((out / "resolved_config.json").read_text())
-    assert resolved["config"]["pairs_per_goal"] == 2
+    assert resolved["config"]["loop"]["pairs_per_goal"] == 2

@@ -30,6 +30,7 @@ from deformernet.config import (
 )
 from deformernet.models.config import EncoderConfig
 from deformernet.sim.objects import ObjectArgs, ObjectOptions
+from deformernet.training.config import Compute, ComputeArgs, Schedule, ScheduleArgs
 
 FPFH_BINS = 33
 """Bins of one point's FPFH: three 11-bin sub-histograms (open3d)."""
@@ -107,18 +108,10 @@ class FpfhModelConfig:
 
 
 @option_checks(
-    val_fraction=Range(ge=0, lt=1),
-    seed=SEED,
     pca_dim=COUNT,
     hidden=COUNT,
-    epochs=EPOCHS,
-    batch_size=COUNT,
-    lr=LEARNING_RATE,
-    lr_step_epochs=COUNT,
-    lr_gamma=Range(gt=0, le=1),
     label_scale=POSITIVE,
     max_pairs=COUNT,
-    threads=THREADS,
     out=OUT_DIR,
 )
 @dataclass
@@ -130,23 +123,16 @@ class FpfhTrainConfig:
     `synthetic:N` for N generated smoke-test pairs (as `deformernet train`)"""
     out: Path
     """run folder: best/ (the model), metrics.json, resolved_config.json"""
-    val_fraction: float = 0.1
-    seed: int = 0
-    """split and initialisation seed (the split matches `deformernet train` with the same seed)"""
+    schedule: ScheduleArgs = field(default_factory=lambda: Schedule(batch_size=64))
+    """the split matches `deformernet train` with the same seed and validation share"""
     pca_dim: int = 30
     hidden: tuple[int, ...] = (128, 64)
-    epochs: int = 150
-    batch_size: int = 64
-    lr: float = 1e-3
-    lr_step_epochs: int = 50
-    lr_gamma: float = 0.1
     label_scale: float = 1000.0
     """labels (metres) times this for the loss: millimetres, as DeformerNet"""
     max_pairs: int | None = None
     """use only the first N training pairs (quick runs); None = all"""
     descriptor: DescriptorConfig = field(default_factory=DescriptorConfig)
-    threads: int = 1
-    progress: bool = True
+    compute: ComputeArgs = field(default_factory=lambda: Compute(threads=1))
 
 
 def small_encoder() -> EncoderConfig:

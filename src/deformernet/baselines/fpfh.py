@@ -383,10 +383,13 @@ def open_data(data: str, val_fraction: float, seed: int) -> tuple[Any, Any, dict
 
 def train_fpfh(cfg: FpfhTrainConfig) -> dict[str, Any]:
     """Descriptors -> PCA (training clouds only) -> MLP; returns the metrics written to disk."""
-    torch.set_num_threads(max(1, int(cfg.threads)))
-    torch.manual_seed(cfg.seed)
+    sched_cfg, compute = cfg.schedule, cfg.compute
+    if compute.threads is not None:
+        torch.set_num_threads(max(1, int(compute.threads)))
+    torch.manual_seed(sched_cfg.seed)
+    device = torch.device(compute.device)
     t0 = time.perf_counter()
-    train_ds, val_ds, summary = open_data(str(cfg.data), cfg.val_fraction, cfg.seed)
+    train_ds, val_ds, summary = open_data(str(cfg.data), sched_cfg.val_fraction, sched_cfg.seed)
     if len(train_ds) < 2:
         raise ValueError(f"{cfg.data}: need at least 2 training pairs, got {len(train_ds)}")
     cfg.out.mkdir(parents=True, exist_ok=True)
@@ -394,8 +397,8 @@ def train_fpfh(cfg: FpfhTrainConfig) -> dict[str, Any]:
     tc, tg, ty, tclouds = _pair_clouds(train_ds, cfg.max_pairs)
     vc, vg, vy, vclouds = _pair_clouds(val_ds, None)
     t1 = time.perf_counter()
-    tdesc = descriptors_of(tclouds, cfg.descriptor, cfg.progress)
-    vdesc = descriptors_of(vclouds, cfg.descriptor, cfg.progress)
+    tdesc = descriptors_of(tclouds, cfg.descriptor, compute.progress)
+    vdesc = descriptors_of(vclouds, cfg.descriptor, compute.progress)
     t_desc = time.perf_counter() - t1
     keys = list(tdesc)
     mean, comps, var = fit_pca(np.stack([tdesc[k] for k in keys]), cfg.pca_dim)
@@ -410,25 +413,31 @@ def train_fpfh(cfg: FpfhTrainConfig) -> dict[str, Any]:
     xtr, xva = diffs(tc, tg, tdesc), diffs(vc, vg, vdesc)
     scale = xtr.std(0)
     scale = np.where(scale > 1e-12, scale, 1.0)
-    xtr_t = torch.as_tensor(xtr / scale, dtype=torch.float32)
-    ytr_t = torch.as_tensor(ty * cfg.label_scale, dtype=torch.float32)
-    xva_t = torch.as_tensor(xva / scale, dtype=torch.float32)
-    yva_t = torch.as_tensor(vy * cfg.label_scale, dtype=torch.float32)
-    mlp = FpfhMlp(cfg.pca_dim, cfg.hidden)
-    opt = torch.optim.Adam(mlp.parameters(), lr=cfg.lr)
-    sched = torch.optim.lr_scheduler.StepLR(opt, cfg.lr_step_epochs, cfg.lr_gamma)
-    gen = torch.Generator().manual_seed(cfg.seed)
+
+    def tensor(a: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(a, dtype=torch.float32).to(device)
+
+    xtr_t, ytr_t = tensor(xtr / scale), tensor(ty * cfg.label_scale)
+    xva_t, yva_t = tensor(xva / scale), tensor(vy * cfg.label_scale)
+    mlp = FpfhMlp(cfg.pca_dim, cfg.hidden).to(device)
+    opt = torch.optim.Adam(mlp.parameters(), lr=sched_cfg.lr)
+    sched = torch.optim.lr_scheduler.StepLR(opt, sched_cfg.lr_step_epochs, sched_cfg.lr_gamma)
+    gen = torch.Generator().manual_seed(sched_cfg.seed)
+    bs = sched_cfg.batch_size
+    n_steps = -(-len(xtr_t) // bs)
+    if sched_cfg.max_steps_per_epoch is not None:
+        n_steps = min(n_steps, sched_cfg.max_steps_per_epoch)
     history, best, best_state = [], np.inf, None
 
     def mse(x: torch.Tensor, y: torch.Tensor) -> float:
         with torch.no_grad():
             return float(((mlp(x) - y) ** 2).mean()) if len(x) else float("nan")
 
-    for epoch in range(cfg.epochs):
+    for epoch in range(sched_cfg.epochs):
         mlp.train()
-        perm = torch.randperm(len(xtr_t), generator=gen)
-        for s in range(0, len(perm), cfg.batch_size):
-            b = perm[s : s + cfg.batch_size]
+        perm = torch.randperm(len(xtr_t), generator=gen).to(device)
+        for s in range(0, n_steps * bs, bs):
+            b = perm[s : s + bs]
             loss = ((mlp(xtr_t[b]) - ytr_t[b]) ** 2).mean()
             opt.zero_grad()
             loss.backward()
@@ -442,7 +451,8 @@ def train_fpfh(cfg: FpfhTrainConfig) -> dict[str, Any]:
             best = score
             best_state = {k: v.clone() for k, v in mlp.state_dict().items()}
     mlp.load_state_dict(best_state)
-    mlp.eval()
+    mlp.eval().cpu()
+    xtr_t, ytr_t, xva_t, yva_t = (t.cpu() for t in (xtr_t, ytr_t, xva_t, yva_t))
     arch = FpfhModelConfig(cfg.descriptor, cfg.pca_dim, tuple(cfg.hidden), cfg.label_scale)
     model = FpfhModel.fitted(arch, mean, comps, scale, mlp)
     mean_label = ytr_t.mean(0)

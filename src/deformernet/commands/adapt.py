@@ -55,7 +55,7 @@ from deformernet.robots.calibration import Calibration
 from deformernet.sim.objects import ObjectArgs, ObjectOptions, check_stiffness_class
 from deformernet.sim.scene import CAMERA_PRESETS, CameraConfig
 from deformernet.sim.world import WorldConfig
-from deformernet.training.config import MPPredictorTrainConfig, TrainConfig
+from deformernet.training.config import Compute, MPPredictorTrainConfig, Schedule, TrainConfig
 from deformernet.training.mp_predictor import train_mp_predictor
 from deformernet.training.train import run_training
 
@@ -183,20 +183,28 @@ def run_adapt(cfg: AdaptConfig) -> dict:
     gen.validate()
     timed("data", lambda: run_generate(gen))
 
+    compute = Compute(device=cfg.device, progress=cfg.progress)
+
+    def fine_tuning(schedule: Schedule, epochs: int) -> Schedule:
+        """The trainer's own schedule, fine-tuning for `epochs` at `--lr` with one step size."""
+        return replace(
+            schedule,
+            epochs=epochs,
+            lr=cfg.lr,
+            lr_step_epochs=max(epochs, 1),
+            seed=cfg.seed,
+            max_steps_per_epoch=cfg.max_steps_per_epoch,
+        )
+
     model_dir = out / "deformernet"
+    resume = (model_dir / "last").is_dir()
     train = TrainConfig(
-        data=str(data_dir),
-        out=model_dir,
-        epochs=cfg.epochs,
-        lr=cfg.lr,
-        lr_step_epochs=max(cfg.epochs, 1),
-        seed=cfg.seed,
-        init=None if (model_dir / "last").is_dir() else str(base_model),
-        resume=(model_dir / "last").is_dir(),
-        device=cfg.device,
-        max_steps_per_epoch=cfg.max_steps_per_epoch,
-        tensorboard=False,
-        progress=cfg.progress,
+        data=str(data_dir), out=model_dir, init=None if resume else str(base_model), compute=compute
+    )
+    train = replace(
+        train,
+        schedule=fine_tuning(train.schedule, cfg.epochs),
+        loop=replace(train.loop, resume=resume, tensorboard=False),
     )
     if not (model_dir / "finished").is_file():
         timed("deformernet", lambda: run_training(train, command="deformernet adapt"))
@@ -207,14 +215,9 @@ def run_adapt(cfg: AdaptConfig) -> dict:
         data=(data_dir,),
         out=mp_dir,
         init=str(base_predictor),  # an interrupted fine-tune starts again from the shipped one
-        epochs=cfg.mp_epochs,
-        lr=cfg.lr,
-        lr_step_epochs=max(cfg.mp_epochs, 1),
-        seed=cfg.seed,
-        device=cfg.device,
-        max_steps_per_epoch=cfg.max_steps_per_epoch,
-        progress=cfg.progress,
+        compute=compute,
     )
+    mp = replace(mp, schedule=fine_tuning(mp.schedule, cfg.mp_epochs))
     if not (mp_dir / "finished").is_file():
         timed("mp_predictor", lambda: train_mp_predictor(mp, command="deformernet adapt"))
         atomic_write_text(mp_dir / "finished", "")

@@ -2,9 +2,14 @@
 
 `TrainConfig` (`deformernet train`), `KeypointTrainConfig` (`deformernet train-keypoints`),
 `MPRegressorTrainConfig` (`deformernet train-mp-regressor`) and `MPPredictorTrainConfig`
-(`deformernet train-mp-predictor`). They live apart from the training code so that `--help` and
-reading a run's resolved config need no torch; `training.train`, `training.keypoints`,
-`training.mp_regressor` and `training.mp_predictor` re-export them.
+(`deformernet train-mp-predictor`). Every trainer (`baselines.config.FpfhTrainConfig` too)
+holds one `Schedule` (epochs, batches, Adam's learning rate and its decay, the validation split)
+and one `Compute` (device, threads, progress bars), nested without a prefix so their flags read
+`--epochs`, `--lr`, `--device`; each trainer's own defaults are its `default_factory`.
+`LoopOptions` are the switches of the shared loop (`training.loop`) that only `deformernet
+train` offers. They live apart from the training code so that `--help` and reading a run's
+resolved config need no torch; `training.train`, `training.keypoints`, `training.mp_regressor`
+and `training.mp_predictor` re-export them.
 """
 
 from __future__ import annotations
@@ -13,6 +18,8 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
+
+import tyro
 
 from deformernet.config import (
     COUNT,
@@ -29,50 +36,139 @@ from deformernet.config import (
 from deformernet.models.config import DeformerNetConfig, KeypointConfig, MPPredictorConfig
 
 
-def _check_schedule(cfg: object) -> None:
-    """The checks every training config shares (one place, so every command says the same).
-
-    epochs, batch_size, lr, lr_step_epochs, lr_gamma, val_fraction, and where the config has
-    them, micro_batch, max_steps_per_epoch, max_val_examples, max_val_pairs and label_scale.
-    """
-    g = cfg.__dict__
-    for name in ("epochs", "batch_size", "lr_step_epochs"):
-        if g[name] < 1:
-            raise ValueError(f"{name}: must be >= 1, got {g[name]}")
-    for name in ("lr", "lr_gamma"):
-        if not (g[name] > 0 and math.isfinite(g[name])):
-            raise ValueError(f"{name}: must be positive, got {g[name]}")
-    if not 0.0 <= g["val_fraction"] < 1.0:
-        raise ValueError(f"val_fraction: must be in [0, 1), got {g['val_fraction']}")
-    for name in ("micro_batch", "max_steps_per_epoch", "max_val_examples", "max_val_pairs"):
-        if g.get(name) is not None and g[name] < 1:
-            raise ValueError(f"{name}: must be >= 1, got {g[name]}")
-    if "label_scale" in g and not (g["label_scale"] > 0 and math.isfinite(g["label_scale"])):
-        raise ValueError(f"label_scale: must be positive, got {g['label_scale']}")
+def check_at_least_one(**values: int | None) -> None:
+    """Each given count (None: unset) must be >= 1; the error names the option."""
+    for name, v in values.items():
+        if v is not None and v < 1:
+            raise ValueError(f"{name}: must be >= 1, got {v}")
 
 
-_TRAINING = {
-    "epochs": EPOCHS,
-    "batch_size": Range(ge=1, le=1_000_000),
-    "lr": LEARNING_RATE,
-    "lr_step_epochs": Range(ge=1, le=1_000_000),
-    "lr_gamma": Range(gt=0, le=1),
-    "val_fraction": Range(ge=0, lt=1),
-    "seed": SEED,
-    "threads": THREADS,
-    "max_steps_per_epoch": Range(ge=1, le=1_000_000_000),
-    "out": OUT_DIR,
-}
-"""The checks of the options every trainer shares."""
+def check_positive(**values: float) -> None:
+    """Each given number must be positive and finite; the error names the option."""
+    for name, v in values.items():
+        if not (v > 0 and math.isfinite(v)):
+            raise ValueError(f"{name}: must be positive, got {v}")
 
 
 @option_checks(
-    **_TRAINING,
+    epochs=EPOCHS,
+    batch_size=Range(ge=1, le=1_000_000),
+    lr=LEARNING_RATE,
+    lr_step_epochs=Range(ge=1, le=1_000_000),
+    lr_gamma=Range(gt=0, le=1),
+    val_fraction=Range(ge=0, lt=1),
+    seed=SEED,
+    max_steps_per_epoch=Range(ge=1, le=1_000_000_000),
+)
+@dataclass
+class Schedule:
+    """What every trainer fits for how long: Adam on batches for `epochs`, its learning rate
+    multiplied by `lr_gamma` every `lr_step_epochs` (StepLR), on the share of the data that
+    the seeded split does not hold out for validation."""
+
+    epochs: int = 150
+    batch_size: int = 32
+    """samples per optimizer step, summed over all processes of a torchrun job"""
+    lr: float = 1e-3
+    lr_step_epochs: int = 50
+    """multiply the learning rate by `lr_gamma` every this many epochs"""
+    lr_gamma: float = 0.1
+    val_fraction: float = 0.1
+    """share of the data held out for validation (split with `seed`: by trajectory, or by
+    (object, manipulation point) pair where the labels are per pair)"""
+    seed: int = 0
+    """split, initialisation and shuffling seed (the same seed gives every trainer the same
+    split of a dataset)"""
+    max_steps_per_epoch: int | None = None
+    """cap on optimizer steps per epoch (quick experiments); None = the whole training set"""
+
+    def validate(self) -> None:
+        """One-line errors naming the option."""
+        check_at_least_one(
+            epochs=self.epochs,
+            batch_size=self.batch_size,
+            lr_step_epochs=self.lr_step_epochs,
+            max_steps_per_epoch=self.max_steps_per_epoch,
+        )
+        check_positive(lr=self.lr, lr_gamma=self.lr_gamma)
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ValueError(f"val_fraction: must be in [0, 1), got {self.val_fraction}")
+
+
+@option_checks(
+    threads=THREADS,
+)
+@dataclass
+class Compute:
+    """Where a trainer runs and what it shows (changes nothing it learns)."""
+
+    device: str = "cpu"
+    """`cpu`, `cuda` or `cuda:N`; under torchrun `cuda` means each process's local GPU"""
+    threads: int | None = None
+    """torch CPU threads per process; default: torch's choice (under torchrun: the cores
+    divided among the local processes)"""
+    progress: bool = True
+    """tqdm progress bars (rank 0 only)"""
+
+
+@option_checks(
     weight_decay=Range(ge=0, le=10),
-    label_scale=POSITIVE,
     micro_batch=Range(ge=1, le=1_000_000),
     num_workers=Range(ge=0, le=1024),
     pairs_per_goal=Range(ge=1, le=1_000_000),
+)
+@dataclass
+class LoopOptions:
+    """Switches of the shared training loop (`training.loop`) that `deformernet train` offers;
+    the other trainers run the loop with these defaults."""
+
+    weight_decay: float = 0.0
+    bf16: bool = False
+    """bfloat16 autocast for the forward pass (CPU or GPU); on a CPU without native bf16
+    (AVX512-BF16/AMX, see `lscpu`) it is emulated, slower than fp32, and the run warns so"""
+    compile: bool = False
+    """torch.compile (inductor) the encoder layers: faster steps after a one-off compile of
+    about a minute per input shape on 2 cores; without a C++ compiler it warns and runs eagerly"""
+    micro_batch: int | None = None
+    """pairs per forward/backward chunk (gradients are accumulated, so the update is the same);
+    default: 8 on the CPU (measured fastest of 2/4/8/16/32 there, and it bounds activation
+    memory); the whole per-process batch on a GPU"""
+    num_workers: int = 0
+    """DataLoader worker processes (geometry is precomputed, so 0 is usually fastest)"""
+    precompute_geometry: bool = False
+    """compute every cloud's FPS/kNN/density once before training (else: lazily, cached)"""
+    pairs_per_goal: int = 1
+    """batches made of runs of up to this many pairs that share a goal cloud (one trajectory's
+    checkpoints), each shared goal encoded once per chunk: fewer encoder passes per pair, at
+    the cost of less independent pairs in a batch (docs/performance.md); 1: pairs shuffled freely"""
+    resume: bool = False
+    """continue the run in `out` from its last checkpoint (model, optimizer, scheduler, epoch)"""
+    tensorboard: bool = False
+    tune_malloc: bool = False
+    """keep freed activation buffers in glibc's heap (mallopt) instead of unmapping them:
+    each step would otherwise page-fault its large buffers in again"""
+
+    def validate(self, batch_size: int) -> None:
+        """One-line errors naming the option (`pairs_per_goal` runs fill a batch)."""
+        check_at_least_one(micro_batch=self.micro_batch)
+        ppg = self.pairs_per_goal
+        if isinstance(ppg, bool) or not isinstance(ppg, int) or not 1 <= ppg <= batch_size:
+            raise ValueError(
+                f"pairs_per_goal: must be a whole number from 1 to batch_size, got {ppg!r}"
+            )
+
+
+ScheduleArgs = tyro.conf.OmitArgPrefixes[Schedule]
+"""A trainer's `schedule` field: its options read `--epochs`, `--lr`, ..."""
+ComputeArgs = tyro.conf.OmitArgPrefixes[Compute]
+"""A trainer's `compute` field: `--device`, `--threads`, `--progress`."""
+LoopArgs = tyro.conf.OmitArgPrefixes[LoopOptions]
+"""`TrainConfig.loop`: `--bf16`, `--micro-batch`, `--resume`, ..."""
+
+
+@option_checks(
+    label_scale=POSITIVE,
+    out=OUT_DIR,
 )
 @dataclass
 class TrainConfig:
@@ -86,75 +182,36 @@ class TrainConfig:
     """dataset folder (see deformernet.data), or `synthetic:N` for N generated smoke-test pairs"""
     out: Path
     """run folder: checkpoints (best/, last/), metrics.csv, tensorboard/, resolved_config.json"""
-    epochs: int = 150
-    batch_size: int = 32
-    """samples per optimizer step, summed over all processes of a torchrun job"""
-    lr: float = 1e-3
-    lr_step_epochs: int = 50
-    """multiply the learning rate by `lr_gamma` every this many epochs"""
-    lr_gamma: float = 0.1
-    weight_decay: float = 0.0
-    val_fraction: float = 0.1
-    """share of the pairs held out for validation (split with `seed`)"""
-    seed: int = 0
+    schedule: ScheduleArgs = field(default_factory=Schedule)
     label_scale: float = 1000.0
     """labels (metres) are multiplied by this for the loss: 1000 trains in millimetres"""
     model: DeformerNetConfig = field(default_factory=DeformerNetConfig)
-    device: str = "cpu"
-    """`cpu`, `cuda` or `cuda:N`; under torchrun `cuda` means each process's local GPU"""
-    bf16: bool = False
-    """bfloat16 autocast for the forward pass (CPU or GPU); on a CPU without native bf16
-    (AVX512-BF16/AMX, see `lscpu`) it is emulated, slower than fp32, and the run warns so"""
-    compile: bool = False
-    """torch.compile (inductor) the encoder layers: faster steps after a one-off compile of
-    about a minute per input shape on 2 cores; without a C++ compiler it warns and runs eagerly"""
-    micro_batch: int | None = None
-    """pairs per forward/backward chunk (gradients are accumulated, so the update is the same);
-    default: 8 on the CPU (measured fastest of 2/4/8/16/32 there, and it bounds activation
-    memory); the whole per-process batch on a GPU"""
-    threads: int | None = None
-    """torch CPU threads per process; default: the cores divided among the local processes"""
-    num_workers: int = 0
-    """DataLoader worker processes (geometry is precomputed, so 0 is usually fastest)"""
-    precompute_geometry: bool = True
-    """compute every cloud's FPS/kNN/density once before training (else: lazily, cached)"""
-    pairs_per_goal: int = 1
-    """batches made of runs of up to this many pairs that share a goal cloud (one trajectory's
-    checkpoints), each shared goal encoded once per chunk: fewer encoder passes per pair, at
-    the cost of less independent pairs in a batch (docs/performance.md); 1: pairs shuffled freely"""
+    compute: ComputeArgs = field(default_factory=Compute)
+    loop: LoopArgs = field(
+        default_factory=lambda: LoopOptions(
+            precompute_geometry=True, tensorboard=True, tune_malloc=True
+        )
+    )
     init: str | None = None
     """start from this checkpoint's weights (fine-tuning: a new optimizer and schedule); a run
     folder, its best/ or last/, or `shipped:box_5kpa`; the architecture comes from it"""
-    resume: bool = False
-    """continue the run in `out` from its last checkpoint (model, optimizer, scheduler, epoch)"""
-    tensorboard: bool = True
-    progress: bool = True
-    """tqdm progress bars (rank 0 only)"""
-    tune_malloc: bool = True
-    """keep freed activation buffers in glibc's heap (mallopt) instead of unmapping them:
-    each step would otherwise page-fault its large buffers in again"""
-    max_steps_per_epoch: int | None = None
-    """cap on optimizer steps per epoch (quick experiments); None = the whole training set"""
 
     def __post_init__(self) -> None:
-        _check_schedule(self)
-        ppg = self.pairs_per_goal
-        if isinstance(ppg, bool) or not isinstance(ppg, int) or not 1 <= ppg <= self.batch_size:
-            raise ValueError(
-                f"pairs_per_goal: must be a whole number from 1 to batch_size, got {ppg!r}"
-            )
-        if self.init is not None and self.resume:
+        self.schedule.validate()
+        self.loop.validate(self.schedule.batch_size)
+        check_positive(label_scale=self.label_scale)
+        if self.init is not None and self.loop.resume:
             raise ValueError("init and resume exclude each other: resume continues its own run")
 
 
 @option_checks(
-    **_TRAINING,
     swap=FRACTION,
     max_val_pairs=COUNT,
     normalisation_images=COUNT,
     fixed_fraction=FRACTION,
     max_val_goals=Range(ge=0, le=1_000_000_000),
     correspondence_weight=Range(ge=0, le=1e6),
+    out=OUT_DIR,
 )
 @dataclass
 class KeypointTrainConfig:
@@ -166,21 +223,12 @@ class KeypointTrainConfig:
     """run folder: best/, last/, metrics.csv, resolved_config.json"""
     model: KeypointConfig = field(default_factory=KeypointConfig)
     """architecture; `center`/`scale` are replaced by statistics of the training images"""
-    epochs: int = 30
-    batch_size: int = 16
-    lr: float = 1e-3
-    lr_step_epochs: int = 20
-    lr_gamma: float = 0.1
-    val_fraction: float = 0.1
-    """share of the (object, manipulation point) pairs held out for validation"""
+    schedule: ScheduleArgs = field(
+        default_factory=lambda: Schedule(epochs=30, batch_size=16, lr_step_epochs=20)
+    )
     swap: float = 0.5
     """probability of swapping source and target of a training pair"""
-    seed: int = 0
-    threads: int | None = None
-    """torch CPU threads; default: torch's choice"""
-    device: str = "cpu"
-    max_steps_per_epoch: int | None = None
-    """cap on optimizer steps per epoch (quick experiments)"""
+    compute: ComputeArgs = field(default_factory=Compute)
     max_val_pairs: int | None = 512
     """validation uses at most this many pairs (evenly spaced; None = all)"""
     normalisation_images: int = 256
@@ -195,10 +243,10 @@ class KeypointTrainConfig:
     0: the plain Transporter loss"""
     init: str | None = None
     """fine-tune from this keypoint run or model folder (its architecture and normalisation)"""
-    progress: bool = True
 
     def __post_init__(self) -> None:
-        _check_schedule(self)
+        self.schedule.validate()
+        check_at_least_one(max_val_pairs=self.max_val_pairs)
         if not 0.0 <= self.swap <= 1.0:
             raise ValueError(f"swap: must be in [0, 1], got {self.swap}")
         if not (self.correspondence_weight >= 0 and math.isfinite(self.correspondence_weight)):
@@ -208,9 +256,9 @@ class KeypointTrainConfig:
 
 
 @option_checks(
-    **_TRAINING,
     label_scale=POSITIVE,
     max_val_examples=COUNT,
+    out=OUT_DIR,
 )
 @dataclass
 class MPRegressorTrainConfig:
@@ -227,32 +275,24 @@ class MPRegressorTrainConfig:
     """start from these DeformerNet weights (a run folder, its best/ or last/, or
     `shipped:box_5kpa`), whose encoder already responds to deformation (the shipped regressor
     was fine-tuned from the box model); the architecture comes from it"""
-    epochs: int = 60
-    batch_size: int = 32
-    lr: float = 1e-3
-    lr_step_epochs: int = 25
-    lr_gamma: float = 0.1
-    val_fraction: float = 0.1
-    """share of the (object, manipulation point) pairs held out"""
-    seed: int = 0
+    schedule: ScheduleArgs = field(default_factory=lambda: Schedule(epochs=60, lr_step_epochs=25))
     label_scale: float = 1000.0
     """metres -> loss units (1000: millimetres)"""
-    threads: int | None = None
-    device: str = "cpu"
-    max_steps_per_epoch: int | None = None
+    compute: ComputeArgs = field(default_factory=Compute)
     max_val_examples: int | None = 512
-    progress: bool = True
 
     def __post_init__(self) -> None:
-        _check_schedule(self)
+        self.schedule.validate()
+        check_at_least_one(max_val_examples=self.max_val_examples)
+        check_positive(label_scale=self.label_scale)
         if self.model.out_dim != 3:
             raise ValueError("model.out_dim: the regressor outputs a 3D point (out_dim 3)")
 
 
 @option_checks(
-    **_TRAINING,
     sigma=Range(gt=0, le=10),
     max_val_examples=COUNT,
+    out=OUT_DIR,
 )
 @dataclass
 class MPPredictorTrainConfig:
@@ -273,19 +313,11 @@ class MPPredictorTrainConfig:
     sigma: float = 0.01
     """width (m) of the soft target: softmax over the points of -d^2 / (2 sigma^2), d the
     distance to the labelled manipulation point"""
-    epochs: int = 60
-    batch_size: int = 16
-    lr: float = 1e-3
-    lr_step_epochs: int = 25
-    lr_gamma: float = 0.1
-    val_fraction: float = 0.1
-    """share of the (object, manipulation point) pairs held out"""
-    seed: int = 0
-    threads: int | None = None
-    device: str = "cpu"
-    max_steps_per_epoch: int | None = None
+    schedule: ScheduleArgs = field(
+        default_factory=lambda: Schedule(epochs=60, batch_size=16, lr_step_epochs=25)
+    )
+    compute: ComputeArgs = field(default_factory=Compute)
     max_val_examples: int | None = 512
-    progress: bool = True
 
     def __post_init__(self) -> None:
         if isinstance(self.data, (str, Path)):
@@ -293,9 +325,20 @@ class MPPredictorTrainConfig:
         self.data = tuple(Path(d) for d in self.data)
         if not self.data:
             raise ValueError("data: give at least one dataset folder")
-        _check_schedule(self)
+        self.schedule.validate()
+        check_at_least_one(max_val_examples=self.max_val_examples)
         if not (self.sigma > 0 and math.isfinite(self.sigma)):
             raise ValueError(f"sigma: must be a positive length in metres, got {self.sigma}")
 
 
-__all__ = ["KeypointTrainConfig", "MPPredictorTrainConfig", "MPRegressorTrainConfig", "TrainConfig"]
+__all__ = [
+    "Compute",
+    "ComputeArgs",
+    "KeypointTrainConfig",
+    "LoopOptions",
+    "MPPredictorTrainConfig",
+    "MPRegressorTrainConfig",
+    "Schedule",
+    "ScheduleArgs",
+    "TrainConfig",
+]

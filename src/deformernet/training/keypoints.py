@@ -228,20 +228,21 @@ def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
 def train_keypoints(cfg: KeypointTrainConfig) -> Path:
     """Train per `cfg`; returns the run folder (best/ and last/ inside)."""
 
-    if cfg.threads is not None:
-        torch.set_num_threads(cfg.threads)
+    sch, compute = cfg.schedule, cfg.compute
+    if compute.threads is not None:
+        torch.set_num_threads(compute.threads)
     run = Path(cfg.out)
     if (run / "last").exists():
         raise FileExistsError(f"{run}: already holds a keypoint run; choose another --out")
     train_pairs, val_pairs, summary = open_organized_datasets(
-        cfg.data, cfg.val_fraction, cfg.seed, split_by="pair"
+        cfg.data, sch.val_fraction, sch.seed, split_by="pair"
     )
     use_material = cfg.correspondence_weight > 0
     train_set = OrganizedPairs(train_pairs, use_material)
     val_set = OrganizedPairs(val_pairs, use_material)
     if len(train_set) == 0:
         raise ValueError(f"--data {cfg.data}: the training split is empty")
-    rng = np.random.default_rng(cfg.seed)
+    rng = np.random.default_rng(sch.seed)
     picks = rng.choice(len(train_set), min(cfg.normalisation_images, len(train_set)), False)
     center, scale = normalisation_from_images(
         np.stack([train_set[int(i)]["source"].numpy() for i in picks])
@@ -259,16 +260,16 @@ def train_keypoints(cfg: KeypointTrainConfig) -> Path:
         )
     run.mkdir(parents=True, exist_ok=True)
     save_resolved_config(run, cfg)
-    torch.manual_seed(cfg.seed)
-    device = torch.device(cfg.device)
+    torch.manual_seed(sch.seed)
+    device = torch.device(compute.device)
     model = (init_model if init_model is not None else KeypointNet(arch)).to(device).train()
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    sched = torch.optim.lr_scheduler.StepLR(opt, cfg.lr_step_epochs, gamma=cfg.lr_gamma)
-    gen = torch.Generator().manual_seed(cfg.seed)
-    loader = DataLoader(train_set, batch_size=cfg.batch_size, shuffle=True, generator=gen)
+    opt = torch.optim.Adam(model.parameters(), lr=sch.lr)
+    sched = torch.optim.lr_scheduler.StepLR(opt, sch.lr_step_epochs, gamma=sch.lr_gamma)
+    gen = torch.Generator().manual_seed(sch.seed)
+    loader = DataLoader(train_set, batch_size=sch.batch_size, shuffle=True, generator=gen)
     val_loader = DataLoader(
         torch.utils.data.Subset(val_set, _subset_evenly(len(val_set), cfg.max_val_pairs)),
-        batch_size=cfg.batch_size,
+        batch_size=sch.batch_size,
     )
     cases = grasp_cases(val_pairs, cfg.fixed_fraction, cfg.max_val_goals) if len(val_set) else []
     info_base = {
@@ -284,14 +285,16 @@ def train_keypoints(cfg: KeypointTrainConfig) -> Path:
 
     rows: list[dict[str, Any]] = []
     best = math.inf
-    swap_rng = np.random.default_rng([cfg.seed, 1])
-    for epoch in range(cfg.epochs):
+    swap_rng = np.random.default_rng([sch.seed, 1])
+    for epoch in range(sch.epochs):
         t0 = time.perf_counter()
         lr = opt.param_groups[0]["lr"]
         n_steps = len(loader)
-        if cfg.max_steps_per_epoch is not None:
-            n_steps = min(n_steps, cfg.max_steps_per_epoch)
-        bar = tqdm(total=n_steps, desc=f"epoch {epoch + 1}", disable=not cfg.progress, leave=False)
+        if sch.max_steps_per_epoch is not None:
+            n_steps = min(n_steps, sch.max_steps_per_epoch)
+        bar = tqdm(
+            total=n_steps, desc=f"epoch {epoch + 1}", disable=not compute.progress, leave=False
+        )
         loss_sum, corr_sum, seen = 0.0, 0.0, 0
         for step, batch in enumerate(loader):
             if step >= n_steps:
@@ -325,7 +328,7 @@ def train_keypoints(cfg: KeypointTrainConfig) -> Path:
         sched.step()
         train_loss = loss_sum / max(seen, 1)
         metrics = _validate(model, val_loader, device)
-        metrics.update(grasp_errors(model, cases, cfg.seed))
+        metrics.update(grasp_errors(model, cases, sch.seed))
         if use_material:
             metrics["train_correspondence"] = corr_sum / max(seen, 1)
         row = {
@@ -358,7 +361,7 @@ def train_keypoints(cfg: KeypointTrainConfig) -> Path:
             if "val_loss" in metrics
             else ""
         )
-        print(f"epoch {epoch + 1}/{cfg.epochs}: train {train_loss:.4g}{val_txt}", file=sys.stderr)
+        print(f"epoch {epoch + 1}/{sch.epochs}: train {train_loss:.4g}{val_txt}", file=sys.stderr)
     return run
 
 

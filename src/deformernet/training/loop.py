@@ -22,7 +22,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -41,6 +41,7 @@ from deformernet.config import (
 )
 from deformernet.models.checkpoint import load_training_state, resolve_pretrained
 from deformernet.models.pointconv import CloudGeometry
+from deformernet.training.config import Compute, LoopOptions, Schedule
 from deformernet.training.precompute import GeometryCache, GoalGroupedSampler, collate_pairs
 
 
@@ -202,15 +203,27 @@ def _canonical_json(obj: Any) -> str:
 # -- the task interface ----------------------------------------------------------------------------
 
 
+class TrainerConfig(Protocol):
+    """What the loop reads of a trainer's config (`training.config`): the data, the run
+    folder, the model's architecture, its `Schedule` and its `Compute`."""
+
+    data: Any
+    out: Path
+    model: Any
+    schedule: Schedule
+    compute: Compute
+
+
 class TrainTask:
     """One label's part of training; `run_task` calls these hooks and does the rest.
 
     Subclasses set the class attributes and implement the methods that raise here. `cfg` is
-    the command's config dataclass; the loop reads its common fields (out, epochs, batch_size,
-    lr, lr_step_epochs, lr_gamma, seed, val_fraction, device, threads, max_steps_per_epoch,
-    progress, model) and, where the config has them, weight_decay, bf16, compile,
-    micro_batch, num_workers, precompute_geometry, tensorboard, tune_malloc, resume and
-    max_val_examples.
+    the command's config dataclass (a `TrainerConfig`): the loop reads its data, out, model,
+    `schedule` (epochs, batch_size, lr, lr_step_epochs, lr_gamma, val_fraction, seed,
+    max_steps_per_epoch) and `compute` (device, threads, progress), and through the task its
+    `options` (`LoopOptions`: weight_decay, bf16, compile, micro_batch, num_workers,
+    precompute_geometry, pairs_per_goal, resume, tensorboard, tune_malloc; only `deformernet
+    train` offers them, the other tasks run with the defaults) and `max_val_examples`.
     """
 
     command: str = ""
@@ -227,8 +240,18 @@ class TrainTask:
     resumable: bool = False
     """whether last/ keeps the optimizer and schedule for `--resume`"""
 
-    def __init__(self, cfg: Any) -> None:
+    def __init__(self, cfg: TrainerConfig) -> None:
         self.cfg = cfg
+
+    @property
+    def options(self) -> LoopOptions:
+        """The loop's switches: the defaults, unless the command offers them."""
+        return LoopOptions()
+
+    @property
+    def max_val_examples(self) -> int | None:
+        """Validation uses at most this many examples (evenly spaced); None: all of them."""
+        return None
 
     def build_model(self) -> torch.nn.Module:
         """The model to train, initialised (global RNG seeded just before); may set cfg.model."""
@@ -271,7 +294,7 @@ class TrainTask:
 
     def micro_batch(self, device: torch.device, per_rank: int) -> int:
         """Examples per forward/backward chunk: default the whole per-process batch."""
-        return getattr(self.cfg, "micro_batch", None) or per_rank
+        return self.options.micro_batch or per_rank
 
     def load_resume_weights(self, model: torch.nn.Module, last: Path) -> None:
         """Load the weights of `last/` into `model` (resumable tasks)."""
@@ -376,7 +399,7 @@ def _val_indices(n_val: int, max_examples: int | None, ctx: Dist) -> list[int]:
 def run_task(task: TrainTask, command: str | None = None) -> Path:
     """Train `task` per its config (joining a torchrun job when there is one); returns the run
     folder. `command`: the command line to record (default: this process's sys.argv)."""
-    ctx = setup_distributed(task.cfg.device)
+    ctx = setup_distributed(task.cfg.compute.device)
     try:
         if ctx.world > 1 and not task.distributed:
             raise RuntimeError(
@@ -389,21 +412,21 @@ def run_task(task: TrainTask, command: str | None = None) -> Path:
 
 
 def _run(task: TrainTask, ctx: Dist, command: str | None) -> Path:
-    cfg = task.cfg
-    if cfg.batch_size % ctx.world:
-        raise ValueError(f"batch_size {cfg.batch_size} is not divisible by {ctx.world} processes")
-    if cfg.threads is not None:
-        torch.set_num_threads(cfg.threads)
+    cfg, sch, opts = task.cfg, task.cfg.schedule, task.options
+    if sch.batch_size % ctx.world:
+        raise ValueError(f"batch_size {sch.batch_size} is not divisible by {ctx.world} processes")
+    if cfg.compute.threads is not None:
+        torch.set_num_threads(cfg.compute.threads)
     elif ctx.world > 1 and ctx.device.type == "cpu":
         torch.set_num_threads(max(1, (os.cpu_count() or 1) // ctx.local_world))
-    if getattr(cfg, "tune_malloc", False) and ctx.device.type == "cpu":
+    if opts.tune_malloc and ctx.device.type == "cpu":
         tune_malloc()
     run_dir = Path(cfg.out)
     last_dir, best_dir = run_dir / "last", run_dir / "best"
-    resume = _guard_run_dir(task, run_dir, bool(getattr(cfg, "resume", False)))
-    bf16 = bool(getattr(cfg, "bf16", False))
+    resume = _guard_run_dir(task, run_dir, opts.resume)
+    bf16 = opts.bf16
 
-    torch.manual_seed(cfg.seed)
+    torch.manual_seed(sch.seed)
     model = task.build_model()
     train_set, val_set, data_summary = task.open_data()
     if len(train_set) == 0:
@@ -419,10 +442,8 @@ def _run(task: TrainTask, ctx: Dist, command: str | None) -> Path:
     if ctx.main:
         run_dir.mkdir(parents=True, exist_ok=True)
         save_resolved_config(run_dir, cfg, prov.now())
-    optimizer = torch.optim.Adam(
-        model.parameters(), lr=cfg.lr, weight_decay=getattr(cfg, "weight_decay", 0.0)
-    )
-    scheduler = torch.optim.lr_scheduler.StepLR(optimizer, cfg.lr_step_epochs, gamma=cfg.lr_gamma)
+    optimizer = torch.optim.Adam(model.parameters(), lr=sch.lr, weight_decay=opts.weight_decay)
+    scheduler = torch.optim.lr_scheduler.StepLR(optimizer, sch.lr_step_epochs, gamma=sch.lr_gamma)
     start_epoch, global_step = 0, 0
     best: dict[str, Any] = {}
     if resume:
@@ -439,7 +460,7 @@ def _run(task: TrainTask, ctx: Dist, command: str | None) -> Path:
             f"deformernet {task.command}: warning: bf16 on a CPU without native bfloat16 (no "
             "avx512_bf16 or amx_bf16 in /proc/cpuinfo) is emulated and slower than float32"
         )
-    if getattr(cfg, "compile", False):
+    if opts.compile:
         reason = model.enable_compile()  # type: ignore[operator]
         if reason is not None and ctx.main:
             print(f"deformernet {task.command}: compile unavailable, training eagerly: {reason}")
@@ -451,14 +472,14 @@ def _run(task: TrainTask, ctx: Dist, command: str | None) -> Path:
     task.prepare(train_set, data_summary)
     enc = cfg.model.encoder
     train_cache = GeometryCache(train_set, enc)
-    val_idx = _val_indices(len(val_set), getattr(cfg, "max_val_examples", None), ctx)
+    val_idx = _val_indices(len(val_set), task.max_val_examples, ctx)
     val_cache = GeometryCache(Subset(val_set, val_idx), enc)
-    show = cfg.progress and ctx.main
-    if getattr(cfg, "precompute_geometry", False):
+    show = cfg.compute.progress and ctx.main
+    if opts.precompute_geometry:
         train_cache.prefill(progress=show, desc="geometry (train)")
         val_cache.prefill(progress=show, desc="geometry (val)")
-    per_rank = cfg.batch_size // ctx.world
-    workers = int(getattr(cfg, "num_workers", 0))
+    per_rank = sch.batch_size // ctx.world
+    workers = opts.num_workers
     loader_kw: dict[str, Any] = {
         "collate_fn": collate_pairs,
         "num_workers": workers,
@@ -466,19 +487,18 @@ def _run(task: TrainTask, ctx: Dist, command: str | None) -> Path:
         "persistent_workers": workers > 0,
     }
     sampler: GoalGroupedSampler | DistributedSampler | None = None
-    pairs_per_goal = int(getattr(cfg, "pairs_per_goal", 1))
-    if pairs_per_goal > 1:
+    if opts.pairs_per_goal > 1:
         sampler = GoalGroupedSampler(
-            train_cache.goal_keys(), pairs_per_goal, per_rank, cfg.seed, ctx.rank, ctx.world
+            train_cache.goal_keys(), opts.pairs_per_goal, per_rank, sch.seed, ctx.rank, ctx.world
         )
         train_loader = DataLoader(train_cache, batch_size=per_rank, sampler=sampler, **loader_kw)
     elif task.distributed:
         sampler = DistributedSampler(
-            train_cache, num_replicas=ctx.world, rank=ctx.rank, shuffle=True, seed=cfg.seed
+            train_cache, num_replicas=ctx.world, rank=ctx.rank, shuffle=True, seed=sch.seed
         )
         train_loader = DataLoader(train_cache, batch_size=per_rank, sampler=sampler, **loader_kw)
     else:
-        gen = torch.Generator().manual_seed(cfg.seed)
+        gen = torch.Generator().manual_seed(sch.seed)
         train_loader = DataLoader(
             train_cache, batch_size=per_rank, shuffle=True, generator=gen, **loader_kw
         )
@@ -493,7 +513,7 @@ def _run(task: TrainTask, ctx: Dist, command: str | None) -> Path:
         net = DistributedDataParallel(model, device_ids=ids)
 
     writer = None
-    if ctx.main and getattr(cfg, "tensorboard", False):
+    if ctx.main and opts.tensorboard:
         from torch.utils.tensorboard import SummaryWriter
 
         writer = SummaryWriter(log_dir=str(run_dir / "tensorboard"), purge_step=global_step)
@@ -504,17 +524,17 @@ def _run(task: TrainTask, ctx: Dist, command: str | None) -> Path:
     from tqdm import tqdm
 
     model.train()
-    for epoch in range(start_epoch, cfg.epochs):
+    for epoch in range(start_epoch, sch.epochs):
         if sampler is not None:
             sampler.set_epoch(epoch)
         lr = optimizer.param_groups[0]["lr"]
         t0 = time.perf_counter()
         n_steps = len(train_loader)
-        if cfg.max_steps_per_epoch is not None:
-            n_steps = min(n_steps, cfg.max_steps_per_epoch)
+        if sch.max_steps_per_epoch is not None:
+            n_steps = min(n_steps, sch.max_steps_per_epoch)
         bar = tqdm(
             total=n_steps,
-            desc=f"epoch {epoch + 1}/{cfg.epochs}",
+            desc=f"epoch {epoch + 1}/{sch.epochs}",
             disable=not show,
             leave=False,
             dynamic_ncols=True,
@@ -600,7 +620,7 @@ def _run(task: TrainTask, ctx: Dist, command: str | None) -> Path:
                     writer.add_scalar(f"val/{k.removeprefix('val_')}", v, epoch + 1)
                 writer.flush()
             tqdm.write(
-                f"epoch {epoch + 1}/{cfg.epochs}: {task.message(epoch, train, metrics)} "
+                f"epoch {epoch + 1}/{sch.epochs}: {task.message(epoch, train, metrics)} "
                 f"({epoch_time:.1f} s, lr {lr:.2g})",
                 file=sys.stderr,
             )
@@ -621,7 +641,7 @@ def _run(task: TrainTask, ctx: Dist, command: str | None) -> Path:
         save_json(
             run_dir / "train_summary.json",
             {
-                "epochs_completed": cfg.epochs,
+                "epochs_completed": sch.epochs,
                 "resumed_from_epoch": start_epoch if resume else None,
                 "best": best,
                 "world_size": ctx.world,

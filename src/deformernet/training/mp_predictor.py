@@ -133,6 +133,10 @@ class PredictorTask(TrainTask):
     fallback_key = "train_kl"
     cfg: MPPredictorTrainConfig
 
+    @property
+    def max_val_examples(self) -> int | None:
+        return self.cfg.max_val_examples
+
     def build_model(self) -> MPPredictor:
         cfg = self.cfg
         encoder_state, full_state = None, None
@@ -152,7 +156,7 @@ class PredictorTask(TrainTask):
 
     def open_data(self) -> tuple[Dataset, Dataset, dict[str, Any]]:
         cfg = self.cfg
-        return open_mp_datasets(cfg.data, cfg.val_fraction, cfg.seed, cfg.goals)
+        return open_mp_datasets(cfg.data, cfg.schedule.val_fraction, cfg.schedule.seed, cfg.goals)
 
     def check_data(self, train_set: Dataset) -> None:
         n_points = train_set[0]["cloud"].shape[0]

@@ -211,6 +211,10 @@ class RegressorTask(TrainTask):
     fallback_key = "train_mse_mm2"
     cfg: MPRegressorTrainConfig
 
+    @property
+    def max_val_examples(self) -> int | None:
+        return self.cfg.max_val_examples
+
     def build_model(self) -> MPRegressor:
         cfg = self.cfg
         if cfg.init is None:
@@ -224,7 +228,7 @@ class RegressorTask(TrainTask):
 
     def open_data(self) -> tuple[Dataset, Dataset, dict[str, Any]]:
         cfg = self.cfg
-        return open_mp_datasets(cfg.data, cfg.val_fraction, cfg.seed, cfg.goals)
+        return open_mp_datasets(cfg.data, cfg.schedule.val_fraction, cfg.schedule.seed, cfg.goals)
 
     def prepare(self, train_set: Dataset, summary: dict[str, Any]) -> None:
         picks = range(0, len(train_set), max(1, len(train_set) // 512))  # type: ignore[arg-type]

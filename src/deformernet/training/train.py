@@ -22,7 +22,7 @@ from torch.utils.data import DataLoader, Dataset, Subset
 from deformernet.config import to_dict
 from deformernet.data.dataset import open_pair_datasets
 from deformernet.models.deformernet import DEFORMERNET_ROLES, DeformerNet
-from deformernet.training.config import TrainConfig
+from deformernet.training.config import LoopOptions, TrainConfig
 from deformernet.training.loop import Dist as _Dist
 from deformernet.training.loop import (
     TrainTask,
@@ -58,16 +58,17 @@ def _open_data(cfg: TrainConfig) -> tuple[Dataset, Dataset, dict[str, Any]]:
             n = int(cfg.data.split(":", 1)[1])
         except ValueError as exc:
             raise ValueError(f"--data {cfg.data}: expected synthetic:N with an integer N") from exc
-        full = SyntheticPairDataset(n, seed=cfg.seed, num_points=cfg.model.encoder.num_points)
-        order = torch.randperm(n, generator=torch.Generator().manual_seed(cfg.seed)).tolist()
-        n_val = int(round(cfg.val_fraction * n))
-        if cfg.val_fraction > 0 and n > 1:
+        sch = cfg.schedule
+        full = SyntheticPairDataset(n, seed=sch.seed, num_points=cfg.model.encoder.num_points)
+        order = torch.randperm(n, generator=torch.Generator().manual_seed(sch.seed)).tolist()
+        n_val = int(round(sch.val_fraction * n))
+        if sch.val_fraction > 0 and n > 1:
             n_val = min(max(n_val, 1), n - 1)
         train, val = Subset(full, order[n_val:]), Subset(full, order[:n_val])
         summary = {**full.summary(), "train_pairs": len(train), "val_pairs": len(val)}
         return train, val, summary
 
-    train, val, summary = open_pair_datasets(cfg.data, cfg.val_fraction, cfg.seed)
+    train, val, summary = open_pair_datasets(cfg.data, cfg.schedule.val_fraction, cfg.schedule.seed)
     summary = {**dict(summary), "train_pairs": len(train), "val_pairs": len(val)}
     return train, val, summary
 
@@ -90,7 +91,7 @@ def evaluate(
     mean = None if label_mean_mm is None else label_mean_mm.double().reshape(1, 3)
     for batch in loader:
         batch = to_device(batch, ctx.device)
-        with autocast(cfg.bf16, ctx.device):
+        with autocast(cfg.loop.bf16, ctx.device):
             pred = model(
                 batch["cloud"], batch["goal"], batch["cloud_geometry"], batch["goal_geometry"]
             )
@@ -205,8 +206,12 @@ class DisplacementTask(TrainTask):
             "world_size": ctx.world,
         }
 
+    @property
+    def options(self) -> LoopOptions:
+        return self.cfg.loop
+
     def micro_batch(self, device: torch.device, per_rank: int) -> int:
-        return self.cfg.micro_batch or (8 if device.type == "cpu" else per_rank)
+        return self.cfg.loop.micro_batch or (8 if device.type == "cpu" else per_rank)
 
     def load_resume_weights(self, model: torch.nn.Module, last: Path) -> None:
         loaded = DeformerNet.from_pretrained(last)
@@ -233,7 +238,7 @@ def train_step(
     """One optimizer step on a displacement batch in chunks of `micro_batch` (accumulated
     gradients, see `loop.optimizer_step`). Returns the batch MSE (mm^2)."""
     sums = optimizer_step(
-        model, batch, optimizer, DisplacementTask(cfg), micro_batch, device, cfg.bf16
+        model, batch, optimizer, DisplacementTask(cfg), micro_batch, device, cfg.loop.bf16
     )
     return float(sums["sse"]) / (batch["cloud"].shape[0] * batch["dx"].shape[-1])
 
