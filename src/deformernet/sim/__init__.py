@@ -83,6 +83,7 @@ option_checks(
     settle_time=Range(ge=0, le=1e6),
     settle_speed=POSITIVE,
     move_tolerance=Range(gt=0, le=1),
+    fine_move_tolerance=Range(gt=0, le=1),
     move_time_limit=TIME_S,
     hold_time=Range(ge=0, le=1e6),
     control_period=Range(gt=0, le=10),

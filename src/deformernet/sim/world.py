@@ -47,6 +47,12 @@ class WorldConfig:
     """The object counts as at rest when no vertex moves faster than this (m/s)."""
     move_tolerance: float = 0.003
     """move_tool stops when every axis of the tool is within this of the target (m)."""
+    fine_move_tolerance: float | None = None
+    """Servo moves (`robots.sim.SimRobot.move_tool`) stop within a third of the move's largest
+    axis, but never tighter than this nor looser than `move_tolerance` (m): a small move is then
+    made, and made to a third of its size, as a real arm's controller would (at `move_tolerance`
+    alone a move under it on every axis is not made at all). None: `move_tolerance` for every
+    move. Goals and data generation keep `move_tolerance`."""
     move_time_limit: float = 3.0
     hold_time: float = 0.5
     """Time the tool holds still after reaching a target, so the object settles."""
@@ -559,18 +565,20 @@ class SimWorld:
         time_limit: float | None = None,
         record_every: float | None = None,
         hold: bool = True,
+        tolerance: float | None = None,
     ) -> MoveResult:
         """Drive the tool by `delta` (m) through the controller until within tolerance or timeout.
 
         With `record_every` (s), a checkpoint (observation and robot state) is taken at that
         period of motion, the first at the start; the data layer builds its trajectories from it.
+        `tolerance` (m, per axis): None is the config's `move_tolerance`.
         """
         m, d = self._require()
         delta = check_vector(delta, "tool displacement")
         if np.linalg.norm(delta) > 1.0:
             raise ValueError(f"tool displacement: {np.linalg.norm(delta):.3f} m is beyond reach")
         target = self.tool_position() + delta
-        return self.move_tool_to(target, time_limit, record_every, hold)
+        return self.move_tool_to(target, time_limit, record_every, hold, tolerance)
 
     def move_tool_to(
         self,
@@ -578,6 +586,7 @@ class SimWorld:
         time_limit: float | None = None,
         record_every: float | None = None,
         hold: bool = True,
+        tolerance: float | None = None,
     ) -> MoveResult:
         m, d = self._require()
         target = check_vector(target, "tool target")
@@ -585,7 +594,7 @@ class SimWorld:
         t0 = d.time
         checkpoints: list[dict] = []
         next_record = t0
-        tol = self.config.move_tolerance
+        tol = self.config.move_tolerance if tolerance is None else float(tolerance)
         reached = False
         while True:
             if record_every is not None and d.time >= next_record - 1e-9:
