@@ -29,6 +29,7 @@ from _machine import machine  # noqa: E402
 from _report import add_out_option, emit  # noqa: E402
 from deformernet.data.config import GenerateConfig  # noqa: E402
 from deformernet.data.generate import run_generate  # noqa: E402
+from deformernet.sim.objects import ObjectChoice  # noqa: E402
 from deformernet.sim.world import WorldConfig  # noqa: E402
 
 FAST_WORLD = WorldConfig(hold_until_still=True)
@@ -45,11 +46,11 @@ def _run(root: Path, workers: int, args: argparse.Namespace, world: WorldConfig)
     cfg = GenerateConfig(
         world=world,
         out=root,
-        shape=args.shape,
-        stiffness=args.stiffness,
+        object=ObjectChoice(
+            shape=args.shape, stiffness=args.stiffness, target_vertices=args.target_vertices
+        ),
         pairs=args.pairs,
         targets=args.targets,
-        target_vertices=args.target_vertices,
         workers=workers,
         seed=args.seed,
         progress=False,

@@ -16,6 +16,7 @@ def tiny_box_data(tmp_path_factory) -> Path:
     """
     from deformernet.data.config import GenerateConfig
     from deformernet.data.generate import run_generate
+    from deformernet.sim.objects import ObjectChoice
     from deformernet.sim.world import WorldConfig
 
     root = tmp_path_factory.mktemp("tiny_box_data")
@@ -23,7 +24,7 @@ def tiny_box_data(tmp_path_factory) -> Path:
         out=root / "box5",
         pairs=2,
         targets=2,
-        target_vertices=150,
+        object=ObjectChoice(target_vertices=150),
         displacement_scale=0.5,
         organized_size=32,
         material=True,

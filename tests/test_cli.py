@@ -32,7 +32,7 @@ def test_show_object_writes_picture_and_params(tmp_path, capsys):
     params = json.loads((out / "object_params.json").read_text())
     assert params["family"] == "cylinder" and 600 <= params["young"] <= 1400
     resolved = json.loads((out / "resolved_config.json").read_text())
-    assert resolved["config"]["shape"] == "cylinder"
+    assert resolved["config"]["object"]["shape"] == "cylinder"
 
 
 def test_bad_shape_is_a_clear_error(tmp_path, capsys):

@@ -12,7 +12,7 @@ import trimesh
 
 from deformernet.commands.adapt import AdaptConfig, bench_world, run_adapt
 from deformernet.robots.calibration import Calibration
-from deformernet.sim.objects import ObjectOptions
+from deformernet.sim.objects import ObjectChoice, ObjectOptions
 from deformernet.sim.scene import camera_pose
 
 # the default simulated camera, written as a real calibration would store it (OpenCV axes)
@@ -53,9 +53,10 @@ def test_the_calibration_places_the_simulated_camera(tmp_path):
 
 def test_adapt_runs_every_stage_and_resumes(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
+    organ = ObjectOptions(object=str(_mesh(tmp_path / "organ.stl")), fixed="y<15%", mesh_units="m")
     cfg = AdaptConfig(
         out=tmp_path / "bench",
-        obj=ObjectOptions(object=str(_mesh(tmp_path / "organ.stl")), fixed="y<15%", mesh_units="m"),
+        object=ObjectChoice(obj=organ, target_vertices=150),
         calibration=_calibration(tmp_path / "cal.json"),
         pairs=2,
         targets=1,
@@ -64,7 +65,6 @@ def test_adapt_runs_every_stage_and_resumes(tmp_path, monkeypatch):
         max_steps_per_epoch=2,
         eval_objects=1,
         eval_goals=1,
-        target_vertices=150,
         progress=False,
     )
     res = run_adapt(cfg)

@@ -11,6 +11,7 @@ import torch
 from deformernet.commands.export_model import ExportConfig, export_model
 from deformernet.models.config import DeformerNetConfig, EncoderConfig
 from deformernet.models.deformernet import DeformerNet
+from deformernet.sim.objects import ObjectType
 from deformernet.training.config import Compute, LoopOptions, Schedule, TrainConfig
 from deformernet.training.train import run_training
 
@@ -48,8 +49,9 @@ def test_card_keeps_only_its_own_object_type(run: Path, tmp_path: Path) -> None:
     }
     (tmp_path / "results.json").write_text(json.dumps(results))
     dest = export_model(
-        ExportConfig(run=run, shape="cylinder", stiffness=5, evaluation=tmp_path / "results.json",
-                     data_command="gen", train_command="train", dest=tmp_path / "model")
+        ExportConfig(run=run, object=ObjectType("cylinder", 5),
+                     evaluation=tmp_path / "results.json", data_command="gen",
+                     train_command="train", dest=tmp_path / "model")
     )  # fmt: skip
     card = json.loads((dest / "config.json").read_text())["model_card"]
     assert card["object_type"] == "cylinder_5kpa"

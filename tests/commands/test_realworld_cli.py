@@ -19,6 +19,7 @@ from deformernet.commands.realworld import (
 from deformernet.control.servo import ServoConfig
 from deformernet.geometry.io import write_cloud
 from deformernet.robots.files import FileCamera, RecordingRobot
+from deformernet.sim.objects import ObjectChoice
 
 RNG = np.random.default_rng(3)
 BLOB = RNG.normal(0, 0.02, (300, 3)) + [0.0, 0.0, 0.05]
@@ -182,7 +183,10 @@ def test_servo_against_a_user_robot_class(tmp_path, tiny_checkpoint, capsys):
 
 def test_servo_in_simulation_with_segmentation(tmp_path):
     cfg = ServoCommandConfig(
-        out=tmp_path / "sim", segment=True, target_vertices=150, servo=ServoConfig(max_steps=3)
+        out=tmp_path / "sim",
+        segment=True,
+        object=ObjectChoice(target_vertices=150),
+        servo=ServoConfig(max_steps=3),
     )
     cfg.world.settle_time = 0.3
     res = run_servo(cfg, policy=centroid_policy)
@@ -277,7 +281,7 @@ def test_robustness_evaluation_tiny_with_an_oracle(tmp_path):
         flying_pixel_probs=(0.0, 0.5),
         extrinsic_rotation_deg=(0.0, 0.5),
         extrinsic_translation_mm=(0.0, 2.0),
-        target_vertices=150,
+        object=ObjectChoice(target_vertices=150),
         servo=ServoConfig(max_steps=4),
         seed=3,
         progress=False,

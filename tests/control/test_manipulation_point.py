@@ -33,6 +33,7 @@ from deformernet.models.grasp import (
     snap_to_candidates,
 )
 from deformernet.models.keypoints import KeypointNet, PinholeView, organize_cloud
+from deformernet.sim.objects import ObjectChoice
 
 torch.set_num_threads(1)
 VIEW = PinholeView()
@@ -439,7 +440,7 @@ def test_evaluate_mp_at_tiny_scale_writes_the_results(tmp_path: Path) -> None:
         out=tmp_path / "ev",
         objects=1,
         goals_per_object=1,
-        target_vertices=150,
+        object=ObjectChoice(target_vertices=150),
         oracle_policy=True,
         grasp=GraspModels(mp_regressor=tiny_regressor(tmp_path)),
         servo=ServoConfig(max_steps=4),
@@ -496,7 +497,7 @@ def test_evaluate_mp_defaults_leave_out_methods_without_a_model(tmp_path: Path) 
         out=tmp_path / "ev",
         objects=1,
         goals_per_object=1,
-        target_vertices=150,
+        object=ObjectChoice(target_vertices=150),
         oracle_policy=True,
         servo=ServoConfig(max_steps=1),
         progress=False,

@@ -26,26 +26,26 @@ def test_object_options_validate_and_a_new_off_group_does_not_block_resume(tmp_p
     import pytest
 
     from deformernet.data.config import GenerateConfig, data_fields
-    from deformernet.sim.objects import ObjectOptions
+    from deformernet.sim.objects import ObjectChoice, ObjectOptions
 
-    cfg = GenerateConfig(out=tmp_path / "d", obj=ObjectOptions(object="ellipsoid")).resolved()
-    assert cfg.obj.family(cfg.shape) == "ellipsoid"
+    def resolved(dims: dict | None = None, **obj: str) -> GenerateConfig:
+        block = ObjectChoice(obj=ObjectOptions(**obj))
+        return GenerateConfig(out=tmp_path / "d", object=block, dims=dims).resolved()
+
+    cfg = resolved(object="ellipsoid")
+    assert cfg.object.family == "ellipsoid"
     with pytest.raises(ValueError, match="object: 'banana' is neither"):
-        GenerateConfig(out=tmp_path / "d", obj=ObjectOptions(object="banana")).resolved()
+        resolved(object="banana")
     with pytest.raises(ValueError, match="object: mesh file .*missing.obj does not exist"):
-        GenerateConfig(out=tmp_path / "d", obj=ObjectOptions(object="missing.obj")).resolved()
+        resolved(object="missing.obj")
     with pytest.raises(ValueError, match="dims: kidney has a fixed size"):
-        GenerateConfig(
-            out=tmp_path / "d", obj=ObjectOptions(object="kidney"), dims={"radius": 0.1}
-        ).resolved()
+        resolved({"radius": 0.1}, object="kidney")
     with pytest.raises(ValueError, match="fixed: cannot read"):
-        GenerateConfig(out=tmp_path / "d", obj=ObjectOptions(fixed="y=3")).resolved()
+        resolved(fixed="y=3")
     new = data_fields(GenerateConfig(out=tmp_path / "d").resolved())
     old = {k: v for k, v in new.items() if k != "obj"}  # written before --object existed
     assert config_differences(old, new) == []
-    blob = data_fields(
-        GenerateConfig(out=tmp_path / "d", obj=ObjectOptions(object="blob")).resolved()
-    )
+    blob = data_fields(resolved(object="blob"))
     assert config_differences(old, blob) == ["obj: '<absent>' -> " + repr(blob["obj"])]
 
 

@@ -22,6 +22,7 @@ from deformernet.data.dataset import (
 )
 from deformernet.data.format import CorruptChunkError, chunk_path
 from deformernet.data.generate import run_generate
+from deformernet.sim.objects import ObjectChoice
 from deformernet.sim.world import WorldConfig
 
 
@@ -31,7 +32,7 @@ def ds(tmp_path_factory) -> Path:
         out=tmp_path_factory.mktemp("ds") / "box5",
         pairs=3,
         targets=3,
-        target_vertices=150,
+        object=ObjectChoice(target_vertices=150),
         displacement_scale=0.3,
         organized_size=32,
         progress=False,

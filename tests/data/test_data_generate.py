@@ -34,7 +34,7 @@ from deformernet.data.trajectories import (
     pool_organized,
     select_checkpoints,
 )
-from deformernet.sim.objects import ObjectParams, box_mesh
+from deformernet.sim.objects import ObjectChoice, ObjectParams, box_mesh
 from deformernet.sim.world import SimulationDiverged, SimWorld, WorldConfig
 
 REPO = Path(__file__).resolve().parents[2]
@@ -56,7 +56,7 @@ def tiny(out: Path, **kw) -> GenerateConfig:
     base = {
         "pairs": 2,
         "targets": 2,
-        "target_vertices": 150,
+        "object": ObjectChoice(target_vertices=150),
         "displacement_scale": 0.3,
         "progress": False,
         "world": WorldConfig(hold_time=0.2, settle_time=0.5),
@@ -241,15 +241,15 @@ def test_non_dataset_folder_and_bad_options_are_refused(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="not a dataset folder"):
         run_generate(tiny(tmp_path))
     for kw, msg in [
-        ({"shape": "sphere"}, "unknown object type"),
-        ({"stiffness": 3}, "stiffness"),
+        ({"object": ObjectChoice(shape="sphere")}, "unknown object type"),
+        ({"object": ObjectChoice(stiffness=3)}, "stiffness"),
         ({"pairs": 0}, "pairs"),
         ({"targets": -1}, "targets"),
         ({"organized_size": 50}, "organized_size"),
         ({"organized_size": 0, "material": True}, "material: needs organized"),
         ({"record_every": 0.0}, "record_every"),
         ({"workers": 0}, "workers"),
-        ({"target_vertices": 10}, "target_vertices"),
+        ({"object": ObjectChoice(target_vertices=10)}, "target_vertices"),
     ]:
         with pytest.raises(ValueError, match=msg):
             tiny(tmp_path / "new", **kw).resolved()
@@ -263,7 +263,7 @@ def test_cli_scales() -> None:
     assert (cfg.pairs, cfg.targets, cfg.n_trajectories) == (300, 10, 3000)
     cfg = tyro.cli(GenerateConfig, args=["--out", "d", "--shape", "cylinder", "--stiffness", "10"])
     cfg = cfg.resolved()
-    assert (cfg.shape, cfg.stiffness, cfg.pairs * cfg.targets) == ("cylinder", 10, 30)
+    assert (cfg.object.shape, cfg.object.stiffness, cfg.pairs * cfg.targets) == ("cylinder", 10, 30)
 
 
 def test_run_folder_config_round_trips(tiny_run: Path) -> None:

@@ -16,7 +16,7 @@ from deformernet.data.config import GenerateConfig, MixConfig, config_difference
 from deformernet.data.format import chunk_path, list_chunks
 from deformernet.data.generate import ConfigMismatchError, run_generate
 from deformernet.data.trajectories import generate_pair, mixed_family
-from deformernet.sim.objects import FAMILIES, ObjectOptions, ObjectSpec
+from deformernet.sim.objects import FAMILIES, ObjectChoice, ObjectOptions, ObjectSpec
 from deformernet.sim.world import WorldConfig
 
 MIX = MixConfig(families=("box", "cylinder", "ellipsoid", "blob"), exclude=("blob",))
@@ -28,7 +28,7 @@ def tiny(out: Path, **kw) -> GenerateConfig:
         "pairs": 4,
         "targets": 2,
         "seed": 3,
-        "target_vertices": 150,
+        "object": ObjectChoice(target_vertices=150),
         "displacement_scale": 0.3,
         "progress": False,
         "world": WorldConfig(hold_time=0.2, settle_time=0.5),
@@ -187,7 +187,11 @@ def test_mix_options_validate_with_one_clear_line(tmp_path: Path) -> None:
         (MixConfig(families=("box",), stiffness_kpa_range=(5, 1)), {}, "stiffness_kpa_range"),
         (MixConfig(families=("box",), stiffness_kpa_range=(0, 1)), {}, "stiffness_kpa_range"),
         (MixConfig(families=("box",), inside_fraction=1.5), {}, "mix.inside_fraction"),
-        (MixConfig(families=("box",)), {"obj": ObjectOptions(object="blob")}, "drop --object"),
+        (
+            MixConfig(families=("box",)),
+            {"object": ObjectChoice(obj=ObjectOptions(object="blob"))},
+            "drop --object",
+        ),
         (MixConfig(families=("box",)), {"dims": {"radius": 0.1}}, "drop --dims"),
     ]:
         with pytest.raises(ValueError, match=msg):

@@ -13,6 +13,7 @@ from deformernet.commands.generate import main as main_generate
 from deformernet.data.config import GenerateConfig
 from deformernet.data.format import CorruptChunkError, chunk_path, file_sha256
 from deformernet.data.generate import run_generate
+from deformernet.sim.objects import ObjectChoice
 from deformernet.sim.world import WorldConfig
 
 
@@ -21,7 +22,7 @@ def _cfg(out: Path) -> GenerateConfig:
         out=out,
         pairs=2,
         targets=2,
-        target_vertices=150,
+        object=ObjectChoice(target_vertices=150),
         displacement_scale=0.3,
         organized_size=0,
         progress=False,

@@ -8,6 +8,7 @@ import pytest
 
 from deformernet.data.config import GenerateConfig
 from deformernet.data.generate import run_generate
+from deformernet.sim.objects import ObjectChoice
 from deformernet.sim.world import WorldConfig
 from tests.sim.dh_reference import dh_kinematics
 
@@ -17,7 +18,7 @@ def generate(out: Path, world: WorldConfig) -> dict:
         out=out,
         pairs=2,
         targets=2,
-        target_vertices=150,
+        object=ObjectChoice(target_vertices=150),
         displacement_scale=0.3,
         progress=False,
         world=world,

@@ -5,6 +5,7 @@ import numpy as np
 from deformernet.control.config import GraspChoice
 from deformernet.control.servo import ServoConfig
 from deformernet.evaluation.generalization import GeneralizationConfig, run_generalization
+from deformernet.sim.objects import ObjectChoice
 
 
 def test_generalization_protocol_with_a_scripted_policy(tmp_path, monkeypatch):
@@ -123,7 +124,7 @@ def test_several_object_types_each_get_their_own_model(tmp_path):
 def test_servo_video_frames_show_the_goal_in_red(tmp_path):
     from deformernet.commands.video import ServoVideoConfig, servo_video
 
-    cfg = ServoVideoConfig(out=tmp_path / "ep.gif", target_vertices=150)
+    cfg = ServoVideoConfig(out=tmp_path / "ep.gif", object=ObjectChoice(target_vertices=150))
     summary = servo_video(cfg, policy=lambda c, g: np.zeros(3))
     import imageio.v3 as iio
 

@@ -13,7 +13,13 @@ import pytest
 from deformernet.geometry import mesh_io
 from deformernet.geometry.mesh import MeshError, tet_quality
 from deformernet.geometry.mesh_io import load_object_mesh, load_surface, load_tet_mesh
-from deformernet.sim.objects import ObjectOptions, ObjectSpec, build_mesh, sample_object
+from deformernet.sim.objects import (
+    ObjectChoice,
+    ObjectOptions,
+    ObjectSpec,
+    build_mesh,
+    sample_object,
+)
 
 
 def _ellipsoid_surface(a: float, b: float, c: float, n_lat: int = 8, n_lon: int = 14):
@@ -91,7 +97,10 @@ def test_user_obj_shown_generated_and_servoed(user_obj: Path, tmp_path: Path) ->
     world = WorldConfig(settle_time=0.5, hold_time=0.2)
     png = show_object(
         ShowObjectConfig(
-            obj=opts, out=tmp_path / "show", target_vertices=200, lift=0.03, world=world
+            object=ObjectChoice(obj=opts, target_vertices=200),
+            out=tmp_path / "show",
+            lift=0.03,
+            world=world,
         )  # fmt: skip
     )
     assert png.stat().st_size > 10_000
@@ -102,10 +111,9 @@ def test_user_obj_shown_generated_and_servoed(user_obj: Path, tmp_path: Path) ->
 
     cfg = GenerateConfig(
         out=tmp_path / "data",
-        obj=opts,
+        object=ObjectChoice(obj=opts, target_vertices=200),
         pairs=1,
         targets=1,
-        target_vertices=200,
         displacement_scale=0.3,
         progress=False,
         world=world,

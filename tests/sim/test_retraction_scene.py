@@ -191,6 +191,7 @@ def test_the_shipped_tissue_model_retracts_past_random_planes(tmp_path):
 def test_tissue_data_generation_in_the_retraction_scene():
     from deformernet.data.config import GenerateConfig
     from deformernet.data.trajectories import generate_pair
+    from deformernet.sim.objects import ObjectChoice
 
     cfg = GenerateConfig(
         out="unused",
@@ -200,7 +201,7 @@ def test_tissue_data_generation_in_the_retraction_scene():
         displacement_scale=0.3,
         pairs=1,
         targets=1,
-        target_vertices=150,
+        object=ObjectChoice(target_vertices=150),
         organized_size=0,
         world=rs.retraction_world_config(),
     )

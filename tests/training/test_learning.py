@@ -73,13 +73,14 @@ def test_split_val_uses_exactly_the_checkpoints_validation_trajectories(tmp_path
     import json
 
     from deformernet.models.config import DeformerNetConfig, EncoderConfig
+    from deformernet.sim.objects import ObjectChoice
     from deformernet.sim.world import WorldConfig
     from deformernet.training.config import Compute, LoopOptions, Schedule, TrainConfig
     from deformernet.training.train import run_training
 
     data = run_generate(
         GenerateConfig(
-            out=tmp_path / "data", pairs=3, targets=2, target_vertices=150,
+            out=tmp_path / "data", pairs=3, targets=2, object=ObjectChoice(target_vertices=150),
             displacement_scale=0.3, progress=False,
             world=WorldConfig(hold_time=0.2, settle_time=0.5),
         )

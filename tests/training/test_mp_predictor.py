@@ -23,6 +23,7 @@ from deformernet.models.config import MPPredictorConfig
 from deformernet.models.grasp import candidates_from_cloud, fixed_side_mask
 from deformernet.models.mp_predictor import MPPredictor
 from deformernet.models.pointconv import PointConvEncoder
+from deformernet.sim.objects import ObjectChoice
 from deformernet.training.config import Compute, MPPredictorTrainConfig
 from deformernet.training.mp_predictor import soft_cross_entropy, soft_target, train_mp_predictor
 from tests.control.test_manipulation_point import TINY_ENCODER, box, tiny_regressor
@@ -235,7 +236,7 @@ def test_evaluate_mp_runs_the_predictor_method(tmp_path: Path, monkeypatch) -> N
         out=tmp_path / "ev",
         objects=1,
         goals_per_object=1,
-        target_vertices=150,
+        object=ObjectChoice(target_vertices=150),
         oracle_policy=True,
         grasp=GraspModels(mp_predictor=pred),
         methods=("oracle", "predictor"),

@@ -11,7 +11,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
+
+import tyro
 
 from deformernet.config import (
     COORDINATE,
@@ -22,14 +24,12 @@ from deformernet.config import (
     OUT_DIR,
     POSITIVE,
     SEED,
-    STIFFNESS_KPA,
-    TARGET_VERTICES,
     THREADS,
     Range,
     option_checks,
 )
 from deformernet.models.config import EncoderConfig
-from deformernet.sim.objects import ObjectArgs, ObjectOptions
+from deformernet.sim.objects import ObjectChoice
 from deformernet.training.config import Compute, ComputeArgs, Schedule, ScheduleArgs
 
 FPFH_BINS = 33
@@ -37,23 +37,18 @@ FPFH_BINS = 33
 
 
 @option_checks(
-    stiffness_kpa=STIFFNESS_KPA,
     object_seed=SEED,
-    target_vertices=TARGET_VERTICES,
 )
 @dataclass
-class BaselineTask:
-    """Which object and grasp the baselines share."""
+class BaselineTask(ObjectChoice):
+    """Which object and grasp the baselines share: the object block (`--task.shape`,
+    `--task.stiffness`, `--task.inside`, `--task.target-vertices`, `--object` ...) and the
+    seed that draws the object and its manipulation point."""
 
-    shape: str = "box"
-    stiffness_kpa: int = 5
-    inside: bool = True
+    stiffness: Annotated[int, tyro.conf.arg(aliases=("--task.stiffness-kpa",))] = 5
+    """Stiffness class in kPa: 1, 5 or 10."""
     object_seed: int = 2022
     """the object and its manipulation point come from this seed (not a training-data seed)"""
-    target_vertices: int = 500
-    """mesh size; 500 matches the documented training data"""
-    obj: ObjectArgs = field(default_factory=ObjectOptions)
-    """`--object`: another family or a mesh file instead of the `shape` primitive"""
 
 
 @option_checks(

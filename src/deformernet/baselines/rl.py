@@ -443,7 +443,7 @@ def make_env(cfg: TrainRLConfig) -> gym.Env:
     )
     if cfg.env == "task":
         return TaskServoEnv(cfg.task, sc)
-    sc.shape, sc.stiffness_kpa, sc.inside = cfg.task.shape, cfg.task.stiffness_kpa, cfg.task.inside
+    sc.shape, sc.stiffness, sc.inside = cfg.task.shape, cfg.task.stiffness, cfg.task.inside
     sc.target_vertices = cfg.task.target_vertices
     return gym.make("deformernet/ShapeServo-v0", config=sc, max_episode_steps=sc.max_steps)
 

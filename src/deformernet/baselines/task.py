@@ -9,6 +9,7 @@ object and grasp with goals from its own seed (the env below), so its test goals
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -18,12 +19,7 @@ import numpy as np
 from deformernet.baselines.config import BaselineTask
 from deformernet.envs.shape_servo import ShapeServoConfig, ShapeServoEnv
 from deformernet.sim.goals import Goal, build_goal
-from deformernet.sim.objects import (
-    ObjectSpec,
-    check_shape,
-    check_stiffness_class,
-    target_offset_range,
-)
+from deformernet.sim.objects import ObjectChoice, ObjectSpec, target_offset_range
 from deformernet.sim.world import SimWorld
 
 
@@ -39,13 +35,9 @@ class TaskState:
 
 def setup_task(world: SimWorld, task: BaselineTask) -> TaskState:
     """Build the task's object in `world`, grasp its manipulation point; deterministic in seed."""
-    check_shape(task.shape)
-    check_stiffness_class(task.stiffness_kpa)
-    task.obj.validate()
+    task.validate()
     rng = np.random.default_rng(np.random.SeedSequence(int(task.object_seed), spawn_key=(7,)))
-    params = task.obj.sample(
-        task.shape, task.stiffness_kpa, task.inside, rng, int(task.target_vertices)
-    )
+    params = task.sample(rng)
     world.reset(params, seed=int(rng.integers(2**31)))
     mp = world.sample_manipulation_point(rng)
     world.grasp(mp)
@@ -67,13 +59,8 @@ class TaskServoEnv(ShapeServoEnv):
     def __init__(self, task: BaselineTask | None = None, config: ShapeServoConfig | None = None):
         self.task = task or BaselineTask()
         cfg = config or ShapeServoConfig()
-        cfg.shape, cfg.stiffness_kpa, cfg.inside = (
-            self.task.shape,
-            self.task.stiffness_kpa,
-            self.task.inside,
-        )
-        cfg.target_vertices = self.task.target_vertices
-        cfg.obj = self.task.obj
+        for f in dataclasses.fields(ObjectChoice):  # the task's object, in the env's config
+            setattr(cfg, f.name, getattr(self.task, f.name))
         super().__init__(cfg)
         self._task_state: TaskState | None = None
 

@@ -31,8 +31,6 @@ from deformernet.config import (
     EPOCHS,
     OUT_DIR,
     SEED,
-    STIFFNESS_KPA,
-    TARGET_VERTICES,
     Range,
     atomic_write_text,
     check_output_dir,
@@ -52,7 +50,7 @@ from deformernet.evaluation.generalization import (
 )
 from deformernet.models.zoo import shipped_generalist
 from deformernet.robots.calibration import Calibration
-from deformernet.sim.objects import ObjectArgs, ObjectOptions, check_stiffness_class
+from deformernet.sim.objects import ObjectChoice, ObjectChoiceArgs
 from deformernet.sim.scene import CAMERA_PRESETS, CameraConfig
 from deformernet.sim.world import WorldConfig
 from deformernet.training.config import Compute, MPPredictorTrainConfig, Schedule, TrainConfig
@@ -61,7 +59,6 @@ from deformernet.training.train import run_training
 
 
 @option_checks(
-    stiffness=STIFFNESS_KPA,
     pairs=COUNT,
     targets=COUNT,
     epochs=EPOCHS,
@@ -70,7 +67,6 @@ from deformernet.training.train import run_training
     eval_objects=COUNT,
     eval_goals=COUNT,
     seed=SEED,
-    target_vertices=TARGET_VERTICES,
     workers=Range(ge=1, le=1024),
     preset_scale=Range(gt=0, le=1),
     max_steps_per_epoch=Range(ge=1, le=1_000_000_000),
@@ -84,8 +80,10 @@ class AdaptConfig:
     out: Path
     """Run folder: data/, deformernet/, mp_predictor/, eval_before/, eval_after/, adapt.json,
     card.md."""
-    obj: ObjectArgs = field(default_factory=ObjectOptions)
-    """`--object MESH` (or a family): what your bench holds; `--fixed` its pinned region."""
+    object: ObjectChoiceArgs = field(default_factory=ObjectChoice)
+    """What your bench holds: `--object MESH` (or a family; default the `--shape` primitive),
+    `--fixed` its pinned region, `--stiffness` the material's stiffness class (kPa: 1, 5, 10),
+    `--no-inside` sizes and moduli outside the training ranges."""
     calibration: Path | None = None
     """Your camera's calibration (`deformernet calibrate`): its `camera_to_robot` is the camera
     pose in the workspace frame (object on the table at the origin, long axis +y, fixed end
@@ -95,8 +93,6 @@ class AdaptConfig:
     realsense-d405); None: the simulated default."""
     preset_scale: float = 0.25
     """Renders the preset at this resolution scale (data generation cost grows with pixels)."""
-    stiffness: int = 5
-    """The material's stiffness class (kPa: 1, 5, 10)."""
     pairs: int = 150
     """(object, grasp) pairs of the data; each brings `targets` trajectories."""
     targets: int = 2
@@ -111,7 +107,6 @@ class AdaptConfig:
     eval_goals: int = 2
     seed: int = 0
     """Data seed; the evaluation's goals use seeds derived from it that the data does not."""
-    target_vertices: int = 500
     workers: int = 1
     """Data-generation worker processes (`generate --workers`); Ray and GPUs: see docs/data.md
     and docs/model.md for the stage commands run by hand at scale."""
@@ -144,11 +139,9 @@ def bench_world(cfg: AdaptConfig) -> WorldConfig:
 
 def run_adapt(cfg: AdaptConfig) -> dict:
     """Run (or resume) the five stages; returns adapt.json's content."""
-    check_stiffness_class(cfg.stiffness)
-    cfg.obj.validate()
+    cfg.object.validate()
     check_output_dir(cfg.out)
     world = bench_world(cfg)
-    shape = "box"  # the primitive only names the generalist's type; the object is --object
     base_model = shipped_generalist("models")
     base_predictor = shipped_generalist("mp_predictor")
     if base_model is None or base_predictor is None:
@@ -168,13 +161,10 @@ def run_adapt(cfg: AdaptConfig) -> dict:
     data_dir = out / "data"
     gen = GenerateConfig(
         out=data_dir,
-        shape=shape,
-        obj=cfg.obj,
-        stiffness=cfg.stiffness,
+        object=cfg.object,
         pairs=cfg.pairs,
         targets=cfg.targets,
         seed=cfg.seed,
-        target_vertices=cfg.target_vertices,
         organized_size=0,
         workers=cfg.workers,
         world=world,
@@ -223,16 +213,18 @@ def run_adapt(cfg: AdaptConfig) -> dict:
         atomic_write_text(mp_dir / "finished", "")
 
     def evaluation(name: str, checkpoint: Path, predictor: Path) -> dict:
+        inside = cfg.object.inside  # fresh objects of the data's distribution
         ev = GeneralizationConfig(
             out=out / name,
             checkpoint=(checkpoint,),
-            objects_inside=cfg.eval_objects,
-            objects_outside=0,
+            objects_inside=cfg.eval_objects if inside else 0,
+            objects_outside=0 if inside else cfg.eval_objects,
             goals_per_object=cfg.eval_goals,
             seed=cfg.seed + 1_000_003,  # goals the data never saw
-            target_vertices=cfg.target_vertices,
-            obj=cfg.obj,
-            stiffness=(cfg.stiffness,),
+            target_vertices=cfg.object.target_vertices,
+            obj=cfg.object.obj,
+            shape=(cfg.object.shape,),
+            stiffness=(cfg.object.stiffness,),
             grasp=GraspChoice(mp_method="predictor", mp_predictor=predictor),
             servo=ServoConfig(),
             world=world,
@@ -276,7 +268,7 @@ def _card(cfg: AdaptConfig, result: dict, before: dict, after: dict) -> str:
     runs = (("b", before), ("a", after))
     tables = {n: format_table(r["summary"], r["tolerances"]) for n, r in runs}
     return (
-        f"# Adapted models: {cfg.obj.object or 'box'}\n\n"
+        f"# Adapted models: {cfg.object.family}\n\n"
         f"Made by `deformernet adapt` (resolved config: `resolved_config.json`).\n\n"
         f"- data: {counts.get('trajectories')} trajectories, {counts.get('training_pairs')} "
         f"training pairs, {counts.get('pairs')} (object, grasp) pairs, seed {cfg.seed}\n"

@@ -17,8 +17,6 @@ from deformernet.config import (
     OUT_DIR,
     OUT_FILE,
     SEED,
-    STIFFNESS_KPA,
-    TARGET_VERTICES,
     Range,
     atomic_write_text,
     check_output_dir,
@@ -31,17 +29,15 @@ from deformernet.control.servo import ServoConfig, ShapeServo
 from deformernet.evaluation.episodes import goal_episodes, servo_with_regrasps
 from deformernet.evaluation.view import ViewOptions, check_view_options, make_viewer
 from deformernet.robots.sim import SimCamera, SimRobot
-from deformernet.sim.objects import ObjectArgs, ObjectOptions, check_shape, check_stiffness_class
+from deformernet.sim.objects import ObjectChoice, ObjectChoiceArgs
 from deformernet.sim.world import SimWorld, WorldConfig
 
 
 @option_checks(
-    stiffness=STIFFNESS_KPA,
     goals=Range(ge=1, le=100_000),
     regrasps=Range(ge=0, le=1000),
     regrasp_radius_mm=Range(gt=0, le=10_000),
     seed=SEED,
-    target_vertices=TARGET_VERTICES,
     out=OUT_DIR,
     view_out=OUT_FILE,
 )
@@ -49,16 +45,15 @@ from deformernet.sim.world import SimWorld, WorldConfig
 class DemoConfig(ViewOptions):
     """Servo one object to a few goal shapes it has never seen, with a shipped DeformerNet."""
 
-    shape: str = "box"
-    stiffness: int = 5
+    object: ObjectChoiceArgs = field(default_factory=ObjectChoice)
+    """The object type whose model servoes (`--shape`, `--stiffness`); `--object`: another
+    family or a mesh file to servo with that model; `--no-inside`: sizes outside the training
+    ranges."""
     goals: int = 3
     seed: int = 2026
     checkpoint: Path | None = None
     """Model folder; default: the model shipped for the object type."""
     out: Path = Path("demo_out")
-    target_vertices: int = 500
-    obj: ObjectArgs = field(default_factory=ObjectOptions)
-    """`--object`: another family or a mesh file to servo with the `--shape` model."""
     grasp: GraspArgs = field(default_factory=GraspChoice)
     """Where the tool grasps (`--mp-method`, default auto: never the oracle) and its models."""
     servo: ServoConfig = field(default_factory=lambda: ServoConfig(max_steps=10))
@@ -71,9 +66,7 @@ class DemoConfig(ViewOptions):
 
 
 def run_demo(cfg: DemoConfig, policy: object | None = None) -> dict:
-    check_shape(cfg.shape)
-    check_stiffness_class(cfg.stiffness)
-    cfg.obj.validate()
+    cfg.object.validate()
     if cfg.goals < 1:
         raise ValueError(f"goals: need at least 1, got {cfg.goals}")
     check_output_dir(cfg.out)
@@ -83,12 +76,16 @@ def run_demo(cfg: DemoConfig, policy: object | None = None) -> dict:
         from deformernet.models.policy import load_policy
         from deformernet.models.zoo import resolve_checkpoint
 
-        path = resolve_checkpoint(cfg.checkpoint, cfg.shape, cfg.stiffness)
+        path = resolve_checkpoint(cfg.checkpoint, cfg.object.shape, cfg.object.stiffness)
         policy, source = load_policy(path), str(path)
     from deformernet.control.manipulation_point import resolve_grasp  # torch: lazy
 
     selector, _, mp_note = resolve_grasp(
-        cfg.grasp, cfg.shape, cfg.stiffness, cfg.seed, generic=cfg.obj.object is not None
+        cfg.grasp,
+        cfg.object.shape,
+        cfg.object.stiffness,
+        cfg.seed,
+        generic=cfg.object.obj.object is not None,
     )
     cfg.out.mkdir(parents=True, exist_ok=True)
     save_resolved_config(cfg.out, cfg)
@@ -99,15 +96,15 @@ def run_demo(cfg: DemoConfig, policy: object | None = None) -> dict:
     t0 = time.perf_counter()
     episodes = goal_episodes(
         world,
-        cfg.shape,
-        cfg.stiffness,
-        True,
+        cfg.object.shape,
+        cfg.object.stiffness,
+        cfg.object.inside,
         1,
         cfg.goals,
         cfg.seed,
-        cfg.target_vertices,
+        cfg.object.target_vertices,
         mp_selector=selector,
-        objects=cfg.obj,
+        objects=cfg.object.obj,
     )
     for k, ep in enumerate(tqdm(episodes, total=cfg.goals, desc="goals", unit="goal")):
         frames: list[np.ndarray] = []
@@ -152,8 +149,8 @@ def run_demo(cfg: DemoConfig, policy: object | None = None) -> dict:
     if viewer is not None:
         viewer.close()
     result = {
-        "shape": cfg.shape,
-        "stiffness_kpa": cfg.stiffness,
+        "shape": cfg.object.shape,
+        "stiffness_kpa": cfg.object.stiffness,
         "checkpoint": source,
         "manipulation_point": mp_note,
         "metric_note": "chamfer_mm symmetric mean (mm); chamfer_paper goal->current norm (m), "
@@ -186,7 +183,7 @@ def format_table(result: dict) -> str:
 def main(argv: list[str] | None = None) -> None:
     cfg = parse_command(DemoConfig, argv, "demo")
     res = run_demo(cfg)
-    print(f"{cfg.shape} {cfg.stiffness} kPa, model {res['checkpoint']}")
+    print(f"{cfg.object.shape} {cfg.object.stiffness} kPa, model {res['checkpoint']}")
     print(f"manipulation point: {res['manipulation_point']}")
     print(format_table(res))
     print(f"wrote {cfg.out}/: episode.gif, goal_*_before_after.png, results.json")

@@ -14,7 +14,7 @@ from deformernet.models.zoo import resolve_checkpoint
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     cfg = parse_command(ModelErrorConfig, argv, "evaluate model")
-    checkpoint = resolve_checkpoint(cfg.checkpoint, cfg.shape, cfg.stiffness)
+    checkpoint = resolve_checkpoint(cfg.checkpoint, cfg.object.shape, cfg.object.stiffness)
     result = heldout_error(checkpoint, cfg.data, cfg.batch_size, cfg.split)
     same_seed = result["data_seed"] is not None and result["data_seed"] == result["train_data_seed"]
     if cfg.split == "all" and same_seed:

@@ -11,23 +11,22 @@ from __future__ import annotations
 
 import csv
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from deformernet.config import (
     OUT_DIR,
-    STIFFNESS_KPA,
     hardware_summary,
     load_json,
     option_checks,
     parse_command,
 )
 from deformernet.models.zoo import GENERALIST
+from deformernet.sim.objects import ObjectType, ObjectTypeArgs
 
 
 @option_checks(
-    stiffness=STIFFNESS_KPA,
     dest=OUT_DIR,
 )
 @dataclass
@@ -36,8 +35,8 @@ class ExportConfig:
 
     run: Path
     """Training run folder (holds best/, metrics.csv, resolved_config.json)."""
-    shape: str = "box"
-    stiffness: int = 5
+    object: ObjectTypeArgs = field(default_factory=ObjectType)
+    """The type the model is for (`--shape`, `--stiffness`): its default name."""
     evaluation: Path | None = None
     """results.json of `deformernet evaluate generalization` for this model (its summary)."""
     data_command: str = ""
@@ -119,7 +118,7 @@ def model_card(cfg: ExportConfig) -> dict:
         ]
         gens = [m.get("config", {}) for m in metas]
         trajectories = sum(int(m.get("counts", {}).get("trajectories") or 0) for m in metas)
-    name = cfg.object_type or f"{cfg.shape}_{cfg.stiffness}kpa"
+    name = cfg.object_type or cfg.object.name
     data_runs = _data_runs(prov, data)
     data_commands = [r["command"] for r in data_runs if r.get("command")]
     data_hw = [hardware_summary(r["hardware"]) for r in data_runs if r.get("hardware")]
@@ -202,7 +201,7 @@ def export_model(cfg: ExportConfig) -> Path:
     model = PretrainedModel.from_pretrained(cfg.run / "best")
     if model.shipped is None:
         raise ValueError(f"{cfg.run}: a {model.role!r} model does not ship with the package")
-    name = cfg.object_type or f"{cfg.shape}_{cfg.stiffness}kpa"
+    name = cfg.object_type or cfg.object.name
     dest = cfg.dest or asset_path(model.shipped, name)
     skip = {*IDENTITY_KEYS, "parameters", "dtype"}
     info = {k: v for k, v in model.info.items() if k not in skip}

@@ -29,8 +29,6 @@ from deformernet.config import (
     OUT_FILE,
     POSITIVE,
     SEED,
-    STIFFNESS_KPA,
-    TARGET_VERTICES,
     Range,
     atomic_write_text,
     check_output_dir,
@@ -53,7 +51,7 @@ from deformernet.robots.cameras import (
     make_camera,
 )
 from deformernet.robots.dvrk_ros import DvrkConfig, DvrkPsm
-from deformernet.sim.objects import ObjectArgs, ObjectOptions
+from deformernet.sim.objects import ObjectChoice, ObjectChoiceArgs, ObjectType, ObjectTypeArgs
 from deformernet.sim.world import WorldConfig
 
 ROBOT_METHODS = ("tool_position", "joint_positions", "move_tool")
@@ -127,9 +125,6 @@ def _predict(policy: Any, current: np.ndarray, goal: np.ndarray) -> np.ndarray:
 
 
 # -- predict --------------------------------------------------------------------------------------
-@option_checks(
-    stiffness=STIFFNESS_KPA,
-)
 @dataclass
 class PredictConfig:
     """Print the tool displacement DeformerNet predicts from a current and a goal cloud (JSON)."""
@@ -140,8 +135,7 @@ class PredictConfig:
     """Goal cloud file."""
     checkpoint: Path | None = None
     """Model folder (`deformernet train` output); default: the shipped model for --shape."""
-    shape: str = "box"
-    stiffness: int = 5
+    object: ObjectTypeArgs = field(default_factory=ObjectType)
     segment: bool = False
     """Segment both clouds with perception.segment_object (raw scene -> object) first."""
     segmentation: SegmentationConfig = field(default_factory=SegmentationConfig)
@@ -155,7 +149,7 @@ def predict_action(cfg: PredictConfig, policy: Any | None = None) -> dict[str, A
     goal, seg_g = load_input_cloud(cfg.goal, "goal", cfg.input, seg)
     source = "injected"
     if policy is None:
-        policy, source = _load_policy(cfg.checkpoint, cfg.shape, cfg.stiffness)
+        policy, source = _load_policy(cfg.checkpoint, cfg.object.shape, cfg.object.stiffness)
     dx = _predict(policy, current, goal)
     out: dict[str, Any] = {
         "dx_m": [float(v) for v in dx],
@@ -233,9 +227,7 @@ class SegmentingCamera:
 
 # -- servo ----------------------------------------------------------------------------------------
 @option_checks(
-    stiffness=STIFFNESS_KPA,
     seed=SEED,
-    target_vertices=TARGET_VERTICES,
     out=OUT_DIR,
     view_out=OUT_FILE,
 )
@@ -270,15 +262,11 @@ class ServoCommandConfig(ViewOptions):
     input: CloudInput = field(default_factory=CloudInput)
     out: Path = Path("servo_out")
     """episode.json, goal.ply, clouds.npz (every observation, 1024 points) and moves.json."""
-    shape: str = "box"
-    """Simulated object type (and the shipped model's when --checkpoint is not given)."""
-    stiffness: int = 5
-    inside: bool = True
+    object: ObjectChoiceArgs = field(default_factory=ObjectChoice)
+    """The simulated object (--robot sim; `--object`: another family or a mesh file instead of
+    the primitive) and the type of the shipped model when --checkpoint is not given."""
     seed: int = 0
     """Simulated object, manipulation point and goal; the same seed gives the same episode."""
-    target_vertices: int = 500
-    obj: ObjectArgs = field(default_factory=ObjectOptions)
-    """`--object` (--robot sim): another family or a mesh file instead of the primitive."""
     grasp: GraspArgs = field(default_factory=GraspChoice)
     """--robot sim: where the tool grasps (`--mp-method`, default auto: never the oracle) and
     its models."""
@@ -297,8 +285,8 @@ def _sim_setup(cfg: ServoCommandConfig):
 
     rng = np.random.default_rng(np.random.SeedSequence(cfg.seed, spawn_key=(0x5E7,)))
     world = SimWorld(cfg.world)
-    cfg.obj.validate()
-    params = cfg.obj.sample(cfg.shape, cfg.stiffness, cfg.inside, rng, cfg.target_vertices)
+    cfg.object.validate()
+    params = cfg.object.sample(rng)
     initial = world.reset(params, seed=int(rng.integers(2**31)))
     rest = world.get_state()
     candidates = graspable_points(world)
@@ -309,7 +297,11 @@ def _sim_setup(cfg: ServoCommandConfig):
     from deformernet.control.manipulation_point import MPInputs, resolve_grasp  # torch: lazy
 
     selector, method, note = resolve_grasp(
-        cfg.grasp, cfg.shape, cfg.stiffness, cfg.seed, generic=cfg.obj.object is not None
+        cfg.grasp,
+        cfg.object.shape,
+        cfg.object.stiffness,
+        cfg.seed,
+        generic=cfg.object.obj.object is not None,
     )
     grasp = goal_point
     if selector is not None:  # re-grasp where the selector chose, from the rest state
@@ -364,7 +356,7 @@ def run_servo(cfg: ServoCommandConfig, policy: Any | None = None) -> dict[str, A
     check_output_dir(cfg.out)
     source = "injected"
     if policy is None:
-        policy, source = _load_policy(cfg.checkpoint, cfg.shape, cfg.stiffness)
+        policy, source = _load_policy(cfg.checkpoint, cfg.object.shape, cfg.object.stiffness)
     cfg.out.mkdir(parents=True, exist_ok=True)
     save_resolved_config(cfg.out, cfg)
     world = None

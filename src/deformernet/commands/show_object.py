@@ -10,8 +10,6 @@ import numpy as np
 from deformernet.config import (
     OUT_DIR,
     SEED,
-    STIFFNESS_KPA,
-    TARGET_VERTICES,
     Range,
     check_output_dir,
     option_checks,
@@ -19,14 +17,12 @@ from deformernet.config import (
     save_json,
     save_resolved_config,
 )
-from deformernet.sim.objects import ObjectArgs, ObjectOptions, check_shape, check_stiffness_class
+from deformernet.sim.objects import ObjectChoice, ObjectChoiceArgs
 from deformernet.sim.world import SimWorld, WorldConfig
 
 
 @option_checks(
-    stiffness=STIFFNESS_KPA,
     seed=SEED,
-    target_vertices=TARGET_VERTICES,
     lift=Range(ge=0, le=1),
     out=OUT_DIR,
 )
@@ -34,17 +30,11 @@ from deformernet.sim.world import SimWorld, WorldConfig
 class ShowObjectConfig:
     """Render one sampled object: RGB view, depth image and the extracted object cloud."""
 
-    shape: str = "box"
-    """box, cylinder or hemisphere."""
-    obj: ObjectArgs = field(default_factory=ObjectOptions)
-    """`--object`: a family (ellipsoid, capsule, blob, ...) or a mesh file to show instead."""
-    stiffness: int = 5
-    """Stiffness class in kPa: 1, 5 or 10."""
+    object: ObjectChoiceArgs = field(default_factory=ObjectChoice)
+    """The object to show (`--object`: a family such as ellipsoid, capsule, blob, or a mesh file
+    instead of the `--shape` primitive)."""
     out: Path = Path("show_object_out")
-    inside: bool = True
-    """Sample from the training distribution (True) or outside it (False)."""
     seed: int = 0
-    target_vertices: int = 500
     lift: float = 0.06
     """Grasp the free part and lift it by this much (m) before the picture; 0 for at rest."""
     world: WorldConfig = field(default_factory=WorldConfig)
@@ -57,14 +47,12 @@ def show_object(cfg: ShowObjectConfig) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    check_shape(cfg.shape)
-    check_stiffness_class(cfg.stiffness)
-    cfg.obj.validate()
+    cfg.object.validate()
     if cfg.lift < 0:
         raise ValueError(f"lift: must be >= 0 m, got {cfg.lift}")
     check_output_dir(cfg.out)
     rng = np.random.default_rng(cfg.seed)
-    params = cfg.obj.sample(cfg.shape, cfg.stiffness, cfg.inside, rng, cfg.target_vertices)
+    params = cfg.object.sample(rng)
     world = SimWorld(cfg.world)
     world.reset(params, seed=cfg.seed)
     if cfg.lift > 0:

@@ -11,8 +11,6 @@ import numpy as np
 from deformernet.config import (
     OUT_FILE,
     SEED,
-    STIFFNESS_KPA,
-    TARGET_VERTICES,
     Range,
     check_output_file,
     option_checks,
@@ -23,14 +21,12 @@ from deformernet.config import (
 from deformernet.control.servo import EpisodeRecord, ServoConfig, ShapeServo
 from deformernet.evaluation.episodes import goal_episodes
 from deformernet.robots.sim import SimCamera, SimRobot
-from deformernet.sim.objects import ObjectArgs, ObjectOptions, check_shape, check_stiffness_class
+from deformernet.sim.objects import ObjectChoice, ObjectChoiceArgs
 from deformernet.sim.world import SimWorld, WorldConfig
 
 
 @option_checks(
-    stiffness=STIFFNESS_KPA,
     seed=SEED,
-    target_vertices=TARGET_VERTICES,
     fps=Range(gt=0, le=1000),
     out=OUT_FILE,
 )
@@ -38,17 +34,14 @@ from deformernet.sim.world import SimWorld, WorldConfig
 class ServoVideoConfig:
     """Record one closed-loop episode on an unseen goal as an animation."""
 
-    shape: str = "box"
-    stiffness: int = 5
+    object: ObjectChoiceArgs = field(default_factory=ObjectChoice)
+    """The object type whose model servoes; `--object`: another family or a mesh file to servo
+    with the `--shape` model."""
     checkpoint: Path | None = None
     """Model folder; default: the shipped model for the object type."""
     out: Path = Path("servo.gif")
     """.gif or .mp4"""
-    inside: bool = True
     seed: int = 7
-    target_vertices: int = 500
-    obj: ObjectArgs = field(default_factory=ObjectOptions)
-    """`--object`: another family or a mesh file to servo with the `--shape` model."""
     fps: float = 2.0
     servo: ServoConfig = field(default_factory=ServoConfig)
     world: WorldConfig = field(default_factory=WorldConfig)
@@ -135,27 +128,27 @@ def write_animation(frames: list[np.ndarray], path: Path, fps: float) -> Path:
 
 
 def servo_video(cfg: ServoVideoConfig, policy: object | None = None) -> dict:
-    check_shape(cfg.shape)
-    check_stiffness_class(cfg.stiffness)
-    cfg.obj.validate()
+    cfg.object.validate()
     check_animation_path(cfg.out)
     if policy is None:
         from deformernet.models.policy import load_policy
         from deformernet.models.zoo import resolve_checkpoint
 
-        policy = load_policy(resolve_checkpoint(cfg.checkpoint, cfg.shape, cfg.stiffness))
+        policy = load_policy(
+            resolve_checkpoint(cfg.checkpoint, cfg.object.shape, cfg.object.stiffness)
+        )
     world = SimWorld(cfg.world)
     ep = next(
         goal_episodes(
             world,
-            cfg.shape,
-            cfg.stiffness,
-            cfg.inside,
+            cfg.object.shape,
+            cfg.object.stiffness,
+            cfg.object.inside,
             1,
             1,
             cfg.seed,
-            cfg.target_vertices,
-            objects=cfg.obj,
+            cfg.object.target_vertices,
+            objects=cfg.object.obj,
         )
     )
     servo = ShapeServo(policy, SimRobot(world), SimCamera(world), cfg.servo)

@@ -36,7 +36,6 @@ from deformernet.config import (
     OUT_FILE,
     SEED,
     STIFFNESS_KPA,
-    TARGET_VERTICES,
     THREADS,
     Range,
     option_checks,
@@ -45,11 +44,9 @@ from deformernet.config import (
 from deformernet.sim.objects import (
     DEFAULT_DIMS,
     FAMILIES,
-    ObjectArgs,
-    ObjectOptions,
+    ObjectChoice,
+    ObjectChoiceArgs,
     ObjectSpec,
-    check_shape,
-    check_stiffness_class,
     target_offset_range,
 )
 from deformernet.sim.world import WorldConfig
@@ -162,11 +159,9 @@ class MixConfig:
 
 
 @option_checks(
-    stiffness=STIFFNESS_KPA,
     pairs=COUNT,
     targets=COUNT,
     seed=SEED,
-    target_vertices=TARGET_VERTICES,
     density=Range(gt=0, le=1e5),
     displacement_scale=Range(gt=0, le=100),
     max_displacement=Range(ge=0, le=1),
@@ -189,13 +184,9 @@ class GenerateConfig:
 
     out: Path
     """Dataset folder; created if missing, resumed if it holds a run of the same config."""
-    shape: str = "box"
-    """Primitive: box, cylinder or hemisphere."""
-    obj: ObjectArgs = field(default_factory=ObjectOptions)
-    """`--object` (a family such as ellipsoid, capsule, blob, or a mesh file) replaces the
-    primitive; `--fixed`, `--mesh-units`, `--placement` go with it (docs/objects.md)."""
-    stiffness: int = 5
-    """Stiffness class in kPa: 1, 5 or 10 (E ~ N(1, 0.2), N(5, 1), N(10, 1) kPa)."""
+    object: ObjectChoiceArgs = field(default_factory=ObjectChoice)
+    """The object type and how its objects are drawn (`--shape`, `--stiffness`, `--inside`,
+    `--target-vertices`, `--object` ...)."""
     mix: MixConfig = field(default_factory=MixConfig)
     """`--mix.families ...`: many object types in one dataset (replaces --shape/--object,
     --stiffness and --inside); off by default."""
@@ -207,10 +198,6 @@ class GenerateConfig:
     """G random targets chained from each pair's grasp; overrides the scale."""
     seed: int = 0
     """Base seed; pair i uses SeedSequence(seed, spawn_key=(i, attempt))."""
-    inside: bool = True
-    """Sample objects from the type's training (inside) distribution, else from outside it."""
-    target_vertices: int = 500
-    """Mesh resolution (vertices); docs/design.md 4 measured ~500 as the speed/accuracy default."""
     density: float = 100.0
     """kg/m^3 (the original's 100; tissue-like is 1000)."""
     dims: dict[str, float] | None = None
@@ -265,8 +252,7 @@ class GenerateConfig:
 
     def validate(self) -> None:
         """Reject bad values with messages that name the option."""
-        check_shape(self.shape)
-        check_stiffness_class(self.stiffness)
+        self.object.validate()
         if self.scale not in SCALES:
             raise ValueError(f"scale: unknown {self.scale!r}; choose one of {sorted(SCALES)}")
         for name in ("pairs", "targets"):
@@ -323,13 +309,12 @@ class GenerateConfig:
             raise ValueError("material: needs organized clouds (organized_size > 0)")
         if cam.width != cam.height and self.organized_size:
             raise ValueError("organized_size: pooling needs a square camera image")
-        self.obj.validate()
         self.mix.validate()
-        if self.mix.enabled and self.obj.object is not None:
+        if self.mix.enabled and self.object.obj.object is not None:
             raise ValueError("mix.families: draws the objects itself; drop --object")
         if self.mix.enabled and self.dims is not None:
             raise ValueError("mix.families: draws each object's size; drop --dims")
-        family = self.obj.family(self.shape)
+        family = self.object.family
         if self.dims is not None and family not in FAMILIES:
             raise ValueError(f"dims: {family} has a fixed size; drop --dims")
         # ObjectSpec validates density and the mesh resolution with its own messages.
@@ -337,8 +322,8 @@ class GenerateConfig:
             family=family if family in FAMILIES else "box",
             dims=dict(self.dims) if self.dims is not None else _example_dims(family),
             density=self.density,
-            target_vertices=self.target_vertices,
-            fixed=self.obj.fixed,
+            target_vertices=self.object.target_vertices,
+            fixed=self.object.obj.fixed,
         )
         if self.ray is not None and not str(self.ray).strip():
             raise ValueError("ray: give a cluster address, 'auto' or 'local'")
@@ -353,12 +338,21 @@ def _example_dims(family: str) -> dict[str, float]:
     return dict(DEFAULT_DIMS.get(family, DEFAULT_DIMS["box"]))
 
 
-def data_fields(cfg: GenerateConfig) -> dict[str, Any]:
-    """The part of a resolved config that determines the data (compared on resume). The `mix`
-    block is left out while it is off (it then changes nothing), and so are the drawn-camera
-    settings with a fixed camera and the second camera's with one camera, so datasets written
-    before they existed resume unchanged."""
+def stored_config(cfg: GenerateConfig) -> dict[str, Any]:
+    """`cfg` as a dataset's meta.json keeps it (`config`, and `data_config` from it): the object
+    block's fields at the top level (`shape`, `stiffness`, `inside`, `target_vertices`, `obj`),
+    the one layout of every dataset folder, whatever code wrote it; `from_dict(GenerateConfig,
+    ...)` reads it back."""
     d = to_dict(cfg)
+    return {**{k: v for k, v in d.items() if k != "object"}, **d["object"]}
+
+
+def data_fields(cfg: GenerateConfig) -> dict[str, Any]:
+    """The part of a resolved config that determines the data (compared on resume), in the
+    stored layout (`stored_config`). The `mix` block is left out while it is off (it then
+    changes nothing), and so are the drawn-camera settings with a fixed camera and the second
+    camera's with one camera, so datasets written before they existed resume unchanged."""
+    d = stored_config(cfg)
     world = d.get("world", {})
     if cfg.world.viewpoints == "fixed":  # the configured camera: the envelope changes nothing
         for k in ("viewpoints", "envelope", "viewpoint_seed"):

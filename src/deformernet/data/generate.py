@@ -26,7 +26,12 @@ from typing import Any
 from tqdm import tqdm
 
 from deformernet.config import load_json, save_json, save_resolved_config, to_dict
-from deformernet.data.config import GenerateConfig, config_differences, data_fields
+from deformernet.data.config import (
+    GenerateConfig,
+    config_differences,
+    data_fields,
+    stored_config,
+)
 from deformernet.data.format import (
     CHUNK_DIR,
     FORMAT_VERSION,
@@ -122,7 +127,7 @@ def _prepare_folder(root: Path, cfg: GenerateConfig) -> dict[str, Any]:
         "status": "incomplete",
         "created": _now(),
         "kind": "deformernet-trajectories",
-        "config": to_dict(cfg),
+        "config": stored_config(cfg),
         "data_config": wanted,
         "planned": {
             "pairs": cfg.pairs,
@@ -447,7 +452,7 @@ def _generate_locked(root: Path, cfg: GenerateConfig) -> Path:
         desc=(
             f"mix of {len(cfg.mix.active_families())} families"
             if cfg.mix.enabled
-            else f"{Path(cfg.obj.family(cfg.shape)).stem} {cfg.stiffness} kPa"
+            else f"{Path(cfg.object.family).stem} {cfg.object.stiffness} kPa"
         ),
         disable=not cfg.progress,
         dynamic_ncols=True,

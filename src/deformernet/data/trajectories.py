@@ -83,9 +83,7 @@ def sample_pair_object(
     family with sizes (inside with probability `inside_fraction`) and a continuous Young's
     modulus drawn from the attempt's `rng` (`stiffness_kpa` None: not a class)."""
     if not cfg.mix.enabled:
-        params = cfg.obj.sample(
-            cfg.shape, cfg.stiffness, cfg.inside, rng, cfg.target_vertices, cfg.density
-        )
+        params = cfg.object.sample(rng, cfg.density)
         if cfg.dims is not None:  # fixed dimensions (e.g. the tissue layer); stiffness sampled
             params = dataclasses.replace(params, dims=dict(cfg.dims), inside=None)
         return params
@@ -98,10 +96,10 @@ def sample_pair_object(
         dims=dims,
         young=young,
         density=cfg.density,
-        target_vertices=cfg.target_vertices,
+        target_vertices=cfg.object.target_vertices,
         stiffness_kpa=None,
         inside=inside,
-        fixed=cfg.obj.fixed,
+        fixed=cfg.object.obj.fixed,
         shape_seed=int(rng.integers(2**31)) if family == "blob" else 0,
     )
 

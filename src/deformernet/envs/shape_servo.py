@@ -5,6 +5,7 @@ See `ShapeServoEnv` for the spaces, reward, starting state and episode end.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -15,12 +16,7 @@ from gymnasium import spaces
 from deformernet.envs import SHAPE_SERVO_MAX_STEPS, require_reset
 from deformernet.geometry import chamfer_mm, chamfer_paper
 from deformernet.sim.goals import build_goal
-from deformernet.sim.objects import (
-    ObjectOptions,
-    check_shape,
-    check_stiffness_class,
-    target_offset_range,
-)
+from deformernet.sim.objects import ObjectChoice, ObjectOptions, target_offset_range
 from deformernet.sim.world import SimWorld, WorldConfig
 
 
@@ -34,19 +30,11 @@ class GoalConfig:
 
 
 @dataclass
-class ShapeServoConfig:
-    """Options of `ShapeServoEnv`; each can also be passed by name to `gym.make`."""
+class ShapeServoConfig(ObjectChoice):
+    """Options of `ShapeServoEnv`; each can also be passed by name to `gym.make`: the object
+    block's (`shape`, `stiffness`, `inside`, `target_vertices`, `obj`: the simulated object
+    when not the `shape` primitive, a family or a mesh file) and the episode's below."""
 
-    shape: str = "box"
-    """Primitive object type: box, cylinder or hemisphere."""
-    stiffness_kpa: int = 5
-    """Stiffness class (kPa): 1, 5 or 10."""
-    inside: bool = True
-    """Draw the object's size and stiffness inside the training range (False: outside)."""
-    target_vertices: int = 500
-    """Tetrahedral mesh resolution of the object."""
-    obj: ObjectOptions = field(default_factory=ObjectOptions)
-    """The simulated object when not the `shape` primitive (a family or a mesh file)."""
     max_steps: int = SHAPE_SERVO_MAX_STEPS
     """Steps before truncation; `gym.make`'s TimeLimit uses the registered 10 (pass
     `max_episode_steps` as well to lengthen episodes made with `gym.make`)."""
@@ -88,7 +76,7 @@ class ShapeServoEnv(gym.Env):
     1024-point clouds, in metres; 0 is a perfect match).
 
     ## Starting State
-    A new object and stiffness (from `shape`, `stiffness_kpa`, `inside` or `obj`), a random
+    A new object and stiffness (from `shape`, `stiffness`, `inside` or `obj`), a random
     graspable manipulation point grasped, and a goal made from it; the object starts grasped and
     un-deformed. Everything is drawn from `reset(seed=...)`'s generator.
 
@@ -99,7 +87,7 @@ class ShapeServoEnv(gym.Env):
 
     ## Arguments
     `gym.make("deformernet/ShapeServo-v0", config=ShapeServoConfig(...), render_mode=None,
-    **overrides)`: `overrides` set `ShapeServoConfig` fields by name (`shape`, `stiffness_kpa`,
+    **overrides)`: `overrides` set `ShapeServoConfig` fields by name (`shape`, `stiffness`,
     `inside`, `target_vertices`, `obj`, `max_steps`, `max_action`, `success_chamfer_paper`,
     `goal`, `world`); an unknown name raises ValueError. `render_mode="rgb_array"` renders the
     camera image. `info` carries `chamfer_paper`, `chamfer_mm`, `is_success`,
@@ -115,15 +103,14 @@ class ShapeServoEnv(gym.Env):
         **overrides: Any,
     ) -> None:
         cfg = config or ShapeServoConfig()
+        names = {f.name for f in dataclasses.fields(cfg)}
         for k, v in overrides.items():
-            if not hasattr(cfg, k):
+            if k not in names:
                 raise ValueError(f"ShapeServoEnv: unknown option {k!r}")
             setattr(cfg, k, v)
-        check_shape(cfg.shape)
-        check_stiffness_class(cfg.stiffness_kpa)
         if isinstance(cfg.obj, str):  # ShapeServoEnv(obj="ellipsoid") or a mesh path
             cfg.obj = ObjectOptions(object=cfg.obj)
-        cfg.obj.validate()
+        cfg.validate()
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode: {render_mode!r} not supported; use 'rgb_array'")
         self.config = cfg
@@ -160,7 +147,7 @@ class ShapeServoEnv(gym.Env):
         self._closed = False
         rng = self.np_random
         cfg = self.config
-        params = cfg.obj.sample(cfg.shape, cfg.stiffness_kpa, cfg.inside, rng, cfg.target_vertices)
+        params = cfg.sample(rng)
         self.world.reset(params, seed=int(rng.integers(2**31)))
         goal = build_goal(self.world, cfg.goal.scale or target_offset_range(params), rng)
         self.manipulation_point = goal.manipulation_point

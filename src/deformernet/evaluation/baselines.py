@@ -104,10 +104,10 @@ def unavailable_methods(cfg: BaselinesConfig, given: dict[str, object]) -> dict[
     if (
         "deformernet" not in given
         and cfg.checkpoint is None
-        and shipped_checkpoint(task.shape, task.stiffness_kpa) is None
+        and shipped_checkpoint(task.shape, task.stiffness) is None
     ):
         out["deformernet"] = (
-            f"no model ships for {task.shape} {task.stiffness_kpa} kPa: pass --checkpoint RUN "
+            f"no model ships for {task.shape} {task.stiffness} kPa: pass --checkpoint RUN "
             "(from `deformernet train`)"
         )
     if "rl" not in given and cfg.rl_checkpoint is None:
@@ -150,7 +150,7 @@ def load_policies(
         if m == "deformernet":
             from deformernet.models.zoo import resolve_checkpoint
 
-            path = resolve_checkpoint(cfg.checkpoint, cfg.task.shape, cfg.task.stiffness_kpa)
+            path = resolve_checkpoint(cfg.checkpoint, cfg.task.shape, cfg.task.stiffness)
         else:
             from deformernet.models.checkpoint import resolve_pretrained
 

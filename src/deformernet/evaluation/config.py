@@ -18,19 +18,16 @@ from deformernet.config import (
     OUT_DIR,
     OUT_FILE,
     SEED,
-    STIFFNESS_KPA,
-    TARGET_VERTICES,
     Range,
     option_checks,
 )
 from deformernet.control.config import GraspModelArgs, GraspModels
 from deformernet.control.servo import ServoConfig
-from deformernet.sim.objects import ObjectArgs, ObjectOptions
+from deformernet.sim.objects import ObjectChoice, ObjectChoiceArgs, ObjectType, ObjectTypeArgs
 from deformernet.sim.world import WorldConfig
 
 
 @option_checks(
-    stiffness=STIFFNESS_KPA,
     batch_size=Range(ge=1, le=1_000_000),
     out=OUT_DIR,
 )
@@ -42,8 +39,7 @@ class ModelErrorConfig:
     """a dataset folder from `deformernet generate` (all of its pairs are used)"""
     checkpoint: Path | None = None
     """checkpoint folder; default: the shipped model for --shape/--stiffness"""
-    shape: str = "box"
-    stiffness: int = 5
+    object: ObjectTypeArgs = field(default_factory=ObjectType)
     split: Literal["all", "val"] = "all"
     """all: every pair (a held-out dataset); val: only the trajectories of the checkpoint's own
     validation split (the dataset it trained on, or a regeneration of its first pairs with the
@@ -58,20 +54,18 @@ SCALES = {"default": (2, 2), "paper": (10, 10)}
 
 
 @option_checks(
-    stiffness=STIFFNESS_KPA,
     oracle_max_step=Range(gt=0, le=1),
     objects=COUNT,
     goals_per_object=COUNT,
     seed=SEED,
-    target_vertices=TARGET_VERTICES,
     out=OUT_DIR,
 )
 @dataclass
 class MPEvalConfig:
     """Compare grasp selection methods: servo from each method's grasp to the same goals."""
 
-    shape: str = "box"
-    stiffness: int = 5
+    object: ObjectChoiceArgs = field(default_factory=ObjectChoice)
+    """The objects: the `--shape` type (or `--object`), drawn `--inside` or outside its ranges."""
     checkpoint: Path | None = None
     """DeformerNet policy (`deformernet train` run); default: the shipped model."""
     oracle_policy: bool = False
@@ -91,12 +85,7 @@ class MPEvalConfig:
     """default: 2 objects x 2 goals; paper: 10 x 10."""
     objects: int | None = None
     goals_per_object: int | None = None
-    inside: bool = True
-    """Objects from the training distribution (False: outside it)."""
     seed: int = 424242
-    target_vertices: int = 500
-    obj: ObjectArgs = field(default_factory=ObjectOptions)
-    """`--object`: another family or a mesh file instead of the `--shape` primitive."""
     servo: ServoConfig = field(default_factory=ServoConfig)
     world: WorldConfig = field(default_factory=WorldConfig)
     progress: bool = True
@@ -105,7 +94,6 @@ class MPEvalConfig:
 @option_checks(
     exclude=COORDINATE,
     exclude_radius_mm=Range(ge=0, le=10_000),
-    stiffness=STIFFNESS_KPA,
     top_m=COUNT,
     camera_position=COORDINATE,
     camera_target=COORDINATE,
@@ -137,8 +125,8 @@ class SelectMPConfig:
     exclude_radius_mm: float = 25.0
     """The next point lies at least this far from each --exclude point (as `evaluate
     generalization --regrasp-radius-mm`)."""
-    shape: str = "box"
-    stiffness: int = 5
+    object: ObjectTypeArgs = field(default_factory=ObjectType)
+    """The type whose shipped model is used when --checkpoint is not given."""
     top_m: int | None = None
     picture: Path | None = Path("select_mp.png")
     """PNG of both clouds, the keypoints, their displacements and the chosen point (None: none)."""

@@ -112,8 +112,8 @@ def summarize_methods(rows: list[dict[str, Any]], methods: tuple[str, ...]) -> d
 
 def unavailable_methods(cfg: MPEvalConfig, selectors: dict[str, Any]) -> dict[str, str]:
     """Model-based methods with no model (given, shipped or injected): method -> how to add one."""
-    kind = f"{cfg.shape} {cfg.stiffness} kPa"
-    folder = f"{cfg.shape}_{cfg.stiffness}kpa"
+    shape, kpa = cfg.object.shape, cfg.object.stiffness
+    kind, folder = f"{shape} {kpa} kPa", cfg.object.name
     g = cfg.grasp
     models = (  # method, given model, shipped model, what it is, training command, flag, assets/
         ("keypoint", g.keypoint_checkpoint, shipped_keypoint_checkpoint, "keypoint model",
@@ -125,7 +125,7 @@ def unavailable_methods(cfg: MPEvalConfig, selectors: dict[str, Any]) -> dict[st
     )  # fmt: skip
     out: dict[str, str] = {}
     for method, given, shipped, what, train, flag, assets in models:
-        if method in selectors or given is not None or shipped(cfg.shape, cfg.stiffness):
+        if method in selectors or given is not None or shipped(shape, kpa):
             continue
         out[method] = (
             f"no {what} for {kind}: train one (`deformernet {train}`) and pass {flag} RUN, "
@@ -149,11 +149,9 @@ def run_mp_evaluation(
     from deformernet.evaluation.plots import box_plot
     from deformernet.geometry import chamfer_mm, chamfer_paper, resample_cloud
     from deformernet.robots.sim import SimCamera, SimRobot
-    from deformernet.sim.objects import check_shape, check_stiffness_class
     from deformernet.sim.world import SimWorld
 
-    check_shape(cfg.shape)
-    check_stiffness_class(cfg.stiffness)
+    cfg.object.validate()
     check_output_dir(cfg.out)
     selectors = dict(selectors or {})
     left_out: dict[str, str] = {}
@@ -177,7 +175,9 @@ def run_mp_evaluation(
         elif m in selectors:
             notes[m] = f"{m}: injected selector"
         else:
-            sel, _, notes[m] = resolve_grasp(cfg.grasp, cfg.shape, cfg.stiffness, cfg.seed, m)
+            sel, _, notes[m] = resolve_grasp(
+                cfg.grasp, cfg.object.shape, cfg.object.stiffness, cfg.seed, m
+            )
             selectors[m] = sel
     world = SimWorld(cfg.world)
     robot, camera = SimRobot(world), SimCamera(world)
@@ -191,7 +191,7 @@ def run_mp_evaluation(
         from deformernet.models.policy import load_policy
         from deformernet.models.zoo import resolve_checkpoint
 
-        path = resolve_checkpoint(cfg.checkpoint, cfg.shape, cfg.stiffness)
+        path = resolve_checkpoint(cfg.checkpoint, cfg.object.shape, cfg.object.stiffness)
         policy, source = load_policy(path), str(path)
     if isinstance(policy, DisplacementOracle):
         oracle, policy.robot = policy, robot
@@ -203,17 +203,16 @@ def run_mp_evaluation(
     rows: list[dict[str, Any]] = []
     bar = tqdm(total=n_obj * n_goals * len(methods), disable=not cfg.progress, unit="ep")
     t_all = time.perf_counter()
-    cfg.obj.validate()
     for ep in goal_episodes(
         world,
-        cfg.shape,
-        cfg.stiffness,
-        cfg.inside,
+        cfg.object.shape,
+        cfg.object.stiffness,
+        cfg.object.inside,
         n_obj,
         n_goals,
         cfg.seed,
-        cfg.target_vertices,
-        objects=cfg.obj,
+        cfg.object.target_vertices,
+        objects=cfg.object.obj,
     ):
         goal = resample_cloud(ep.goal_cloud, cfg.servo.cloud_points)
         for m in methods:
@@ -278,9 +277,9 @@ def run_mp_evaluation(
         "method_notes": notes,
         "methods_left_out": left_out,
         "policy": source,
-        "shape": cfg.shape,
-        "stiffness_kpa": cfg.stiffness,
-        "inside": cfg.inside,
+        "shape": cfg.object.shape,
+        "stiffness_kpa": cfg.object.stiffness,
+        "inside": cfg.object.inside,
         "seed": cfg.seed,
         "objects": n_obj,
         "goals_per_object": n_goals,
@@ -297,7 +296,9 @@ def run_mp_evaluation(
         ("mp_error_mm", "grasp distance to the oracle point (mm)", "mp_error_by_method"),
     ):
         groups = {m: [r[key] for r in rows if r["method"] == m] for m in methods}
-        box_plot(groups, label, f"{cfg.shape} {cfg.stiffness} kPa", cfg.out / f"{name}.png")
+        box_plot(
+            groups, label, f"{cfg.object.shape} {cfg.object.stiffness} kPa", cfg.out / f"{name}.png"
+        )
     return results
 
 
@@ -330,26 +331,27 @@ def select_from_files(cfg: SelectMPConfig) -> tuple[MPSelection, MPInputs]:
         if not (isinstance(r, (int, float)) and np.isfinite(r) and r > 0):
             raise ValueError(f"--exclude-radius-mm: must be a positive number, got {r!r}")
         inputs.exclude, inputs.exclude_radius = values.reshape(-1, 3), r / 1e3
+    shape, kpa = cfg.object.shape, cfg.object.stiffness
     if cfg.method == "regression":
-        reg = cfg.checkpoint or shipped_regressor_checkpoint(cfg.shape, cfg.stiffness)
+        reg = cfg.checkpoint or shipped_regressor_checkpoint(shape, kpa)
         if reg is None:
             raise FileNotFoundError(
-                f"--method regression: no regressor ships for {cfg.shape} {cfg.stiffness} kPa; "
+                f"--method regression: no regressor ships for {shape} {kpa} kPa; "
                 "pass --checkpoint REGRESSOR_RUN (from `deformernet train-mp-regressor`)"
             )
         return load_regression_selector(reg).select(inputs), inputs
     if cfg.method == "predictor":
-        pred = cfg.checkpoint or shipped_predictor_checkpoint(cfg.shape, cfg.stiffness)
+        pred = cfg.checkpoint or shipped_predictor_checkpoint(shape, kpa)
         if pred is None:
             raise FileNotFoundError(
-                f"--method predictor: no dense predictor ships for {cfg.shape} {cfg.stiffness} "
+                f"--method predictor: no dense predictor ships for {shape} {kpa} "
                 "kPa; pass --checkpoint PREDICTOR_RUN (from `deformernet train-mp-predictor`)"
             )
         return load_predictor_selector(pred).select(inputs), inputs
-    ckpt = cfg.checkpoint or shipped_keypoint_checkpoint(cfg.shape, cfg.stiffness)
+    ckpt = cfg.checkpoint or shipped_keypoint_checkpoint(shape, kpa)
     if ckpt is None:
         raise FileNotFoundError(
-            f"no keypoint model ships for {cfg.shape} {cfg.stiffness} kPa; train one with "
+            f"no keypoint model ships for {shape} {kpa} kPa; train one with "
             "`deformernet train-keypoints` and pass --checkpoint RUN"
         )
     sel = load_keypoint_selector(ckpt, cfg.top_m)

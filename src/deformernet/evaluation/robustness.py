@@ -31,8 +31,6 @@ from deformernet.config import (
     FRACTION,
     OUT_DIR,
     SEED,
-    STIFFNESS_KPA,
-    TARGET_VERTICES,
     Range,
     atomic_write_text,
     check_output_dir,
@@ -45,13 +43,7 @@ from deformernet.geometry import chamfer_mm, chamfer_paper
 from deformernet.robots.sim import SimCamera, SimRobot
 from deformernet.sim.goals import build_goal
 from deformernet.sim.noise import DepthNoise, DepthNoiseConfig
-from deformernet.sim.objects import (
-    ObjectArgs,
-    ObjectOptions,
-    check_shape,
-    check_stiffness_class,
-    target_offset_range,
-)
+from deformernet.sim.objects import ObjectChoice, ObjectChoiceArgs, target_offset_range
 from deformernet.sim.world import SimWorld, WorldConfig
 
 GOAL_MODES = ("noisy", "clean")
@@ -81,7 +73,6 @@ SCALES: dict[str, dict[str, Any]] = {
 
 
 @option_checks(
-    stiffness=STIFFNESS_KPA,
     episodes=COUNT,
     sigmas_mm=Range(ge=0, le=1000),
     dropouts=FRACTION,
@@ -90,7 +81,6 @@ SCALES: dict[str, dict[str, Any]] = {
     extrinsic_translation_mm=Range(ge=0, le=1000),
     z0_m=Range(gt=0, le=100),
     seed=SEED,
-    target_vertices=TARGET_VERTICES,
     oracle_max_step=Range(gt=0, le=1),
     out=OUT_DIR,
 )
@@ -106,8 +96,9 @@ class RobustnessConfig:
     out: Path = Path("eval_robustness")
     scale: Literal["default", "paper"] = "default"
     """default: 2 episodes x 3 levels x 2 goal modes (minutes on one CPU); paper: 20 x 6 x 2."""
-    shape: str = "box"
-    stiffness: int = 5
+    object: ObjectChoiceArgs = field(default_factory=lambda: ObjectChoice(target_vertices=300))
+    """The object type whose model servoes (`--object`: another family or a mesh file instead
+    of the `--shape` primitive); meshes of 300 vertices by default."""
     episodes: int | None = None
     """Episodes (one object, manipulation point and goal each); default from --scale."""
     sigmas_mm: tuple[float, ...] | None = None
@@ -121,11 +112,8 @@ class RobustnessConfig:
     z0_m: float = 0.5
     goal_modes: tuple[str, ...] = GOAL_MODES
     seed: int = 515151
-    target_vertices: int = 300
     oracle_max_step: float = 0.03
     """Per-axis step (m) of the oracle policy."""
-    obj: ObjectArgs = field(default_factory=ObjectOptions)
-    """`--object`: another family or a mesh file instead of the `--shape` primitive."""
     servo: ServoConfig = field(default_factory=lambda: ServoConfig(max_steps=10))
     world: WorldConfig = field(default_factory=WorldConfig)
     progress: bool = True
@@ -194,9 +182,7 @@ def run_robustness(cfg: RobustnessConfig, policy: Any | None = None) -> dict[str
 
     `policy` overrides the checkpoint (tests); `cfg.oracle` uses `OraclePolicy`.
     """
-    check_shape(cfg.shape)
-    check_stiffness_class(cfg.stiffness)
-    cfg.obj.validate()
+    cfg.object.validate()
     for m in cfg.goal_modes:
         if m not in GOAL_MODES:
             raise ValueError(f"goal_modes: {m!r} is not one of {GOAL_MODES}")
@@ -215,7 +201,7 @@ def run_robustness(cfg: RobustnessConfig, policy: Any | None = None) -> dict[str
         from deformernet.models.policy import load_policy
         from deformernet.models.zoo import resolve_checkpoint
 
-        path = resolve_checkpoint(cfg.checkpoint, cfg.shape, cfg.stiffness)
+        path = resolve_checkpoint(cfg.checkpoint, cfg.object.shape, cfg.object.stiffness)
         policy, source = load_policy(path), str(path)
     else:
         source = "injected"
@@ -236,7 +222,7 @@ def run_robustness(cfg: RobustnessConfig, policy: Any | None = None) -> dict[str
     try:
         for e in range(n_episodes):
             rng = np.random.default_rng(np.random.SeedSequence(cfg.seed, spawn_key=(e,)))
-            params = cfg.obj.sample(cfg.shape, cfg.stiffness, True, rng, cfg.target_vertices)
+            params = cfg.object.sample(rng)
             world.reset(params, seed=int(rng.integers(2**31)))
             world.camera.noise = None  # the goal is seen through a clean camera
             made = build_goal(world, target_offset_range(params), rng)
@@ -290,8 +276,8 @@ def run_robustness(cfg: RobustnessConfig, policy: Any | None = None) -> dict[str
         "goal_modes_note": "noisy: goal recorded by the noisy camera (paper: real goals); "
         "clean: goal rendered without noise (paper: simulated goals)",
         "policy": source,
-        "shape": cfg.shape,
-        "stiffness_kpa": cfg.stiffness,
+        "shape": cfg.object.shape,
+        "stiffness_kpa": cfg.object.stiffness,
         "episodes_per_level": n_episodes,
         "seed": cfg.seed,
         "success_chamfer_paper": cfg.servo.success_chamfer_paper,

@@ -16,7 +16,13 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-from deformernet.config import from_dict, to_dict
+from deformernet.config import (
+    STIFFNESS_KPA,
+    TARGET_VERTICES,
+    from_dict,
+    option_checks,
+    to_dict,
+)
 from deformernet.geometry.mesh import (
     MeshError,
     RingSurfaceBuilder,
@@ -883,3 +889,72 @@ class ObjectOptions:
 
 ObjectArgs = tyro.conf.OmitArgPrefixes[ObjectOptions]
 """Type of a config's `obj` field: its options appear as `--object`, `--fixed`, ..."""
+
+
+@option_checks(
+    stiffness=STIFFNESS_KPA,
+)
+@dataclass
+class ObjectType:
+    """The object type a model is for: a primitive (`--shape`) and a stiffness class
+    (`--stiffness`), the `<shape>_<k>kpa` of the shipped models."""
+
+    shape: str = "box"
+    """Primitive: box, cylinder or hemisphere."""
+    stiffness: int = 5
+    """Stiffness class in kPa: 1, 5 or 10 (E ~ N(1, 0.2), N(5, 1), N(10, 1) kPa)."""
+
+    def validate(self) -> None:
+        """One-line errors naming the option."""
+        check_shape(self.shape)
+        check_stiffness_class(self.stiffness)
+
+    @property
+    def name(self) -> str:
+        """`<shape>_<k>kpa`, the name of the type's shipped models."""
+        return f"{self.shape}_{int(self.stiffness)}kpa"
+
+
+@option_checks(
+    target_vertices=TARGET_VERTICES,
+)
+@dataclass
+class ObjectChoice(ObjectType):
+    """The object a command simulates: of the type's primitive (or `--object`) and stiffness
+    class, its size drawn inside or outside the training ranges, meshed to `target_vertices`.
+
+    Every command that simulates one object type declares it with this block (`ObjectChoiceArgs`,
+    so its flags read `--shape`, `--stiffness`, `--inside`, `--target-vertices`, `--object`, ...);
+    a command over several types (`evaluate generalization`) has its own tuples.
+    """
+
+    inside: bool = True
+    """Sample objects from the type's training (inside) distribution, else from outside it."""
+    target_vertices: int = 500
+    """Mesh resolution (vertices); docs/design.md 4 measured ~500 as the speed/accuracy default."""
+    obj: ObjectArgs = field(default_factory=ObjectOptions)
+    """`--object` (a family such as ellipsoid, capsule, blob, or a mesh file) replaces the
+    primitive; `--fixed`, `--mesh-units`, `--placement` go with it (docs/objects.md)."""
+
+    def validate(self) -> None:
+        """One-line errors naming the option (without building the mesh)."""
+        super().validate()
+        self.obj.validate()
+
+    @property
+    def family(self) -> str:
+        """What is simulated: `--object` when given, else the `--shape` primitive."""
+        return self.obj.family(self.shape)
+
+    def sample(self, rng: np.random.Generator, density: float = 100.0) -> ObjectSpec:
+        """The object of one episode (`ObjectOptions.sample` with this block's type)."""
+        return self.obj.sample(
+            self.shape, self.stiffness, self.inside, rng, self.target_vertices, density
+        )
+
+
+ObjectTypeArgs = tyro.conf.OmitArgPrefixes[ObjectType]
+"""A config's `object` field when only the type matters: `--shape`, `--stiffness`."""
+ObjectChoiceArgs = tyro.conf.OmitArgPrefixes[ObjectChoice]
+"""A config's `object` field: `--shape`, `--stiffness`, `--inside`, `--target-vertices`,
+`--object`, `--fixed`, `--mesh-units`, `--placement`."""
