@@ -195,6 +195,10 @@ class TrainConfig:
     init: str | None = None
     """start from this checkpoint's weights (fine-tuning: a new optimizer and schedule); a run
     folder, its best/ or last/, or `shipped:box_5kpa`; the architecture comes from it"""
+    pairing: Literal["final", "later"] = "final"
+    """final: each checkpoint of a trajectory paired with its final one (the paper's); later:
+    with every later checkpoint of its own trajectory (about twice the pairs from the same
+    data; the split stays by trajectory)"""
 
     def __post_init__(self) -> None:
         self.schedule.validate()

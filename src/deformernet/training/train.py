@@ -68,7 +68,9 @@ def _open_data(cfg: TrainConfig) -> tuple[Dataset, Dataset, dict[str, Any]]:
         summary = {**full.summary(), "train_pairs": len(train), "val_pairs": len(val)}
         return train, val, summary
 
-    train, val, summary = open_pair_datasets(cfg.data, cfg.schedule.val_fraction, cfg.schedule.seed)
+    train, val, summary = open_pair_datasets(
+        cfg.data, cfg.schedule.val_fraction, cfg.schedule.seed, pairing=cfg.pairing
+    )
     summary = {**dict(summary), "train_pairs": len(train), "val_pairs": len(val)}
     return train, val, summary
 
