@@ -19,11 +19,22 @@ import sys
 import tempfile
 import types
 import typing
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, Literal, TypeVar
 
 T = TypeVar("T")
+
+Scale = Literal["default", "paper"]
+"""An experiment's size (`--scale`): `default` runs in minutes on one CPU, `paper` at the
+paper's sizes. Each command maps it to its own sizes (a table keyed by Scale, `scale_preset`)."""
+
+
+def scale_preset(presets: Mapping[str, T], scale: str) -> T:
+    """The sizes `presets` gives `scale`; an unknown scale is one error naming the choices."""
+    if scale not in presets:
+        raise ValueError(f"scale: unknown {scale!r}; choose one of {', '.join(presets)}")
+    return presets[scale]
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:

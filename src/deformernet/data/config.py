@@ -38,7 +38,9 @@ from deformernet.config import (
     STIFFNESS_KPA,
     THREADS,
     Range,
+    Scale,
     option_checks,
+    scale_preset,
     to_dict,
 )
 from deformernet.sim.objects import (
@@ -51,7 +53,7 @@ from deformernet.sim.objects import (
 )
 from deformernet.sim.world import WorldConfig
 
-SCALES: dict[str, tuple[int, int]] = {"default": (6, 5), "paper": (300, 10)}
+SCALES: dict[Scale, tuple[int, int]] = {"default": (6, 5), "paper": (300, 10)}
 """(pairs N, targets G) per scale: the default runs in a few CPU-minutes; paper is 300 x 10."""
 
 TISSUE_BOUND = (0.12, 0.12, 0.10)
@@ -190,7 +192,7 @@ class GenerateConfig:
     mix: MixConfig = field(default_factory=MixConfig)
     """`--mix.families ...`: many object types in one dataset (replaces --shape/--object,
     --stiffness and --inside); off by default."""
-    scale: Literal["default", "paper"] = "default"
+    scale: Scale = "default"
     """Sets pairs x targets when they are not given: default 6 x 5, paper 300 x 10."""
     pairs: int | None = None
     """N (initial configuration, manipulation point) pairs; overrides the scale."""
@@ -240,7 +242,7 @@ class GenerateConfig:
 
     def resolved(self) -> GenerateConfig:
         """A copy with pairs/targets filled in from the scale and every field validated."""
-        n, g = SCALES[self.scale] if self.scale in SCALES else (None, None)
+        n, g = scale_preset(SCALES, self.scale)
         cfg = dataclasses.replace(
             self,
             out=Path(self.out),
@@ -253,8 +255,7 @@ class GenerateConfig:
     def validate(self) -> None:
         """Reject bad values with messages that name the option."""
         self.object.validate()
-        if self.scale not in SCALES:
-            raise ValueError(f"scale: unknown {self.scale!r}; choose one of {sorted(SCALES)}")
+        scale_preset(SCALES, self.scale)
         for name in ("pairs", "targets"):
             v = getattr(self, name)
             if v is not None and (not isinstance(v, int) or v < 1):

@@ -17,7 +17,7 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypedDict
 
 import numpy as np
 
@@ -30,10 +30,12 @@ from deformernet.config import (
     SEED,
     THREADS,
     Range,
+    Scale,
     atomic_write_text,
     check_output_dir,
     option_checks,
     save_resolved_config,
+    scale_preset,
     to_dict,
     write_csv,
 )
@@ -45,7 +47,19 @@ from deformernet.sim.world import SimWorld, WorldConfig
 
 METHODS = ("deformernet", "rrt", "rl", "fpfh")
 Method = Literal["deformernet", "rrt", "rl", "fpfh"]
-SCALES: dict[str, dict[str, Any]] = {
+BaselinesScale = Literal["quick", Scale]
+"""The scales plus `quick`, the first look a run without --scale takes."""
+
+
+class RRTPreset(TypedDict):
+    """A scale's goals and RRT's caps per goal (None: the rrt options as given)."""
+
+    goals: int
+    rrt_max_samples: int | None
+    rrt_time_budget_s: float | None
+
+
+SCALES: dict[BaselinesScale, RRTPreset] = {
     "quick": {"goals": 2, "rrt_max_samples": 50, "rrt_time_budget_s": 20.0},
     "default": {"goals": 3, "rrt_max_samples": 200, "rrt_time_budget_s": 120.0},
     "paper": {"goals": 10, "rrt_max_samples": None, "rrt_time_budget_s": None},
@@ -76,7 +90,7 @@ class BaselinesConfig:
     """run folder (or its best/) of `deformernet train-fpfh`; needed for method fpfh"""
     rl_checkpoint: Path | None = None
     """run folder (or its last/) of `deformernet train-rl`; needed for method rl"""
-    scale: Literal["quick", "default", "paper"] = "quick"
+    scale: BaselinesScale = "quick"
     """quick: 2 goals, RRT capped at 50 samples and 20 s per goal (about a minute); default: 3
     goals, RRT capped at 200 samples and 120 s per goal (the results in docs/baselines.md, minutes);
     paper: 10 goals and the RRT budget of the rrt options (10,000 samples, no time limit)"""
@@ -231,7 +245,7 @@ def run_baselines(cfg: BaselinesConfig, policies: dict[str, object] | None = Non
     unknown = sorted(set(methods) - set(METHODS))
     if unknown:
         raise ValueError(f"methods: unknown {unknown}; choose from {list(METHODS)}")
-    preset = SCALES[cfg.scale]
+    preset = scale_preset(SCALES, cfg.scale)
     n_goals = preset["goals"] if cfg.goals is None else int(cfg.goals)
     if n_goals < 1:
         raise ValueError(f"goals: need at least 1, got {n_goals}")

@@ -19,6 +19,7 @@ from deformernet.config import (
     OUT_FILE,
     SEED,
     Range,
+    Scale,
     option_checks,
 )
 from deformernet.control.config import GraspModelArgs, GraspModels
@@ -49,7 +50,7 @@ class ModelErrorConfig:
     batch_size: int = 32
 
 
-SCALES = {"default": (2, 2), "paper": (10, 10)}
+SCALES: dict[Scale, tuple[int, int]] = {"default": (2, 2), "paper": (10, 10)}
 """(objects, goals per object)."""
 
 
@@ -81,7 +82,7 @@ class MPEvalConfig:
     """Methods to compare (oracle keypoint regression predictor random); default: every method
     that has a model (the given or shipped one); the results say which were left out and why."""
     out: Path = Path("eval_mp")
-    scale: Literal["default", "paper"] = "default"
+    scale: Scale = "default"
     """default: 2 objects x 2 goals; paper: 10 x 10."""
     objects: int | None = None
     goals_per_object: int | None = None

@@ -15,7 +15,6 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 from tqdm import tqdm
@@ -28,11 +27,13 @@ from deformernet.config import (
     STIFFNESS_KPA,
     TARGET_VERTICES,
     Range,
+    Scale,
     atomic_write_text,
     check_output_dir,
     command_line,
     option_checks,
     save_resolved_config,
+    scale_preset,
     write_csv,
 )
 from deformernet.control.config import GraspArgs, GraspChoice
@@ -45,7 +46,7 @@ from deformernet.robots.sim import SimCamera, SimRobot
 from deformernet.sim.objects import ObjectArgs, ObjectOptions, check_shape, check_stiffness_class
 from deformernet.sim.world import SimWorld, WorldConfig
 
-SCALES = {"default": (2, 2, 2), "paper": (10, 10, 10)}
+SCALES: dict[Scale, tuple[int, int, int]] = {"default": (2, 2, 2), "paper": (10, 10, 10)}
 """(inside objects, outside objects, goals per object)."""
 
 MP_NOTE = "oracle: the manipulation point that generated the goal"
@@ -105,7 +106,11 @@ POSE_SEED_KEY = 0xCA7
 )
 @dataclass
 class GeneralizationConfig(ViewOptions):
-    """Evaluate a checkpoint on goals it has never seen, inside and outside its training range."""
+    """Evaluate a checkpoint on goals it has never seen, inside and outside its training range.
+
+    It runs several object types (shape x stiffness), so `shape` and `stiffness` are tuples of
+    its own, beside `target_vertices` and `obj`, instead of the one-type `sim.objects.ObjectChoice`
+    block; inside and outside are both evaluated (`objects_inside`, `objects_outside`)."""
 
     shape: tuple[str, ...] = ("box",)
     """One or more of box, cylinder, hemisphere (each object type evaluated with its own model)."""
@@ -120,7 +125,7 @@ class GeneralizationConfig(ViewOptions):
     """Folder holding one `<shape>_<k>kpa` model or run folder per object type (types missing
     there use the shipped model)."""
     out: Path = Path("eval_generalization")
-    scale: Literal["default", "paper"] = "default"
+    scale: Scale = "default"
     """default: 2 inside + 2 outside objects x 2 goals; paper: 10 + 10 x 10."""
     objects_inside: int | None = None
     objects_outside: int | None = None
@@ -178,7 +183,7 @@ def check_tolerances(tolerances: tuple[float, ...], loop: float) -> tuple[float,
 
 
 def _counts(cfg: GeneralizationConfig) -> tuple[int, int, int]:
-    i, o, g = SCALES[cfg.scale]
+    i, o, g = scale_preset(SCALES, cfg.scale)
     i = i if cfg.objects_inside is None else cfg.objects_inside
     o = o if cfg.objects_outside is None else cfg.objects_outside
     g = g if cfg.goals_per_object is None else cfg.goals_per_object

@@ -26,6 +26,7 @@ from deformernet.config import (
     check_output_dir,
     command_line,
     save_resolved_config,
+    scale_preset,
     write_csv,
 )
 from deformernet.control.manipulation_point import (
@@ -163,7 +164,7 @@ def run_mp_evaluation(
     bad = [m for m in methods if m not in METHODS]
     if bad or not methods or len(set(methods)) != len(methods):
         raise ValueError(f"methods: {list(methods)}; choose distinct ones of {METHODS}")
-    n_obj, n_goals = SCALES[cfg.scale]
+    n_obj, n_goals = scale_preset(SCALES, cfg.scale)
     n_obj = n_obj if cfg.objects is None else cfg.objects
     n_goals = n_goals if cfg.goals_per_object is None else cfg.goals_per_object
     if n_obj < 1 or n_goals < 1:

@@ -21,7 +21,7 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, TypedDict
 
 import numpy as np
 from tqdm import tqdm
@@ -32,10 +32,12 @@ from deformernet.config import (
     OUT_DIR,
     SEED,
     Range,
+    Scale,
     atomic_write_text,
     check_output_dir,
     option_checks,
     save_resolved_config,
+    scale_preset,
     write_csv,
 )
 from deformernet.control.servo import ServoConfig, ShapeServo
@@ -48,8 +50,16 @@ from deformernet.sim.world import SimWorld, WorldConfig
 
 GOAL_MODES = ("noisy", "clean")
 
-# Levels: (sigma0 mm at z0, dropout, flying-pixel probability, extrinsic deg, extrinsic mm)
-SCALES: dict[str, dict[str, Any]] = {
+
+class NoisePreset(TypedDict):
+    """A scale's episodes and noise levels: (sigma0 mm at z0, dropout, flying-pixel
+    probability, extrinsic deg, extrinsic mm) per level."""
+
+    episodes: int
+    levels: tuple[tuple[float, float, float, float, float], ...]
+
+
+SCALES: dict[Scale, NoisePreset] = {
     "default": {
         "episodes": 2,
         "levels": (
@@ -94,7 +104,7 @@ class RobustnessConfig:
     """Use the oracle policy (moves the tool straight to the goal's tool position) instead of a
     model: the noise floor of the metric itself, and a check of the pipeline."""
     out: Path = Path("eval_robustness")
-    scale: Literal["default", "paper"] = "default"
+    scale: Scale = "default"
     """default: 2 episodes x 3 levels x 2 goal modes (minutes on one CPU); paper: 20 x 6 x 2."""
     object: ObjectChoiceArgs = field(default_factory=lambda: ObjectChoice(target_vertices=300))
     """The object type whose model servoes (`--object`: another family or a mesh file instead
@@ -121,7 +131,7 @@ class RobustnessConfig:
 
 def noise_levels(cfg: RobustnessConfig) -> list[DepthNoiseConfig]:
     """The DepthNoiseConfig of every level: the preset, or the knobs given (others zero)."""
-    preset = np.array(SCALES[cfg.scale]["levels"], dtype=float)
+    preset = np.array(scale_preset(SCALES, cfg.scale)["levels"], dtype=float)
     columns = [
         ("sigmas_mm", cfg.sigmas_mm),
         ("dropouts", cfg.dropouts),
@@ -186,7 +196,9 @@ def run_robustness(cfg: RobustnessConfig, policy: Any | None = None) -> dict[str
     for m in cfg.goal_modes:
         if m not in GOAL_MODES:
             raise ValueError(f"goal_modes: {m!r} is not one of {GOAL_MODES}")
-    n_episodes = SCALES[cfg.scale]["episodes"] if cfg.episodes is None else cfg.episodes
+    n_episodes = (
+        scale_preset(SCALES, cfg.scale)["episodes"] if cfg.episodes is None else cfg.episodes
+    )
     if n_episodes < 1:
         raise ValueError(f"episodes: need at least 1, got {n_episodes}")
     levels = noise_levels(cfg)
