@@ -93,8 +93,8 @@ def from_dict(cls: type[T], data: dict[str, Any]) -> T:
     """Rebuild a dataclass from `to_dict` output; unknown keys are an error, not dropped.
 
     A block nested without a prefix (`tyro.conf.OmitArgPrefixes`, e.g. a trainer's
-    `schedule`) also takes its fields from the top level, where configs written before the
-    block existed keep them (`{"epochs": 3}` as `{"schedule": {"epochs": 3}}`).
+    `schedule`) also takes its fields from the top level, the flat layout of a config without
+    the block (`{"epochs": 3}` as `{"schedule": {"epochs": 3}}`).
     """
     if not isinstance(data, dict):
         raise ValueError(f"{cls.__name__}: expected a JSON object, got {type(data).__name__}")
