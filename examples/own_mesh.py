@@ -21,7 +21,7 @@ from deformernet.control.servo import ServoConfig, ShapeServo
 from deformernet.models.zoo import resolve_checkpoint
 from deformernet.robots.sim import SimCamera, SimRobot
 from deformernet.sim.goals import build_goal
-from deformernet.sim.objects import ObjectOptions, target_offset_range
+from deformernet.sim.objects import ObjectChoice, ObjectOptions, target_offset_range
 from deformernet.sim.world import SimWorld
 
 
@@ -44,9 +44,10 @@ def main() -> None:
     folder.mkdir(parents=True, exist_ok=True)
     mesh = write_mesh(folder / "slab.stl")
     options = ObjectOptions(object=str(mesh), fixed="y<15%", mesh_units="m")
-    options.validate()
+    choice = ObjectChoice(stiffness=5, target_vertices=300, obj=options)  # 5 kPa
+    choice.validate()
     rng = np.random.default_rng(args.seed)
-    spec = options.sample("box", 5, True, rng, target_vertices=300)  # 5 kPa
+    spec = choice.sample(rng)
     world = SimWorld()
     world.reset(spec, seed=args.seed)
     print(f"{mesh}: {len(world.scene.mesh.vertices)} vertices after tetrahedralization")

@@ -18,7 +18,7 @@ from deformernet.control.servo import ServoConfig, ShapeServo
 from deformernet.models.zoo import resolve_checkpoint
 from deformernet.robots.sim import SimCamera, SimRobot
 from deformernet.sim.goals import build_goal
-from deformernet.sim.objects import ObjectOptions, target_offset_range
+from deformernet.sim.objects import ObjectChoice, target_offset_range
 from deformernet.sim.world import SimWorld
 
 
@@ -31,7 +31,7 @@ def main() -> None:
 
     rng = np.random.default_rng(args.seed)
     world = SimWorld()
-    box = ObjectOptions().sample("box", 5, True, rng, target_vertices=300)
+    box = ObjectChoice(shape="box", stiffness=5, target_vertices=300).sample(rng)
     world.reset(box, seed=args.seed)
     rest = world.get_state()
     policy = deformernet.load_policy(resolve_checkpoint(None, "box", 5))  # the generalist
