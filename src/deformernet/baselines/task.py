@@ -13,7 +13,6 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 
 from deformernet.baselines.config import BaselineTask
@@ -64,17 +63,11 @@ class TaskServoEnv(ShapeServoEnv):
         super().__init__(cfg)
         self._task_state: TaskState | None = None
 
-    def reset(
-        self, *, seed: int | None = None, options: dict | None = None
-    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        gym.Env.reset(self, seed=seed)
+    def _start_episode(self, rng: np.random.Generator) -> dict[str, Any]:
         if self._task_state is None:
             self._task_state = setup_task(self.world, self.task)
         ts = self._task_state
         self.manipulation_point = ts.manipulation_point.copy()
-        goal = make_goal(self.world, ts, self.np_random)
+        goal = make_goal(self.world, ts, rng)
         self.goal_cloud, self.goal_tool = goal.cloud, goal.tool_position
-        self._steps = 0
-        cloud = self.world.observe().cloud
-        self._obs = self._make_obs(cloud)
-        return self._obs, self._info(cloud)
+        return {}

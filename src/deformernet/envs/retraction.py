@@ -8,7 +8,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
@@ -20,6 +19,7 @@ from deformernet.control.retraction import (
     sample_plane,
 )
 from deformernet.envs import RETRACTION_MAX_STEPS, require_reset
+from deformernet.envs.base import ToolEnv, apply_overrides, check_render_mode
 from deformernet.sim.retraction_scene import (
     kidney_exposure,
     pinned_positions,
@@ -29,7 +29,7 @@ from deformernet.sim.retraction_scene import (
     tissue_center,
     tissue_params,
 )
-from deformernet.sim.world import SimWorld, WorldConfig
+from deformernet.sim.world import WorldConfig
 
 
 @dataclass
@@ -52,7 +52,7 @@ class RetractionEnvConfig:
     world: WorldConfig = field(default_factory=retraction_world_config)
 
 
-class RetractionEnv(gym.Env):
+class RetractionEnv(ToolEnv):
     """Tissue retraction: lift a grasped tissue layer past a plane, exposing the kidney below.
 
     ## Description
@@ -99,7 +99,8 @@ class RetractionEnv(gym.Env):
     `is_success`, `manipulation_point`, and at reset the plane `family`.
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
+    env_name = "RetractionEnv"
+    goal_key = "plane"
 
     def __init__(
         self,
@@ -108,52 +109,27 @@ class RetractionEnv(gym.Env):
         **overrides: Any,
     ) -> None:
         cfg = config or RetractionEnvConfig()
-        for k, v in overrides.items():
-            if not hasattr(cfg, k):
-                raise ValueError(f"RetractionEnv: unknown option {k!r}")
-            setattr(cfg, k, v)
+        apply_overrides(cfg, overrides, self.env_name)
         if cfg.family is not None and cfg.family not in PLANE_FAMILIES:
             raise ValueError(
                 f"family: unknown plane family {cfg.family!r}; choose one of "
                 f"{', '.join(PLANE_FAMILIES)} or None"
             )
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode: {render_mode!r} not supported; use 'rgb_array'")
+        check_render_mode(render_mode)
         if cfg.world.scene_builder is None:
             raise ValueError("world.scene_builder: the retraction env needs the retraction scene")
-        self.config = cfg
-        self.render_mode = render_mode
-        n = cfg.world.cloud_points
-        self.observation_space = spaces.Dict(
-            {
-                "cloud": spaces.Box(-2.0, 2.0, shape=(n, 3), dtype=np.float32),
-                "plane": spaces.Box(-2.0, 2.0, shape=(4,), dtype=np.float32),
-                "tool_position": spaces.Box(-2.0, 2.0, shape=(3,), dtype=np.float32),
-            }
-        )
-        a = cfg.max_action
-        self.action_space = spaces.Box(-a, a, shape=(3,), dtype=np.float32)
-        self.world = SimWorld(cfg.world)
-        self._closed = False
+        self._open(cfg, render_mode)
         self._rest: dict | None = None
         self.plane: Plane | None = None
         self.manipulation_point: np.ndarray | None = None
-        self._steps = 0
-        self._obs: dict[str, np.ndarray] | None = None
 
-    def _obs_of(self, cloud: np.ndarray) -> dict[str, np.ndarray]:
-        return {
-            "cloud": cloud.astype(np.float32),
-            "plane": np.asarray(self.plane.coefficients(), dtype=np.float32),
-            "tool_position": self.world.tool_position().astype(np.float32),
-        }
+    def _goal_space(self, cloud: spaces.Box) -> spaces.Box:
+        return spaces.Box(-2.0, 2.0, shape=(4,), dtype=np.float32)
 
-    def reset(
-        self, *, seed: int | None = None, options: dict | None = None
-    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        super().reset(seed=seed)
-        self._closed = False
-        rng = self.np_random
+    def _goal_obs(self) -> np.ndarray:
+        return np.asarray(self.plane.coefficients(), dtype=np.float32)
+
+    def _start_episode(self, rng: np.random.Generator) -> dict[str, Any]:
         if self._rest is None:  # the settled tissue is built once and restored on every reset
             params = tissue_params(self.config.young, self.config.target_vertices)
             self.world.reset(params, seed=0)
@@ -165,10 +141,7 @@ class RetractionEnv(gym.Env):
         self.plane = check_plane(plane, fixed_points=pinned_positions(self.world))
         self.manipulation_point = retraction_grasp_point(self.world, self.plane.n, self.plane.d)
         self.world.grasp(self.manipulation_point)
-        self._steps = 0
-        cloud = self.world.observe().cloud
-        self._obs = self._obs_of(cloud)
-        return self._obs, self._info(cloud, family)
+        return {"family": family}
 
     def _info(self, cloud: np.ndarray, family: str | None = None) -> dict[str, Any]:
         beyond = fraction_beyond(cloud, self.plane)
@@ -182,29 +155,14 @@ class RetractionEnv(gym.Env):
             info["family"] = family
         return info
 
-    def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict]:
-        require_reset("RetractionEnv", self._obs is not None, self._closed)
-        a = np.asarray(action, dtype=np.float64).reshape(-1)
-        if a.shape != (3,):
-            raise ValueError(f"action: expected 3 numbers (tool displacement, m), got {a.size}")
-        if not np.isfinite(a).all():
-            raise ValueError(f"action: contains NaN or infinity: {a.tolist()}")
-        a = np.clip(a, -self.config.max_action, self.config.max_action)
-        self.world.move_tool(a, time_limit=self.config.move_time_limit)
-        cloud = self.world.observe().cloud
-        self._steps += 1
-        info = self._info(cloud)
-        terminated = info["is_success"]
-        truncated = (not terminated) and self._steps >= self.config.max_steps
-        self._obs = self._obs_of(cloud)
-        return self._obs, -(1.0 - info["fraction_beyond"]), bool(terminated), bool(truncated), info
+    def _reward(self, info: dict[str, Any]) -> float:
+        return -(1.0 - info["fraction_beyond"])
+
+    def _move_tool(self, displacement: np.ndarray) -> None:
+        self.world.move_tool(displacement, time_limit=self.config.move_time_limit)
 
     def render(self) -> np.ndarray | None:
         if self.render_mode == "rgb_array" and self.plane is not None:
-            require_reset("RetractionEnv", self._obs is not None, self._closed)
+            require_reset(self.env_name, self._obs is not None, self._closed)
             return plane_overlay(self.world, self.plane.n, self.plane.d)
         return None
-
-    def close(self) -> None:
-        self.world.close()
-        self._closed = True

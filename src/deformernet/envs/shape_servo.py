@@ -5,19 +5,18 @@ See `ShapeServoEnv` for the spaces, reward, starting state and episode end.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
 from deformernet.envs import SHAPE_SERVO_MAX_STEPS, require_reset
+from deformernet.envs.base import ToolEnv, apply_overrides, check_render_mode
 from deformernet.geometry import chamfer_mm, chamfer_paper
 from deformernet.sim.goals import build_goal
 from deformernet.sim.objects import ObjectChoice, ObjectOptions, target_offset_range
-from deformernet.sim.world import SimWorld, WorldConfig
+from deformernet.sim.world import WorldConfig
 
 
 @dataclass
@@ -46,7 +45,7 @@ class ShapeServoConfig(ObjectChoice):
     world: WorldConfig = field(default_factory=WorldConfig)
 
 
-class ShapeServoEnv(gym.Env):
+class ShapeServoEnv(ToolEnv):
     """Shape servoing: deform an object into a goal shape by moving its grasped point.
 
     ## Description
@@ -94,7 +93,8 @@ class ShapeServoEnv(gym.Env):
     `goal_tool_position` and `manipulation_point` (the goal's oracle point).
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
+    env_name = "ShapeServoEnv"
+    goal_key = "goal"
 
     def __init__(
         self,
@@ -103,60 +103,29 @@ class ShapeServoEnv(gym.Env):
         **overrides: Any,
     ) -> None:
         cfg = config or ShapeServoConfig()
-        names = {f.name for f in dataclasses.fields(cfg)}
-        for k, v in overrides.items():
-            if k not in names:
-                raise ValueError(f"ShapeServoEnv: unknown option {k!r}")
-            setattr(cfg, k, v)
+        apply_overrides(cfg, overrides, self.env_name)
         if isinstance(cfg.obj, str):  # ShapeServoEnv(obj="ellipsoid") or a mesh path
             cfg.obj = ObjectOptions(object=cfg.obj)
         cfg.validate()
-        if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"render_mode: {render_mode!r} not supported; use 'rgb_array'")
-        self.config = cfg
-        self.render_mode = render_mode
-        n = cfg.world.cloud_points
-        box = spaces.Box(-2.0, 2.0, shape=(n, 3), dtype=np.float32)
-        self.observation_space = spaces.Dict(
-            {
-                "cloud": box,
-                "goal": box,
-                "tool_position": spaces.Box(-2.0, 2.0, shape=(3,), dtype=np.float32),
-            }
-        )
-        a = cfg.max_action
-        self.action_space = spaces.Box(-a, a, shape=(3,), dtype=np.float32)
-        self.world = SimWorld(cfg.world)
-        self._closed = False
+        check_render_mode(render_mode)
+        self._open(cfg, render_mode)
         self.goal_cloud: np.ndarray | None = None
         self.goal_tool: np.ndarray | None = None
-        self._steps = 0
-        self._obs: dict[str, np.ndarray] | None = None
 
-    def _make_obs(self, cloud: np.ndarray) -> dict[str, np.ndarray]:
-        return {
-            "cloud": cloud.astype(np.float32),
-            "goal": self.goal_cloud.astype(np.float32),
-            "tool_position": self.world.tool_position().astype(np.float32),
-        }
+    def _goal_space(self, cloud: spaces.Box) -> spaces.Box:
+        return cloud
 
-    def reset(
-        self, *, seed: int | None = None, options: dict | None = None
-    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-        super().reset(seed=seed)
-        self._closed = False
-        rng = self.np_random
+    def _goal_obs(self) -> np.ndarray:
+        return self.goal_cloud.astype(np.float32)
+
+    def _start_episode(self, rng: np.random.Generator) -> dict[str, Any]:
         cfg = self.config
         params = cfg.sample(rng)
         self.world.reset(params, seed=int(rng.integers(2**31)))
         goal = build_goal(self.world, cfg.goal.scale or target_offset_range(params), rng)
         self.manipulation_point = goal.manipulation_point
         self.goal_cloud, self.goal_tool = goal.cloud, goal.tool_position
-        self._steps = 0
-        cloud = self.world.observe().cloud
-        self._obs = self._make_obs(cloud)
-        info = self._info(cloud)
-        return self._obs, info
+        return {}
 
     def _info(self, cloud: np.ndarray) -> dict[str, Any]:
         chamfer = chamfer_paper(self.goal_cloud, cloud)
@@ -168,30 +137,11 @@ class ShapeServoEnv(gym.Env):
             "is_success": bool(chamfer < self.config.success_chamfer_paper),
         }
 
-    def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict]:
-        require_reset("ShapeServoEnv", self._obs is not None, self._closed)
-        a = np.asarray(action, dtype=np.float64).reshape(-1)
-        if a.shape != (3,):
-            raise ValueError(f"action: expected 3 numbers (tool displacement, m), got {a.size}")
-        if not np.isfinite(a).all():
-            raise ValueError(f"action: contains NaN or infinity: {a.tolist()}")
-        a = np.clip(a, -self.config.max_action, self.config.max_action)
-        self.world.move_tool(a)
-        cloud = self.world.observe().cloud
-        self._steps += 1
-        info = self._info(cloud)
-        reward = -info["chamfer_paper"]
-        terminated = info["is_success"]
-        truncated = (not terminated) and self._steps >= self.config.max_steps
-        self._obs = self._make_obs(cloud)
-        return self._obs, float(reward), bool(terminated), bool(truncated), info
+    def _reward(self, info: dict[str, Any]) -> float:
+        return float(-info["chamfer_paper"])
 
     def render(self) -> np.ndarray | None:
         if self.render_mode == "rgb_array":
-            require_reset("ShapeServoEnv", self._obs is not None, self._closed)
+            require_reset(self.env_name, self._obs is not None, self._closed)
             return self.world.render_rgb()
         return None
-
-    def close(self) -> None:
-        self.world.close()
-        self._closed = True
