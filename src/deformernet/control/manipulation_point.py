@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
@@ -234,6 +235,39 @@ def prepare_cloud(cloud: object, num_points: int, name: str) -> np.ndarray:
     return resample_order_free(check_object_cloud(cloud, name), num_points, name=name)
 
 
+def _pair_forward(
+    model: torch.nn.Module, num_points: int, initial_cloud: np.ndarray, goal_cloud: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(the initial cloud as prepared, (num_points, 3) float32; the model's output, float64):
+    one (initial, goal) pair, both checked and resampled, through a two-cloud model on its
+    device."""
+    a = prepare_cloud(initial_cloud, num_points, "initial cloud")
+    b = prepare_cloud(goal_cloud, num_points, "goal cloud")
+    dev = next(model.parameters()).device
+    out = model(torch.from_numpy(a).unsqueeze(0).to(dev), torch.from_numpy(b).unsqueeze(0).to(dev))
+    return a, out[0].double().cpu().numpy()
+
+
+def _model_checkpoint(
+    req: SelectorRequest,
+    given: Path | None,
+    shipped: Callable[[str, int], Path | None],
+    method: str,
+    what: str,
+    flag: str,
+) -> Path:
+    """The given checkpoint, else the one shipped for the request's object type; else a
+    FileNotFoundError naming the method, `what` is missing, the option `--<flag>` and the
+    command `deformernet train-<flag>` that makes one."""
+    path = given or shipped(req.shape, req.stiffness_kpa)
+    if path is None:
+        raise FileNotFoundError(
+            f"mp_method {method}: no {what} for {req.shape} {req.stiffness_kpa} kPa; "
+            f"pass --{flag} RUN (from `deformernet train-{flag}`)"
+        )
+    return path
+
+
 class RegressionSelector:
     """DeformerNet encoder + 3-output head: (initial, goal) -> point - centroid(initial)."""
 
@@ -248,13 +282,8 @@ class RegressionSelector:
     @torch.no_grad()
     def predict(self, initial_cloud: np.ndarray, goal_cloud: np.ndarray) -> np.ndarray:
         """The regressed point (3,) in metres, not snapped."""
-        a = prepare_cloud(initial_cloud, self.num_points, "initial cloud")
-        b = prepare_cloud(goal_cloud, self.num_points, "goal cloud")
-        dev = next(self.model.parameters()).device
-        out = self.model(
-            torch.from_numpy(a).unsqueeze(0).to(dev), torch.from_numpy(b).unsqueeze(0).to(dev)
-        )[0]
-        offset = out.double().cpu().numpy() / self.label_scale
+        a, out = _pair_forward(self.model, self.num_points, initial_cloud, goal_cloud)
+        offset = out / self.label_scale
         if not np.isfinite(offset).all():
             raise FloatingPointError(f"regressor output is not finite: {offset.tolist()}")
         return a.astype(np.float64).mean(axis=0) + offset
@@ -269,12 +298,14 @@ class RegressionSelector:
     @classmethod
     def from_request(cls, req: SelectorRequest) -> tuple[RegressionSelector, str]:
         """The given regressor, else the one shipped for the object type."""
-        reg = req.regressor_checkpoint or shipped_regressor_checkpoint(req.shape, req.stiffness_kpa)
-        if reg is None:
-            raise FileNotFoundError(
-                f"mp_method regression: no regressor for {req.shape} {req.stiffness_kpa} kPa; "
-                "pass --mp-regressor RUN (from `deformernet train-mp-regressor`)"
-            )
+        reg = _model_checkpoint(
+            req,
+            req.regressor_checkpoint,
+            shipped_regressor_checkpoint,
+            cls.method,
+            "regressor",
+            "mp-regressor",
+        )
         note = f"regression: DeformerNet-encoder regressor (model {reg}), snapped"
         return load_regression_selector(reg), note
 
@@ -300,13 +331,7 @@ class PredictorSelector:
         self, initial_cloud: np.ndarray, goal_cloud: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
         """(scored points (P, 3): the initial cloud FPS-resampled, float64; their logits (P,))."""
-        a = prepare_cloud(initial_cloud, self.num_points, "initial cloud")
-        b = prepare_cloud(goal_cloud, self.num_points, "goal cloud")
-        dev = next(self.model.parameters()).device
-        logits = self.model(
-            torch.from_numpy(a).unsqueeze(0).to(dev), torch.from_numpy(b).unsqueeze(0).to(dev)
-        )[0]
-        out = logits.double().cpu().numpy()
+        a, out = _pair_forward(self.model, self.num_points, initial_cloud, goal_cloud)
         if not np.isfinite(out).all():
             raise FloatingPointError("predictor output is not finite")
         return a.astype(np.float64), out
@@ -343,12 +368,14 @@ class PredictorSelector:
     @classmethod
     def from_request(cls, req: SelectorRequest) -> tuple[PredictorSelector, str]:
         """The given predictor, else the type's shipped one, else the shipped generalist."""
-        pc = req.predictor_checkpoint or shipped_predictor_checkpoint(req.shape, req.stiffness_kpa)
-        if pc is None:
-            raise FileNotFoundError(
-                f"mp_method predictor: no dense predictor for {req.shape} {req.stiffness_kpa} "
-                "kPa; pass --mp-predictor RUN (from `deformernet train-mp-predictor`)"
-            )
+        pc = _model_checkpoint(
+            req,
+            req.predictor_checkpoint,
+            shipped_predictor_checkpoint,
+            cls.method,
+            "dense predictor",
+            "mp-predictor",
+        )
         note = f"predictor: dense per-point grasp scores, best graspable point (model {pc})"
         return load_predictor_selector(pc), note
 
