@@ -24,7 +24,7 @@ from deformernet.control.manipulation_point import (
     resolve_selector,
     shipped_regressor_checkpoint,
 )
-from deformernet.models.config import DeformerNetConfig, EncoderConfig, KeypointConfig
+from deformernet.models.config import DeformerNetConfig, KeypointConfig
 from deformernet.models.deformernet import DeformerNet, MPRegressor
 from deformernet.models.grasp import (
     candidates_from_cloud,
@@ -34,13 +34,10 @@ from deformernet.models.grasp import (
 )
 from deformernet.models.keypoints import KeypointNet, PinholeView, organize_cloud
 from deformernet.sim.objects import ObjectChoice
+from tests.control._helpers import FREE_Y, TINY_ENCODER, box, one_batch_train_args, tiny_regressor
 
 torch.set_num_threads(1)
 VIEW = PinholeView()
-FREE_Y = 0.03  # the synthetic box bends up beyond this y
-TINY_ENCODER = EncoderConfig(
-    num_points=128, npoints=(64, 16), nsamples=(8, 8), mlps=((16,), (16,), (32,))
-)
 
 
 @pytest.fixture(autouse=True)
@@ -49,33 +46,10 @@ def _in_tmp_dir(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
 
 
-def box(rng: np.random.Generator, lift: float = 0.0, n: int = 6000) -> np.ndarray:
-    """Dense top + front face of a box fixed at y = -0.07; beyond y = FREE_Y it bends up."""
-    top = np.column_stack(
-        [rng.uniform(-0.04, 0.04, n), rng.uniform(-0.07, 0.07, n), np.full(n, 0.035)]
-    )
-    front = np.column_stack(
-        [
-            rng.uniform(-0.04, 0.04, n // 3),
-            np.full(n // 3, -0.07),
-            rng.uniform(0.005, 0.035, n // 3),
-        ]
-    )
-    pts = np.concatenate([top, front])
-    pts[:, 2] += lift * np.clip((pts[:, 1] - FREE_Y) / (0.07 - FREE_Y), 0, 1)
-    return pts
-
-
 def tiny_keypoint_model(tmp_path: Path, seed: int = 0) -> Path:
     torch.manual_seed(seed)
     cfg = KeypointConfig(num_keypoints=8, image_size=32, widths=(8, 16), center=(0, 0, 0.03))
     return KeypointNet(cfg).save_pretrained(tmp_path / "kp", {"camera": to_dict(VIEW)})
-
-
-def tiny_regressor(tmp_path: Path, seed: int = 0) -> Path:
-    torch.manual_seed(seed)
-    model = MPRegressor(DeformerNetConfig(encoder=TINY_ENCODER, head=(16,)))
-    return model.save_pretrained(tmp_path / "reg", {"labels": {"scale_from_metres": 1000.0}})
 
 
 # -- the heuristic ---------------------------------------------------------------------------
@@ -329,10 +303,7 @@ def test_train_regressor_then_select_mp_from_files(
     from deformernet.geometry.io import read_cloud, write_cloud
 
     run = tmp_path / "reg_run"
-    train_main(
-        ["--data", str(tiny_box_data), "--out", str(run), "--epochs", "1", "--batch-size", "4"]
-        + ["--max-steps-per-epoch", "1", "--val-fraction", "0.5", "--no-progress"]
-    )
+    train_main(one_batch_train_args(tiny_box_data, run))
     config = json.loads((run / "best" / "config.json").read_text())
     assert config["role"] == "mp_regressor"
     assert "val_mean_error_mm" in config["metrics"]

@@ -103,6 +103,15 @@ def _read_or_refuse(reader, path: Path):
     return data
 
 
+def _exact_or_refused(data, want, ok: bool, kind: str, detail: str) -> None:
+    """A well-formed file (`ok`) read back exactly as `want`; a malformed one refused."""
+    if not ok:
+        assert data is None, f"accepted a malformed {kind} ({detail})"
+    else:
+        assert data is not None, f"refused a well-formed {kind}"
+        np.testing.assert_array_equal(data.points, want)
+
+
 # -- PLY ------------------------------------------------------------------------------------------
 def _ply_bytes(pts, fmt, xyz_type, props, declared) -> bytes:
     order = {"binary_little_endian": "<", "binary_big_endian": ">", "ascii": "<"}[fmt]
@@ -147,11 +156,7 @@ def test_ply_reads_exactly_what_was_written_or_refuses(folder, pts, fmt, xyz_typ
     data = _read_or_refuse(read_ply, path)
     want = _expected(pts, {"float": "f4", "double": "f8"}[xyz_type])
     ok = {"x", "y", "z"} <= set(props) and declared == len(pts) and want is not None
-    if not ok:
-        assert data is None, f"accepted a malformed PLY ({props}, {declared} vs {len(pts)})"
-    else:
-        assert data is not None, "refused a well-formed PLY"
-        np.testing.assert_array_equal(data.points, want)
+    _exact_or_refused(data, want, ok, "PLY", f"{props}, {declared} vs {len(pts)}")
 
 
 @CASES
@@ -227,11 +232,8 @@ def test_pcd_reads_exactly_what_was_written_or_refuses(
     data = _read_or_refuse(read_pcd, path)
     want = _expected(pts, {4: "f4", 8: "f8"}[size])
     ok = {"x", "y", "z"} <= set(fields) and declared == len(pts) and width_delta == 0
-    if not ok or want is None:
-        assert data is None, f"accepted a malformed PCD ({fields}, {declared} vs {len(pts)})"
-    else:
-        assert data is not None, "refused a well-formed PCD"
-        np.testing.assert_array_equal(data.points, want)
+    ok = ok and want is not None
+    _exact_or_refused(data, want, ok, "PCD", f"{fields}, {declared} vs {len(pts)}")
 
 
 @CASES

@@ -22,36 +22,19 @@ from deformernet.models.keypoints import (
     sample_at,
 )
 from deformernet.training.keypoints import OrganizedPairs, correspondence_loss
+from tests.control._helpers import box
 
 torch.set_num_threads(1)
 VIEW = PinholeView()
 TINY = {"num_keypoints": 6, "image_size": 32, "widths": (8, 16), "center": (0.0, 0.0, 0.03)}
 
 
-def box_top(rng: np.random.Generator, lift: float = 0.0, n: int = 6000) -> np.ndarray:
-    """Dense points of a box's top and front faces; the free end (y > 0.03) bends up by `lift`."""
-    top = np.column_stack(
-        [rng.uniform(-0.04, 0.04, n), rng.uniform(-0.07, 0.07, n), np.full(n, 0.035)]
-    )
-    front = np.column_stack(
-        [
-            rng.uniform(-0.04, 0.04, n // 3),
-            np.full(n // 3, -0.07),
-            rng.uniform(0.005, 0.035, n // 3),
-        ]
-    )
-    pts = np.concatenate([top, front])
-    t = np.clip((pts[:, 1] - 0.03) / 0.04, 0, 1)
-    pts[:, 2] += lift * t
-    return pts
-
-
 def synthetic_pairs(n: int, size: int = 32, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     rng = np.random.default_rng(seed)
     src, tgt = [], []
     for _ in range(n):
-        src.append(organize_cloud(box_top(rng), VIEW, size))
-        tgt.append(organize_cloud(box_top(rng, lift=rng.uniform(0.02, 0.05)), VIEW, size))
+        src.append(organize_cloud(box(rng), VIEW, size))
+        tgt.append(organize_cloud(box(rng, lift=rng.uniform(0.02, 0.05)), VIEW, size))
     return torch.from_numpy(np.stack(src)), torch.from_numpy(np.stack(tgt))
 
 

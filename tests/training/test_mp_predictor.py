@@ -26,7 +26,7 @@ from deformernet.models.pointconv import PointConvEncoder
 from deformernet.sim.objects import ObjectChoice
 from deformernet.training.config import Compute, MPPredictorTrainConfig
 from deformernet.training.mp_predictor import soft_cross_entropy, soft_target, train_mp_predictor
-from tests.control.test_manipulation_point import TINY_ENCODER, box, tiny_regressor
+from tests.control._helpers import TINY_ENCODER, box, one_batch_train_args, tiny_regressor
 
 torch.set_num_threads(1)
 TINY = MPPredictorConfig(encoder=TINY_ENCODER, fp=((16,), (16,), (16,)), head=(16,))
@@ -112,8 +112,7 @@ def test_train_writes_a_predictor_checkpoint_the_selector_loads(
 
     run = tmp_path / "pred"
     train_main(
-        ["--data", str(tiny_box_data), "--out", str(run), "--epochs", "1", "--batch-size", "4"]
-        + ["--max-steps-per-epoch", "1", "--val-fraction", "0.5", "--no-progress"]
+        one_batch_train_args(tiny_box_data, run)
         + ["--model.encoder.num-points", "1024", "--model.encoder.npoints", "64", "16"]
         + ["--model.encoder.nsamples", "8", "8", "--model.encoder.mlps.0", "16"]
         + ["--model.encoder.mlps.1", "16", "--model.encoder.mlps.2", "32"]

@@ -1,0 +1,49 @@
+"""Synthetic clouds, tiny models and training options shared by the grasp-selection, keypoint
+and dense-predictor tests."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from deformernet.models.config import DeformerNetConfig, EncoderConfig
+from deformernet.models.deformernet import MPRegressor
+
+FREE_Y = 0.03  # the synthetic box bends up beyond this y
+TINY_ENCODER = EncoderConfig(
+    num_points=128, npoints=(64, 16), nsamples=(8, 8), mlps=((16,), (16,), (32,))
+)
+
+
+def box(rng: np.random.Generator, lift: float = 0.0, n: int = 6000) -> np.ndarray:
+    """Dense top + front face of a box fixed at y = -0.07; beyond y = FREE_Y it bends up."""
+    top = np.column_stack(
+        [rng.uniform(-0.04, 0.04, n), rng.uniform(-0.07, 0.07, n), np.full(n, 0.035)]
+    )
+    front = np.column_stack(
+        [
+            rng.uniform(-0.04, 0.04, n // 3),
+            np.full(n // 3, -0.07),
+            rng.uniform(0.005, 0.035, n // 3),
+        ]
+    )
+    pts = np.concatenate([top, front])
+    pts[:, 2] += lift * np.clip((pts[:, 1] - FREE_Y) / (0.07 - FREE_Y), 0, 1)
+    return pts
+
+
+def tiny_regressor(tmp_path: Path, seed: int = 0) -> Path:
+    """An untrained regressor on TINY_ENCODER, saved under tmp_path/reg."""
+    torch.manual_seed(seed)
+    model = MPRegressor(DeformerNetConfig(encoder=TINY_ENCODER, head=(16,)))
+    return model.save_pretrained(tmp_path / "reg", {"labels": {"scale_from_metres": 1000.0}})
+
+
+def one_batch_train_args(data: Path, out: Path) -> list[str]:
+    """A training command's options for one epoch of one batch of 4, half the pairs held out,
+    no progress bars."""
+    one_batch = ["--epochs", "1", "--batch-size", "4", "--max-steps-per-epoch", "1"]
+    held_out = ["--val-fraction", "0.5", "--no-progress"]
+    return ["--data", str(data), "--out", str(out), *one_batch, *held_out]
