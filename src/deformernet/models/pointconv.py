@@ -588,17 +588,23 @@ class PointConvEncoder(nn.Module):
     def compiled(self) -> CompiledFunction | None:
         return self._compiled
 
+    def _layer(
+        self, i: int, xyz: Tensor, features: Tensor | None, geometry: CloudGeometry
+    ) -> tuple[Tensor, Tensor]:
+        """Layer i on (points, features): a sampling layer with its precomputed centres and
+        neighbours, the group-all layer with its densities only."""
+        layer = self.layers[i]
+        if i < len(self.cfg.npoints):
+            return layer(
+                xyz, features, geometry.densities[i], geometry.centers[i], geometry.neighbors[i]
+            )
+        return layer(xyz, features, geometry.densities[i])
+
     def encode_features(self, xyz: Tensor, geometry: CloudGeometry) -> Tensor:
         """The layers on a cloud with its geometry: tensor maths only (what torch.compile sees)."""
         features = xyz if self.cfg.xyz_as_features else None
-        n_sampled = len(self.cfg.npoints)
-        for i, layer in enumerate(self.layers):
-            if i < n_sampled:
-                xyz, features = layer(
-                    xyz, features, geometry.densities[i], geometry.centers[i], geometry.neighbors[i]
-                )
-            else:
-                xyz, features = layer(xyz, features, geometry.densities[i])
+        for i in range(len(self.layers)):
+            xyz, features = self._layer(i, xyz, features, geometry)
         return features.reshape(features.shape[0], -1)
 
     def layer_outputs(
@@ -614,15 +620,9 @@ class PointConvEncoder(nn.Module):
         if geometry is None:
             geometry = self.compute_geometry(xyz)
         features = xyz if self.cfg.xyz_as_features else None
-        n_sampled = len(self.cfg.npoints)
         out: list[tuple[Tensor, Tensor]] = []
-        for i, layer in enumerate(self.layers):
-            if i < n_sampled:
-                xyz, features = layer(
-                    xyz, features, geometry.densities[i], geometry.centers[i], geometry.neighbors[i]
-                )
-            else:
-                xyz, features = layer(xyz, features, geometry.densities[i])
+        for i in range(len(self.layers)):
+            xyz, features = self._layer(i, xyz, features, geometry)
             out.append((xyz, features))
         return out
 
