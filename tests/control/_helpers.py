@@ -1,15 +1,19 @@
-"""Synthetic clouds, tiny models and training options shared by the grasp-selection, keypoint
-and dense-predictor tests."""
+"""Synthetic clouds, tiny models, one-batch training options and the smallest `evaluate mp`
+config, shared by the grasp-selection, keypoint and dense-predictor tests."""
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
 from deformernet.models.config import DeformerNetConfig, EncoderConfig
 from deformernet.models.deformernet import MPRegressor
+
+if TYPE_CHECKING:
+    from deformernet.evaluation.config import MPEvalConfig
 
 FREE_Y = 0.03  # the synthetic box bends up beyond this y
 TINY_ENCODER = EncoderConfig(
@@ -47,3 +51,22 @@ def one_batch_train_args(data: Path, out: Path) -> list[str]:
     one_batch = ["--epochs", "1", "--batch-size", "4", "--max-steps-per-epoch", "1"]
     held_out = ["--val-fraction", "0.5", "--no-progress"]
     return ["--data", str(data), "--out", str(out), *one_batch, *held_out]
+
+
+def tiny_mp_eval_config(tmp_path: Path, max_steps: int, **kw: Any) -> MPEvalConfig:
+    """`evaluate mp` at its smallest: one 150-vertex object, one goal, the oracle policy and no
+    progress bars, into tmp_path/ev; `kw` sets more of the config's fields."""
+    from deformernet.control.servo import ServoConfig
+    from deformernet.evaluation.config import MPEvalConfig
+    from deformernet.sim.objects import ObjectChoice
+
+    return MPEvalConfig(
+        out=tmp_path / "ev",
+        objects=1,
+        goals_per_object=1,
+        object=ObjectChoice(target_vertices=150),
+        oracle_policy=True,
+        servo=ServoConfig(max_steps=max_steps),
+        progress=False,
+        **kw,
+    )

@@ -33,8 +33,14 @@ from deformernet.models.grasp import (
     snap_to_candidates,
 )
 from deformernet.models.keypoints import KeypointNet, PinholeView, organize_cloud
-from deformernet.sim.objects import ObjectChoice
-from tests.control._helpers import FREE_Y, TINY_ENCODER, box, one_batch_train_args, tiny_regressor
+from tests.control._helpers import (
+    FREE_Y,
+    TINY_ENCODER,
+    box,
+    one_batch_train_args,
+    tiny_mp_eval_config,
+    tiny_regressor,
+)
 
 torch.set_num_threads(1)
 VIEW = PinholeView()
@@ -394,8 +400,6 @@ def test_generalization_grasps_the_selected_point(tmp_path: Path) -> None:
 
 
 def test_evaluate_mp_at_tiny_scale_writes_the_results(tmp_path: Path) -> None:
-    from deformernet.control.servo import ServoConfig
-    from deformernet.evaluation.config import MPEvalConfig
     from deformernet.evaluation.manipulation_point import run_mp_evaluation
 
     seen: list[MPInputs] = []
@@ -407,16 +411,7 @@ def test_evaluate_mp_at_tiny_scale_writes_the_results(tmp_path: Path) -> None:
         return real_select(inputs)
 
     kp.select = spy
-    cfg = MPEvalConfig(
-        out=tmp_path / "ev",
-        objects=1,
-        goals_per_object=1,
-        object=ObjectChoice(target_vertices=150),
-        oracle_policy=True,
-        grasp=GraspModels(mp_regressor=tiny_regressor(tmp_path)),
-        servo=ServoConfig(max_steps=4),
-        progress=False,
-    )
+    cfg = tiny_mp_eval_config(tmp_path, 4, grasp=GraspModels(mp_regressor=tiny_regressor(tmp_path)))
     res = run_mp_evaluation(cfg, selectors={"keypoint": kp})
     data = json.loads((tmp_path / "ev" / "results.json").read_text())
     assert set(data["methods"]) == {"oracle", "keypoint", "regression", "predictor", "random"}
@@ -460,19 +455,9 @@ def test_the_shipped_regressor_grasps_near_the_point_that_made_the_goal() -> Non
 
 def test_evaluate_mp_defaults_leave_out_methods_without_a_model(tmp_path: Path) -> None:
     """No --methods and no keypoint model anywhere: the keypoint method is left out and named."""
-    from deformernet.control.servo import ServoConfig
-    from deformernet.evaluation.config import MPEvalConfig
     from deformernet.evaluation.manipulation_point import run_mp_evaluation
 
-    cfg = MPEvalConfig(
-        out=tmp_path / "ev",
-        objects=1,
-        goals_per_object=1,
-        object=ObjectChoice(target_vertices=150),
-        oracle_policy=True,
-        servo=ServoConfig(max_steps=1),
-        progress=False,
-    )
+    cfg = tiny_mp_eval_config(tmp_path, 1)
     res = run_mp_evaluation(cfg)
     # a box regressor and the generalist predictor ship
     assert list(res["methods"]) == ["oracle", "regression", "predictor", "random"]

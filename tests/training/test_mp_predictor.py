@@ -23,10 +23,15 @@ from deformernet.models.config import MPPredictorConfig
 from deformernet.models.grasp import candidates_from_cloud, fixed_side_mask
 from deformernet.models.mp_predictor import MPPredictor
 from deformernet.models.pointconv import PointConvEncoder
-from deformernet.sim.objects import ObjectChoice
 from deformernet.training.config import Compute, MPPredictorTrainConfig
 from deformernet.training.mp_predictor import soft_cross_entropy, soft_target, train_mp_predictor
-from tests.control._helpers import TINY_ENCODER, box, one_batch_train_args, tiny_regressor
+from tests.control._helpers import (
+    TINY_ENCODER,
+    box,
+    one_batch_train_args,
+    tiny_mp_eval_config,
+    tiny_regressor,
+)
 
 torch.set_num_threads(1)
 TINY = MPPredictorConfig(encoder=TINY_ENCODER, fp=((16,), (16,), (16,)), head=(16,))
@@ -225,22 +230,12 @@ def test_other_roles_are_refused(tiny_box_data: Path, tmp_path: Path, monkeypatc
 
 
 def test_evaluate_mp_runs_the_predictor_method(tmp_path: Path, monkeypatch) -> None:
-    from deformernet.control.servo import ServoConfig
-    from deformernet.evaluation.config import MPEvalConfig
     from deformernet.evaluation.manipulation_point import run_mp_evaluation, unavailable_methods
 
     torch.manual_seed(0)
     pred = MPPredictor(TINY).save_pretrained(tmp_path / "p")
-    cfg = MPEvalConfig(
-        out=tmp_path / "ev",
-        objects=1,
-        goals_per_object=1,
-        object=ObjectChoice(target_vertices=150),
-        oracle_policy=True,
-        grasp=GraspModels(mp_predictor=pred),
-        methods=("oracle", "predictor"),
-        servo=ServoConfig(max_steps=1),
-        progress=False,
+    cfg = tiny_mp_eval_config(
+        tmp_path, 1, grasp=GraspModels(mp_predictor=pred), methods=("oracle", "predictor")
     )
     res = run_mp_evaluation(cfg)
     assert list(res["methods"]) == ["oracle", "predictor"]
