@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = [
+    "as_points",
     "check_camera_translation",
     "check_cloud",
     "check_object_cloud",
@@ -13,14 +14,21 @@ __all__ = [
 ]
 
 
-def check_cloud(cloud: object, name: str = "cloud", min_points: int = 1) -> np.ndarray:
-    """Return `cloud` as a float64 (N, 3) array, or raise ValueError saying what is wrong."""
+def as_points(cloud: object, name: str = "cloud") -> np.ndarray:
+    """`cloud` as a float64 (N, 3) array, NaN and infinity left in (a camera's raw cloud has
+    them), or a ValueError naming `name` when it is not numbers of that shape."""
     try:
         arr = np.asarray(cloud, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{name}: cannot be read as an array of numbers ({exc})") from exc
     if arr.ndim != 2 or arr.shape[1] != 3:
         raise ValueError(f"{name}: expected an (N, 3) array of points, got shape {arr.shape}")
+    return arr
+
+
+def check_cloud(cloud: object, name: str = "cloud", min_points: int = 1) -> np.ndarray:
+    """Return `cloud` as a float64 (N, 3) array, or raise ValueError saying what is wrong."""
+    arr = as_points(cloud, name)
     if arr.shape[0] < min_points:
         raise ValueError(f"{name}: has {arr.shape[0]} points, at least {min_points} are needed")
     bad = ~np.isfinite(arr).all(axis=1)

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from deformernet.config import COORDINATE, FRACTION, POSITIVE, SEED, Range, option_checks, unbounded
-from deformernet.geometry.validation import check_vector
+from deformernet.geometry.validation import as_points, check_vector
 
 
 @option_checks(
@@ -219,12 +219,7 @@ def segment_object(
     import open3d as o3d
 
     cfg = (config or SegmentationConfig()).validate()
-    try:
-        pts = np.asarray(cloud, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"cloud: cannot be read as an array of numbers ({exc})") from exc
-    if pts.ndim != 2 or pts.shape[1] != 3:
-        raise ValueError(f"cloud: expected an (N, 3) array of points, got shape {pts.shape}")
+    pts = as_points(cloud, "cloud")
     n_input = pts.shape[0]
     cols = None if colors is None else _check_colors(colors, n_input)
     idx = np.arange(n_input)
