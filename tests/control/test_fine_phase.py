@@ -71,7 +71,7 @@ def episode(goal_u, err=0.004, seed=0, bias=(0.0, 0.0, 0.0), **servo):
     return ShapeServo(policy, world, world, cfg).run(world.cloud_at(goal_tool)), world
 
 
-# -- the defaults: the loop as it was ---------------------------------------------------------
+# -- every fine option off: the coarse loop ------------------------------------------------
 
 # the actions of a noisy episode that ends for want of progress (seed 2)
 WANDERING = [
@@ -127,9 +127,9 @@ SCRIPTED = [
 
 
 @pytest.mark.parametrize("case, expected", SCRIPTED)
-def test_the_defaults_leave_the_loop_unchanged(case, expected):
+def test_with_every_fine_option_off_the_loop_is_the_coarse_one(case, expected):
     goal_u, err, seed, servo = case
-    rec, _ = episode(goal_u, err, seed, **servo)
+    rec, _ = episode(goal_u, err, seed, fine=FinePhaseConfig(chamfer_stop=False), **servo)
     reason, actions = expected
     assert rec.stop_reason == reason
     assert rec.steps == len(actions)
@@ -138,15 +138,19 @@ def test_the_defaults_leave_the_loop_unchanged(case, expected):
 
 
 def test_fine_options_that_are_off_change_nothing_even_with_another_switch():
-    base, _ = episode((0.03, -0.02, 0.04), 0.01, 2, success_chamfer_paper=0.01)
+    off = FinePhaseConfig(chamfer_stop=False)
+    base, _ = episode((0.03, -0.02, 0.04), 0.01, 2, success_chamfer_paper=0.01, fine=off)
     other, _ = episode(
         (0.03, -0.02, 0.04),
         0.01,
         2,
         success_chamfer_paper=0.01,
-        fine=FinePhaseConfig(switch=50.0, jacobian_anchors=8, patience=1, min_move=0.1),
+        fine=FinePhaseConfig(
+            switch=50.0, jacobian_anchors=8, patience=1, min_move=0.1, chamfer_stop=False
+        ),
     )
-    assert not FinePhaseConfig(switch=50.0).enabled
+    assert not FinePhaseConfig(switch=50.0, chamfer_stop=False).enabled
+    assert FinePhaseConfig().enabled  # the chamfer stop is on by default
     assert other.stop_reason == base.stop_reason
     np.testing.assert_array_equal(np.array(other.actions), np.array(base.actions))
 
@@ -261,7 +265,7 @@ def scripted(monkeypatch, chamfers, move=0.002, **servo):
 
 
 def test_the_coarse_rule_stops_on_a_small_predicted_move(monkeypatch):
-    rec, _ = scripted(monkeypatch, [0.15])
+    rec, _ = scripted(monkeypatch, [0.15], fine=FinePhaseConfig(chamfer_stop=False))
     assert rec.stop_reason == "no_progress_small_action" and rec.steps == 0
 
 
@@ -324,7 +328,7 @@ def test_return_to_best_goes_back_to_where_the_best_shape_was_seen(monkeypatch):
 
 
 def test_return_to_best_stays_when_the_best_is_the_last_or_above_the_switch(monkeypatch):
-    fine = FinePhaseConfig(return_to_best=True)
+    fine = FinePhaseConfig(return_to_best=True, chamfer_stop=False)
     rec, _ = scripted(monkeypatch, [0.15], fine=fine)  # small move: stops at its best
     assert rec.stop_reason == "no_progress_small_action" and rec.steps == 0
     chamfers = [0.5, 0.4, 0.45, 0.46, 0.47]  # best 0.4: above 2 x 0.1, a coarse shape

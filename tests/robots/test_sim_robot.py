@@ -30,13 +30,13 @@ def test_a_servo_moves_tolerance_is_a_third_of_the_move_between_the_bounds(delta
     assert robot.tolerance(np.array([0.0, delta_mm, 0.0]) * 1e-3) * 1e3 == pytest.approx(
         expected_mm
     )
-    robot.world.config = WorldConfig()
+    robot.world.config = WorldConfig(fine_move_tolerance=None)
     assert robot.tolerance(np.array([0.0, delta_mm, 0.0]) * 1e-3) == 0.003
 
 
 def test_a_two_millimetre_move_is_made_with_a_fine_tolerance_and_not_without():
     delta = np.array([0.0, 0.0, 0.002])
-    coarse = _grasped(WorldConfig(hold_time=0.1))
+    coarse = _grasped(WorldConfig(hold_time=0.1, fine_move_tolerance=None))
     start = coarse.tool_position()
     SimRobot(coarse).move_tool(delta, 2.0)
     assert np.abs(coarse.tool_position() - start).max() < 1e-3  # under 3 mm: not made

@@ -4,18 +4,21 @@ Near the goal the network's move is about as large as its error (validation mean
 a median move of 19 mm), and the loop's own stop rule (`ServoConfig.min_action`) ends the
 episode as soon as every axis of a predicted move is under 5 mm: the small moves a 3 mm goal
 needs are never made. Once chamfer_paper falls below `switch` x the loop's tolerance, the fine
-phase may, each behind its own option (all off by default: the loop is then unchanged):
+phase may, each behind its own option:
 
 * correct the network's move with a local deformation Jacobian estimated online from this
   episode's own moves (`jacobian_weight`; `BroydenJacobian`, `ShapeFeature`, `dls_step`);
 * shrink the move with the remaining error (`step_shrink`, `step_scale`);
 * stop on the chamfer actually achieved instead of the size of the predicted move
-  (`chamfer_stop`: moves below `min_action` are made while chamfer_paper keeps improving);
+  (`chamfer_stop`, on by default: moves below `min_action` are made while chamfer_paper keeps
+  improving);
 * end at the best shape seen rather than the last (`return_to_best`).
 
-A move is only as fine as the arm's controller: the simulator's stops within
-`WorldConfig.move_tolerance` (3 mm per axis) of its target, so a smaller move is not made at
-all there (`--world.move-tolerance`; docs/servoing.md).
+Only `chamfer_stop` is on by default: on development goals the misses at 0.1 were the
+small-action stop with 10-15 mm still to go, and on fresh seeds the chamfer stop (with the
+simulated arm's fine moves, `WorldConfig.fine_move_tolerance`) raised success at 0.1 while the
+step shrink and the Jacobian blend did not help (docs/servoing.md, docs/performance.md).
+`chamfer_stop=False` with the others off is the paper's loop.
 """
 
 from __future__ import annotations
@@ -69,7 +72,7 @@ class FinePhaseConfig:
     by --servo.fine.step-scale-min: 1 at the switch distance, 1/switch at the tolerance."""
     step_scale_min: float = 0.3
     """The smallest factor --servo.fine.step-shrink applies."""
-    chamfer_stop: bool = False
+    chamfer_stop: bool = True
     """In the fine phase, stop on the chamfer achieved instead of the predicted move's size:
     moves below --servo.min-action are made (unless every axis is under
     --servo.fine.min-move), and the loop stops once chamfer_paper has not improved by

@@ -47,12 +47,13 @@ class WorldConfig:
     """The object counts as at rest when no vertex moves faster than this (m/s)."""
     move_tolerance: float = 0.003
     """move_tool stops when every axis of the tool is within this of the target (m)."""
-    fine_move_tolerance: float | None = None
+    fine_move_tolerance: float | None = 0.0005
     """Servo moves (`robots.sim.SimRobot.move_tool`) stop within a third of the move's largest
     axis, but never tighter than this nor looser than `move_tolerance` (m): a small move is then
     made, and made to a third of its size, as a real arm's controller would (at `move_tolerance`
     alone a move under it on every axis is not made at all). None: `move_tolerance` for every
-    move. Goals and data generation keep `move_tolerance`."""
+    move. Goals and data generation keep `move_tolerance`. 0.5 mm: on fresh seeds it and
+    the chamfer stop (`control.fine`) raised success at 0.1 (docs/performance.md)."""
     move_time_limit: float = 3.0
     hold_time: float = 0.5
     """Time the tool holds still after reaching a target, so the object settles."""
