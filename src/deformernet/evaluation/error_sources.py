@@ -40,10 +40,8 @@ DISTANCE_BINS_MM = (0.0, 3.0, 6.0, 12.0, 25.0, float("inf"))
 """Distance-to-go bins of the model-error table (mm)."""
 
 
-def _chamfer_after_move(
-    servo: ShapeServo, world: SimWorld, goal: np.ndarray, target: np.ndarray
-) -> float:
-    """chamfer_paper to `goal` after one tool move to `target` from the world's state."""
+def _chamfer_after_move(servo: ShapeServo, goal: np.ndarray, target: np.ndarray) -> float:
+    """chamfer_paper to `goal` after one tool move to `target` from where the tool is."""
     delta = np.asarray(target, dtype=np.float64) - servo.robot.tool_position()
     servo.robot.move_tool(delta, servo.config.move_time_limit_s)
     return chamfer_paper(goal, observe_cloud(servo.camera, servo.config.cloud_points))
@@ -88,12 +86,12 @@ def diagnose(
         err = servo.predict(cloud, goal) * 1e3 - to_go
         steps.append([float(np.linalg.norm(to_go)), float(np.linalg.norm(err))])
     final = record.chamfer_paper[-1]
-    left = _chamfer_after_move(servo, world, goal, target)  # from where the episode stopped
+    left = _chamfer_after_move(servo, goal, target)  # from where the episode stopped
     world.set_state(goal_state)
     first = observe_cloud(servo.camera, servo.config.cloud_points)
     floor = chamfer_paper(first, observe_cloud(servo.camera, servo.config.cloud_points))
     world.set_state(start_state)
-    reach = _chamfer_after_move(servo, world, goal, target)
+    reach = _chamfer_after_move(servo, goal, target)
     cause = miss_cause(final, floor, reach, left, record.stop_reason, tolerance)
     return {
         "model_error_steps": steps,
