@@ -51,10 +51,14 @@ def test_a_controller_that_never_moves_loses_every_goal_to_the_stop_rule(tmp_pat
         assert to_go > 3.0 and err == pytest.approx(to_go)  # the error is the whole move
         # the goal was made by one tool move from this start, so one move reproduces it
         assert e["reach_chamfer_paper"] < 0.5 * e["initial_chamfer_paper"]
-        if e["final_chamfer_paper"] >= 0.2 and e["reach_chamfer_paper"] < 0.2:
-            assert e["miss_cause"] == "stop_rule"
+        # nothing moved: the move left is the straight move from the same start
+        assert e["move_left_chamfer_paper"] == pytest.approx(e["reach_chamfer_paper"], abs=0.02)
+        assert e["final_chamfer_paper"] == e["initial_chamfer_paper"]
+        expected = "stop_rule" if e["reach_chamfer_paper"] < 0.2 else "unreachable"
+        assert e["miss_cause"] == (expected if e["final_chamfer_paper"] >= 0.2 else None)
     table = res["error_sources"]
     assert table["episodes"] == 2
+    assert table["miss_causes"]["stop_rule"] >= 1
     assert sum(table["miss_causes"].values()) == table["misses"]
     assert sum(b["observations"] for b in table["model_error_by_distance"]) == 2
 

@@ -52,8 +52,9 @@ class WorldConfig:
     axis, but never tighter than this nor looser than `move_tolerance` (m): a small move is then
     made, and made to a third of its size, as a real arm's controller would (at `move_tolerance`
     alone a move under it on every axis is not made at all). None: `move_tolerance` for every
-    move. Goals and data generation keep `move_tolerance`. 0.5 mm: on fresh seeds it and
-    the chamfer stop (`control.fine`) raised success at 0.1 (docs/performance.md)."""
+    move. Goals and data generation keep `move_tolerance`. 0.5 mm is the one bound measured:
+    with the chamfer stop (`control.fine`) it raised success at 0.1 on fresh seeds
+    (docs/performance.md); tighter or looser bounds were not compared."""
     move_time_limit: float = 3.0
     hold_time: float = 0.5
     """Time the tool holds still after reaching a target, so the object settles."""
