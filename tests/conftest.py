@@ -14,23 +14,12 @@ def tiny_box_data(tmp_path_factory) -> Path:
 
     Shared by the grasp-selection, predictor and keypoint tests; none of them writes into it.
     """
-    from deformernet.data.config import GenerateConfig
     from deformernet.data.generate import run_generate
-    from deformernet.sim.objects import ObjectChoice
-    from deformernet.sim.world import WorldConfig
+    from tests.data._helpers import tiny_generate_config
 
     root = tmp_path_factory.mktemp("tiny_box_data")
-    cfg = GenerateConfig(
-        out=root / "box5",
-        pairs=2,
-        targets=2,
-        object=ObjectChoice(target_vertices=150),
-        displacement_scale=0.5,
-        organized_size=32,
-        material=True,
-        workers=1,
-        progress=False,
-        world=WorldConfig(hold_time=0.2, settle_time=0.5),
+    cfg = tiny_generate_config(
+        root / "box5", displacement_scale=0.5, organized_size=32, material=True, workers=1
     )
     with pytest.MonkeyPatch.context() as mp:
         mp.chdir(root)  # MuJoCo's MUJOCO_LOG.TXT

@@ -378,19 +378,10 @@ def test_regressor_init_starts_from_a_displacement_model(
 
 
 def test_generalization_grasps_the_selected_point(tmp_path: Path) -> None:
-    from deformernet.control.servo import ServoConfig
-    from deformernet.evaluation.generalization import GeneralizationConfig, run_generalization
+    from deformernet.evaluation.generalization import run_generalization
+    from tests.evaluation._helpers import tiny_generalization_config
 
-    cfg = GeneralizationConfig(
-        out=tmp_path / "gen",
-        objects_inside=1,
-        objects_outside=0,
-        goals_per_object=1,
-        target_vertices=150,
-        grasp=GraspChoice(mp_method="random"),
-        servo=ServoConfig(max_steps=2),
-        progress=False,
-    )
+    cfg = tiny_generalization_config(tmp_path / "gen", 2, grasp=GraspChoice(mp_method="random"))
     res = run_generalization(cfg, policies={"box": lambda c, g: np.zeros(3)})
     ep = res["episodes"][0]
     assert ep["mp_method"] == "random" and res["manipulation_point"].startswith("random")

@@ -13,7 +13,6 @@ import torch
 from torch.utils.data import DataLoader
 
 from deformernet.commands.data_show import main as main_data_show
-from deformernet.data.config import GenerateConfig
 from deformernet.data.dataset import (
     TrajectoryStore,
     open_organized_datasets,
@@ -22,22 +21,13 @@ from deformernet.data.dataset import (
 )
 from deformernet.data.format import CorruptChunkError, chunk_path
 from deformernet.data.generate import run_generate
-from deformernet.sim.objects import ObjectChoice
-from deformernet.sim.world import WorldConfig
+from tests.data._helpers import tiny_generate_config
 
 
 @pytest.fixture(scope="module")
 def ds(tmp_path_factory) -> Path:
-    cfg = GenerateConfig(
-        out=tmp_path_factory.mktemp("ds") / "box5",
-        pairs=3,
-        targets=3,
-        object=ObjectChoice(target_vertices=150),
-        displacement_scale=0.3,
-        organized_size=32,
-        progress=False,
-        world=WorldConfig(hold_time=0.2, settle_time=0.5),
-    )
+    out = tmp_path_factory.mktemp("ds") / "box5"
+    cfg = tiny_generate_config(out, pairs=3, targets=3, organized_size=32)
     with pytest.MonkeyPatch.context() as mp:
         mp.chdir(cfg.out.parent)
         return run_generate(cfg)

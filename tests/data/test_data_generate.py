@@ -36,9 +36,10 @@ from deformernet.data.trajectories import (
 )
 from deformernet.sim.objects import ObjectChoice, ObjectParams, box_mesh
 from deformernet.sim.world import SimulationDiverged, SimWorld, WorldConfig
+from tests.data._helpers import tiny_generate_config as tiny
 
 REPO = Path(__file__).resolve().parents[2]
-# The same tiny, fast settings as CLI flags (for the subprocess tests) and as a config.
+# The same tiny, fast settings as CLI flags (for the subprocess tests) as `tiny` sets in a config.
 TINY_ARGS = [
     "--target-vertices",
     "150",
@@ -50,18 +51,6 @@ TINY_ARGS = [
     "0.5",
     "--no-progress",
 ]
-
-
-def tiny(out: Path, **kw) -> GenerateConfig:
-    base = {
-        "pairs": 2,
-        "targets": 2,
-        "object": ObjectChoice(target_vertices=150),
-        "displacement_scale": 0.3,
-        "progress": False,
-        "world": WorldConfig(hold_time=0.2, settle_time=0.5),
-    }
-    return GenerateConfig(out=out, **{**base, **kw})
 
 
 def env() -> dict[str, str]:

@@ -17,24 +17,14 @@ from deformernet.data.format import chunk_path, list_chunks
 from deformernet.data.generate import ConfigMismatchError, run_generate
 from deformernet.data.trajectories import generate_pair, mixed_family
 from deformernet.sim.objects import FAMILIES, ObjectChoice, ObjectOptions, ObjectSpec
-from deformernet.sim.world import WorldConfig
+from tests.data._helpers import tiny_generate_config
 
 MIX = MixConfig(families=("box", "cylinder", "ellipsoid", "blob"), exclude=("blob",))
 ACTIVE = ("box", "cylinder", "ellipsoid")
 
 
 def tiny(out: Path, **kw) -> GenerateConfig:
-    base = {
-        "pairs": 4,
-        "targets": 2,
-        "seed": 3,
-        "object": ObjectChoice(target_vertices=150),
-        "displacement_scale": 0.3,
-        "progress": False,
-        "world": WorldConfig(hold_time=0.2, settle_time=0.5),
-        "mix": MIX,
-    }
-    return GenerateConfig(out=out, **{**base, **kw})
+    return tiny_generate_config(out, **{"pairs": 4, "seed": 3, "mix": MIX, **kw})
 
 
 @pytest.fixture(autouse=True)

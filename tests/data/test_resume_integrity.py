@@ -13,21 +13,11 @@ from deformernet.commands.generate import main as main_generate
 from deformernet.data.config import GenerateConfig
 from deformernet.data.format import CorruptChunkError, chunk_path, file_sha256
 from deformernet.data.generate import run_generate
-from deformernet.sim.objects import ObjectChoice
-from deformernet.sim.world import WorldConfig
+from tests.data._helpers import tiny_generate_config
 
 
 def _cfg(out: Path) -> GenerateConfig:
-    return GenerateConfig(
-        out=out,
-        pairs=2,
-        targets=2,
-        object=ObjectChoice(target_vertices=150),
-        displacement_scale=0.3,
-        organized_size=0,
-        progress=False,
-        world=WorldConfig(hold_time=0.2, settle_time=0.5),
-    )
+    return tiny_generate_config(out, organized_size=0)
 
 
 @pytest.fixture(scope="module")

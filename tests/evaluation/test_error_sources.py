@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deformernet.control.config import GraspChoice, Regrasp
-from deformernet.control.servo import ServoConfig
+from deformernet.control.config import Regrasp
 from deformernet.evaluation.error_sources import miss_cause, summarize_error_sources
 from deformernet.evaluation.generalization import GeneralizationConfig, run_generalization
+from tests.evaluation._helpers import tiny_generalization_config
 
 
 @pytest.mark.parametrize(
@@ -32,17 +32,8 @@ def _still(current, goal):
 
 
 def test_a_controller_that_never_moves_loses_every_goal_to_the_stop_rule(tmp_path):
-    cfg = GeneralizationConfig(
-        out=tmp_path / "ev",
-        objects_inside=1,
-        objects_outside=0,
-        goals_per_object=2,
-        target_vertices=150,
-        servo=ServoConfig(max_steps=3),
-        grasp=GraspChoice(mp_method="oracle"),
-        regrasp=Regrasp(regrasps=0),
-        error_sources=True,
-        progress=False,
+    cfg = tiny_generalization_config(
+        tmp_path / "ev", 3, goals_per_object=2, regrasp=Regrasp(regrasps=0), error_sources=True
     )
     res = run_generalization(cfg, policies={"box": _still})
     for e in res["episodes"]:

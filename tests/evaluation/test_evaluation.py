@@ -3,9 +3,9 @@ import json
 import numpy as np
 
 from deformernet.control.config import GraspChoice, Regrasp
-from deformernet.control.servo import ServoConfig
 from deformernet.evaluation.generalization import GeneralizationConfig, run_generalization
 from deformernet.sim.objects import ObjectChoice
+from tests.evaluation._helpers import tiny_generalization_config
 
 
 def test_generalization_protocol_with_a_scripted_policy(tmp_path, monkeypatch):
@@ -33,16 +33,7 @@ def test_generalization_protocol_with_a_scripted_policy(tmp_path, monkeypatch):
     def oracle(current, goal):
         return np.clip(goals[-1] - robots[-1].tool_position(), -0.04, 0.04)
 
-    cfg = GeneralizationConfig(
-        out=tmp_path / "ev",
-        objects_inside=1,
-        objects_outside=1,
-        goals_per_object=1,
-        target_vertices=150,
-        servo=ServoConfig(max_steps=6),
-        grasp=GraspChoice(mp_method="oracle"),
-        progress=False,
-    )
+    cfg = tiny_generalization_config(tmp_path / "ev", 6, objects_outside=1)
     res = run_generalization(cfg, policies={"box": oracle})
     data = json.loads((tmp_path / "ev" / "results.json").read_text())
     assert len(data["episodes"]) == 2 == len(res["episodes"])
@@ -89,11 +80,9 @@ def test_several_object_types_each_get_their_own_model(tmp_path):
 
         return policy
 
-    cfg = GeneralizationConfig(
-        out=tmp_path / "ev", shape=("box", "cylinder"), stiffness=(1, 10), objects_inside=1,
-        objects_outside=0, goals_per_object=1, target_vertices=150,
-        servo=ServoConfig(max_steps=1), grasp=GraspChoice(mp_method="oracle"), progress=False,
-    )  # fmt: skip
+    cfg = tiny_generalization_config(
+        tmp_path / "ev", 1, shape=("box", "cylinder"), stiffness=(1, 10)
+    )
     names = ["box_1kpa", "box_10kpa", "cylinder_1kpa", "cylinder_10kpa"]
     res = run_generalization(cfg, policies={n: policy_for(n) for n in names})
     assert [e["object_type"] for e in res["episodes"]] == names
@@ -231,17 +220,11 @@ def test_loop_to_0_1_rows_and_outputs(tmp_path):
 
 
 def test_evaluations_record_their_command(tmp_path, monkeypatch) -> None:
-    from deformernet.control.servo import ServoConfig
-    from deformernet.evaluation.generalization import GeneralizationConfig, run_generalization
-
     monkeypatch.setattr(
         "sys.argv",
         ["deformernet evaluate generalization", "evaluate", "generalization", "--seed", "3"],
     )
-    cfg = GeneralizationConfig(
-        out=tmp_path / "ev", objects_inside=1, objects_outside=0, goals_per_object=1,
-        target_vertices=150, servo=ServoConfig(max_steps=1), progress=False,
-    )  # fmt: skip
+    cfg = tiny_generalization_config(tmp_path / "ev", 1, grasp=GraspChoice())
     run_generalization(cfg, policies={"box": lambda c, g: np.zeros(3)})
     res = json.loads((tmp_path / "ev" / "results.json").read_text())
     assert res["command"] == "deformernet evaluate generalization --seed 3"
@@ -256,11 +239,13 @@ def test_a_miss_is_re_grasped_at_the_next_best_point(tmp_path):
     from deformernet.evaluation.generalization import format_table
 
     def run(name: str, method: str, regrasps: int) -> dict:
-        cfg = GeneralizationConfig(
-            out=tmp_path / name, objects_inside=1, objects_outside=0, goals_per_object=2,
-            target_vertices=150, grasp=GraspChoice(mp_method=method),
-            regrasp=Regrasp(regrasps, 20.0), servo=ServoConfig(max_steps=2), progress=False,
-        )  # fmt: skip
+        cfg = tiny_generalization_config(
+            tmp_path / name,
+            2,
+            goals_per_object=2,
+            grasp=GraspChoice(mp_method=method),
+            regrasp=Regrasp(regrasps, 20.0),
+        )
         return run_generalization(cfg, policies={"box": lambda c, g: np.zeros(3)})
 
     res = run("r2", "random", 2)

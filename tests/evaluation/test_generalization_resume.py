@@ -5,8 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deformernet.control.config import GraspChoice
-from deformernet.control.servo import ServoConfig
 from deformernet.evaluation.generalization import (
     GeneralizationConfig,
     pose_plan,
@@ -14,6 +12,7 @@ from deformernet.evaluation.generalization import (
 )
 from deformernet.sim.scene import SceneConfig
 from deformernet.sim.world import WorldConfig
+from tests.evaluation._helpers import tiny_generalization_config
 
 
 def _toward_goal_centroid(current, goal):
@@ -23,18 +22,7 @@ def _toward_goal_centroid(current, goal):
 
 
 def _cfg(out, **kw) -> GeneralizationConfig:
-    base = dict(
-        out=out,
-        objects_inside=1,
-        objects_outside=1,
-        goals_per_object=2,
-        target_vertices=150,
-        servo=ServoConfig(max_steps=2),
-        grasp=GraspChoice(mp_method="oracle"),
-        progress=False,
-    )
-    base.update(kw)
-    return GeneralizationConfig(**base)
+    return tiny_generalization_config(out, 2, **{"objects_outside": 1, "goals_per_object": 2, **kw})
 
 
 def _comparable(res: dict) -> list[dict]:

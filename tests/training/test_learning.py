@@ -19,6 +19,7 @@ from deformernet.evaluation.model_error import heldout_error
 from deformernet.models.checkpoint import resolve_pretrained
 from deformernet.models.pretrained import read_pretrained_config
 from deformernet.models.zoo import shipped_checkpoint
+from tests.data._helpers import tiny_generate_config
 
 HELD_OUT_SEED = 4242
 
@@ -73,18 +74,10 @@ def test_split_val_uses_exactly_the_checkpoints_validation_trajectories(tmp_path
     import json
 
     from deformernet.models.config import DeformerNetConfig, EncoderConfig
-    from deformernet.sim.objects import ObjectChoice
-    from deformernet.sim.world import WorldConfig
     from deformernet.training.config import Compute, LoopOptions, Schedule, TrainConfig
     from deformernet.training.train import run_training
 
-    data = run_generate(
-        GenerateConfig(
-            out=tmp_path / "data", pairs=3, targets=2, object=ObjectChoice(target_vertices=150),
-            displacement_scale=0.3, progress=False,
-            world=WorldConfig(hold_time=0.2, settle_time=0.5),
-        )
-    )  # fmt: skip
+    data = run_generate(tiny_generate_config(tmp_path / "data", pairs=3))
     tiny = DeformerNetConfig(
         encoder=EncoderConfig(
             num_points=1024, npoints=(32, 8), nsamples=(8, 8), mlps=((16,), (32,), (64,))

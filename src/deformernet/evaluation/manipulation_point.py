@@ -41,6 +41,7 @@ from deformernet.control.manipulation_point import (
     shipped_predictor_checkpoint,
     shipped_regressor_checkpoint,
 )
+from deformernet.control.servo import ToolTargetOracle
 from deformernet.evaluation.config import SCALES, MPEvalConfig, SelectMPConfig
 from deformernet.geometry.validation import check_object_cloud
 from deformernet.models.grasp import candidates_from_cloud
@@ -74,18 +75,9 @@ def _plt():
 # -- evaluate mp ---------------------------------------------------------------------------------
 
 
-class DisplacementOracle:
-    """Scripted policy: drive the tool to (grasp point + the goal's tool displacement)."""
-
-    def __init__(self, robot: Any, max_step: float) -> None:
-        self.robot = robot
-        self.max_step = float(max_step)
-        self.target: np.ndarray | None = None
-
-    def __call__(self, current: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        if self.target is None:
-            raise RuntimeError("DisplacementOracle: target is not set")
-        return np.clip(self.target - self.robot.tool_position(), -self.max_step, self.max_step)
+class DisplacementOracle(ToolTargetOracle):
+    """Scripted policy: drive the tool to `target`, set per episode to the chosen grasp point
+    plus the goal's tool displacement (the servo loop's `ToolTargetOracle`)."""
 
 
 def _median(values: list[float]) -> float | None:

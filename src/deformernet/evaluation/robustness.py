@@ -40,7 +40,7 @@ from deformernet.config import (
     scale_preset,
     write_csv,
 )
-from deformernet.control.servo import ServoConfig, ShapeServo
+from deformernet.control.servo import ServoConfig, ShapeServo, ToolTargetOracle
 from deformernet.geometry import chamfer_mm, chamfer_paper
 from deformernet.robots.sim import SimCamera, SimRobot
 from deformernet.sim.goals import build_goal
@@ -168,18 +168,17 @@ def noise_levels(cfg: RobustnessConfig) -> list[DepthNoiseConfig]:
     return levels
 
 
-class OraclePolicy:
-    """Moves the tool towards the goal's tool position (known in simulation only)."""
+class OraclePolicy(ToolTargetOracle):
+    """Moves the tool towards the goal's tool position `goal_tool` (known in simulation only):
+    the servo loop's `ToolTargetOracle`, `goal_tool` naming its `target`."""
 
-    def __init__(self, robot: SimRobot, max_step: float) -> None:
-        self.robot = robot
-        self.max_step = float(max_step)
-        self.goal_tool: np.ndarray | None = None
+    @property
+    def goal_tool(self) -> np.ndarray | None:
+        return self.target
 
-    def __call__(self, current: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        if self.goal_tool is None:
-            raise RuntimeError("OraclePolicy: goal_tool is not set")
-        return np.clip(self.goal_tool - self.robot.tool_position(), -self.max_step, self.max_step)
+    @goal_tool.setter
+    def goal_tool(self, value: np.ndarray | None) -> None:
+        self.target = value
 
 
 def _observe(world: SimWorld, noise: DepthNoise | None) -> np.ndarray:

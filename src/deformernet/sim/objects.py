@@ -107,6 +107,15 @@ def check_family(family: str) -> str:
     return family
 
 
+def _unknown_object(name: str) -> ValueError:
+    """The error for an `--object` that is neither a family, a named object nor a mesh file
+    (`object_from_name` and `ObjectOptions.validate` raise the same one)."""
+    return ValueError(
+        f"object: {name!r} is neither a family ({', '.join(FAMILIES)}), "
+        f"{' nor '.join(NAMED_OBJECTS)}, nor a mesh file ({', '.join(MESH_SUFFIXES)})"
+    )
+
+
 def check_stiffness_class(kpa: int | float) -> int:
     if kpa not in STIFFNESS_CLASSES_KPA:
         raise ValueError(
@@ -498,10 +507,7 @@ def object_from_name(
             placement=placement or "table",
         )
     else:
-        raise ValueError(
-            f"object: {name!r} is neither a family ({', '.join(FAMILIES)}), "
-            f"{' nor '.join(NAMED_OBJECTS)}, nor a mesh file ({', '.join(MESH_SUFFIXES)})"
-        )
+        raise _unknown_object(name)
     spec.stiffness_kpa = int(stiffness_kpa)
     if density is not None:
         spec.density = float(density)
@@ -850,11 +856,7 @@ class ObjectOptions:
             o = str(self.object)
             if o not in FAMILIES and o not in NAMED_OBJECTS:
                 if not is_mesh_path(o):
-                    raise ValueError(
-                        f"object: {o!r} is neither a family ({', '.join(FAMILIES)}), "
-                        f"{' nor '.join(NAMED_OBJECTS)}, nor a mesh file "
-                        f"({', '.join(MESH_SUFFIXES)})"
-                    )
+                    raise _unknown_object(o)
                 if not Path(o).is_file():
                     raise ValueError(f"object: mesh file {o} does not exist")
         parse_fixed(self.fixed)
