@@ -171,6 +171,39 @@ def test_only_ranking_methods_re_grasp_elsewhere(tmp_path: Path) -> None:
             sel.select(inputs)
 
 
+class _ScriptedPredictor:
+    """A `PredictorSelector` whose scored points and logits are given (no network)."""
+
+    def __init__(self, pts: np.ndarray, logits: np.ndarray) -> None:
+        from deformernet.control.manipulation_point import PredictorSelector
+
+        self.sel = PredictorSelector.__new__(PredictorSelector)
+        self.sel.scores = lambda initial, goal: (pts, logits)
+
+
+def test_a_predictor_regrasp_never_answers_near_a_tried_point() -> None:
+    """The exclusion holds for the candidate answered, not only for the scored point: where
+    the view covers the surface sparsely, a scored point 30 mm from the tried grasp can own
+    that very candidate. The re-grasp answers one of its far candidates, then the next
+    scored point's, and NoPointLeft when every candidate lies near a tried one."""
+    from deformernet.control.manipulation_point import NoPointLeft
+
+    x = lambda v: [v, 0.0, 0.0]  # noqa: E731
+    pts = np.array([x(-0.05), x(0.03), x(0.2)])
+    sel = _ScriptedPredictor(pts, np.array([1.0, 5.0, 0.0])).sel
+    cand = np.array([x(0.0), x(0.065), x(0.2)])  # C0 and C1 belong to the best point, P1
+    cloud = np.zeros((8, 3))
+    tried = [sel.select(MPInputs(cloud, cloud, cand)).point]
+    assert np.array_equal(tried[0], cand[0])  # P1's nearest candidate, 30 mm from P1
+    for expected in (1, 2):
+        got = sel.select(MPInputs(cloud, cloud, cand, exclude=np.array(tried)))
+        assert got.candidate_index == expected, (expected, got)
+        assert min(np.linalg.norm(got.point - t) for t in tried) >= 0.025
+        tried.append(got.point)
+    with pytest.raises(NoPointLeft):
+        sel.select(MPInputs(cloud, cloud, cand[:2], exclude=np.array(tried)))
+
+
 def test_fixed_side_specifications() -> None:
     pts = np.column_stack([np.linspace(0, 1, 11), np.linspace(-1, 1, 11), np.zeros(11)])
     assert fixed_side_mask(pts, "y<0").sum() == 5

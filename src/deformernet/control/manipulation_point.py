@@ -316,7 +316,9 @@ class PredictorSelector:
     Candidate rule: every candidate belongs to its nearest scored point, and only scored points
     that some candidate belongs to may win (the others, e.g. on the fixed side, are masked). The
     answer is the winning point's nearest candidate among those that belong to it, so it is
-    always a candidate, exactly as for the other methods.
+    always a candidate, exactly as for the other methods. With points already tried
+    (`MPInputs.exclude`), both the scored point and the candidate answered keep
+    `exclude_radius` from each of them.
     """
 
     method = "predictor"
@@ -344,14 +346,20 @@ class PredictorSelector:
         owner = cKDTree(pts).query(cand)[1]  # each candidate's nearest scored point
         graspable = np.zeros(len(pts), dtype=bool)
         graspable[owner] = True
-        allowed = graspable & inputs.far_from_tried(pts)
+        # The exclusion holds for the answer itself: a scored point far from the tried ones can
+        # own candidates near them (where the view covers the surface sparsely), so only its
+        # far candidates may answer, and a point owning none of those cannot win.
+        cand_far = inputs.far_from_tried(cand)
+        open_owner = np.zeros(len(pts), dtype=bool)
+        open_owner[owner[cand_far]] = True
+        allowed = open_owner & inputs.far_from_tried(pts)
         if not allowed.any():
             raise NoPointLeft(
                 "predictor: every graspable point lies within "
                 f"{inputs.exclude_radius * 1e3:g} mm of a point already tried"
             )
         best = int(np.argmax(np.where(allowed, logits, -np.inf)))
-        mine = np.flatnonzero(owner == best)
+        mine = np.flatnonzero((owner == best) & cand_far)
         idx = int(mine[np.argmin(((cand[mine] - pts[best]) ** 2).sum(axis=1))])
         prob = np.exp(logits - logits.max())
         prob /= prob.sum()

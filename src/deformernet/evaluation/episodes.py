@@ -129,7 +129,14 @@ def regrasp_elsewhere(
         ep.selection = selector.select(inputs)
     except NoPointLeft:
         return False
-    ep.grasp_point, ep.start_state = grasp_from_rest(world, ep, ep.selection.point)
+    if ep.rest_state is None or ep.candidates is None:
+        raise RuntimeError("episode: made without its rest state and candidates")
+    # When the PSM cannot reach the chosen point, the fallback to a nearby candidate keeps
+    # away from the tried points too, so a re-grasp never lands where one was tried.
+    far = inputs.far_from_tried(ep.candidates)
+    ep.grasp_point, ep.start_state = grasp_nearest(
+        world, ep.rest_state, ep.candidates[far], ep.selection.point
+    )
     return True
 
 
