@@ -349,3 +349,68 @@ def test_a_regrasp_follows_only_a_miss_above_the_bound_and_ends_at_the_best_gras
     np.testing.assert_array_equal(out.tried[-1], out.tried[0])  # back at the first grasp
     finals, out = attempts([0.3, 0.5, 0.4, 0.6], above=1.0, back=False)
     assert finals == [0.3, 0.5, 0.4, 0.6] and not out.returned_to_best
+
+
+class _ReachWorld:
+    """A world whose PSM reaches only the given points (grasp raises ValueError elsewhere)."""
+
+    def __init__(self, reachable: np.ndarray) -> None:
+        self.reachable = np.asarray(reachable, dtype=np.float64)
+        self.tries = 0
+
+    def set_state(self, state) -> None:
+        pass
+
+    def get_state(self) -> dict:
+        return {}
+
+    def grasp(self, p) -> None:
+        self.tries += 1
+        if not np.isclose(self.reachable, p).all(axis=1).any():
+            raise ValueError("outside the PSM workspace")
+
+
+def test_a_grasp_falls_back_to_the_nearest_reachable_candidate_however_far_down_the_list():
+    """The chosen point and its 19 nearest candidates lie outside the PSM workspace (a large
+    object's far edge): the grasp is the 20th nearest, not an error; with nothing reachable,
+    one RuntimeError."""
+    import pytest
+
+    from deformernet.evaluation.episodes import grasp_nearest
+
+    cand = np.column_stack([np.linspace(0.0, 0.2, 21), np.zeros(21), np.zeros(21)])
+    world = _ReachWorld(cand[20:])
+    point, _ = grasp_nearest(world, {}, cand, cand[0])
+    np.testing.assert_array_equal(point, cand[20])
+    with pytest.raises(RuntimeError, match="no candidate near the selected point"):
+        grasp_nearest(_ReachWorld(np.full((1, 3), 9.0)), {}, cand, cand[0])
+
+
+def test_a_regrasp_keeps_away_from_the_tried_points_when_it_falls_back_and_ends_when_none_is_left():
+    """When the PSM cannot reach the re-grasp's point, the candidate grasped in its place is
+    also at least the radius from the tried points; with nothing reachable there, no re-grasp
+    (False), not an error."""
+    from types import SimpleNamespace
+
+    from deformernet.control.manipulation_point import MPInputs, MPSelection
+    from deformernet.evaluation.episodes import regrasp_elsewhere
+
+    cand = np.column_stack([np.linspace(0.0, 0.2, 21), np.zeros(21), np.zeros(21)])
+    cloud = np.zeros((8, 3))
+
+    class Pick:  # answers candidate 3 (30 mm from the tried candidate 0), out of reach
+        method, ranks = "predictor", True
+
+        def select(self, inputs):
+            return MPSelection(cand[3].copy(), 3, cand[3].copy(), self.method)
+
+    def episode():
+        return SimpleNamespace(
+            rest_state={}, candidates=cand, mp_inputs=lambda: MPInputs(cloud, cloud, cand)
+        )
+
+    ep = episode()  # reachable: candidate 1 (10 mm from the tried one) and candidate 6
+    assert regrasp_elsewhere(_ReachWorld(cand[[1, 6]]), ep, Pick(), [cand[0]], 0.025)
+    np.testing.assert_array_equal(ep.grasp_point, cand[6])
+    ep = episode()  # only candidate 1 reachable, inside the radius: no re-grasp
+    assert not regrasp_elsewhere(_ReachWorld(cand[[1]]), ep, Pick(), [cand[0]], 0.025)

@@ -81,23 +81,22 @@ def graspable_points(world: SimWorld) -> np.ndarray:
     return world.vertex_positions()[world.graspable_vertices()]
 
 
-def grasp_from_rest(
-    world: SimWorld, ep: GoalEpisode, point: np.ndarray, tries: int = 10
-) -> tuple[np.ndarray, dict]:
+def grasp_from_rest(world: SimWorld, ep: GoalEpisode, point: np.ndarray) -> tuple[np.ndarray, dict]:
     """`grasp_nearest` from the episode's rest state and candidates."""
     if ep.rest_state is None or ep.candidates is None:
         raise RuntimeError("episode: made without its rest state and candidates")
-    return grasp_nearest(world, ep.rest_state, ep.candidates, point, tries)
+    return grasp_nearest(world, ep.rest_state, ep.candidates, point)
 
 
 def grasp_nearest(
-    world: SimWorld, rest_state: dict, candidates: np.ndarray, point: np.ndarray, tries: int = 10
+    world: SimWorld, rest_state: dict, candidates: np.ndarray, point: np.ndarray
 ) -> tuple[np.ndarray, dict]:
-    """Restore `rest_state` and grasp `point`, or the nearest of the candidates that the PSM
-    reaches (a snapped point can lie outside its workspace); returns (point, start state)."""
+    """Restore `rest_state` and grasp `point`, or else the nearest of the candidates that the PSM
+    reaches (a snapped point can lie outside its workspace, and so can its neighbours on a
+    large object); returns (point, start state). Raises RuntimeError when none is reachable."""
     order = np.argsort(((candidates - np.asarray(point)) ** 2).sum(axis=1), kind="stable")
-    last = ""
-    for p in [np.asarray(point, dtype=np.float64), *candidates[order[:tries]]]:
+    last = "no candidates"
+    for p in [np.asarray(point, dtype=np.float64), *candidates[order]]:
         world.set_state(rest_state)
         try:
             world.grasp(p)
@@ -134,9 +133,12 @@ def regrasp_elsewhere(
     # When the PSM cannot reach the chosen point, the fallback to a nearby candidate keeps
     # away from the tried points too, so a re-grasp never lands where one was tried.
     far = inputs.far_from_tried(ep.candidates)
-    ep.grasp_point, ep.start_state = grasp_nearest(
-        world, ep.rest_state, ep.candidates[far], ep.selection.point
-    )
+    try:
+        ep.grasp_point, ep.start_state = grasp_nearest(
+            world, ep.rest_state, ep.candidates[far], ep.selection.point
+        )
+    except RuntimeError:  # nothing reachable away from the tried points: no re-grasp
+        return False
     return True
 
 
