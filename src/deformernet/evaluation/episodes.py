@@ -88,12 +88,16 @@ def grasp_from_rest(world: SimWorld, ep: GoalEpisode, point: np.ndarray) -> tupl
     return grasp_nearest(world, ep.rest_state, ep.candidates, point)
 
 
+class NoReachableCandidate(RuntimeError):
+    """Neither the chosen point nor any candidate lies inside the PSM workspace."""
+
+
 def grasp_nearest(
     world: SimWorld, rest_state: dict, candidates: np.ndarray, point: np.ndarray
 ) -> tuple[np.ndarray, dict]:
     """Restore `rest_state` and grasp `point`, or else the nearest of the candidates that the PSM
     reaches (a snapped point can lie outside its workspace, and so can its neighbours on a
-    large object); returns (point, start state). Raises RuntimeError when none is reachable."""
+    large object); returns (point, start state). Raises NoReachableCandidate when none is."""
     order = np.argsort(((candidates - np.asarray(point)) ** 2).sum(axis=1), kind="stable")
     last = "no candidates"
     for p in [np.asarray(point, dtype=np.float64), *candidates[order]]:
@@ -104,7 +108,7 @@ def grasp_nearest(
             last = str(exc)
             continue
         return np.asarray(p, dtype=np.float64).copy(), world.get_state()
-    raise RuntimeError(f"no candidate near the selected point can be grasped ({last})")
+    raise NoReachableCandidate(f"no candidate near the selected point can be grasped ({last})")
 
 
 def regrasp_elsewhere(
@@ -137,7 +141,7 @@ def regrasp_elsewhere(
         ep.grasp_point, ep.start_state = grasp_nearest(
             world, ep.rest_state, ep.candidates[far], ep.selection.point
         )
-    except RuntimeError:  # nothing reachable away from the tried points: no re-grasp
+    except NoReachableCandidate:  # nothing reachable away from the tried points: no re-grasp
         return False
     return True
 
