@@ -81,11 +81,15 @@ def graspable_points(world: SimWorld) -> np.ndarray:
     return world.vertex_positions()[world.graspable_vertices()]
 
 
-def grasp_from_rest(world: SimWorld, ep: GoalEpisode, point: np.ndarray) -> tuple[np.ndarray, dict]:
-    """`grasp_nearest` from the episode's rest state and candidates."""
+def grasp_from_rest(
+    world: SimWorld, ep: GoalEpisode, point: np.ndarray, keep: np.ndarray | None = None
+) -> tuple[np.ndarray, dict]:
+    """`grasp_nearest` from the episode's rest state and candidates (those where the mask
+    `keep` is True, when given)."""
     if ep.rest_state is None or ep.candidates is None:
         raise RuntimeError("episode: made without its rest state and candidates")
-    return grasp_nearest(world, ep.rest_state, ep.candidates, point)
+    cand = ep.candidates if keep is None else ep.candidates[keep]
+    return grasp_nearest(world, ep.rest_state, cand, point)
 
 
 class NoReachableCandidate(RuntimeError):
@@ -132,15 +136,11 @@ def regrasp_elsewhere(
         ep.selection = selector.select(inputs)
     except NoPointLeft:
         return False
-    if ep.rest_state is None or ep.candidates is None:
-        raise RuntimeError("episode: made without its rest state and candidates")
     # When the PSM cannot reach the chosen point, the fallback to a nearby candidate keeps
     # away from the tried points too, so a re-grasp never lands where one was tried.
-    far = inputs.far_from_tried(ep.candidates)
+    far = inputs.far_from_tried(inputs.candidates)
     try:
-        ep.grasp_point, ep.start_state = grasp_nearest(
-            world, ep.rest_state, ep.candidates[far], ep.selection.point
-        )
+        ep.grasp_point, ep.start_state = grasp_from_rest(world, ep, ep.selection.point, far)
     except NoReachableCandidate:  # nothing reachable away from the tried points: no re-grasp
         return False
     return True

@@ -168,19 +168,6 @@ def noise_levels(cfg: RobustnessConfig) -> list[DepthNoiseConfig]:
     return levels
 
 
-class OraclePolicy(ToolTargetOracle):
-    """Moves the tool towards the goal's tool position `goal_tool` (known in simulation only):
-    the servo loop's `ToolTargetOracle`, `goal_tool` naming its `target`."""
-
-    @property
-    def goal_tool(self) -> np.ndarray | None:
-        return self.target
-
-    @goal_tool.setter
-    def goal_tool(self, value: np.ndarray | None) -> None:
-        self.target = value
-
-
 def _observe(world: SimWorld, noise: DepthNoise | None) -> np.ndarray:
     world.camera.noise = noise
     return world.observe().cloud
@@ -189,7 +176,8 @@ def _observe(world: SimWorld, noise: DepthNoise | None) -> np.ndarray:
 def run_robustness(cfg: RobustnessConfig, policy: Any | None = None) -> dict[str, Any]:
     """Run the sweep and write results.json, results.csv and robustness.png into cfg.out.
 
-    `policy` overrides the checkpoint (tests); `cfg.oracle` uses `OraclePolicy`.
+    `policy` overrides the checkpoint (tests); `cfg.oracle` uses `ToolTargetOracle` aimed at
+    the goal's tool position (simulation only).
     """
     cfg.object.validate()
     for m in cfg.goal_modes:
@@ -206,7 +194,7 @@ def run_robustness(cfg: RobustnessConfig, policy: Any | None = None) -> dict[str
     robot = SimRobot(world)
     oracle = None
     if cfg.oracle:
-        oracle = policy = OraclePolicy(robot, cfg.oracle_max_step)
+        oracle = policy = ToolTargetOracle(robot, cfg.oracle_max_step)
         source = "oracle"
     elif policy is None:
         from deformernet.models.policy import load_policy
@@ -216,7 +204,7 @@ def run_robustness(cfg: RobustnessConfig, policy: Any | None = None) -> dict[str
         policy, source = load_policy(path), str(path)
     else:
         source = "injected"
-        oracle = policy if isinstance(policy, OraclePolicy) else None
+        oracle = policy if isinstance(policy, ToolTargetOracle) else None
         if oracle is not None:
             oracle.robot = robot
     cfg.out.mkdir(parents=True, exist_ok=True)
@@ -240,7 +228,7 @@ def run_robustness(cfg: RobustnessConfig, policy: Any | None = None) -> dict[str
             start, goal_state, goal_tool = made.start_state, made.state, made.tool_position
             clean_goal = made.cloud
             if oracle is not None:
-                oracle.goal_tool = goal_tool
+                oracle.target = goal_tool
             for li, level in enumerate(levels):
                 noise_seed = (cfg.seed * 1_000_003 + e * 1009 + li) % 2**31
                 noise = None if level.is_clean else DepthNoise(level, noise_seed)
