@@ -336,6 +336,58 @@ def test_return_to_best_stays_when_the_best_is_the_last_or_above_the_switch(monk
     assert rec.stop_reason == "no_progress_chamfer" and "return" not in rec.phases
 
 
+def test_aim_keeps_servoing_past_the_tolerance_until_aim_times_it(monkeypatch):
+    fine = FinePhaseConfig(chamfer_stop=True, aim=0.6)
+    rec, _ = scripted(monkeypatch, [0.15, 0.09, 0.07, 0.05], fine=fine)
+    assert rec.stop_reason == "success" and rec.success and rec.steps == 3
+    assert rec.chamfer_paper[-1] == 0.05  # 0.09 and 0.07 are under 0.1 but not under 0.06
+
+
+def test_aim_ends_back_at_the_best_shape_when_later_moves_lost_the_tolerance(monkeypatch):
+    fine = FinePhaseConfig(chamfer_stop=True, patience=2, aim=0.5)
+    # under 0.1 at 0.08, then a move makes it worse (0.11): past the tolerance one move without
+    # progress ends the loop (patience 1 there), and the tool goes back to 0.08's position
+    rec, world = scripted(monkeypatch, [0.15, 0.08, 0.11, 0.085], fine=fine)
+    assert rec.phases == ["fine", "fine", "return"]
+    np.testing.assert_allclose(rec.tool_path[-1], rec.tool_path[1])
+    assert rec.success and rec.stop_reason == "success" and rec.chamfer_paper[-1] == 0.085
+    # the return itself can miss: the result is the last observation, and it is a miss
+    rec, _ = scripted(monkeypatch, [0.15, 0.08, 0.11, 0.105], fine=fine)
+    assert not rec.success and rec.stop_reason == "no_progress_chamfer"
+
+
+def test_the_return_re_aims_until_the_tool_is_back_where_the_best_shape_was(monkeypatch):
+    """An arm that makes only 60 % of each move: one return move would land 40 % short."""
+    values = iter([0.15, 0.08, 0.11, 0.085])
+    monkeypatch.setattr(servo_module, "chamfer_paper", lambda goal, cloud: next(values))
+    world = StillWorld()
+    plain = world.move_tool
+
+    def short(delta, time_limit):
+        return plain(0.6 * np.asarray(delta), time_limit)
+
+    world.move_tool = short
+    fine = FinePhaseConfig(chamfer_stop=True, patience=2, aim=0.5, min_move=0.0005)
+    cfg = ServoConfig(cloud_points=128, success_chamfer_paper=0.1, fine=fine)
+    rec = ShapeServo(lambda c, g: np.full(3, 0.01), world, world, cfg).run(world.cloud)
+    returns = rec.phases.count("return")
+    assert 2 <= returns <= servo_module.RETURN_MOVES
+    assert np.abs(rec.tool_path[-1] - rec.tool_path[1]).max() <= 0.0005
+    assert rec.success
+
+
+def test_aim_stops_without_a_return_when_the_last_shape_is_under_the_tolerance(monkeypatch):
+    fine = FinePhaseConfig(chamfer_stop=True, patience=2, aim=0.5)
+    rec, _ = scripted(monkeypatch, [0.15, 0.08, 0.079], fine=fine)
+    assert rec.success and "return" not in rec.phases and rec.chamfer_paper[-1] == 0.079
+    assert rec.steps == 2  # 0.079 is not 2 % better than 0.08: past the tolerance, the end
+
+
+def test_aim_of_one_is_the_loop_that_stops_at_the_tolerance(monkeypatch):
+    rec, _ = scripted(monkeypatch, [0.15, 0.09, 0.01], fine=FinePhaseConfig(chamfer_stop=True))
+    assert rec.stop_reason == "success" and rec.steps == 1 and rec.chamfer_paper[-1] == 0.09
+
+
 # -- shrinking steps -----------------------------------------------------------------------
 
 

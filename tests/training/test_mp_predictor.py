@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from deformernet.control.config import GraspModels
+from deformernet.control.config import REGRASP_RADIUS_MM, GraspModels
 from deformernet.control.manipulation_point import (
     MPInputs,
     PredictorSelector,
@@ -156,12 +156,12 @@ def test_train_writes_a_predictor_checkpoint_the_selector_loads(
         + ["--picture", str(tmp_path / "p.png")]
     )
     assert out["method"] == "predictor" and out["manipulation_point"][1] > y_cut
-    # After a miss there: the next-best point, 25 mm away at least (the re-grasp).
+    # After a miss there: the next-best point, the re-grasp radius away at least.
     args = ["--initial", str(tmp_path / "a.ply"), "--goal", str(tmp_path / "b.ply"),
             "--checkpoint", str(run), "--fixed-side", "ymin:40%", "--picture", "None"]  # fmt: skip
     again = main_select([*args, "--exclude", *map(str, out["manipulation_point"])])
     gap = np.linalg.norm(np.subtract(again["raw_point"], out["manipulation_point"]))
-    assert gap >= 0.025 and again["excluded"] == [out["manipulation_point"]]
+    assert gap >= REGRASP_RADIUS_MM / 1e3 and again["excluded"] == [out["manipulation_point"]]
     with pytest.raises(ValueError, match="--exclude: needs finite x y z triples"):
         main_select([*args, "--exclude", "0.1", "0.2"])
     with pytest.raises(ValueError, match="mp_method regression: gives one point"):

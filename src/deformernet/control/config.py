@@ -48,6 +48,13 @@ class GraspChoice(GraspModels):
     row records the method that chose its grasp."""
 
 
+REGRASP_RADIUS_MM = 12.0
+"""How far (mm) a re-grasp keeps from every point tried before: a little over the predictor's
+training target width (sigma 10 mm), below the spacing of a large thin box's graspable vertices
+(15-16 mm), so that a grasp one vertex off can be followed by its neighbour; 25 mm excluded the
+neighbours and missed such boxes (docs/servoing.md)."""
+
+
 @option_checks(
     regrasps=Range(ge=0, le=1000),
     regrasp_radius_mm=Range(gt=0, le=10_000),
@@ -64,9 +71,9 @@ class Regrasp:
     last attempt (see --return-to-best). 0: one grasp per goal (the paper's protocol). Three:
     on development seeds a third and fourth grasp saved large outside objects seen from unusual
     poses that one re-grasp did not (docs/manipulation_point.md)."""
-    regrasp_radius_mm: float = 25.0
-    """No re-grasp lands within this distance of a point tried before (2.5 times the width
-    of the predictor's training target, sigma 10 mm)."""
+    regrasp_radius_mm: float = REGRASP_RADIUS_MM
+    """No re-grasp lands within this distance of a point tried before (see
+    `REGRASP_RADIUS_MM`)."""
     regrasp_above: float = 1.0
     """Re-grasp only after an attempt that ended at or above this multiple of the loop's
     tolerance (1: after every miss); an attempt that ended closer is kept."""
@@ -93,6 +100,7 @@ RegraspArgs = tyro.conf.OmitArgPrefixes[Regrasp]
 `--return-to-best`)."""
 
 __all__ = [
+    "REGRASP_RADIUS_MM",
     "GraspArgs",
     "GraspChoice",
     "GraspModelArgs",

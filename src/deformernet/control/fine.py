@@ -47,6 +47,7 @@ on a 10 cm object: 8 neighbours smooth the sampling without blurring the shape).
     patience=Range(ge=1, le=10_000),
     min_improvement=Range(ge=0, lt=1),
     min_move=Range(ge=0, le=1),
+    aim=Range(gt=0, le=1),
 )
 @dataclass
 class FinePhaseConfig:
@@ -87,6 +88,12 @@ class FinePhaseConfig:
     """When the loop stops for want of progress and its best observation was in the fine phase
     and not the last, move the tool back to where that observation was taken and observe once
     more (one extra step, "return"); the episode's result is that last observation."""
+    aim: float = 1.0
+    """Keep servoing past the tolerance until chamfer_paper < aim x --servo.success-chamfer-paper
+    (1: stop at the first observation under the tolerance). Once under the tolerance, the first
+    move that does not improve ends the loop, and when it took the shape back above the
+    tolerance the tool returns to where the best shape was; success is the final observation
+    under the tolerance either way."""
 
     @property
     def enabled(self) -> bool:

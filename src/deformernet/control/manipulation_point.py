@@ -35,7 +35,7 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from deformernet.control.config import GraspModels
+from deformernet.control.config import REGRASP_RADIUS_MM, GraspModels
 from deformernet.geometry import check_cloud
 from deformernet.geometry.sampling import resample_order_free
 from deformernet.geometry.validation import check_object_cloud
@@ -72,7 +72,7 @@ class MPInputs:
     exclude: np.ndarray | None = None
     """(T, 3) points already tried (a re-grasp after a miss): the answer lies at least
     `exclude_radius` from each. Only the methods that rank points (`ranks`) accept it."""
-    exclude_radius: float = 0.025
+    exclude_radius: float = REGRASP_RADIUS_MM / 1e3
     """Metres; the default is 2.5 times the predictor's label width (sigma 10 mm)."""
 
     def far_from_tried(self, points: np.ndarray) -> np.ndarray:

@@ -91,6 +91,9 @@ class EpisodeRecord:
         }
 
 
+RETURN_MOVES = 4
+"""Moves at most in a return to the best observation's tool position (`ShapeServo._return_to`)."""
+
 PolicyFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
@@ -240,8 +243,8 @@ class ShapeServo:
         record(self._observe(timings))
         while True:
             cp = rec.chamfer_paper[-1]
-            if cp < tol:
-                rec.stop_reason, rec.success = "success", True
+            if cp < tol * fine.aim:
+                rec.stop_reason = "success"
                 break
             in_fine = fine.active(cp, tol)
             by_chamfer = in_fine and fine.chamfer_stop
@@ -250,7 +253,10 @@ class ShapeServo:
                 best, since_best = cp, 0
             else:
                 since_best += 1
-            if since_best >= (fine.patience if by_chamfer else cfg.patience):
+            # once under the tolerance (fine.aim < 1), a move that does not improve ends the
+            # loop: its shape cannot always be undone by moving back (friction with the table)
+            patience = fine.patience if by_chamfer else cfg.patience
+            if since_best >= (1 if best < tol else patience):
                 rec.stop_reason = "no_progress_chamfer"
                 break
             if rec.steps >= cfg.max_steps:
@@ -279,19 +285,48 @@ class ShapeServo:
             record(self._observe(timings))
             if jacobian is not None:  # the move as made (the tool may fall short of dx)
                 jacobian.update(rec.tool_path[-1] - rec.tool_path[-2], features[-1] - features[-2])
-        if fine.return_to_best and rec.stop_reason.startswith("no_progress"):
-            i = int(np.argmin(rec.chamfer_paper))
-            if i < len(rec.clouds) - 1 and fine.active(rec.chamfer_paper[i], tol):
-                back = np.clip(
-                    rec.tool_path[i] - rec.tool_path[-1], -cfg.max_action, cfg.max_action
-                )
-                self._move(back, "return", rec, timings)
-                record(self._observe(timings))
-                if rec.chamfer_paper[-1] < tol:
-                    rec.stop_reason, rec.success = "success", True
+        if self._back_to_best(rec):
+            self._return_to(rec.tool_path[int(np.argmin(rec.chamfer_paper))], rec, timings)
+            record(self._observe(timings))
+        rec.success = bool(rec.chamfer_paper[-1] < tol)
+        if rec.success:
+            rec.stop_reason = "success"
         rec.seconds = time.perf_counter() - t0
         rec.timings = timings
         return rec
+
+    def _back_to_best(self, rec: EpisodeRecord) -> bool:
+        """Whether the episode ends by moving back to its best observation: one under the
+        tolerance that a later move lost (`fine.aim` < 1 servoes past the tolerance), or, with
+        `fine.return_to_best`, a fine-phase one when the loop stopped for want of progress."""
+        tol, fine = self.config.success_chamfer_paper, self.config.fine
+        i = int(np.argmin(rec.chamfer_paper))
+        if i == len(rec.clouds) - 1 or rec.stop_reason == "success":
+            return False
+        best = rec.chamfer_paper[i]
+        if best < tol <= rec.chamfer_paper[-1]:
+            return True
+        return (
+            fine.return_to_best
+            and rec.stop_reason.startswith("no_progress")
+            and fine.active(best, tol)
+        )
+
+    def _return_to(self, target: np.ndarray, rec: EpisodeRecord, timings: dict) -> None:
+        """Move the tool back to `target` (a position it had), re-aiming from where each move
+        ends until every axis is within `fine.min_move` (at most `RETURN_MOVES` moves): one
+        long move lands only as close as the arm's controller takes it (a third of the move
+        on the simulated arm), too far off for a shape that was within a 3 mm tolerance."""
+        cfg = self.config
+        for _ in range(RETURN_MOVES):
+            back = np.asarray(target, dtype=np.float64) - self.robot.tool_position()
+            if (
+                rec.phases
+                and rec.phases[-1] == "return"
+                and np.all(np.abs(back) <= cfg.fine.min_move)
+            ):
+                break
+            self._move(np.clip(back, -cfg.max_action, cfg.max_action), "return", rec, timings)
 
     def _move(self, dx: np.ndarray, phase: str, rec: EpisodeRecord, timings: dict) -> None:
         t = time.perf_counter()

@@ -22,7 +22,7 @@ from deformernet.config import (
     Scale,
     option_checks,
 )
-from deformernet.control.config import GraspModelArgs, GraspModels
+from deformernet.control.config import REGRASP_RADIUS_MM, GraspModelArgs, GraspModels
 from deformernet.control.servo import ServoConfig
 from deformernet.sim.objects import ObjectChoice, ObjectChoiceArgs, ObjectType, ObjectTypeArgs
 from deformernet.sim.world import WorldConfig
@@ -123,7 +123,7 @@ class SelectMPConfig:
     """Points already tried (x y z in metres, several one after another): after a miss, the
     predictor's next-best point at least --exclude-radius-mm from each (the re-grasp of
     `evaluate generalization --regrasps`). Only the predictor ranks points."""
-    exclude_radius_mm: float = 25.0
+    exclude_radius_mm: float = REGRASP_RADIUS_MM
     """The next point lies at least this far from each --exclude point (as `evaluate
     generalization --regrasp-radius-mm`)."""
     object: ObjectTypeArgs = field(default_factory=ObjectType)

@@ -383,6 +383,8 @@ def _run_episode(
         "grasp_points": [p.tolist() for p in tried],
         "first_final_chamfer_paper": first.chamfer_paper[-1],
         "attempt_final_chamfer_paper": [r.chamfer_paper[-1] for r in records],
+        "chamfer_paper_trace": list(rec.chamfer_paper),
+        "phases": list(rec.phases),
         "returned_to_best": returned,
         "first_stop_reason": first.stop_reason,
         "first_mp_error_mm": first_error,
