@@ -12,7 +12,8 @@ phase may, each behind its own option:
 * stop on the chamfer actually achieved instead of the size of the predicted move
   (`chamfer_stop`, on by default: moves below `min_action` are made while chamfer_paper keeps
   improving);
-* end at the best shape seen rather than the last (`return_to_best`).
+* end at the best shape seen rather than the last (`return_to_best`);
+* servo on past the tolerance towards a tighter one (`aim`).
 
 Only `chamfer_stop` is on by default: on development goals the misses at 0.1 were the
 small-action stop with 10-15 mm still to go, and on fresh seeds the chamfer stop (with the
