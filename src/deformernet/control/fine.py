@@ -88,7 +88,9 @@ class FinePhaseConfig:
     return_to_best: bool = False
     """When the loop stops for want of progress and its best observation was in the fine phase
     and not the last, move the tool back to where that observation was taken and observe once
-    more (one extra step, "return"); the episode's result is that last observation."""
+    more (phase "return": one move, re-aimed from where it ends until the tool is within
+    --servo.fine.min-move of that position, at most four); the episode's result is that last
+    observation."""
     aim: float = 1.0
     """Keep servoing past the tolerance until chamfer_paper < aim x --servo.success-chamfer-paper
     (1: stop at the first observation under the tolerance). Once under the tolerance, the first
