@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from deformernet.config import to_dict
-from deformernet.control.config import GraspChoice, GraspModels
+from deformernet.control.config import REGRASP_RADIUS_MM, GraspChoice, GraspModels
 from deformernet.control.manipulation_point import (
     KeypointSelector,
     MPInputs,
@@ -198,10 +198,27 @@ def test_a_predictor_regrasp_never_answers_near_a_tried_point() -> None:
     for expected in (1, 2):
         got = sel.select(MPInputs(cloud, cloud, cand, exclude=np.array(tried)))
         assert got.candidate_index == expected, (expected, got)
-        assert min(np.linalg.norm(got.point - t) for t in tried) >= 0.025
+        assert min(np.linalg.norm(got.point - t) for t in tried) >= REGRASP_RADIUS_MM / 1e3
         tried.append(got.point)
     with pytest.raises(NoPointLeft):
         sel.select(MPInputs(cloud, cloud, cand[:2], exclude=np.array(tried)))
+
+
+def test_the_default_regrasp_can_try_the_neighbouring_vertex() -> None:
+    """Graspable vertices 15 mm apart (a large thin box): after a grasp one vertex off, the
+    default radius lets the re-grasp try the next vertex, the best-scored one left; 25 mm
+    would skip it for a worse point farther away."""
+    x = lambda v: [v, 0.0, 0.0]  # noqa: E731
+    cand = np.array([x(0.0), x(0.015), x(0.03), x(0.045)])
+    sel = _ScriptedPredictor(cand, np.array([5.0, 4.0, 1.0, 3.0])).sel
+    cloud = np.zeros((8, 3))
+    first = sel.select(MPInputs(cloud, cloud, cand))
+    assert first.candidate_index == 0
+    again = MPInputs(cloud, cloud, cand, exclude=first.point[None])
+    assert again.exclude_radius == REGRASP_RADIUS_MM / 1e3 < 0.015
+    assert sel.select(again).candidate_index == 1
+    wide = dataclasses.replace(again, exclude_radius=0.025)
+    assert sel.select(wide).candidate_index == 3
 
 
 def test_fixed_side_specifications() -> None:
