@@ -73,7 +73,8 @@ class MPInputs:
     """(T, 3) points already tried (a re-grasp after a miss): the answer lies at least
     `exclude_radius` from each. Only the methods that rank points (`ranks`) accept it."""
     exclude_radius: float = REGRASP_RADIUS_MM / 1e3
-    """Metres; the default is 2.5 times the predictor's label width (sigma 10 mm)."""
+    """Metres; the default is `control.config.REGRASP_RADIUS_MM`, a little over the
+    predictor's label width (sigma 10 mm)."""
 
     def far_from_tried(self, points: np.ndarray) -> np.ndarray:
         """Mask over `points` (P, 3): True where at least `exclude_radius` from every tried one."""
