@@ -285,8 +285,9 @@ class ShapeServo:
             record(self._observe(timings))
             if jacobian is not None:  # the move as made (the tool may fall short of dx)
                 jacobian.update(rec.tool_path[-1] - rec.tool_path[-2], features[-1] - features[-2])
-        if self._back_to_best(rec):
-            self._return_to(rec.tool_path[int(np.argmin(rec.chamfer_paper))], rec, timings)
+        back_to = self._back_to_best(rec)
+        if back_to is not None:
+            self._return_to(rec.tool_path[back_to], rec, timings)
             record(self._observe(timings))
         rec.success = bool(rec.chamfer_paper[-1] < tol)
         if rec.success:
@@ -295,22 +296,19 @@ class ShapeServo:
         rec.timings = timings
         return rec
 
-    def _back_to_best(self, rec: EpisodeRecord) -> bool:
-        """Whether the episode ends by moving back to its best observation: one under the
-        tolerance that a later move lost (`fine.aim` < 1 servoes past the tolerance), or, with
-        `fine.return_to_best`, a fine-phase one when the loop stopped for want of progress."""
+    def _back_to_best(self, rec: EpisodeRecord) -> int | None:
+        """The best observation's index when the episode ends by moving back to it (else
+        None): one under the tolerance that a later move lost (`fine.aim` < 1 servoes past
+        the tolerance), or, with `fine.return_to_best`, a fine-phase one when the loop
+        stopped for want of progress."""
         tol, fine = self.config.success_chamfer_paper, self.config.fine
         i = int(np.argmin(rec.chamfer_paper))
         if i == len(rec.clouds) - 1 or rec.stop_reason == "success":
-            return False
+            return None
         best = rec.chamfer_paper[i]
-        if best < tol <= rec.chamfer_paper[-1]:
-            return True
-        return (
-            fine.return_to_best
-            and rec.stop_reason.startswith("no_progress")
-            and fine.active(best, tol)
-        )
+        lost = best < tol <= rec.chamfer_paper[-1]
+        stalled = rec.stop_reason.startswith("no_progress") and fine.active(best, tol)
+        return i if lost or (fine.return_to_best and stalled) else None
 
     def _return_to(self, target: np.ndarray, rec: EpisodeRecord, timings: dict) -> None:
         """Move the tool back to `target` (a position it had), re-aiming from where each move
@@ -318,15 +316,12 @@ class ShapeServo:
         long move lands only as close as the arm's controller takes it (a third of the move
         on the simulated arm), too far off for a shape that was within a 3 mm tolerance."""
         cfg = self.config
+        target = np.asarray(target, dtype=np.float64)
         for _ in range(RETURN_MOVES):
-            back = np.asarray(target, dtype=np.float64) - self.robot.tool_position()
-            if (
-                rec.phases
-                and rec.phases[-1] == "return"
-                and np.all(np.abs(back) <= cfg.fine.min_move)
-            ):
-                break
+            back = target - self.robot.tool_position()
             self._move(np.clip(back, -cfg.max_action, cfg.max_action), "return", rec, timings)
+            if np.all(np.abs(target - self.robot.tool_position()) <= cfg.fine.min_move):
+                break
 
     def _move(self, dx: np.ndarray, phase: str, rec: EpisodeRecord, timings: dict) -> None:
         t = time.perf_counter()
