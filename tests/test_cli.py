@@ -152,6 +152,12 @@ def test_ctrl_c_on_generate_is_one_line_and_resumable(tmp_path, capsys, monkeypa
     assert meta["status"] == "complete" and meta["runs"][-1]["resumed_with_pairs"] == 1
 
 
+def _fresh_python_stdout(code: str) -> str:
+    """What `code` prints in a fresh interpreter (only what it imports is loaded), stripped."""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return out.stdout.strip()
+
+
 @pytest.mark.parametrize(
     "module",
     [
@@ -167,8 +173,7 @@ def test_help_of_these_commands_loads_no_heavy_library(module):
     (~3 s together) load only when the command runs."""
     heavy = "{'open3d', 'scipy', 'torch', 'matplotlib'}"
     code = f"import sys, {module}; print(sorted(set(sys.modules) & {heavy}))"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "[]"
+    assert _fresh_python_stdout(code) == "[]"
 
 
 # -- --help from the config class alone ---------------------------------------------------------
@@ -218,8 +223,7 @@ def test_light_help_loads_no_heavy_library():
         "heavy |= {COMMANDS[n].module for n in COMMANDS if COMMANDS[n].config is not None}\n"
         "print(sorted(set(sys.modules) & heavy))"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "[]"
+    assert _fresh_python_stdout(code) == "[]"
 
 
 def test_top_level_help_imports_no_command():
@@ -230,5 +234,4 @@ def test_top_level_help_imports_no_command():
         "    assert main(['--help']) == 0\n"
         "print(sorted(m for m in sys.modules if m.startswith(('deformernet.', 'tyro', 'numpy'))))"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "['deformernet.cli']"
+    assert _fresh_python_stdout(code) == "['deformernet.cli']"

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import io
 import json
 import math
@@ -456,11 +457,12 @@ def _class_key(cls: type | str) -> str:
 
 
 def option_checks(cls: type | str | None = None, /, **checks: OptionCheck) -> Any:
-    """Declare what each numeric or output-path field of a config dataclass accepts.
+    """Declare what fields of a config dataclass accept, away from their declarations.
 
-    As a class decorator, `@option_checks(max_steps=COUNT, out=OUT_DIR)` above `@dataclass`;
-    for a class whose module cannot carry the decorator, `option_checks(Cls, ...)` or
-    `option_checks("module.Class", ...)` (without importing it). `check_options` applies them.
+    A field's check normally sits in its type (`max_steps: Annotated[int, COUNT] = 20`). This
+    is for a field the class inherits and checks differently (`@option_checks(view_out=OUT_FILE)`
+    above `@dataclass`), or `option_checks(Cls, ...)` / `option_checks("module.Class", ...)`.
+    `check_options` applies both kinds.
     """
     for name, check in checks.items():
         if not isinstance(check, Range | OutputPath):
@@ -480,10 +482,36 @@ def option_checks(cls: type | str | None = None, /, **checks: OptionCheck) -> An
     return register(cls)
 
 
+@functools.cache
+def _annotated_checks(cls: type) -> dict[str, OptionCheck]:
+    """field -> the Range or OutputPath in its `Annotated[...]` type, for the fields `cls`
+    declares itself. An annotation that cannot be evaluated is an error, not a lost check."""
+    own = cls.__dict__.get("__annotations__", {})
+    if not any("Annotated" in str(tp) for tp in own.values()):
+        return {}
+    try:
+        hints = typing.get_type_hints(cls, include_extras=True)
+    except (NameError, TypeError) as exc:
+        raise TypeError(f"{_class_key(cls)}: cannot read its field types ({exc})") from exc
+    out: dict[str, OptionCheck] = {}
+    for name in own:
+        tp = hints.get(name)
+        if typing.get_origin(tp) is typing.Annotated:
+            checks = [m for m in typing.get_args(tp)[1:] if isinstance(m, Range | OutputPath)]
+            if len(checks) > 1:
+                raise TypeError(f"{_class_key(cls)}.{name}: more than one option check")
+            if checks:
+                out[name] = checks[0]
+    return out
+
+
 def declared_check(cls: type, name: str) -> OptionCheck | None:
-    """The check declared for field `name` of `cls` (or of the base class declaring it)."""
+    """The check declared for field `name` of `cls` (or of the base class declaring it): in
+    the field's type, `count: Annotated[int, COUNT] = 1`, or through `option_checks`."""
     for klass in cls.__mro__:
         check = _CHECKS.get(_class_key(klass), {}).get(name)
+        if check is None and dataclasses.is_dataclass(klass):
+            check = _annotated_checks(klass).get(name)
         if check is not None:
             return check
     return None

@@ -1,5 +1,6 @@
 """Synthetic clouds, tiny models, one-batch training options and the smallest `evaluate mp`
-config, shared by the grasp-selection, keypoint and dense-predictor tests."""
+config, shared by the grasp-selection, keypoint and dense-predictor tests; a policy's first step
+beside its model's raw output, shared by the pose and two-arm servo tests."""
 
 from __future__ import annotations
 
@@ -10,10 +11,11 @@ import numpy as np
 import torch
 
 from deformernet.models.config import DeformerNetConfig, EncoderConfig
-from deformernet.models.deformernet import MPRegressor
+from deformernet.models.deformernet import ArmMotion, MPRegressor
 
 if TYPE_CHECKING:
     from deformernet.evaluation.config import MPEvalConfig
+    from deformernet.sim.world import SimWorld
 
 FREE_Y = 0.03  # the synthetic box bends up beyond this y
 TINY_ENCODER = EncoderConfig(
@@ -70,3 +72,16 @@ def tiny_mp_eval_config(tmp_path: Path, max_steps: int, **kw: Any) -> MPEvalConf
         progress=False,
         **kw,
     )
+
+
+def first_step_and_raw(
+    world: SimWorld, goal: Any, policy: Any, model: torch.nn.Module
+) -> tuple[Any, ArmMotion]:
+    """From `goal`'s start state: `policy`'s step on the observed and goal clouds, and `model`'s
+    split output for the same clouds as the policy prepares them (before the policy's clip)."""
+    world.set_state(goal.start_state)
+    start = world.observe().cloud
+    step = policy(start, goal.cloud)
+    with torch.no_grad():
+        out = model(policy._prepare(start, "current"), policy._prepare(goal.cloud, "goal"))
+        return step, model.split_output(out)

@@ -33,7 +33,7 @@ from deformernet.sim.goals import build_goal
 from deformernet.sim.objects import sample_object
 from deformernet.sim.scene import SceneConfig, SimConfig
 from deformernet.sim.world import SimWorld, WorldConfig
-from tests.control._helpers import TINY_ENCODER
+from tests.control._helpers import TINY_ENCODER, first_step_and_raw
 
 GOAL_TURN = np.array([0.0, math.radians(45.0), 0.0])
 """The goal's tool turn: 45 degrees, more than one step's 30-degree clip."""
@@ -119,12 +119,7 @@ def test_an_untrained_pose_deformernet_runs_through_the_loop_within_the_clip(pos
     assert type(policy) is DeformerNetPosePolicy and policy.rotates
     assert type(make_policy("deformernet-pose", tmp_path / "pose")) is DeformerNetPosePolicy
     # one step as the model says: its translation in metres, its rotation capped at 30 degrees
-    world.set_state(goal.start_state)
-    start = world.observe().cloud
-    step = policy(start, goal.cloud)
-    with torch.no_grad():
-        out = model(policy._prepare(start, "current"), policy._prepare(goal.cloud, "goal"))
-        raw = model.split_output(out)
+    step, raw = first_step_and_raw(world, goal, policy, model)
     np.testing.assert_allclose(step.translation, raw.translation[0, 0].numpy() / 1000, atol=1e-6)
     assert raw_angle_deg(raw.rotation) > 80.0  # the clip is what bounds the step
     assert np.linalg.norm(rotation_vector(step.rotation)) == pytest.approx(MAX_STEP_ROTATION)
@@ -138,27 +133,32 @@ def test_an_untrained_pose_deformernet_runs_through_the_loop_within_the_clip(pos
     assert MAX_ROTATION == MAX_STEP_ROTATION
 
 
+def _check_rotation_refused(robot, error: type[Exception], match: str, servo_match: str) -> None:
+    """`robot` refuses a tool rotation with `error` (matching `match`), and the servo loop refuses
+    a pose policy on it before moving or observing anything (its line matching `servo_match`)."""
+    with pytest.raises(error, match=match):
+        robot.move_tool(np.zeros(3), 1.0, rotation=np.eye(3))
+    servo = ShapeServo(GoalPoseOracle(robot, None), robot, Untouchable())
+    with pytest.raises(ValueError, match=f"robot cannot: {servo_match}"):
+        servo.run(np.random.default_rng(0).uniform(-0.05, 0.05, (500, 3)))
+
+
 def test_a_world_without_full_tool_pose_refuses_a_rotation_before_moving():
     robot = SimRobot(SimWorld(WorldConfig()))  # never reset: any use of it would fail
     reason = rotation_refusal(robot)
     assert "full_tool_pose" in reason and "\n" not in reason
-    with pytest.raises(RotationUnsupported, match="full_tool_pose"):
-        robot.move_tool(np.zeros(3), 1.0, rotation=np.eye(3))
-    servo = ShapeServo(GoalPoseOracle(robot, None), robot, Untouchable())
-    with pytest.raises(ValueError, match="robot cannot: SimRobot: .*full_tool_pose"):
-        servo.run(np.random.default_rng(0).uniform(-0.05, 0.05, (500, 3)))
+    _check_rotation_refused(
+        robot, RotationUnsupported, "full_tool_pose", "SimRobot: .*full_tool_pose"
+    )
 
 
 def test_the_dvrk_driver_refuses_a_rotation_and_sends_nothing():
     arm = DvrkPsm.__new__(DvrkPsm)  # no connection: the refusal comes before any use of one
     arm.config = DvrkConfig()
+    refused = "dvrk: refused a tool rotation"
     line = arm.rotation_refusal()
-    assert line.startswith("dvrk: refused a tool rotation") and "\n" not in line
-    with pytest.raises(MotionRefused, match="^dvrk: refused a tool rotation"):
-        arm.move_tool(np.zeros(3), 1.0, rotation=np.eye(3))
-    servo = ShapeServo(GoalPoseOracle(arm, None), arm, Untouchable())
-    with pytest.raises(ValueError, match="robot cannot: dvrk: refused a tool rotation"):
-        servo.run(np.random.default_rng(0).uniform(-0.05, 0.05, (500, 3)))
+    assert line.startswith(refused) and "\n" not in line
+    _check_rotation_refused(arm, MotionRefused, f"^{refused}", refused)
 
 
 def test_a_robot_whose_move_takes_no_rotation_is_read_as_translation_only():

@@ -25,7 +25,7 @@ from deformernet.robots.sim import SimCamera, SimRobot
 from deformernet.sim.goals import build_two_arm_goal
 from deformernet.sim.objects import sample_object
 from deformernet.sim.world import SimWorld, WorldConfig
-from tests.control._helpers import TINY_ENCODER
+from tests.control._helpers import TINY_ENCODER, first_step_and_raw
 
 STEP = 0.03
 """The scripted policies' step clip (m): a goal takes several steps."""
@@ -113,12 +113,8 @@ def test_an_untrained_two_arm_deformernet_runs_through_the_loop_within_the_clip(
     policy = load_policy(tmp_path / "two")
     assert type(policy) is DeformerNetTwoArmPolicy and policy.arms == 2
     assert type(make_policy("deformernet-two-arm", tmp_path / "two")) is DeformerNetTwoArmPolicy
-    world.set_state(goal.start_state)
-    start = world.observe().cloud
-    step = policy(start, goal.cloud)
-    with torch.no_grad():
-        out = model(policy._prepare(start, "current"), policy._prepare(goal.cloud, "goal"))
-        raw = model.split_output(out).translation[0].double().numpy() / 1000
+    step, motion = first_step_and_raw(world, goal, policy, model)
+    raw = motion.translation[0].double().numpy() / 1000
     assert step.shape == (2, 3)
     np.testing.assert_allclose(step, raw, atol=1e-6)
     assert step[:, 2].min() > 0.15  # the clip is what bounds the move

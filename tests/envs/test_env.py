@@ -8,17 +8,17 @@ from gymnasium.utils.env_checker import check_env
 from gymnasium.wrappers import TimeLimit
 
 import deformernet.envs  # noqa: F401  (registers the envs)
+from deformernet.envs import SHAPE_SERVO_ID
 from deformernet.envs.retraction import RetractionEnv, RetractionEnvConfig
 from deformernet.envs.shape_servo import ShapeServoConfig, ShapeServoEnv
 from deformernet.envs.shape_servo_pose import ShapeServoPoseEnv
 from deformernet.envs.shape_servo_two_arm import ShapeServoTwoArmEnv, ShapeServoTwoArmPoseEnv
+from tests.envs._helpers import small_env
 
 
 @pytest.fixture(scope="module")
 def env():
-    e = gym.make("deformernet/ShapeServo-v0", target_vertices=150, max_steps=3)
-    yield e
-    e.close()
+    yield from small_env(SHAPE_SERVO_ID)
 
 
 def test_check_env_passes(env):

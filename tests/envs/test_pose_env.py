@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import math
 
-import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
 import deformernet.envs  # noqa: F401  (registers the envs)
+from deformernet.envs import SHAPE_SERVO_POSE_ID
 from deformernet.envs.shape_servo import ShapeServoConfig, ShapeServoEnv
 from deformernet.envs.shape_servo_pose import (
     ShapeServoPoseConfig,
@@ -19,15 +19,12 @@ from deformernet.envs.shape_servo_pose import (
 )
 from deformernet.geometry.rotation import rotation_matrix
 from deformernet.sim.world import WorldConfig
-
-SMALL = {"target_vertices": 150}
+from tests.envs._helpers import SMALL, reset_twice, small_env
 
 
 @pytest.fixture(scope="module")
 def env():
-    e = gym.make("deformernet/ShapeServoPose-v0", max_steps=3, **SMALL)
-    yield e
-    e.close()
+    yield from small_env(SHAPE_SERVO_POSE_ID)
 
 
 def test_check_env_passes_and_spaces_are_6d(env):
@@ -41,10 +38,7 @@ def test_check_env_passes_and_spaces_are_6d(env):
 
 
 def test_reset_is_reproducible_from_a_seed(env):
-    obs1, info1 = env.reset(seed=5)
-    obs2, info2 = env.reset(seed=5)
-    for k in obs1:
-        np.testing.assert_array_equal(obs1[k], obs2[k], err_msg=k)
+    obs1, info1, info2 = reset_twice(env, seed=5)
     np.testing.assert_array_equal(info1["goal_turn"], info2["goal_turn"])
     assert 10 <= math.degrees(np.linalg.norm(info1["goal_turn"])) <= 30
     np.testing.assert_allclose(

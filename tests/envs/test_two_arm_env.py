@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
@@ -10,30 +9,15 @@ from gymnasium.utils.env_checker import check_env
 import deformernet.envs  # noqa: F401  (registers the envs)
 from deformernet.envs import SHAPE_SERVO_MAX_STEPS, SHAPE_SERVO_TWO_ARM_ID
 from deformernet.envs.shape_servo import GoalConfig, ShapeServoConfig
-from deformernet.envs.shape_servo_two_arm import (
-    ShapeServoTwoArmEnv,
-    TwoArmGoalConfig,
-    two_arm_world_config,
-)
+from deformernet.envs.shape_servo_two_arm import ShapeServoTwoArmEnv, TwoArmGoalConfig
 from deformernet.sim.arms import GRASP_SEPARATION
 from deformernet.sim.world import WorldConfig
-
-SMALL = {"target_vertices": 150}
-
-
-def fast_world(cfg: WorldConfig | None = None) -> WorldConfig:
-    """`cfg` (default: the env's world) with shorter holds and settling (the checks need no
-    settled object)."""
-    cfg = two_arm_world_config() if cfg is None else cfg
-    cfg.hold_time, cfg.settle_time = 0.2, 0.3
-    return cfg
+from tests.envs._helpers import SMALL, check_both_arms_beat_one, fast_world, reset_twice, small_env
 
 
 @pytest.fixture(scope="module")
 def env():
-    e = gym.make(SHAPE_SERVO_TWO_ARM_ID, max_steps=3, world=fast_world(), **SMALL)
-    yield e
-    e.close()
+    yield from small_env(SHAPE_SERVO_TWO_ARM_ID, world=fast_world())
 
 
 def test_check_env_passes_and_spaces_hold_both_arms(env):
@@ -46,10 +30,7 @@ def test_check_env_passes_and_spaces_hold_both_arms(env):
 
 
 def test_reset_is_reproducible_from_a_seed_and_the_points_are_apart(env):
-    obs1, info1 = env.reset(seed=5)
-    obs2, info2 = env.reset(seed=5)
-    for k in obs1:
-        np.testing.assert_array_equal(obs1[k], obs2[k], err_msg=k)
+    obs1, info1, info2 = reset_twice(env, seed=5)
     for k in ("manipulation_point", "manipulation_point2", "goal_tool_position2"):
         np.testing.assert_array_equal(info1[k], info2[k], err_msg=k)
     sep = np.linalg.norm(info1["manipulation_point"] - info1["manipulation_point2"])
@@ -104,21 +85,6 @@ def servo(env, seed: int, arms: tuple[int, ...], steps: int) -> list[float]:
         obs, _, _, _, info = env.step(a)
         out.append(info["chamfer_paper"])
     return out
-
-
-def check_both_arms_beat_one(make, servo, threshold: float) -> None:
-    """Seed 3 (box, points 79 mm apart): `servo` with both arms against each arm alone, on the
-    env `make` builds: both must get below half the threshold, each arm alone stay 1.5x off."""
-    env = make()
-    try:
-        both = servo(env, 3, (0, 1), steps=2)
-        only0 = servo(env, 3, (0,), steps=2)
-        only1 = servo(env, 3, (1,), steps=2)
-    finally:
-        env.close()
-    assert both[0] > threshold and min(both[1:]) < threshold / 2, both
-    assert min(only0[1:]) > 1.5 * min(both[1:]), (both, only0)
-    assert min(only1[1:]) > 1.5 * min(both[1:]), (both, only1)
 
 
 def test_moving_both_points_reaches_the_goal_closer_than_moving_one():

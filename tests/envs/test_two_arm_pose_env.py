@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 
-import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
@@ -20,21 +19,12 @@ from deformernet.envs.shape_servo_two_arm import (
     two_arm_world_config,
 )
 from deformernet.geometry.rotation import rotation_matrix
-from tests.envs.test_two_arm_env import check_both_arms_beat_one, fast_world
-
-SMALL = {"target_vertices": 150}
+from tests.envs._helpers import SMALL, check_both_arms_beat_one, fast_world, reset_twice, small_env
 
 
 @pytest.fixture(scope="module")
 def env():
-    e = gym.make(
-        SHAPE_SERVO_TWO_ARM_POSE_ID,
-        max_steps=3,
-        world=fast_world(two_arm_pose_world_config()),
-        **SMALL,
-    )
-    yield e
-    e.close()
+    yield from small_env(SHAPE_SERVO_TWO_ARM_POSE_ID, world=fast_world(two_arm_pose_world_config()))
 
 
 def test_check_env_passes_and_spaces_are_12d(env):
@@ -54,10 +44,7 @@ def test_check_env_passes_and_spaces_are_12d(env):
 
 
 def test_reset_is_reproducible_and_both_goal_turns_are_drawn(env):
-    obs1, info1 = env.reset(seed=5)
-    obs2, info2 = env.reset(seed=5)
-    for k in obs1:
-        np.testing.assert_array_equal(obs1[k], obs2[k], err_msg=k)
+    obs1, info1, info2 = reset_twice(env, seed=5)
     w = env.unwrapped.world
     for arm, key in ((0, "goal_turn"), (1, "goal_turn2")):
         np.testing.assert_array_equal(info1[key], info2[key])

@@ -83,6 +83,23 @@ def test_two_step_episode_recording_reads_back(tmp_path):
     assert rec.chamfer_mm[-1] < rec.chamfer_mm[0]
 
 
+def test_a_two_arm_episode_logs_both_tools_paths_and_moves(tmp_path):
+    out = tmp_path / "two.rrd"
+    viewer = StepViewer(out, "servo")
+    tools = np.array([[0.0, 0.03, 0.05], [0.0, -0.03, 0.05]])
+    move = np.array([[0.01, 0.0, 0.0], [0.0, 0.0, 0.01]])
+    try:
+        viewer.start(BASE)
+        for i in range(3):
+            viewer.step(i, BASE, None if i == 0 else move, tools + i * move, 1.0 - 0.1 * i)
+    finally:
+        viewer.close()
+    got = read_recording(out)
+    assert got["/world/tool"]["sizes"] == [2, 2, 2]  # both tools at every step
+    assert got["/world/tool_path"]["sizes"] == [2, 2]  # one path per arm
+    assert got["/world/action"]["sizes"] == [2, 2]  # one arrow per arm
+
+
 def test_observer_does_not_change_the_episode(tmp_path):
     calls = []
 

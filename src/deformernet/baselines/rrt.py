@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Annotated
 
 import numpy as np
 
@@ -44,64 +45,45 @@ from deformernet.config import (
     SEED,
     TIME_S,
     Range,
-    option_checks,
 )
 from deformernet.geometry import chamfer_paper
 from deformernet.sim.world import SimulationDiverged, SimWorld
 
 
-@option_checks(
-    step_size=POSITIVE,
-    insertion_scale=POSITIVE,
-    max_samples=COUNT,
-    time_budget_s=TIME_S,
-    tolerance=Range(gt=0, le=10),
-    goal_bias=FRACTION,
-    goal_bias_sigma=Range(ge=0, le=1e6),
-    sample_range=POSITIVE,
-    min_progress=FRACTION,
-    min_tip_z=COORDINATE,
-    move_time_limit_s=TIME_S,
-    reach_tolerance=Range(gt=0, le=1),
-    settle_s=Range(ge=0, le=1e6),
-    joint_lower=Range(ge=-3.15, le=3.15),
-    joint_upper=Range(ge=-3.15, le=3.15),
-    seed=SEED,
-)
 @dataclass
 class RRTConfig:
     """Planner settings; the original: step 0.05 rad, up to 10,000 samples, tolerance 0.1."""
 
-    step_size: float = 0.05
+    step_size: Annotated[float, POSITIVE] = 0.05
     """extension length in the scaled joint space (rad)"""
-    insertion_scale: float = 0.15
+    insertion_scale: Annotated[float, POSITIVE] = 0.15
     """metres of insertion per scaled unit (rad) in distances and steps"""
-    max_samples: int = 10000
-    time_budget_s: float | None = None
+    max_samples: Annotated[int, COUNT] = 10000
+    time_budget_s: Annotated[float | None, TIME_S] = None
     """wall-clock limit per plan; None = samples only"""
-    tolerance: float = 0.1
+    tolerance: Annotated[float, Range(gt=0, le=10)] = 0.1
     """goal region: chamfer_paper(goal, cloud) below this"""
-    goal_bias: float = 0.3
+    goal_bias: Annotated[float, FRACTION] = 0.3
     """probability of sampling around the best node instead of uniformly"""
-    goal_bias_sigma: float = 1.0
+    goal_bias_sigma: Annotated[float, Range(ge=0, le=1e6)] = 1.0
     """std of that perturbation, in steps"""
-    sample_range: float = 0.6
+    sample_range: Annotated[float, POSITIVE] = 0.6
     """uniform samples lie within this (scaled) distance of the start per joint"""
-    min_progress: float = 0.25
+    min_progress: Annotated[float, FRACTION] = 0.25
     """reject an extension that clipping to the limits shortens below this fraction of a step"""
-    min_tip_z: float = 0.0
+    min_tip_z: Annotated[float, COORDINATE] = 0.0
     """reject tool targets below this height (m; the table top is z = 0)"""
-    move_time_limit_s: float = 1.0
+    move_time_limit_s: Annotated[float, TIME_S] = 1.0
     """simulated time allowed for one extension's motion"""
-    reach_tolerance: float = 0.001
+    reach_tolerance: Annotated[float, Range(gt=0, le=1)] = 0.001
     """per-axis tool error that ends the motion (m); the servo loop's 3 mm is as large as a
     whole step here"""
-    settle_s: float = 0.2
+    settle_s: Annotated[float, Range(ge=0, le=1e6)] = 0.2
     """simulated time the target is held after each motion, so the shape is (nearly) at rest"""
-    joint_lower: tuple[float, float, float] | None = None
+    joint_lower: Annotated[tuple[float, float, float] | None, Range(ge=-3.15, le=3.15)] = None
     """override the PSM's limits of the three joints (tests, restricted workspaces)"""
-    joint_upper: tuple[float, float, float] | None = None
-    seed: int = 0
+    joint_upper: Annotated[tuple[float, float, float] | None, Range(ge=-3.15, le=3.15)] = None
+    seed: Annotated[int, SEED] = 0
 
 
 @dataclass

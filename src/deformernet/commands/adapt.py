@@ -25,6 +25,7 @@ import json
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Annotated
 
 from deformernet.config import (
     COUNT,
@@ -34,7 +35,6 @@ from deformernet.config import (
     Range,
     atomic_write_text,
     check_output_dir,
-    option_checks,
     parse_command,
     save_resolved_config,
     to_dict,
@@ -58,26 +58,12 @@ from deformernet.training.mp_predictor import train_mp_predictor
 from deformernet.training.train import run_training
 
 
-@option_checks(
-    pairs=COUNT,
-    targets=COUNT,
-    epochs=EPOCHS,
-    mp_epochs=EPOCHS,
-    lr=Range(gt=0, le=1),
-    eval_objects=COUNT,
-    eval_goals=COUNT,
-    seed=SEED,
-    workers=Range(ge=1, le=1024),
-    preset_scale=Range(gt=0, le=1),
-    max_steps_per_epoch=Range(ge=1, le=1_000_000_000),
-    out=OUT_DIR,
-)
 @dataclass
 class AdaptConfig:
     """Fine-tune the shipped DeformerNet and grasp predictor to your object and camera pose,
     then compare them with the shipped ones on fresh goals from that pose (resumable)."""
 
-    out: Path
+    out: Annotated[Path, OUT_DIR]
     """Run folder: data/, deformernet/, mp_predictor/, eval_before/, eval_after/, adapt.json,
     card.md."""
     object: ObjectChoiceArgs = field(default_factory=ObjectChoice)
@@ -91,28 +77,28 @@ class AdaptConfig:
     camera_preset: str | None = None
     """Your camera's intrinsics and resolution (azure-kinect-nfov, realsense-d435,
     realsense-d405); None: the simulated default."""
-    preset_scale: float = 0.25
+    preset_scale: Annotated[float, Range(gt=0, le=1)] = 0.25
     """Renders the preset at this resolution scale (data generation cost grows with pixels)."""
-    pairs: int = 150
+    pairs: Annotated[int, COUNT] = 150
     """(object, grasp) pairs of the data; each brings `targets` trajectories."""
-    targets: int = 2
-    epochs: int = 6
+    targets: Annotated[int, COUNT] = 2
+    epochs: Annotated[int, EPOCHS] = 6
     """Fine-tuning epochs of DeformerNet."""
-    mp_epochs: int = 6
+    mp_epochs: Annotated[int, EPOCHS] = 6
     """Fine-tuning epochs of the grasp predictor."""
-    lr: float = 3e-4
+    lr: Annotated[float, Range(gt=0, le=1)] = 3e-4
     """Fine-tuning learning rate (both models)."""
-    eval_objects: int = 4
+    eval_objects: Annotated[int, COUNT] = 4
     """Objects of the before/after evaluation (each with `eval_goals` goals)."""
-    eval_goals: int = 2
-    seed: int = 0
+    eval_goals: Annotated[int, COUNT] = 2
+    seed: Annotated[int, SEED] = 0
     """Data seed; the evaluation's goals use seeds derived from it that the data does not."""
-    workers: int = 1
+    workers: Annotated[int, Range(ge=1, le=1024)] = 1
     """Data-generation worker processes (`generate --workers`); Ray and GPUs: see docs/data.md
     and docs/model.md for the stage commands run by hand at scale."""
     device: str = "cpu"
     """Training device (`cuda` on a GPU machine)."""
-    max_steps_per_epoch: int | None = None
+    max_steps_per_epoch: Annotated[int | None, Range(ge=1, le=1_000_000_000)] = None
     """Cap on optimizer steps per fine-tuning epoch (quick trials); None: the whole data."""
     progress: bool = True
 

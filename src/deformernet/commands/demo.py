@@ -7,6 +7,7 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated
 
 import imageio.v3 as iio
 import numpy as np
@@ -15,12 +16,10 @@ from tqdm import tqdm
 from deformernet.commands.video import record_episode, write_animation
 from deformernet.config import (
     OUT_DIR,
-    OUT_FILE,
     SEED,
     Range,
     atomic_write_text,
     check_output_dir,
-    option_checks,
     parse_command,
     save_resolved_config,
 )
@@ -33,12 +32,6 @@ from deformernet.sim.objects import ObjectChoice, ObjectChoiceArgs
 from deformernet.sim.world import SimWorld, WorldConfig
 
 
-@option_checks(
-    goals=Range(ge=1, le=100_000),
-    seed=SEED,
-    out=OUT_DIR,
-    view_out=OUT_FILE,
-)
 @dataclass
 class DemoConfig(ViewOptions):
     """Servo one object to a few goal shapes it has never seen, with a shipped DeformerNet."""
@@ -47,11 +40,11 @@ class DemoConfig(ViewOptions):
     """The object type whose model servoes (`--shape`, `--stiffness`); `--object`: another
     family or a mesh file to servo with that model; `--no-inside`: sizes outside the training
     ranges."""
-    goals: int = 3
-    seed: int = 2026
+    goals: Annotated[int, Range(ge=1, le=100_000)] = 3
+    seed: Annotated[int, SEED] = 2026
     checkpoint: Path | None = None
     """Model folder; default: the model shipped for the object type."""
-    out: Path = Path("demo_out")
+    out: Annotated[Path, OUT_DIR] = Path("demo_out")
     grasp: GraspArgs = field(default_factory=GraspChoice)
     """Where the tool grasps (`--mp-method`, default auto: never the oracle) and its models."""
     servo: ServoConfig = field(default_factory=lambda: ServoConfig(max_steps=10))

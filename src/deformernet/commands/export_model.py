@@ -13,7 +13,7 @@ import csv
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 from deformernet.baselines.fpfh import FpfhModel
 from deformernet.baselines.rl import ActorCritic
@@ -21,7 +21,6 @@ from deformernet.config import (
     OUT_DIR,
     hardware_summary,
     load_json,
-    option_checks,
     parse_command,
 )
 from deformernet.models.checkpoint import resolve_pretrained
@@ -29,9 +28,6 @@ from deformernet.models.zoo import GENERALIST, TWO_ARM_GENERALIST
 from deformernet.sim.objects import ObjectType, ObjectTypeArgs
 
 
-@option_checks(
-    dest=OUT_DIR,
-)
 @dataclass
 class ExportConfig:
     """Export RUN's checkpoint (float16) to the package's shipped models, with its card."""
@@ -52,7 +48,7 @@ class ExportConfig:
     evaluation_command: str = ""
     """The evaluation's command; default: what --evaluation's results.json recorded. Given here,
     the card marks it "(given by hand)"."""
-    dest: Path | None = None
+    dest: Annotated[Path | None, OUT_DIR] = None
     """Default: src/deformernet/assets/<kind>/<name> in this package, where the kind follows the
     run: models (`train`), mp_regressor, mp_predictor, keypoints, fpfh (`train-fpfh`), rl
     (`train-rl`)."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 
@@ -12,7 +13,6 @@ from deformernet.config import (
     SEED,
     Range,
     check_output_dir,
-    option_checks,
     parse_command,
     save_json,
     save_resolved_config,
@@ -21,11 +21,6 @@ from deformernet.sim.objects import ObjectChoice, ObjectChoiceArgs
 from deformernet.sim.world import SimWorld, WorldConfig
 
 
-@option_checks(
-    seed=SEED,
-    lift=Range(ge=0, le=1),
-    out=OUT_DIR,
-)
 @dataclass
 class ShowObjectConfig:
     """Render one sampled object: RGB view, depth image and the extracted object cloud."""
@@ -33,9 +28,9 @@ class ShowObjectConfig:
     object: ObjectChoiceArgs = field(default_factory=ObjectChoice)
     """The object to show (`--object`: a family such as ellipsoid, capsule, blob, or a mesh file
     instead of the `--shape` primitive)."""
-    out: Path = Path("show_object_out")
-    seed: int = 0
-    lift: float = 0.06
+    out: Annotated[Path, OUT_DIR] = Path("show_object_out")
+    seed: Annotated[int, SEED] = 0
+    lift: Annotated[float, Range(ge=0, le=1)] = 0.06
     """Grasp the free part and lift it by this much (m) before the picture; 0 for at rest."""
     world: WorldConfig = field(default_factory=WorldConfig)
 

@@ -10,18 +10,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import tyro
 
-from deformernet.config import COUNT, Range, check_options, option_checks
+from deformernet.config import COUNT, Range, check_options
 
 MPMethod = Literal["auto", "oracle", "keypoint", "regression", "predictor", "random"]
 
 
-@option_checks(
-    mp_top_m=COUNT,
-)
 @dataclass
 class GraspModels:
     """The manipulation-point models a command may use; None: the one shipped for the type."""
@@ -33,7 +30,7 @@ class GraspModels:
     mp_predictor: Path | None = None
     """Dense predictor (`deformernet train-mp-predictor` run) for predictor; default: the type's
     own shipped predictor, else the shipped generalist one (every object type)."""
-    mp_top_m: int | None = None
+    mp_top_m: Annotated[int | None, COUNT] = None
     """Keypoints the keypoint heuristic averages (default 5 % of K, at least 3)."""
 
 
@@ -55,26 +52,21 @@ training target width (sigma 10 mm), below the spacing of a large thin box's gra
 neighbours and missed such boxes (docs/servoing.md)."""
 
 
-@option_checks(
-    regrasps=Range(ge=0, le=1000),
-    regrasp_radius_mm=Range(gt=0, le=10_000),
-    regrasp_above=Range(ge=1, le=100),
-)
 @dataclass
 class Regrasp:
     """What happens after a miss: let go and grasp elsewhere (`demo`, `evaluate
     generalization`). Only the grasp methods that rank points (predictor, random) re-grasp."""
 
-    regrasps: int = 3
+    regrasps: Annotated[int, Range(ge=0, le=1000)] = 3
     """After a miss, let go and grasp the method's next-best point at least
     --regrasp-radius-mm from those tried, up to this many times; the episode's result is its
     last attempt (see --return-to-best). 0: one grasp per goal (the paper's protocol). Three:
     on development seeds a third and fourth grasp saved large outside objects seen from unusual
     poses that one re-grasp did not (docs/manipulation_point.md)."""
-    regrasp_radius_mm: float = REGRASP_RADIUS_MM
+    regrasp_radius_mm: Annotated[float, Range(gt=0, le=10_000)] = REGRASP_RADIUS_MM
     """No re-grasp lands within this distance of a point tried before (see
     `REGRASP_RADIUS_MM`)."""
-    regrasp_above: float = 1.0
+    regrasp_above: Annotated[float, Range(ge=1, le=100)] = 1.0
     """Re-grasp only after an attempt that ended at or above this multiple of the loop's
     tolerance (1: after every miss); an attempt that ended closer is kept."""
     return_to_best: bool = True

@@ -25,10 +25,11 @@ step shrink and the Jacobian blend did not help (docs/servoing.md, docs/performa
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
 
 import numpy as np
 
-from deformernet.config import FRACTION, Range, option_checks
+from deformernet.config import FRACTION, Range
 from deformernet.geometry import resample_cloud
 from deformernet.geometry.neighbors import knn_indices
 
@@ -37,53 +38,40 @@ FEATURE_NEIGHBOURS = 8
 on a 10 cm object: 8 neighbours smooth the sampling without blurring the shape)."""
 
 
-@option_checks(
-    switch=Range(ge=1, le=100),
-    jacobian_weight=FRACTION,
-    jacobian_anchors=Range(ge=4, le=4096),
-    jacobian_damping=Range(gt=0, le=100),
-    jacobian_min_moves=Range(ge=1, le=1000),
-    jacobian_max_step=Range(gt=0, le=1),
-    step_scale_min=Range(gt=0, le=1),
-    patience=Range(ge=1, le=10_000),
-    min_improvement=Range(ge=0, lt=1),
-    min_move=Range(ge=0, le=1),
-    aim=Range(gt=0, le=1),
-)
 @dataclass
 class FinePhaseConfig:
     """What the loop does once chamfer_paper < `switch` x its tolerance (all off by default)."""
 
-    switch: float = 2.0
+    switch: Annotated[float, Range(ge=1, le=100)] = 2.0
     """The fine phase applies while chamfer_paper < switch x --servo.success-chamfer-paper
     (checked at every observation: above it again, the coarse rules apply again)."""
-    jacobian_weight: float = 0.0
+    jacobian_weight: Annotated[float, FRACTION] = 0.0
     """In the fine phase, the move is (1 - w) x the network's + w x a damped least-squares
     step on the Jacobian estimated from this episode's moves; 0: off, 1: the Jacobian alone."""
-    jacobian_anchors: int = 32
+    jacobian_anchors: Annotated[int, Range(ge=4, le=4096)] = 32
     """Goal points (farthest-point sampled) at which the shape feature is read."""
-    jacobian_damping: float = 0.1
+    jacobian_damping: Annotated[float, Range(gt=0, le=100)] = 0.1
     """Damping of the least-squares step, relative to the mean of J^T J's eigenvalues: larger
     is shorter and safer along the directions the moves so far have barely excited."""
-    jacobian_min_moves: int = 3
+    jacobian_min_moves: Annotated[int, Range(ge=1, le=1000)] = 3
     """The Jacobian step is used once this many moves have updated it (3: every direction)."""
-    jacobian_max_step: float = 0.01
+    jacobian_max_step: Annotated[float, Range(gt=0, le=1)] = 0.01
     """The Jacobian step is clipped per axis to this (m) before blending."""
     step_shrink: bool = False
     """In the fine phase, scale the move by chamfer_paper / (switch x tolerance), bounded below
     by --servo.fine.step-scale-min: 1 at the switch distance, 1/switch at the tolerance."""
-    step_scale_min: float = 0.3
+    step_scale_min: Annotated[float, Range(gt=0, le=1)] = 0.3
     """The smallest factor --servo.fine.step-shrink applies."""
     chamfer_stop: bool = True
     """In the fine phase, stop on the chamfer achieved instead of the predicted move's size:
     moves below --servo.min-action are made (unless every axis is under
     --servo.fine.min-move), and the loop stops once chamfer_paper has not improved by
     --servo.fine.min-improvement for --servo.fine.patience steps."""
-    patience: int = 2
+    patience: Annotated[int, Range(ge=1, le=10_000)] = 2
     """With chamfer_stop: steps without an improvement before the fine phase gives up."""
-    min_improvement: float = 0.02
+    min_improvement: Annotated[float, Range(ge=0, lt=1)] = 0.02
     """With chamfer_stop: an observation improves when chamfer_paper < (1 - this) x the best."""
-    min_move: float = 0.0005
+    min_move: Annotated[float, Range(ge=0, le=1)] = 0.0005
     """With chamfer_stop: a move whose every axis is at most this (m) still stops the loop."""
     return_to_best: bool = False
     """When the loop stops for want of progress and its best observation was in the fine phase
@@ -91,7 +79,7 @@ class FinePhaseConfig:
     more (phase "return": one move, re-aimed from where it ends until the tool is within
     --servo.fine.min-move of that position, at most four); the episode's result is that last
     observation."""
-    aim: float = 1.0
+    aim: Annotated[float, Range(gt=0, le=1)] = 1.0
     """Keep servoing past the tolerance until chamfer_paper < aim x --servo.success-chamfer-paper
     (1: stop at the first observation under the tolerance). Once under the tolerance, the first
     move that does not improve ends the loop, and when it took the shape back above the

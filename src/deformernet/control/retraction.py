@@ -38,11 +38,11 @@ from __future__ import annotations
 import itertools
 import time
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 
-from deformernet.config import COORDINATE, COUNT, POSITIVE, SEED, TIME_S, Range, option_checks
+from deformernet.config import COORDINATE, COUNT, POSITIVE, SEED, TIME_S, Range
 from deformernet.control.servo import (
     EpisodeRecord,
     ServoConfig,
@@ -117,17 +117,13 @@ def parse_plane(text: str) -> list[float]:
     return values
 
 
-@option_checks(
-    lower=COORDINATE,
-    upper=COORDINATE,
-)
 @dataclass
 class Workspace:
     """Axis-aligned box (m) the tissue can be moved within; the default covers the PSM's reach
     around the retraction scene (table top to 25 cm)."""
 
-    lower: tuple[float, float, float] = (-0.25, -0.25, 0.0)
-    upper: tuple[float, float, float] = (0.25, 0.30, 0.25)
+    lower: Annotated[tuple[float, float, float], COORDINATE] = (-0.25, -0.25, 0.0)
+    upper: Annotated[tuple[float, float, float], COORDINATE] = (0.25, 0.30, 0.25)
 
     def corners(self) -> np.ndarray:
         """The box's 8 corners (8, 3); raises if the box is empty or not finite."""
@@ -406,31 +402,22 @@ def fraction_beyond(cloud: np.ndarray, plane: Plane) -> float:
     return float(np.mean(plane.signed_distance(cloud) > 0))
 
 
-@option_checks(
-    offset=Range(ge=0, le=1),
-    shift=Range(ge=0, le=1),
-    max_rounds=COUNT,
-    ransac_threshold=POSITIVE,
-    ransac_iterations=COUNT,
-    seed=SEED,
-    time_limit_s=TIME_S,
-)
 @dataclass
 class RetractionConfig:
     """The original's constants: offset 3 cm, +2 cm per new goal, at most 10 goals."""
 
-    offset: float = 0.03
+    offset: Annotated[float, Range(ge=0, le=1)] = 0.03
     """First goal: the plane moved this far (m) into its goal side."""
-    shift: float = 0.02
+    shift: Annotated[float, Range(ge=0, le=1)] = 0.02
     """Each further round moves the target plane this much further (m)."""
-    max_rounds: int = 10
+    max_rounds: Annotated[int, COUNT] = 10
     """Most goals inferred for one plane."""
     goal_from: Literal["initial", "current"] = "initial"
     """Regenerate goals from the initial cloud (the original) or from the current one."""
-    ransac_threshold: float = 0.001
-    ransac_iterations: int = 1000
-    seed: int = 0
-    time_limit_s: float | None = None
+    ransac_threshold: Annotated[float, POSITIVE] = 0.001
+    ransac_iterations: Annotated[int, COUNT] = 1000
+    seed: Annotated[int, SEED] = 0
+    time_limit_s: Annotated[float | None, TIME_S] = None
     """Wall-clock limit per plane (the original used 2 min); None = no limit (reproducible)."""
     workspace: Workspace = field(default_factory=Workspace)
     servo: ServoConfig = field(default_factory=lambda: ServoConfig(max_steps=3))

@@ -13,11 +13,11 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Annotated, Any, Protocol
 
 import numpy as np
 
-from deformernet.config import COUNT, TIME_S, Range, option_checks
+from deformernet.config import COUNT, TIME_S, Range
 from deformernet.control.fine import BroydenJacobian, FinePhaseConfig, ShapeFeature, dls_step
 from deformernet.geometry import chamfer_mm, chamfer_paper, check_cloud, resample_cloud
 from deformernet.geometry.rotation import rotation_matrix, rotation_vector
@@ -31,34 +31,24 @@ from deformernet.robots.interface import (
 )
 
 
-@option_checks(
-    success_chamfer_paper=Range(gt=0, le=10),
-    min_action=Range(ge=0, le=1),
-    patience=Range(ge=1, le=10_000),
-    max_steps=COUNT,
-    time_limit_s=TIME_S,
-    move_time_limit_s=TIME_S,
-    max_action=Range(gt=0, le=1),
-    cloud_points=Range(ge=64, le=1_000_000),
-)
 @dataclass
 class ServoConfig:
     """Stop rules and execution limits (the original's values by default, docs/design.md 6)."""
 
-    success_chamfer_paper: float = 0.2
+    success_chamfer_paper: Annotated[float, Range(gt=0, le=10)] = 0.2
     """Stop with success once chamfer_paper(goal, current) falls below this."""
-    min_action: float = 0.005
+    min_action: Annotated[float, Range(ge=0, le=1)] = 0.005
     """No progress: every axis of the predicted displacement is at most this (m)."""
-    patience: int = 3
+    patience: Annotated[int, Range(ge=1, le=10_000)] = 3
     """No progress: chamfer_paper has not improved for this many steps."""
-    max_steps: int = 20
-    time_limit_s: float = 120.0
+    max_steps: Annotated[int, COUNT] = 20
+    time_limit_s: Annotated[float, TIME_S] = 120.0
     """Wall-clock limit for one episode."""
-    move_time_limit_s: float = 1.5
+    move_time_limit_s: Annotated[float, TIME_S] = 1.5
     """Each action is executed until within the controller tolerance or this long (sim time)."""
-    max_action: float = 0.1
+    max_action: Annotated[float, Range(gt=0, le=1)] = 0.1
     """Each predicted displacement is clipped per axis to this (m), a safety bound."""
-    cloud_points: int = 1024
+    cloud_points: Annotated[int, Range(ge=64, le=1_000_000)] = 1024
     fine: FinePhaseConfig = field(default_factory=FinePhaseConfig)
     """The fine phase near the goal (`control.fine`; every option off by default)."""
 

@@ -39,7 +39,6 @@ from deformernet.config import (
     THREADS,
     Range,
     Scale,
-    option_checks,
     scale_preset,
     to_dict,
 )
@@ -81,10 +80,6 @@ MIX_ALL = "all"
 """`--mix.families all`: every procedural family (FAMILIES)."""
 
 
-@option_checks(
-    stiffness_kpa_range=STIFFNESS_KPA,
-    inside_fraction=FRACTION,
-)
 @dataclass
 class MixConfig:
     """Mixed training data (one run over several object types, docs/data.md "Mixed data").
@@ -99,11 +94,11 @@ class MixConfig:
     one object type from --shape/--object and --stiffness."""
     exclude: tuple[str, ...] = ()
     """Families held out of the data entirely (e.g. blob, for a held-out test)."""
-    stiffness_kpa_range: tuple[float, float] = (1.0, 10.0)
+    stiffness_kpa_range: Annotated[tuple[float, float], STIFFNESS_KPA] = (1.0, 10.0)
     """Young's modulus range (kPa), drawn continuously per pair (replaces --stiffness)."""
     stiffness_distribution: Literal["log-uniform", "uniform"] = "log-uniform"
     """log-uniform: as many pairs per factor of stiffness (1-2 kPa as many as 5-10 kPa)."""
-    inside_fraction: float = 1.0
+    inside_fraction: Annotated[float, FRACTION] = 1.0
     """Probability that a pair's sizes come from its family's training (inside) ranges; the
     rest are drawn outside them (replaces --inside)."""
 
@@ -170,33 +165,12 @@ class MixConfig:
         return float(kpa * 1000.0)
 
 
-@option_checks(
-    pairs=COUNT,
-    targets=COUNT,
-    seed=SEED,
-    density=Range(gt=0, le=1e5),
-    displacement_scale=Range(gt=0, le=100),
-    max_displacement=Range(ge=0, le=1),
-    rotation_max_deg=Range(ge=0, le=180),
-    arm_separation=Range(ge=0, le=1),
-    record_every=Range(gt=0, le=1e6),
-    max_checkpoints=Range(ge=1, le=1_000_000),
-    organized_size=Range(ge=0, le=4096),
-    grasp_free_fraction=FRACTION,
-    grasp_min_normal_z=Range(ge=-1, le=1),
-    grasp_tries=COUNT,
-    max_pair_attempts=COUNT,
-    max_trajectory_attempts=COUNT,
-    workers=THREADS,
-    max_pool_restarts=Range(ge=0, le=1_000_000),
-    out=OUT_DIR,
-)
 @dataclass
 class GenerateConfig:
     """Training data for one object type (family x stiffness class), or for several mixed
     (`--mix.families`), resumable and parallel."""
 
-    out: Path
+    out: Annotated[Path, OUT_DIR]
     """Dataset folder; created if missing, resumed if it holds a run of the same config."""
     object: ObjectChoiceArgs = field(default_factory=ObjectChoice)
     """The object type and how its objects are drawn (`--shape`, `--stiffness`, `--inside`,
@@ -206,54 +180,54 @@ class GenerateConfig:
     --stiffness and --inside); off by default."""
     scale: Scale = "default"
     """Sets pairs x targets when they are not given: default 6 x 5, paper 300 x 10."""
-    pairs: int | None = None
+    pairs: Annotated[int | None, COUNT] = None
     """N (initial configuration, manipulation point) pairs; overrides the scale."""
-    targets: int | None = None
+    targets: Annotated[int | None, COUNT] = None
     """G random targets chained from each pair's grasp; overrides the scale."""
-    seed: int = 0
+    seed: Annotated[int, SEED] = 0
     """Base seed; pair i uses SeedSequence(seed, spawn_key=(i, attempt))."""
-    density: float = 100.0
+    density: Annotated[float, Range(gt=0, le=1e5)] = 100.0
     """kg/m^3 (the original's 100; tissue-like is 1000)."""
     dims: dict[str, float] | None = None
     """Fixed object dimensions (m) instead of sampled ones, e.g. the retraction tissue's
     `--dims width 0.15 length 0.20 thickness 0.015`; None samples them (inside/outside)."""
-    displacement_scale: float = 1.0
+    displacement_scale: Annotated[float, Range(gt=0, le=100)] = 1.0
     """Multiplies the per-primitive bound m (tests use small moves)."""
-    max_displacement: tuple[float, float, float] | None = None
+    max_displacement: Annotated[tuple[float, float, float] | None, Range(ge=0, le=1)] = None
     """Per-axis bound (m) instead of the primitive's m, e.g. the tissue's 0.12 0.12 0.10."""
-    rotation_max_deg: float = 0.0
+    rotation_max_deg: Annotated[float, Range(ge=0, le=180)] = 0.0
     """Largest turn of the tool per trajectory (degrees): each target also turns the tool's
     grasp-time rotation by an angle drawn uniformly from [0, this] about a uniformly random axis,
     and every checkpoint records the tool rotation. The world then runs with
     `--world.full-tool-pose` and at least 6 held vertices. 0: translation only."""
-    arm_separation: float = GRASP_SEPARATION
+    arm_separation: Annotated[float, Range(ge=0, le=1)] = GRASP_SEPARATION
     """Two arms (`--world.arms 2`): the two manipulation points of a pair lie at least this far
     apart (m, straight-line distance). Ignored with one arm."""
-    record_every: float = 0.25
+    record_every: Annotated[float, Range(gt=0, le=1e6)] = 0.25
     """Seconds of motion between checkpoints."""
-    max_checkpoints: int = 15
+    max_checkpoints: Annotated[int, Range(ge=1, le=1_000_000)] = 15
     """Most checkpoints kept per trajectory, the final (goal) one included."""
-    organized_size: int = 64
+    organized_size: Annotated[int, Range(ge=0, le=4096)] = 64
     """Side of the stored organized cloud (area-pooled from the camera's); 0 stores none."""
     material: bool = False
     """Also store, per organized pixel, the rest-state position of the object point it shows:
     the simulator's ground-truth correspondence, which `train-keypoints` uses to teach keypoints
     to stay on the same material point (`--correspondence-weight`)."""
-    grasp_free_fraction: float = 0.25
+    grasp_free_fraction: Annotated[float, FRACTION] = 0.25
     """Manipulation points lie beyond the fixed end + this fraction of the object's length."""
-    grasp_min_normal_z: float = 0.5
+    grasp_min_normal_z: Annotated[float, Range(ge=-1, le=1)] = 0.5
     """Manipulation points are surface vertices whose outward normal has z above this."""
-    grasp_tries: int = 30
+    grasp_tries: Annotated[int, COUNT] = 30
     """Candidate manipulation points tried (grasp must succeed) before redrawing the object."""
-    max_pair_attempts: int = 5
+    max_pair_attempts: Annotated[int, COUNT] = 5
     """Redraws of a pair's object after a failure (divergence, no reachable grasp)."""
-    max_trajectory_attempts: int = 3
+    max_trajectory_attempts: Annotated[int, COUNT] = 3
     """Redraws of one trajectory's target after a divergence before the pair is redrawn."""
-    workers: int = 1
+    workers: Annotated[int, THREADS] = 1
     """Local worker processes (1 runs in this process)."""
     ray: str | None = None
     """Ray cluster address ('auto', 'ray://host:port', or 'local' for a new local instance)."""
-    max_pool_restarts: int = 10
+    max_pool_restarts: Annotated[int, Range(ge=0, le=1_000_000)] = 10
     """How often a broken worker pool is restarted before the run gives up."""
     progress: bool = True
     """Show a tqdm progress bar."""
@@ -479,20 +453,15 @@ def displacement_bound(params: ObjectSpec, cfg: GenerateConfig) -> np.ndarray:
     return m * cfg.displacement_scale
 
 
-@option_checks(
-    pairs=COUNT,
-    seed=SEED,
-    out=OUT_FILE,
-)
 @dataclass
 class ShowConfig:
     """Plot a few pairs of a generated dataset and a histogram of label magnitudes."""
 
     path: Annotated[Path, tyro.conf.Positional]
     """Dataset folder written by `deformernet generate`."""
-    out: Path = Path("data_show.png")
+    out: Annotated[Path, OUT_FILE] = Path("data_show.png")
     """PNG to write."""
-    pairs: int = 4
+    pairs: Annotated[int, COUNT] = 4
     """How many pairs to draw."""
-    seed: int = 0
+    seed: Annotated[int, SEED] = 0
     """Which pairs: a seeded random choice."""

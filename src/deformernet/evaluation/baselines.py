@@ -17,7 +17,7 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, TypedDict
+from typing import Annotated, Any, Literal, TypedDict
 
 import numpy as np
 
@@ -35,7 +35,6 @@ from deformernet.config import (
     Scale,
     atomic_write_text,
     check_output_dir,
-    option_checks,
     save_resolved_config,
     scale_preset,
     to_dict,
@@ -74,18 +73,11 @@ as given. quick is what a run without --scale uses: about a minute, a first look
 DEFAULT_TOLERANCES = tuple(round(0.05 * k, 2) for k in range(1, 21))
 
 
-@option_checks(
-    goals=COUNT,
-    seed=SEED,
-    tolerances=Range(gt=0, le=10),
-    threads=THREADS,
-    out=OUT_DIR,
-)
 @dataclass
 class BaselinesConfig:
     """Compare DeformerNet with RRT, PPO+HER and Hu et al.'s FPFH model on one box and grasp."""
 
-    out: Path = Path("eval_baselines")
+    out: Annotated[Path, OUT_DIR] = Path("eval_baselines")
     methods: tuple[Method, ...] | None = None
     """methods to compare; default: all four (the shipped models, or the checkpoints given);
     a learned method with no model for the task's object type is named and left out"""
@@ -101,9 +93,9 @@ class BaselinesConfig:
     """quick: 2 goals, RRT capped at 50 samples and 20 s per goal (about a minute); default: 3
     goals, RRT capped at 200 samples and 120 s per goal (the results in docs/baselines.md, minutes);
     paper: 10 goals and the RRT budget of the rrt options (10,000 samples, no time limit)"""
-    goals: int | None = None
+    goals: Annotated[int | None, COUNT] = None
     """number of goals (overrides the scale)"""
-    seed: int = 424242
+    seed: Annotated[int, SEED] = 424242
     """goal seed, held out from DeformerNet's data (seeds 0, 1) and PPO's training goals"""
     task: BaselineTask = field(default_factory=BaselineTask)
     rrt: RRTConfig = field(default_factory=RRTConfig)
@@ -111,9 +103,9 @@ class BaselinesConfig:
     """the closed loop of the learned methods; it stops at RRT's goal tolerance (0.1, the
     original's), so every method aims at the same target"""
     world: WorldConfig = field(default_factory=WorldConfig)
-    tolerances: tuple[float, ...] = DEFAULT_TOLERANCES
+    tolerances: Annotated[tuple[float, ...], Range(gt=0, le=10)] = DEFAULT_TOLERANCES
     """chamfer_paper tolerances of the success-rate curve"""
-    threads: int = 1
+    threads: Annotated[int, THREADS] = 1
     """torch CPU threads for the networks (compute times are reported for this many)"""
     progress: bool = True
 

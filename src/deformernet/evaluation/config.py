@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 from deformernet.config import (
     COORDINATE,
@@ -20,7 +20,6 @@ from deformernet.config import (
     SEED,
     Range,
     Scale,
-    option_checks,
 )
 from deformernet.control.config import REGRASP_RADIUS_MM, GraspModelArgs, GraspModels
 from deformernet.control.servo import ServoConfig
@@ -28,10 +27,6 @@ from deformernet.sim.objects import ObjectChoice, ObjectChoiceArgs, ObjectType, 
 from deformernet.sim.world import WorldConfig
 
 
-@option_checks(
-    batch_size=Range(ge=1, le=1_000_000),
-    out=OUT_DIR,
-)
 @dataclass
 class ModelErrorConfig:
     """Displacement error (mm) of a DeformerNet checkpoint on every pair of a dataset."""
@@ -45,22 +40,15 @@ class ModelErrorConfig:
     """all: every pair (a held-out dataset); val: only the trajectories of the checkpoint's own
     validation split (the dataset it trained on, or a regeneration of its first pairs with the
     same seed: generation is a pure function of the seed and the pair index)"""
-    out: Path | None = None
+    out: Annotated[Path | None, OUT_DIR] = None
     """folder for model_error.json and the resolved config; default: print only"""
-    batch_size: int = 32
+    batch_size: Annotated[int, Range(ge=1, le=1_000_000)] = 32
 
 
 SCALES: dict[Scale, tuple[int, int]] = {"default": (2, 2), "paper": (10, 10)}
 """(objects, goals per object)."""
 
 
-@option_checks(
-    oracle_max_step=Range(gt=0, le=1),
-    objects=COUNT,
-    goals_per_object=COUNT,
-    seed=SEED,
-    out=OUT_DIR,
-)
 @dataclass
 class MPEvalConfig:
     """Compare grasp selection methods: servo from each method's grasp to the same goals."""
@@ -72,7 +60,7 @@ class MPEvalConfig:
     oracle_policy: bool = False
     """Instead of DeformerNet, a scripted policy that moves the tool by the goal's own tool
     displacement from wherever it grasped (ignores the clouds): isolates the grasp's effect."""
-    oracle_max_step: float = 0.03
+    oracle_max_step: Annotated[float, Range(gt=0, le=1)] = 0.03
     """Per-axis step (m) of the scripted policy."""
     grasp: GraspModelArgs = field(default_factory=GraspModels)
     """The models of the keypoint, regression and predictor methods (default: shipped)."""
@@ -81,27 +69,17 @@ class MPEvalConfig:
     ) = None
     """Methods to compare (oracle keypoint regression predictor random); default: every method
     that has a model (the given or shipped one); the results say which were left out and why."""
-    out: Path = Path("eval_mp")
+    out: Annotated[Path, OUT_DIR] = Path("eval_mp")
     scale: Scale = "default"
     """default: 2 objects x 2 goals; paper: 10 x 10."""
-    objects: int | None = None
-    goals_per_object: int | None = None
-    seed: int = 424242
+    objects: Annotated[int | None, COUNT] = None
+    goals_per_object: Annotated[int | None, COUNT] = None
+    seed: Annotated[int, SEED] = 424242
     servo: ServoConfig = field(default_factory=ServoConfig)
     world: WorldConfig = field(default_factory=WorldConfig)
     progress: bool = True
 
 
-@option_checks(
-    exclude=COORDINATE,
-    exclude_radius_mm=Range(ge=0, le=10_000),
-    top_m=COUNT,
-    camera_position=COORDINATE,
-    camera_target=COORDINATE,
-    camera_fovy=Range(gt=0, lt=180),
-    index=Range(ge=-1_000_000_000, le=1_000_000_000),
-    picture=OUT_FILE,
-)
 @dataclass
 class SelectMPConfig:
     """Choose where to grasp from an initial and a goal cloud file; print JSON, draw a PNG."""
@@ -119,26 +97,26 @@ class SelectMPConfig:
     fixed_side: str | None = None
     """Region of the initial cloud that must not be grasped: 'y<-0.05', 'x>0.1' (metres) or
     'ymin:25%' (that share of the extent at the low end of y); comma-separated for several."""
-    exclude: tuple[float, ...] = ()
+    exclude: Annotated[tuple[float, ...], COORDINATE] = ()
     """Points already tried (x y z in metres, several one after another): after a miss, the
     predictor's next-best point at least --exclude-radius-mm from each (the re-grasp of
     `evaluate generalization --regrasps`). Only the predictor ranks points."""
-    exclude_radius_mm: float = REGRASP_RADIUS_MM
+    exclude_radius_mm: Annotated[float, Range(ge=0, le=10_000)] = REGRASP_RADIUS_MM
     """The next point lies at least this far from each --exclude point (as `evaluate
     generalization --regrasp-radius-mm`)."""
     object: ObjectTypeArgs = field(default_factory=ObjectType)
     """The type whose shipped model is used when --checkpoint is not given."""
-    top_m: int | None = None
-    picture: Path | None = Path("select_mp.png")
+    top_m: Annotated[int | None, COUNT] = None
+    picture: Annotated[Path | None, OUT_FILE] = Path("select_mp.png")
     """PNG of both clouds, the keypoints, their displacements and the chosen point (None: none)."""
-    camera_position: tuple[float, float, float] | None = None
+    camera_position: Annotated[tuple[float, float, float] | None, COORDINATE] = None
     """Camera used to organize the clouds for the keypoint model (default: the training camera
     recorded in the checkpoint)."""
-    camera_target: tuple[float, float, float] | None = None
-    camera_fovy: float | None = None
+    camera_target: Annotated[tuple[float, float, float] | None, COORDINATE] = None
+    camera_fovy: Annotated[float | None, Range(gt=0, lt=180)] = None
     topic: str | None = None
     """PointCloud2 topic when a file is a ROS bag."""
-    index: int = 0
+    index: Annotated[int, Range(ge=-1_000_000_000, le=1_000_000_000)] = 0
 
 
 __all__ = ["MPEvalConfig", "ModelErrorConfig", "SCALES", "SelectMPConfig"]

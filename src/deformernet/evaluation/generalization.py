@@ -19,7 +19,7 @@ import json
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 from tqdm import tqdm
@@ -27,7 +27,6 @@ from tqdm import tqdm
 from deformernet.config import (
     COUNT,
     OUT_DIR,
-    OUT_FILE,
     SEED,
     STIFFNESS_KPA,
     TARGET_VERTICES,
@@ -36,7 +35,6 @@ from deformernet.config import (
     atomic_write_text,
     check_output_dir,
     command_line,
-    option_checks,
     save_resolved_config,
     scale_preset,
     write_csv,
@@ -126,20 +124,6 @@ TRAIN_HINT = {
 """How to get the model a two-arm or turned-goal run needs (its refusals say it)."""
 
 
-@option_checks(
-    stiffness=STIFFNESS_KPA,
-    out=OUT_DIR,
-    view_out=OUT_FILE,
-    objects_inside=Range(ge=0, le=1_000_000),
-    objects_outside=Range(ge=0, le=1_000_000),
-    goals_per_object=COUNT,
-    seed=SEED,
-    target_vertices=TARGET_VERTICES,
-    tolerances=Range(gt=0, le=10),
-    camera_poses=Range(ge=0, le=100_000),
-    arms=Range(ge=1, le=2),
-    goal_turn_deg=Range(ge=0, le=180),
-)
 @dataclass
 class GeneralizationConfig(ViewOptions):
     """Evaluate a checkpoint on goals it has never seen, inside and outside its training range.
@@ -150,7 +134,7 @@ class GeneralizationConfig(ViewOptions):
 
     shape: tuple[str, ...] = ("box",)
     """One or more of box, cylinder, hemisphere (each object type evaluated with its own model)."""
-    stiffness: tuple[int, ...] = (5,)
+    stiffness: Annotated[tuple[int, ...], STIFFNESS_KPA] = (5,)
     """One or more stiffness classes (kPa: 1, 5, 10); object types are shape x stiffness."""
     checkpoint: tuple[Path, ...] = ()
     """One model folder for every type (e.g. a generalist), or one per object type in
@@ -160,15 +144,15 @@ class GeneralizationConfig(ViewOptions):
     models_dir: Path | None = None
     """Folder holding one `<shape>_<k>kpa` model or run folder per object type (types missing
     there use the shipped model)."""
-    out: Path = Path("eval_generalization")
+    out: Annotated[Path, OUT_DIR] = Path("eval_generalization")
     scale: Scale = "default"
     """default: 2 inside + 2 outside objects x 2 goals; paper: 10 + 10 x 10."""
-    objects_inside: int | None = None
-    objects_outside: int | None = None
-    goals_per_object: int | None = None
-    seed: int = 424242
+    objects_inside: Annotated[int | None, Range(ge=0, le=1_000_000)] = None
+    objects_outside: Annotated[int | None, Range(ge=0, le=1_000_000)] = None
+    goals_per_object: Annotated[int | None, COUNT] = None
+    seed: Annotated[int, SEED] = 424242
     """Goal seed; the training data used other seeds (0 and 1 in the documented runs)."""
-    target_vertices: int = 500
+    target_vertices: Annotated[int, TARGET_VERTICES] = 500
     obj: ObjectArgs = field(default_factory=ObjectOptions)
     """`--object ellipsoid` (or a mesh file ...) servoes that object with the `--shape` model."""
     grasp: GraspArgs = field(default_factory=GraspChoice)
@@ -181,9 +165,9 @@ class GeneralizationConfig(ViewOptions):
     regrasp: RegraspArgs = field(default_factory=Regrasp)
     """After a miss: `--regrasps`, `--regrasp-radius-mm`, `--regrasp-above`,
     `--return-to-best`."""
-    tolerances: tuple[float, ...] = TOLERANCES
+    tolerances: Annotated[tuple[float, ...], Range(gt=0, le=10)] = TOLERANCES
     """chamfer_paper tolerances the summary reports success at (from each final chamfer)."""
-    camera_poses: int = 0
+    camera_poses: Annotated[int, Range(ge=0, le=100_000)] = 0
     """0: the configured camera (`--world.viewpoints`, `--world.scene.camera.*`). N >= 1: N
     camera poses drawn from the envelope (`--world.envelope.*`, docs/objects.md) with seeds
     that no training run used, each evaluated on its own goals; results per pose and overall."""
@@ -198,11 +182,11 @@ class GeneralizationConfig(ViewOptions):
     true move still to go at every observation, the sensing floor, whether one straight tool
     move reaches the goal, and the cause of each miss (`evaluation.error_sources`);
     results.json `error_sources`."""
-    arms: int = 1
+    arms: Annotated[int, Range(ge=1, le=2)] = 1
     """1: one arm (the default). 2: two-arm goals (`build_two_arm_goal`) servoed by a two-arm
     head (--checkpoint; default: the shipped two-arm generalist), both grasp points chosen as a
     pair by --pair-method."""
-    goal_turn_deg: float = 0.0
+    goal_turn_deg: Annotated[float, Range(ge=0, le=180)] = 0.0
     """0: goals without a turn. A > 0: each goal also turns the tool by up to A degrees (with
     --arms 2, each arm's tool); one arm servoes them with a rotation head (--checkpoint)."""
     compare_one_arm: Path | None = None

@@ -14,7 +14,7 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 
@@ -27,7 +27,6 @@ from deformernet.config import (
     Range,
     atomic_write_text,
     command_line,
-    option_checks,
     save_resolved_config,
 )
 from deformernet.control.retraction import (
@@ -114,31 +113,23 @@ def _rest_world(world_cfg: WorldConfig, young: float, target_vertices: int) -> S
 # ----------------------------------------------------------------------------------------------
 
 
-@option_checks(
-    young=Range(gt=0, le=1e9),
-    target_vertices=TARGET_VERTICES,
-    fps=Range(gt=0, le=1000),
-    scale=Range(ge=1, le=16),
-    out=OUT_FILE,
-    view_out=OUT_FILE,
-)
 @dataclass
 class RetractConfig(ViewOptions):
     """Retract the tissue past one plane and record it as a GIF or MP4 (plane drawn in)."""
 
     plane: str = "0 1 0 -0.02"
     """'nx ny nz d' in the world frame (m): the goal side is n.x + d > 0 (any normal length)."""
-    out: Path = Path("retraction.gif")
+    out: Annotated[Path, OUT_FILE] = Path("retraction.gif")
     """Video (.gif or .mp4); a JSON summary is written next to it."""
     policy: PolicyName = "model"
     """model (DeformerNet), oracle or normal (scripted)."""
     checkpoint: Path | None = None
     """Tissue model folder; default: the shipped src/deformernet/assets/tissue/."""
-    young: float = 5000.0
+    young: Annotated[float, Range(gt=0, le=1e9)] = 5000.0
     """Tissue Young's modulus (Pa)."""
-    target_vertices: int = 500
-    fps: float = 4.0
-    scale: int = 2
+    target_vertices: Annotated[int, TARGET_VERTICES] = 500
+    fps: Annotated[float, Range(gt=0, le=1000)] = 4.0
+    scale: Annotated[int, Range(ge=1, le=16)] = 2
     """Video frames are the 256 x 256 camera image enlarged this many times."""
     retraction: RetractionConfig = field(default_factory=RetractionConfig)
     world: WorldConfig = field(default_factory=retraction_world_config)
@@ -248,31 +239,24 @@ def _episode(
 # ----------------------------------------------------------------------------------------------
 
 
-@option_checks(
-    planes=COUNT,
-    seed=SEED,
-    young=Range(gt=0, le=1e9),
-    target_vertices=TARGET_VERTICES,
-    out=OUT_DIR,
-)
 @dataclass
 class EvaluateRetractionConfig:
     """Retract past random planes of the original's three families; writes results.json."""
 
-    planes: int = 3
+    planes: Annotated[int, COUNT] = 3
     """How many planes (the paper: 100); plane i uses family i mod len(families)."""
-    out: Path = Path("eval_retraction")
+    out: Annotated[Path, OUT_DIR] = Path("eval_retraction")
     policy: PolicyName = "model"
     """model (DeformerNet), oracle or normal (scripted)."""
     checkpoint: Path | None = None
     """Tissue model folder; default: the shipped src/deformernet/assets/tissue/."""
     families: tuple[str, ...] = tuple(PLANE_FAMILIES)
     """Plane families: y = [0,1,0], x+y = [1,1,0], -x+y = [-1,1,0] (normalised)."""
-    seed: int = 0
+    seed: Annotated[int, SEED] = 0
     """Plane i is drawn from SeedSequence(seed, spawn_key=(i,))."""
-    young: float = 5000.0
+    young: Annotated[float, Range(gt=0, le=1e9)] = 5000.0
     """Tissue Young's modulus (Pa)."""
-    target_vertices: int = 500
+    target_vertices: Annotated[int, TARGET_VERTICES] = 500
     retraction: RetractionConfig = field(default_factory=RetractionConfig)
     world: WorldConfig = field(default_factory=retraction_world_config)
 

@@ -21,7 +21,7 @@ import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypedDict
+from typing import Annotated, Any, TypedDict
 
 import numpy as np
 from tqdm import tqdm
@@ -35,7 +35,6 @@ from deformernet.config import (
     Scale,
     atomic_write_text,
     check_output_dir,
-    option_checks,
     save_resolved_config,
     scale_preset,
     write_csv,
@@ -82,18 +81,6 @@ SCALES: dict[Scale, NoisePreset] = {
 }
 
 
-@option_checks(
-    episodes=COUNT,
-    sigmas_mm=Range(ge=0, le=1000),
-    dropouts=FRACTION,
-    flying_pixel_probs=FRACTION,
-    extrinsic_rotation_deg=Range(ge=0, le=180),
-    extrinsic_translation_mm=Range(ge=0, le=1000),
-    z0_m=Range(gt=0, le=100),
-    seed=SEED,
-    oracle_max_step=Range(gt=0, le=1),
-    out=OUT_DIR,
-)
 @dataclass
 class RobustnessConfig:
     """Evaluate a checkpoint's success and final Chamfer against simulated sensor noise."""
@@ -103,26 +90,26 @@ class RobustnessConfig:
     oracle: bool = False
     """Use the oracle policy (moves the tool straight to the goal's tool position) instead of a
     model: the noise floor of the metric itself, and a check of the pipeline."""
-    out: Path = Path("eval_robustness")
+    out: Annotated[Path, OUT_DIR] = Path("eval_robustness")
     scale: Scale = "default"
     """default: 2 episodes x 3 levels x 2 goal modes (minutes on one CPU); paper: 20 x 6 x 2."""
     object: ObjectChoiceArgs = field(default_factory=lambda: ObjectChoice(target_vertices=300))
     """The object type whose model servoes (`--object`: another family or a mesh file instead
     of the `--shape` primitive); meshes of 300 vertices by default."""
-    episodes: int | None = None
+    episodes: Annotated[int | None, COUNT] = None
     """Episodes (one object, manipulation point and goal each); default from --scale."""
-    sigmas_mm: tuple[float, ...] | None = None
+    sigmas_mm: Annotated[tuple[float, ...] | None, Range(ge=0, le=1000)] = None
     """Axial noise sigma0 (mm at z0) per level; the other knobs below are per level too (one
     value = the same for every level). When none of the five knobs is given: the --scale
     preset; when any is, the knobs not given are zero (no noise of that kind)."""
-    dropouts: tuple[float, ...] | None = None
-    flying_pixel_probs: tuple[float, ...] | None = None
-    extrinsic_rotation_deg: tuple[float, ...] | None = None
-    extrinsic_translation_mm: tuple[float, ...] | None = None
-    z0_m: float = 0.5
+    dropouts: Annotated[tuple[float, ...] | None, FRACTION] = None
+    flying_pixel_probs: Annotated[tuple[float, ...] | None, FRACTION] = None
+    extrinsic_rotation_deg: Annotated[tuple[float, ...] | None, Range(ge=0, le=180)] = None
+    extrinsic_translation_mm: Annotated[tuple[float, ...] | None, Range(ge=0, le=1000)] = None
+    z0_m: Annotated[float, Range(gt=0, le=100)] = 0.5
     goal_modes: tuple[str, ...] = GOAL_MODES
-    seed: int = 515151
-    oracle_max_step: float = 0.03
+    seed: Annotated[int, SEED] = 515151
+    oracle_max_step: Annotated[float, Range(gt=0, le=1)] = 0.03
     """Per-axis step (m) of the oracle policy."""
     servo: ServoConfig = field(default_factory=lambda: ServoConfig(max_steps=10))
     world: WorldConfig = field(default_factory=WorldConfig)

@@ -19,9 +19,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
+
+from deformernet.config import OUT_FILE
 
 GOAL_RGB = (230, 40, 40)
 CURRENT_RGB = (40, 130, 230)
@@ -36,7 +38,7 @@ class ViewOptions:
     view: Literal["none", "rerun"] = "none"
     """rerun: log every servo step to Rerun (3D clouds, goal in red, tool path, action arrow,
     Chamfer over time); needs `pip install 'deformernet[view]'`."""
-    view_out: Path | None = None
+    view_out: Annotated[Path | None, OUT_FILE] = None
     """With --view rerun: save the recording to this .rrd file instead of spawning a viewer."""
 
 
@@ -59,6 +61,7 @@ class StepViewer:
         self.episode = -1
         self.frame = 0
         self.path: list[np.ndarray] = []
+        """This episode's tool positions, one (arms, 3) array per step."""
         self.closed = False
 
     def _time(self, step: int) -> None:
@@ -86,19 +89,20 @@ class StepViewer:
         if self.episode < 0:
             raise RuntimeError("StepViewer: step() before start(goal)")
         self._time(int(i))
-        tool = np.asarray(tool, dtype=np.float64).reshape(3)
-        self.path.append(tool)
+        tools = np.asarray(tool, dtype=np.float64).reshape(-1, 3)  # one row per arm
+        self.path.append(tools)
         self.rec.log(
             "world/current", rr.Points3D(np.asarray(cloud), colors=CURRENT_RGB, radii=0.0015)
         )
-        self.rec.log("world/tool", rr.Points3D(tool[None], colors=TOOL_RGB, radii=0.004))
+        self.rec.log("world/tool", rr.Points3D(tools, colors=TOOL_RGB, radii=0.004))
         if len(self.path) > 1:
-            self.rec.log("world/tool_path", rr.LineStrips3D([np.stack(self.path)], colors=TOOL_RGB))
+            strips = list(np.stack(self.path, axis=1))  # each arm's path
+            self.rec.log("world/tool_path", rr.LineStrips3D(strips, colors=TOOL_RGB))
         if action is not None:
-            a = np.asarray(action, dtype=np.float64).reshape(3)
-            origin = self.path[-2] if len(self.path) > 1 else tool - a
+            a = np.asarray(action, dtype=np.float64).reshape(tools.shape)
+            origin = self.path[-2] if len(self.path) > 1 else tools - a
             self.rec.log(
-                "world/action", rr.Arrows3D(origins=[origin], vectors=[a], colors=(30, 200, 90))
+                "world/action", rr.Arrows3D(origins=origin, vectors=a, colors=(30, 200, 90))
             )
         self.rec.log("chamfer_mm", rr.Scalars(float(chamfer)))
         self.frame += 1
@@ -131,7 +135,8 @@ def make_viewer(opts: Any, name: str) -> StepViewer | None:
 
 
 def read_recording(path: Path) -> dict[str, dict[str, Any]]:
-    """What a recording holds, with Rerun's own reader: entity -> {rows, steps, frames, ...}."""
+    """What a recording holds, with Rerun's own reader: entity -> {rows, steps, frames,
+    columns, sizes (points, strips or arrows per row), scalars}."""
     from deformernet.robots.cameras import require_extra
 
     chunk = require_extra("rerun.chunk", "view")
@@ -149,6 +154,10 @@ def read_recording(path: Path) -> dict[str, dict[str, Any]]:
         for timeline, key in (("step", "steps"), ("frame", "frames")):
             if timeline in batch.schema.names:
                 entry[key].extend(int(v) for v in batch.column(timeline).cast("int64").to_pylist())
+        for column in ("Points3D:positions", "LineStrips3D:strips", "Arrows3D:vectors"):
+            if column in batch.schema.names:  # how many points, strips or arrows each row logs
+                sizes = [len(v) if v else 0 for v in batch.column(column).to_pylist()]
+                entry.setdefault("sizes", []).extend(sizes)
         if "Scalars:scalars" in batch.schema.names:
             vals = batch.column("Scalars:scalars").to_pylist()
             entry.setdefault("scalars", []).extend(float(v[0]) for v in vals if v)

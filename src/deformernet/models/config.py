@@ -11,20 +11,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Annotated
 
-from deformernet.config import COORDINATE, COUNT, POSITIVE, Range, option_checks
+from deformernet.config import COORDINATE, COUNT, POSITIVE, Range
 
 
-@option_checks(
-    num_points=Range(ge=8, le=1_000_000),
-    npoints=COUNT,
-    nsamples=COUNT,
-    mlps=COUNT,
-    bandwidths=POSITIVE,
-    weightnet_hidden=COUNT,
-    weightnet_out=COUNT,
-    densitynet_hidden=COUNT,
-)
 @dataclass(frozen=True)
 class EncoderConfig:
     """Architecture of the shared PointConv encoder; defaults are the original ICRA code's.
@@ -34,19 +25,19 @@ class EncoderConfig:
     and whose parameter count (1,466,836) we reproduce exactly.
     """
 
-    num_points: int = 1024
+    num_points: Annotated[int, Range(ge=8, le=1_000_000)] = 1024
     """points per input cloud (clouds are FPS-resampled to this size)"""
-    npoints: tuple[int, ...] = (512, 128)
+    npoints: Annotated[tuple[int, ...], COUNT] = (512, 128)
     """FPS centres of each sampled layer; one group-all layer follows them"""
-    nsamples: tuple[int, ...] = (32, 64)
+    nsamples: Annotated[tuple[int, ...], COUNT] = (32, 64)
     """kNN neighbourhood size of each sampled layer"""
-    mlps: tuple[tuple[int, ...], ...] = ((64,), (128,), (256,))
+    mlps: Annotated[tuple[tuple[int, ...], ...], COUNT] = ((64,), (128,), (256,))
     """per-point MLP widths of every layer (sampled layers, then the group-all layer)"""
-    bandwidths: tuple[float, ...] = (0.1, 0.2, 0.4)
+    bandwidths: Annotated[tuple[float, ...], POSITIVE] = (0.1, 0.2, 0.4)
     """Gaussian KDE bandwidth (metres) of every layer"""
-    weightnet_hidden: tuple[int, ...] = (8, 8)
-    weightnet_out: int = 16
-    densitynet_hidden: tuple[int, ...] = (16, 8)
+    weightnet_hidden: Annotated[tuple[int, ...], COUNT] = (8, 8)
+    weightnet_out: Annotated[int, COUNT] = 16
+    densitynet_hidden: Annotated[tuple[int, ...], COUNT] = (16, 8)
     xyz_as_features: bool = True
     """first layer sees absolute xyz as point features (the original: in_channel 6)"""
 
@@ -85,11 +76,6 @@ ROTATION_DIM = 6
 MAX_ARMS = 2
 
 
-@option_checks(
-    head=COUNT,
-    out_dim=COUNT,
-    arms=Range(ge=1, le=MAX_ARMS),
-)
 @dataclass(frozen=True)
 class DeformerNetConfig:
     """Architecture; saved in every checkpoint's config.json and rebuilt from it.
@@ -100,12 +86,12 @@ class DeformerNetConfig:
     """
 
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
-    head: tuple[int, ...] = (128, 64, 32)
+    head: Annotated[tuple[int, ...], COUNT] = (128, 64, 32)
     """hidden widths of the MLP on (goal - current); each Linear + GroupNorm(1, C) + ReLU"""
-    out_dim: int = 3
+    out_dim: Annotated[int, COUNT] = 3
     """output width: the tool displacement (in the label units, millimetres by default); with
     `rotation` or two `arms` it follows from them (left at 3, it is set to that count)"""
-    arms: int = 1
+    arms: Annotated[int, Range(ge=1, le=MAX_ARMS)] = 1
     """arms whose tool motion the head predicts (1 or 2), one block of outputs each"""
     rotation: bool = False
     """each arm's block adds a rotation (6-D: two columns of the matrix) to its translation"""
@@ -141,14 +127,6 @@ class DeformerNetConfig:
         return self.arms * self.arm_dim
 
 
-@option_checks(
-    num_keypoints=COUNT,
-    image_size=Range(ge=8, le=4096),
-    widths=COUNT,
-    gaussian_std=POSITIVE,
-    center=COORDINATE,
-    scale=POSITIVE,
-)
 @dataclass(frozen=True)
 class KeypointConfig:
     """Architecture and input normalisation; saved in config.json and rebuilt from it.
@@ -157,16 +135,16 @@ class KeypointConfig:
     our 64 x 64 views the object covers only ~300 pixels, so 200 blobs mostly overlap).
     """
 
-    num_keypoints: int = 32
-    image_size: int = 64
+    num_keypoints: Annotated[int, COUNT] = 32
+    image_size: Annotated[int, Range(ge=8, le=4096)] = 64
     """side of the (square) organized image the network sees; larger inputs are area-pooled"""
-    widths: tuple[int, ...] = (32, 64)
+    widths: Annotated[tuple[int, ...], COUNT] = (32, 64)
     """encoder channels per stage; every stage after the first halves the resolution"""
-    gaussian_std: float = 0.05
+    gaussian_std: Annotated[float, POSITIVE] = 0.05
     """std of each keypoint's Gaussian blob in normalised image coordinates ([-1, 1] across)"""
-    center: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    center: Annotated[tuple[float, float, float], COORDINATE] = (0.0, 0.0, 0.0)
     """input normalisation: xyz -> (xyz - center) / scale (metres; set from the training data)"""
-    scale: float = 0.1
+    scale: Annotated[float, POSITIVE] = 0.1
 
     def __post_init__(self) -> None:
         if self.num_keypoints < 1:
@@ -195,11 +173,6 @@ class KeypointConfig:
         return self.image_size // self.stride
 
 
-@option_checks(
-    fp=COUNT,
-    head=COUNT,
-    interpolation_k=Range(ge=1, le=64),
-)
 @dataclass(frozen=True)
 class MPPredictorConfig:
     """Dense manipulation-point predictor (`models.mp_predictor`): one logit per initial point.
@@ -211,12 +184,12 @@ class MPPredictorConfig:
     """
 
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
-    fp: tuple[tuple[int, ...], ...] = ((256,), (128,), (128,))
+    fp: Annotated[tuple[tuple[int, ...], ...], COUNT] = ((256,), (128,), (128,))
     """feature-propagation MLP widths, coarse to fine: one per sampled layer plus one for the
     input points (group-all -> last sampled centres, ..., first sampled centres -> input)"""
-    head: tuple[int, ...] = (128, 64)
+    head: Annotated[tuple[int, ...], COUNT] = (128, 64)
     """hidden widths of the per-point scoring MLP (each Linear + GroupNorm(1, C) + ReLU)"""
-    interpolation_k: int = 3
+    interpolation_k: Annotated[int, Range(ge=1, le=64)] = 3
     """coarser-layer centres each point interpolates from"""
 
     def __post_init__(self) -> None:

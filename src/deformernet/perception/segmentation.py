@@ -18,69 +18,53 @@ scene goes through these steps, each configurable and each reported (how many po
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 
-from deformernet.config import COORDINATE, FRACTION, POSITIVE, SEED, Range, option_checks, unbounded
+from deformernet.config import COORDINATE, FRACTION, POSITIVE, SEED, Range, unbounded
 from deformernet.geometry.validation import as_points, check_vector
 
 
-@option_checks(
-    crop_min=COORDINATE,
-    crop_max=COORDINATE,
-    plane_distance=Range(gt=0, le=1),
-    plane_iterations=Range(ge=1, le=10_000_000),
-    min_height=Range(ge=0, le=10),
-    max_height=Range(gt=0, le=10),
-    up=unbounded("a direction (normalised where used)"),
-    viewpoint=COORDINATE,
-    min_intensity=FRACTION,
-    min_saturation=FRACTION,
-    outlier_neighbors=Range(ge=0, le=10_000),
-    outlier_std_ratio=POSITIVE,
-    cluster_eps=Range(gt=0, le=10),
-    cluster_min_points=Range(ge=1, le=10_000_000),
-    min_points=Range(ge=1, le=10_000_000),
-    seed=SEED,
-)
 @dataclass
 class SegmentationConfig:
     """Every step of `segment_object`; a step whose switch is off is reported as skipped."""
 
-    crop_min: tuple[float, float, float] | None = None
+    crop_min: Annotated[tuple[float, float, float] | None, COORDINATE] = None
     """Lower corner of a workspace box in the cloud's frame (m); None = no crop."""
-    crop_max: tuple[float, float, float] | None = None
+    crop_max: Annotated[tuple[float, float, float] | None, COORDINATE] = None
     plane: bool = True
     """Find the table with RANSAC and keep the height band above it."""
-    plane_distance: float = 0.003
+    plane_distance: Annotated[float, Range(gt=0, le=1)] = 0.003
     """RANSAC inlier distance (m): sensor noise on the table."""
-    plane_iterations: int = 500
-    min_height: float = 0.005
+    plane_iterations: Annotated[int, Range(ge=1, le=10_000_000)] = 500
+    min_height: Annotated[float, Range(ge=0, le=10)] = 0.005
     """Points lower than this above the table are dropped (the original's 5 mm)."""
-    max_height: float = 0.30
+    max_height: Annotated[float, Range(gt=0, le=10)] = 0.30
     """Points higher than this above the table are dropped (the arm, the room)."""
-    up: tuple[float, float, float] | None = None
+    up: Annotated[
+        tuple[float, float, float] | None, unbounded("a direction (normalised where used)")
+    ] = None
     """Direction that points away from the table into the object's side; None: use `viewpoint`."""
-    viewpoint: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    viewpoint: Annotated[tuple[float, float, float], COORDINATE] = (0.0, 0.0, 0.0)
     """The sensor's position in the cloud's frame (the origin for a camera-frame cloud); the
     table normal is turned towards it when `up` is None."""
-    min_intensity: float | None = None
+    min_intensity: Annotated[float | None, FRACTION] = None
     """With colours: drop points whose luminance (0.299 R + 0.587 G + 0.114 B, in [0, 1]) is
     below this; e.g. 0.2 removes black clamps and a dark instrument. None = off."""
-    min_saturation: float | None = None
+    min_saturation: Annotated[float | None, FRACTION] = None
     """With colours: drop grey points (HSV saturation (max - min) / max below this), e.g. a metal
     instrument shaft; unlike luminance it is not fooled by shadows on a coloured object."""
     outliers: bool = True
-    outlier_neighbors: int = 20
-    outlier_std_ratio: float = 2.0
+    outlier_neighbors: Annotated[int, Range(ge=0, le=10_000)] = 20
+    outlier_std_ratio: Annotated[float, POSITIVE] = 2.0
     cluster: bool = True
-    cluster_eps: float = 0.008
+    cluster_eps: Annotated[float, Range(gt=0, le=10)] = 0.008
     """DBSCAN neighbourhood (m); a few times the point spacing on the object."""
-    cluster_min_points: int = 10
-    min_points: int = 16
+    cluster_min_points: Annotated[int, Range(ge=1, le=10_000_000)] = 10
+    min_points: Annotated[int, Range(ge=1, le=10_000_000)] = 16
     """Fewer object points than this is an error, not an empty result."""
-    seed: int = 0
+    seed: Annotated[int, SEED] = 0
     """Seed of open3d's RANSAC hypotheses (a least-squares refit then makes the plane exact)."""
 
     def validate(self) -> SegmentationConfig:

@@ -13,11 +13,11 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 
-from deformernet.config import OUT_FILE, Range, atomic_write_text, option_checks
+from deformernet.config import OUT_FILE, Range, atomic_write_text
 from deformernet.geometry.validation import UNITS_HINT, check_camera_translation
 
 CALIBRATION_VERSION = 1
@@ -241,10 +241,6 @@ def read_pairs(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     return cam, rob
 
 
-@option_checks(
-    max_residual_mm=Range(gt=0, le=1000),
-    out=OUT_FILE,
-)
 @dataclass
 class CalibrateConfig:
     """Fit the camera-to-robot transform from tool-tip pairs and the table plane; write JSON."""
@@ -254,8 +250,8 @@ class CalibrateConfig:
     non-collinear poses (6 or more spread over the workspace is better)."""
     table_cloud: Path | None = None
     """A raw camera-frame cloud of the table (any `read_cloud` format) for the table plane."""
-    out: Path = Path("calibration.json")
-    max_residual_mm: float = 5.0
+    out: Annotated[Path, OUT_FILE] = Path("calibration.json")
+    max_residual_mm: Annotated[float, Range(gt=0, le=1000)] = 5.0
     """Fail when the largest pair residual exceeds this (a wrong pair, or units not metres)."""
 
 

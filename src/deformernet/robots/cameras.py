@@ -20,11 +20,11 @@ import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 
-from deformernet.config import OUT_DIR, OUT_FILE, TIME_S, Range, option_checks
+from deformernet.config import OUT_DIR, OUT_FILE, TIME_S, Range
 from deformernet.geometry import fuse_clouds
 from deformernet.geometry.io import CloudData, Intrinsics, depth_to_cloud
 from deformernet.perception.segmentation import SegmentationConfig, segment_object
@@ -382,30 +382,20 @@ CameraName = Literal["kinect", "realsense", "recorded"]
 BUILTIN_CAMERAS = ("kinect", "realsense", "recorded")
 
 
-@option_checks(
-    min_depth=Range(ge=0, le=100),
-    max_depth=Range(gt=0, le=100),
-    device=Range(ge=0, le=1024),
-    width=Range(ge=8, le=16384),
-    height=Range(ge=8, le=16384),
-    fps=Range(ge=1, le=1000),
-    timeout_s=TIME_S,
-    record=OUT_DIR,
-)
 @dataclass
 class SensorConfig:
     """The built-in cameras (`--camera kinect|realsense|recorded`)."""
 
-    min_depth: float = 0.1
+    min_depth: Annotated[float, Range(ge=0, le=100)] = 0.1
     """Depth pixels nearer than this (m) are dropped."""
-    max_depth: float = 2.0
+    max_depth: Annotated[float, Range(gt=0, le=100)] = 2.0
     """Depth pixels farther than this (m) are dropped."""
-    record: Path | None = None
+    record: Annotated[Path | None, OUT_DIR] = None
     """Write every frame the camera grabs to this folder (frame_NNNN.npz); replay it with
     `--camera recorded --sensor.recording FOLDER`."""
     recording: Path | None = None
     """Folder of recorded frames for `--camera recorded`."""
-    device: int = 0
+    device: Annotated[int, Range(ge=0, le=1024)] = 0
     """Azure Kinect device index."""
     color_resolution: str = "720P"
     """Azure Kinect colour resolution (720P ... 3072P)."""
@@ -413,10 +403,10 @@ class SensorConfig:
     """Azure Kinect depth mode."""
     serial: str | None = None
     """RealSense serial number (default: the first camera found)."""
-    width: int = 640
-    height: int = 480
-    fps: int = 30
-    timeout_s: float = 2.0
+    width: Annotated[int, Range(ge=8, le=16384)] = 640
+    height: Annotated[int, Range(ge=8, le=16384)] = 480
+    fps: Annotated[int, Range(ge=1, le=1000)] = 30
+    timeout_s: Annotated[float, TIME_S] = 2.0
     """How long to wait for a frame."""
 
 
@@ -453,9 +443,6 @@ def make_camera(
     )
 
 
-@option_checks(
-    out=OUT_FILE,
-)
 @dataclass
 class CaptureConfig:
     """Grab one scene cloud (robot frame, with colour) from a camera: a goal, or a table cloud."""
@@ -464,7 +451,7 @@ class CaptureConfig:
     calibration: Path | None = None
     """Calibration JSON (`deformernet calibrate`); without it the cloud stays in the camera
     frame (what `calibrate --table-cloud` wants)."""
-    out: Path = Path("goal.ply")
+    out: Annotated[Path, OUT_FILE] = Path("goal.ply")
     """Cloud file (.ply .pcd .npz); segment it later with `servo --segment` like every
     observation, so goal and observations go through the same steps."""
     sensor: SensorConfig = dataclasses.field(default_factory=SensorConfig)

@@ -30,11 +30,11 @@ import re
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 
-from deformernet.config import COORDINATE, TIME_S, Range, option_checks, unbounded
+from deformernet.config import COORDINATE, TIME_S, Range, unbounded
 from deformernet.geometry.validation import check_vector
 from deformernet.robots.calibration import check_transform
 from deformernet.robots.interface import ToolsMove
@@ -62,31 +62,13 @@ def transform_from_numbers(values: Any, option: str) -> np.ndarray:
     return check_transform(m.reshape(4, 4), option)
 
 
-@option_checks(
-    port=Range(ge=1, le=65535),
-    rate_hz=Range(gt=0, le=10_000),
-    max_speed=Range(gt=0, le=1),
-    max_step=Range(gt=0, le=1),
-    workspace_min=COORDINATE,
-    workspace_max=COORDINATE,
-    tolerance=Range(gt=0, le=1),
-    jaw_closed=Range(ge=-3.2, le=3.2),
-    jaw_open=Range(ge=-3.2, le=3.2),
-    connect_timeout_s=TIME_S,
-    state_timeout_s=TIME_S,
-    base_to_common=unbounded("the entries of a 4x4 transform; checked as a rigid transform"),
-    arm2_base_to_common=unbounded("the entries of a 4x4 transform; checked as a rigid transform"),
-    arm2_workspace_min=COORDINATE,
-    arm2_workspace_max=COORDINATE,
-    min_tip_gap=Range(ge=0, le=1),
-)
 @dataclass
 class DvrkConfig:
     """Connection, topics and the safety limits of the dVRK PSM driver (`--robot dvrk`)."""
 
     host: str = "127.0.0.1"
     """The rosbridge server (robot PC)."""
-    port: int = 9090
+    port: Annotated[int, Range(ge=1, le=65535)] = 9090
     arm: str = "PSM1"
     """Topic namespace: relative topic names below become /ARM/NAME."""
     measured_cp: str = "measured_cp"
@@ -106,39 +88,45 @@ class DvrkConfig:
     """header.frame_id written in commands (the dVRK ignores it; logged for your bag files)."""
     command: Literal["servo_cp", "move_cp"] = "servo_cp"
     """servo_cp: we stream setpoints at `rate_hz`, at most `max_speed`; move_cp: one goal."""
-    rate_hz: float = 50.0
-    max_speed: float = 0.01
+    rate_hz: Annotated[float, Range(gt=0, le=10_000)] = 50.0
+    max_speed: Annotated[float, Range(gt=0, le=1)] = 0.01
     """Tool speed of the streamed servo_cp path (m/s)."""
-    max_step: float = 0.02
+    max_step: Annotated[float, Range(gt=0, le=1)] = 0.02
     """Largest displacement per axis of one move (m); larger ones are refused. Keep
     --servo.max-action at or below it so the servo loop's own clip applies first."""
-    workspace_min: tuple[float, float, float] | None = None
+    workspace_min: Annotated[tuple[float, float, float] | None, COORDINATE] = None
     """Lower corner of the box the tool must stay in (m, measured_cp frame); None: no box."""
-    workspace_max: tuple[float, float, float] | None = None
-    tolerance: float = 0.003
+    workspace_max: Annotated[tuple[float, float, float] | None, COORDINATE] = None
+    tolerance: Annotated[float, Range(gt=0, le=1)] = 0.003
     """A move has arrived when every axis is within this of the target (m; the paper's 3 mm)."""
-    jaw_closed: float = 0.0
+    jaw_closed: Annotated[float, Range(ge=-3.2, le=3.2)] = 0.0
     """Jaw angle (rad) that holds the object."""
-    jaw_open: float = 0.8
-    connect_timeout_s: float = 5.0
-    state_timeout_s: float = 2.0
+    jaw_open: Annotated[float, Range(ge=-3.2, le=3.2)] = 0.8
+    connect_timeout_s: Annotated[float, TIME_S] = 5.0
+    state_timeout_s: Annotated[float, TIME_S] = 2.0
     """How long to wait for a measured_cp message before giving up."""
     transport: Literal["twisted", "asyncio"] | None = None
     """roslibpy transport (None: its default)."""
-    base_to_common: tuple[float, ...] | None = None
+    base_to_common: Annotated[
+        tuple[float, ...] | None,
+        unbounded("the entries of a 4x4 transform; checked as a rigid transform"),
+    ] = None
     """Two arms: this arm's measured_cp frame in the pair's common frame, a 4x4 rigid transform
     as 16 numbers row by row (p_common = R p_arm + t); None: identity. Two-arm positions,
     displacements and the tip gap are in the common frame (the calibration's robot frame)."""
     arm2: str | None = None
     """A second PSM's topic namespace (e.g. PSM2): `--robot dvrk` then drives both arms as one
     two-arm robot on the same rosbridge, with the topics and limits of this config."""
-    arm2_base_to_common: tuple[float, ...] | None = None
+    arm2_base_to_common: Annotated[
+        tuple[float, ...] | None,
+        unbounded("the entries of a 4x4 transform; checked as a rigid transform"),
+    ] = None
     """`base_to_common` of the second arm; None: identity."""
-    arm2_workspace_min: tuple[float, float, float] | None = None
+    arm2_workspace_min: Annotated[tuple[float, float, float] | None, COORDINATE] = None
     """The second arm's workspace box in its own measured_cp frame (m); None: the same numbers
     as `workspace_min`/`workspace_max`."""
-    arm2_workspace_max: tuple[float, float, float] | None = None
-    min_tip_gap: float = TIP_GAP
+    arm2_workspace_max: Annotated[tuple[float, float, float] | None, COORDINATE] = None
+    min_tip_gap: Annotated[float, Range(ge=0, le=1)] = TIP_GAP
     """Two arms: least distance (m) between the two tool tips at a move's targets, in the common
     frame; a move that would bring them closer is refused before either arm moves."""
 

@@ -20,42 +20,33 @@ world's seed, so the same seed gives the same noisy clouds.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
 
 import numpy as np
 
-from deformernet.config import FRACTION, POSITIVE, Range, option_checks
+from deformernet.config import FRACTION, POSITIVE, Range
 
 
-@option_checks(
-    sigma0_mm=Range(ge=0, le=1000),
-    z0_m=Range(gt=0, le=100),
-    dropout=FRACTION,
-    edge_threshold_m=POSITIVE,
-    flying_pixel_prob=FRACTION,
-    extrinsic_rotation_deg=Range(ge=0, le=180),
-    extrinsic_translation_mm=Range(ge=0, le=1000),
-    quantization_mm=Range(ge=0, le=1000),
-)
 @dataclass
 class DepthNoiseConfig:
     """Sensor noise; every default is 0 (no effect), so enabling it is explicit per knob."""
 
-    sigma0_mm: float = 0.0
+    sigma0_mm: Annotated[float, Range(ge=0, le=1000)] = 0.0
     """Axial depth noise (1 sigma, mm) at depth `z0_m`."""
-    z0_m: float = 0.5
+    z0_m: Annotated[float, Range(gt=0, le=100)] = 0.5
     """Reference depth of `sigma0_mm`; sigma(z) = sigma0 * (z / z0)^2."""
-    dropout: float = 0.0
+    dropout: Annotated[float, FRACTION] = 0.0
     """Fraction of object pixels (0-1) that return no depth."""
-    edge_threshold_m: float = 0.01
+    edge_threshold_m: Annotated[float, POSITIVE] = 0.01
     """A jump larger than this between 4-neighbours is a depth discontinuity."""
-    flying_pixel_prob: float = 0.0
+    flying_pixel_prob: Annotated[float, FRACTION] = 0.0
     """Probability (0-1) that a pixel on the near side of a discontinuity becomes a flying pixel
     (depth mixed uniformly between its own and the far neighbour's)."""
-    extrinsic_rotation_deg: float = 0.0
+    extrinsic_rotation_deg: Annotated[float, Range(ge=0, le=180)] = 0.0
     """Calibration error: rotation angle (degrees, 1 sigma) about a random axis, per episode."""
-    extrinsic_translation_mm: float = 0.0
+    extrinsic_translation_mm: Annotated[float, Range(ge=0, le=1000)] = 0.0
     """Calibration error: translation (mm, 1 sigma per axis), per episode."""
-    quantization_mm: float = 0.0
+    quantization_mm: Annotated[float, Range(ge=0, le=1000)] = 0.0
     """Round depth to this step (mm) after the noise, like a 16-bit millimetre depth image."""
 
     def validate(self) -> DepthNoiseConfig:

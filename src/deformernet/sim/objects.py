@@ -12,6 +12,7 @@ import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 import tyro
@@ -20,7 +21,6 @@ from deformernet.config import (
     STIFFNESS_KPA,
     TARGET_VERTICES,
     from_dict,
-    option_checks,
     to_dict,
 )
 from deformernet.geometry.mesh import (
@@ -893,9 +893,6 @@ ObjectArgs = tyro.conf.OmitArgPrefixes[ObjectOptions]
 """Type of a config's `obj` field: its options appear as `--object`, `--fixed`, ..."""
 
 
-@option_checks(
-    stiffness=STIFFNESS_KPA,
-)
 @dataclass
 class ObjectType:
     """The object type a model is for: a primitive (`--shape`) and a stiffness class
@@ -903,7 +900,7 @@ class ObjectType:
 
     shape: str = "box"
     """Primitive: box, cylinder or hemisphere."""
-    stiffness: int = 5
+    stiffness: Annotated[int, STIFFNESS_KPA] = 5
     """Stiffness class in kPa: 1, 5 or 10 (E ~ N(1, 0.2), N(5, 1), N(10, 1) kPa)."""
 
     def validate(self) -> None:
@@ -917,9 +914,6 @@ class ObjectType:
         return f"{self.shape}_{int(self.stiffness)}kpa"
 
 
-@option_checks(
-    target_vertices=TARGET_VERTICES,
-)
 @dataclass
 class ObjectChoice(ObjectType):
     """The object a command simulates: of the type's primitive (or `--object`) and stiffness
@@ -932,7 +926,7 @@ class ObjectChoice(ObjectType):
 
     inside: bool = True
     """Sample objects from the type's training (inside) distribution, else from outside it."""
-    target_vertices: int = 500
+    target_vertices: Annotated[int, TARGET_VERTICES] = 500
     """Mesh resolution (vertices); docs/design.md 4 measured ~500 as the speed/accuracy default."""
     obj: ObjectArgs = field(default_factory=ObjectOptions)
     """`--object` (a family such as ellipsoid, capsule, blob, or a mesh file) replaces the

@@ -9,10 +9,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Annotated
 
 import numpy as np
 
-from deformernet.config import COORDINATE, Range, option_checks, option_errors
+from deformernet.config import COORDINATE, Range, option_errors
 from deformernet.geometry.rotation import rotation_vector
 
 # dVRK PSM modified DH parameters (large needle driver): alpha, a, theta offset, d offset, type.
@@ -50,38 +51,38 @@ def _mdh(alpha: float, a: float, theta: float, d: float) -> np.ndarray:
     )
 
 
-@option_checks(
-    rcm_position=COORDINATE,
-    rcm_rpy=Range(ge=-10, le=10),
-    controlled_joints=Range(ge=0, le=5),
-    damping=Range(gt=0, le=1),
-    gain=Range(gt=0, le=1000),
-    max_tool_speed=Range(gt=0, le=10),
-    home=Range(ge=-3.15, le=3.15),
-    rotation_gain=Range(gt=0, le=1000),
-    max_tool_angular_speed=Range(gt=0, le=100),
-)
 @dataclass
 class PSMConfig:
     """Where the arm stands and how its controller behaves."""
 
-    rcm_position: tuple[float, float, float] = (0.0, 0.05, 0.20)
+    rcm_position: Annotated[tuple[float, float, float], COORDINATE] = (0.0, 0.05, 0.20)
     """World position of the remote centre of motion (the PSM base frame origin)."""
-    rcm_rpy: tuple[float, float, float] = (0.0, 0.0, 1.5707963267948966)
+    rcm_rpy: Annotated[tuple[float, float, float], Range(ge=-10, le=10)] = (
+        0.0,
+        0.0,
+        1.5707963267948966,
+    )
     """World orientation of the base frame as roll-pitch-yaw (rad)."""
-    controlled_joints: tuple[int, ...] = (0, 1, 2)
+    controlled_joints: Annotated[tuple[int, ...], Range(ge=0, le=5)] = (0, 1, 2)
     """Joints the position controller uses; the wrist holds its pose."""
-    damping: float = 0.01
+    damping: Annotated[float, Range(gt=0, le=1)] = 0.01
     """Damped-least-squares damping (metres): keeps steps bounded near singularities."""
-    gain: float = 4.0
+    gain: Annotated[float, Range(gt=0, le=1000)] = 4.0
     """Proportional gain (1/s) from position error to commanded tool velocity."""
-    max_tool_speed: float = 0.1
+    max_tool_speed: Annotated[float, Range(gt=0, le=10)] = 0.1
     """Commanded tool speed limit (m/s)."""
-    home: tuple[float, float, float, float, float, float] = (0.0, 0.0, 0.12, 0.0, 0.0, 0.0)
-    rotation_gain: float | None = None
+    home: Annotated[tuple[float, float, float, float, float, float], Range(ge=-3.15, le=3.15)] = (
+        0.0,
+        0.0,
+        0.12,
+        0.0,
+        0.0,
+        0.0,
+    )
+    rotation_gain: Annotated[float | None, Range(gt=0, le=1000)] = None
     """Pose control: gain (1/s) from the rotation error (axis-angle, rad) to the commanded
     angular velocity; None: `gain`."""
-    max_tool_angular_speed: float | None = None
+    max_tool_angular_speed: Annotated[float | None, Range(gt=0, le=100)] = None
     """Pose control: commanded tool angular speed limit (rad/s); None: 1 rad/s."""
 
     def pose_gains(self) -> tuple[float, float]:

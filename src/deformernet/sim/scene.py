@@ -16,6 +16,7 @@ import mujoco
 import numpy as np
 import tyro
 
+from deformernet.config import COORDINATE, POSITIVE, Range, unbounded
 from deformernet.geometry.mesh import TetMesh
 from deformernet.geometry.mesh_io import quat_to_matrix
 from deformernet.geometry.validation import check_vector
@@ -33,22 +34,25 @@ SECOND_CAMERA_NAME = "depth_cam_2"
 class SimConfig:
     """Physics settings measured in docs/design.md 4 (discrete integrator, CG, 5 ms)."""
 
-    timestep: float = 0.005
+    timestep: Annotated[float, Range(gt=0, le=1)] = 0.005
     solver: str = "CG"
-    tolerance: float = 1e-6
-    iterations: int = 100
-    gravity: tuple[float, float, float] = (0.0, 0.0, -9.81)
-    flex_radius: float = 0.0005
+    tolerance: Annotated[float, Range(ge=0, le=1)] = 1e-6
+    iterations: Annotated[int, Range(ge=1, le=1_000_000)] = 100
+    gravity: Annotated[tuple[float, float, float], Range(ge=-1000, le=1000)] = (0.0, 0.0, -9.81)
+    flex_radius: Annotated[float, Range(ge=0, le=0.1)] = 0.0005
     """Collision/render inflation of the flex surface; kept small so clouds sit on the surface."""
-    damping: float = 0.02
+    damping: Annotated[float, Range(ge=0, le=100)] = 0.02
     """Flex material damping (s); small, it only lets the object come to rest."""
-    grasp_radius: float = 0.010
+    grasp_radius: Annotated[float, Range(gt=0, le=1)] = 0.010
     """Surface vertices within this distance of the manipulation point are held by the tool."""
-    grasp_min_vertices: int = 3
+    grasp_min_vertices: Annotated[int, Range(ge=1, le=10_000)] = 3
     """On coarse meshes the patch is widened to at least this many nearest surface vertices."""
-    grasp_solref: tuple[float, float] = (0.0005, 1.0)
-    grasp_solimp: tuple[float, float, float] = (0.99, 0.999, 0.001)
-    friction: float = 0.5
+    grasp_solref: Annotated[
+        tuple[float, float],
+        unbounded("MuJoCo solref: (time constant, damping ratio) or negative (stiffness, damping)"),
+    ] = (0.0005, 1.0)
+    grasp_solimp: Annotated[tuple[float, float, float], Range(gt=0, le=1)] = (0.99, 0.999, 0.001)
+    friction: Annotated[float, Range(ge=0, le=10)] = 0.5
 
 
 CAMERA_PRESETS: dict[str, dict[str, float]] = {
@@ -71,22 +75,30 @@ class CameraConfig:
     pixels, centred principal point) unless `fx` (and `fy`, `cx`, `cy`) or a `preset` are given.
     """
 
-    position: tuple[float, float, float] = (0.24, -0.27, 0.27)
-    target: tuple[float, float, float] = (0.0, 0.03, 0.03)
-    fovy: float = 55.0
-    width: int = 256
-    height: int = 256
-    table_margin: float = 0.005
+    position: Annotated[tuple[float, float, float], COORDINATE] = (0.24, -0.27, 0.27)
+    target: Annotated[tuple[float, float, float], COORDINATE] = (0.0, 0.03, 0.03)
+    fovy: Annotated[float, Range(gt=0, lt=180)] = 55.0
+    width: Annotated[int, Range(ge=8, le=4096)] = 256
+    height: Annotated[int, Range(ge=8, le=4096)] = 256
+    table_margin: Annotated[float, Range(ge=0, le=1)] = 0.005
     """Points closer than this to the table top are dropped (the original's 5 mm)."""
     noise: DepthNoiseConfig | None = None
     """Sensor noise on the depth image before unprojection (sim/noise.py); None = clean."""
-    up: tuple[float, float, float] | None = None
+    up: Annotated[
+        tuple[float, float, float] | None, unbounded("a direction; its length does not matter")
+    ] = None
     """Look-at up vector (default +z)."""
-    roll_deg: float | None = None
+    roll_deg: Annotated[float | None, Range(ge=-360, le=360)] = None
     """Look-at roll about the viewing axis (degrees, positive turns the image clockwise)."""
-    quaternion: tuple[float, float, float, float] | None = None
+    quaternion: Annotated[
+        tuple[float, float, float, float] | None,
+        unbounded("an orientation (w x y z), normalised where it is used"),
+    ] = None
     """Orientation (w, x, y, z) of the camera frame in the world, with `position`."""
-    matrix: tuple[float, ...] | None = None
+    matrix: Annotated[
+        tuple[float, ...] | None,
+        unbounded("the entries of a 4x4 pose; its rotation is checked where it is used"),
+    ] = None
     """16 numbers, row-major 4x4 camera-to-world transform (replaces position and target)."""
     pose_file: Path | None = None
     """Calibration file with the camera-to-world 4x4 matrix: JSON (a 4x4 list, or under key
@@ -97,18 +109,22 @@ class CameraConfig:
     preset: str | None = None
     """A depth camera's intrinsics and resolution: azure-kinect-nfov, realsense-d435,
     realsense-d405 (fills width, height, fx, fy, cx, cy)."""
-    preset_scale: float | None = None
+    preset_scale: Annotated[float | None, Range(gt=0, le=16)] = None
     """Scales a preset's resolution and intrinsics (0.25 renders a D435 at 320 x 180)."""
-    fx: float | None = None
+    fx: Annotated[float | None, POSITIVE] = None
     """Focal length in pixels (horizontal); None uses `fovy`."""
-    fy: float | None = None
-    cx: float | None = None
+    fy: Annotated[float | None, POSITIVE] = None
+    cx: Annotated[float | None, Range(ge=0, le=16384)] = None
     """Principal point (pixels from the left edge; default the image centre)."""
-    cy: float | None = None
+    cy: Annotated[float | None, Range(ge=0, le=16384)] = None
     """Principal point (pixels from the top edge)."""
-    jitter_mm: Annotated[float | None, tyro.conf.arg(aliases=("--camera-jitter-mm",))] = None
+    jitter_mm: Annotated[
+        float | None, Range(ge=0, le=1000), tyro.conf.arg(aliases=("--camera-jitter-mm",))
+    ] = None
     """Per-episode random camera offset: each axis U(-j, j) mm, seeded by the episode seed."""
-    jitter_deg: Annotated[float | None, tyro.conf.arg(aliases=("--camera-jitter-deg",))] = None
+    jitter_deg: Annotated[
+        float | None, Range(ge=0, le=180), tyro.conf.arg(aliases=("--camera-jitter-deg",))
+    ] = None
     """Per-episode random rotation about a random axis, U(-j, j) degrees, seeded."""
 
     def __post_init__(self) -> None:
@@ -245,7 +261,7 @@ class SecondCameraConfig(CameraConfig):
 class SceneConfig:
     sim: SimConfig = field(default_factory=SimConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
-    cameras: int = 1
+    cameras: Annotated[int, Range(ge=1, le=2)] = 1
     """1: one depth camera; 2: also `camera2`, its object cloud fused with the first's (both in
     the world frame) before sampling, as `robots.cameras.FusedCamera` fuses two calibrated
     devices."""

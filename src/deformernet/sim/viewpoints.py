@@ -21,9 +21,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
+from typing import Annotated
 
 import numpy as np
 
+from deformernet.config import COUNT, FRACTION, Range
 from deformernet.sim.scene import CAMERA_PRESETS
 
 MAX_RENDER = (640, 480)
@@ -34,32 +36,32 @@ MAX_RENDER = (640, 480)
 class CameraEnvelope:
     """Where a camera may stand (angles in degrees, distances in metres, seeded per episode)."""
 
-    azimuth_deg: tuple[float, float] = (-180.0, 180.0)
+    azimuth_deg: Annotated[tuple[float, float], Range(ge=-360, le=360)] = (-180.0, 180.0)
     """Around the object's centre, from +x towards +y (the free end lies along +y)."""
-    elevation_deg: tuple[float, float] = (25.0, 70.0)
+    elevation_deg: Annotated[tuple[float, float], Range(ge=-90, le=90)] = (25.0, 70.0)
     """Above the table plane; lower sees the side walls only, higher looks down the shaft."""
-    distance: tuple[float, float] = (0.30, 0.55)
+    distance: Annotated[tuple[float, float], Range(gt=0, le=20)] = (0.30, 0.55)
     """Camera to look-at target (m)."""
-    target_offset_mm: float = 25.0
+    target_offset_mm: Annotated[float, Range(ge=0, le=1000)] = 25.0
     """The look-at target is the object's centre plus U(-t, t) mm in x and y."""
-    roll_deg: tuple[float, float] = (-180.0, 180.0)
+    roll_deg: Annotated[tuple[float, float], Range(ge=-360, le=360)] = (-180.0, 180.0)
     """Roll about the viewing axis."""
     presets: tuple[str, ...] = tuple(CAMERA_PRESETS)
     """Depth cameras whose vertical field of view and aspect ratio may be drawn."""
-    preset_scale: tuple[float, float] = (0.2, 0.5)
+    preset_scale: Annotated[tuple[float, float], Range(gt=0, le=16)] = (0.2, 0.5)
     """Resolution scale of a drawn preset (0.25 renders a D435 at 320 x 180)."""
-    fovy_deg: tuple[float, float] = (45.0, 70.0)
+    fovy_deg: Annotated[tuple[float, float], Range(gt=0, lt=180)] = (45.0, 70.0)
     """Field of view when no preset is drawn (square images)."""
-    plain_size: tuple[int, int] = (160, 320)
+    plain_size: Annotated[tuple[int, int], Range(ge=8, le=4096)] = (160, 320)
     """Side of the square image when no preset is drawn (pixels)."""
-    preset_fraction: float = 0.5
+    preset_fraction: Annotated[float, FRACTION] = 0.5
     """Share of draws that use a preset (the rest use a plain field of view)."""
-    min_object_pixels: int = 400
+    min_object_pixels: Annotated[int, Range(ge=0, le=100_000_000)] = 400
     """A view with fewer object pixels is degenerate and drawn again."""
-    min_visible_length: float = 0.5
+    min_visible_length: Annotated[float, FRACTION] = 0.5
     """A view whose object cloud spans less than this share of the object's extent along its
     long axis (y) is degenerate (a sliver) and drawn again."""
-    max_draws: int = 30
+    max_draws: Annotated[int, COUNT] = 30
 
     def validate(self) -> None:
         """One-line errors naming the option."""

@@ -9,12 +9,12 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Literal
+from typing import Annotated, Literal
 
 import mujoco
 import numpy as np
 
-from deformernet.config import Range, option_checks, option_errors
+from deformernet.config import POSITIVE, SEED, TIME_S, Range, option_errors
 from deformernet.geometry import fuse_clouds, resample_cloud
 from deformernet.geometry.rotation import rotation_vector
 from deformernet.geometry.validation import check_vector
@@ -52,13 +52,13 @@ class SimulationDiverged(RuntimeError):
 class WorldConfig:
     scene: SceneConfig = field(default_factory=SceneConfig)
     robot: PSMConfig = field(default_factory=PSMConfig)
-    settle_time: float = 1.0
+    settle_time: Annotated[float, Range(ge=0, le=1e6)] = 1.0
     """Longest time the object is left to come to rest after reset."""
-    settle_speed: float = 0.002
+    settle_speed: Annotated[float, POSITIVE] = 0.002
     """The object counts as at rest when no vertex moves faster than this (m/s)."""
-    move_tolerance: float = 0.003
+    move_tolerance: Annotated[float, Range(gt=0, le=1)] = 0.003
     """move_tool stops when every axis of the tool is within this of the target (m)."""
-    fine_move_tolerance: float | None = 0.0005
+    fine_move_tolerance: Annotated[float | None, Range(gt=0, le=1)] = 0.0005
     """Servo moves (`robots.sim.SimRobot.move_tool`) stop within a third of the move's largest
     axis, but never tighter than this nor looser than `move_tolerance` (m): a small move is then
     made, and made to a third of its size, as a real arm's controller would (at `move_tolerance`
@@ -66,20 +66,20 @@ class WorldConfig:
     move. Goals and data generation keep `move_tolerance`. 0.5 mm is the one bound measured:
     with the chamfer stop (`control.fine`) it raised success at 0.1 on fresh seeds
     (docs/performance.md); tighter or looser bounds were not compared."""
-    move_time_limit: float = 3.0
-    hold_time: float = 0.5
+    move_time_limit: Annotated[float, TIME_S] = 3.0
+    hold_time: Annotated[float, Range(ge=0, le=1e6)] = 0.5
     """Time the tool holds still after reaching a target, so the object settles."""
     hold_until_still: bool = False
     """End the hold early once no vertex moves faster than `settle_speed` (checked every 10
     steps, `hold_time` stays the longest hold); False holds the full `hold_time` (legacy)."""
-    control_period: float | None = None
+    control_period: Annotated[float | None, Range(gt=0, le=10)] = None
     """Resolved-rate update period (s, a multiple of the physics step); between updates the tool
     moves on the commanded joint velocity, interpolated per step. None updates at every physics
     step (legacy)."""
-    max_vertex_speed: float = 20.0
+    max_vertex_speed: Annotated[float, POSITIVE] = 20.0
     """Any vertex faster than this (m/s) is treated as a diverged simulation."""
-    cloud_points: int = 1024
-    max_grasp_distance: float = 0.012
+    cloud_points: Annotated[int, Range(ge=8, le=1_000_000)] = 1024
+    max_grasp_distance: Annotated[float, Range(gt=0, le=1)] = 0.012
     """A manipulation point farther than this from the object surface is rejected (m)."""
     viewpoints: Literal["fixed", "envelope", "beyond-envelope"] = "fixed"
     """fixed: the configured `scene.camera`; envelope: the camera's pose and intrinsics drawn
@@ -88,7 +88,7 @@ class WorldConfig:
     or field of view outside it (where training never looked)."""
     envelope: CameraEnvelope = field(default_factory=CameraEnvelope)
     """Where a drawn camera may stand (used with `viewpoints` envelope or beyond-envelope)."""
-    viewpoint_seed: int | None = None
+    viewpoint_seed: Annotated[int | None, SEED] = None
     """Seed of the drawn camera; None draws from each reset's seed (a new pose per episode),
     a number keeps one pose (azimuth, elevation, distance, roll, intrinsics about each object's
     centre) for every episode."""
@@ -99,29 +99,20 @@ class WorldConfig:
     """The tool body takes the PSM's full pose, wrist included (`PSM.tool_pose`), so a grasp
     holds orientation and `move_tool_pose` can turn it; False orients the tool body along the
     RCM-to-tip line (legacy, what the shipped models were trained on)."""
-    move_angle_tolerance_deg: float | None = None
+    move_angle_tolerance_deg: Annotated[float | None, Range(gt=0, le=180)] = None
     """`move_tool_pose` stops when the tool rotation is within this of the target (degrees);
     None: 1 degree."""
-    arms: int = 1
+    arms: Annotated[int, Range(ge=1, le=2)] = 1
     """1: one PSM (what every dataset and shipped model was made with); 2: also `robot2`, with
     its own tool body and grasp constraints, addressed by `arm=1` (docs/simulation.md, "Two
     arms")."""
     robot2: SecondPSMConfig = field(default_factory=SecondPSMConfig)
     """The second arm (used with `arms` 2); by default mirrored to the object's other end."""
-    arm_clearance: float = CLEARANCE
+    arm_clearance: Annotated[float, Range(ge=0, le=1)] = CLEARANCE
     """Two arms: the smallest gap (m) allowed between the two instruments, each the segment from
     its RCM to its tip thickened by `jaw_radius`; moves that would go closer are refused."""
-    jaw_radius: float = JAW_RADIUS
+    jaw_radius: Annotated[float, Range(ge=0, le=0.1)] = JAW_RADIUS
     """Two arms: radius (m) of each instrument around its RCM-to-tip segment."""
-
-
-option_checks(
-    "deformernet.sim.world.WorldConfig",
-    move_angle_tolerance_deg=Range(gt=0, le=180),
-    arms=Range(ge=1, le=2),
-    arm_clearance=Range(ge=0, le=1),
-    jaw_radius=Range(ge=0, le=0.1),
-)
 
 
 @dataclass

@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import tyro
 
@@ -31,7 +31,6 @@ from deformernet.config import (
     SEED,
     THREADS,
     Range,
-    option_checks,
 )
 from deformernet.models.config import DeformerNetConfig, KeypointConfig, MPPredictorConfig
 
@@ -50,36 +49,26 @@ def check_positive(**values: float) -> None:
             raise ValueError(f"{name}: must be positive, got {v}")
 
 
-@option_checks(
-    epochs=EPOCHS,
-    batch_size=Range(ge=1, le=1_000_000),
-    lr=LEARNING_RATE,
-    lr_step_epochs=Range(ge=1, le=1_000_000),
-    lr_gamma=Range(gt=0, le=1),
-    val_fraction=Range(ge=0, lt=1),
-    seed=SEED,
-    max_steps_per_epoch=Range(ge=1, le=1_000_000_000),
-)
 @dataclass
 class Schedule:
     """What every trainer fits for how long: Adam on batches for `epochs`, its learning rate
     multiplied by `lr_gamma` every `lr_step_epochs` (StepLR), on the share of the data that
     the seeded split does not hold out for validation."""
 
-    epochs: int = 150
-    batch_size: int = 32
+    epochs: Annotated[int, EPOCHS] = 150
+    batch_size: Annotated[int, Range(ge=1, le=1_000_000)] = 32
     """samples per optimizer step, summed over all processes of a torchrun job"""
-    lr: float = 1e-3
-    lr_step_epochs: int = 50
+    lr: Annotated[float, LEARNING_RATE] = 1e-3
+    lr_step_epochs: Annotated[int, Range(ge=1, le=1_000_000)] = 50
     """multiply the learning rate by `lr_gamma` every this many epochs"""
-    lr_gamma: float = 0.1
-    val_fraction: float = 0.1
+    lr_gamma: Annotated[float, Range(gt=0, le=1)] = 0.1
+    val_fraction: Annotated[float, Range(ge=0, lt=1)] = 0.1
     """share of the data held out for validation (split with `seed`: by trajectory, or by
     (object, manipulation point) pair where the labels are per pair)"""
-    seed: int = 0
+    seed: Annotated[int, SEED] = 0
     """split, initialisation and shuffling seed (the same seed gives every trainer the same
     split of a dataset)"""
-    max_steps_per_epoch: int | None = None
+    max_steps_per_epoch: Annotated[int | None, Range(ge=1, le=1_000_000_000)] = None
     """cap on optimizer steps per epoch (quick experiments); None = the whole training set"""
 
     def validate(self) -> None:
@@ -95,49 +84,40 @@ class Schedule:
             raise ValueError(f"val_fraction: must be in [0, 1), got {self.val_fraction}")
 
 
-@option_checks(
-    threads=THREADS,
-)
 @dataclass
 class Compute:
     """Where a trainer runs and what it shows (changes nothing it learns)."""
 
     device: str = "cpu"
     """`cpu`, `cuda` or `cuda:N`; under torchrun `cuda` means each process's local GPU"""
-    threads: int | None = None
+    threads: Annotated[int | None, THREADS] = None
     """torch CPU threads per process; default: torch's choice (under torchrun: the cores
     divided among the local processes)"""
     progress: bool = True
     """tqdm progress bars (rank 0 only)"""
 
 
-@option_checks(
-    weight_decay=Range(ge=0, le=10),
-    micro_batch=Range(ge=1, le=1_000_000),
-    num_workers=Range(ge=0, le=1024),
-    pairs_per_goal=Range(ge=1, le=1_000_000),
-)
 @dataclass
 class LoopOptions:
     """Switches of the shared training loop (`training.loop`) that `deformernet train` offers;
     the other trainers run the loop with these defaults."""
 
-    weight_decay: float = 0.0
+    weight_decay: Annotated[float, Range(ge=0, le=10)] = 0.0
     bf16: bool = False
     """bfloat16 autocast for the forward pass (CPU or GPU); on a CPU without native bf16
     (AVX512-BF16/AMX, see `lscpu`) it is emulated, slower than fp32, and the run warns so"""
     compile: bool = False
     """torch.compile (inductor) the encoder layers: faster steps after a one-off compile of
     about a minute per input shape on 2 cores; without a C++ compiler it warns and runs eagerly"""
-    micro_batch: int | None = None
+    micro_batch: Annotated[int | None, Range(ge=1, le=1_000_000)] = None
     """pairs per forward/backward chunk (gradients are accumulated, so the update is the same);
     default: 8 on the CPU (measured fastest of 2/4/8/16/32 there, and it bounds activation
     memory); the whole per-process batch on a GPU"""
-    num_workers: int = 0
+    num_workers: Annotated[int, Range(ge=0, le=1024)] = 0
     """DataLoader worker processes (geometry is precomputed, so 0 is usually fastest)"""
     precompute_geometry: bool = False
     """compute every cloud's FPS/kNN/density once before training (else: lazily, cached)"""
-    pairs_per_goal: int = 1
+    pairs_per_goal: Annotated[int, Range(ge=1, le=1_000_000)] = 1
     """batches made of runs of up to this many pairs that share a goal cloud (one trajectory's
     checkpoints), each shared goal encoded once per chunk: fewer encoder passes per pair, at
     the cost of less independent pairs in a batch (docs/performance.md); 1: pairs shuffled freely"""
@@ -166,10 +146,6 @@ LoopArgs = tyro.conf.OmitArgPrefixes[LoopOptions]
 """`TrainConfig.loop`: `--bf16`, `--micro-batch`, `--resume`, ..."""
 
 
-@option_checks(
-    label_scale=POSITIVE,
-    out=OUT_DIR,
-)
 @dataclass
 class TrainConfig:
     """Train DeformerNet on (current cloud, goal cloud) -> tool displacement pairs.
@@ -180,10 +156,10 @@ class TrainConfig:
 
     data: str
     """dataset folder (see deformernet.data), or `synthetic:N` for N generated smoke-test pairs"""
-    out: Path
+    out: Annotated[Path, OUT_DIR]
     """run folder: checkpoints (best/, last/), metrics.csv, tensorboard/, resolved_config.json"""
     schedule: ScheduleArgs = field(default_factory=Schedule)
-    label_scale: float = 1000.0
+    label_scale: Annotated[float, POSITIVE] = 1000.0
     """labels (metres) are multiplied by this for the loss: 1000 trains in millimetres"""
     model: DeformerNetConfig = field(default_factory=DeformerNetConfig)
     compute: ComputeArgs = field(default_factory=Compute)
@@ -211,41 +187,32 @@ class TrainConfig:
             raise ValueError("init and resume exclude each other: resume continues its own run")
 
 
-@option_checks(
-    swap=FRACTION,
-    max_val_pairs=COUNT,
-    normalisation_images=COUNT,
-    fixed_fraction=FRACTION,
-    max_val_goals=Range(ge=0, le=1_000_000_000),
-    correspondence_weight=Range(ge=0, le=1e6),
-    out=OUT_DIR,
-)
 @dataclass
 class KeypointTrainConfig:
     """Train the unsupervised keypoint (Transporter) network on organized-cloud pairs."""
 
     data: Path
     """dataset folder written by `deformernet generate` (with organized clouds)"""
-    out: Path
+    out: Annotated[Path, OUT_DIR]
     """run folder: best/, last/, metrics.csv, resolved_config.json"""
     model: KeypointConfig = field(default_factory=KeypointConfig)
     """architecture; `center`/`scale` are replaced by statistics of the training images"""
     schedule: ScheduleArgs = field(
         default_factory=lambda: Schedule(epochs=30, batch_size=16, lr_step_epochs=20)
     )
-    swap: float = 0.5
+    swap: Annotated[float, FRACTION] = 0.5
     """probability of swapping source and target of a training pair"""
     compute: ComputeArgs = field(default_factory=Compute)
-    max_val_pairs: int | None = 512
+    max_val_pairs: Annotated[int | None, COUNT] = 512
     """validation uses at most this many pairs (evenly spaced; None = all)"""
-    normalisation_images: int = 256
+    normalisation_images: Annotated[int, COUNT] = 256
     """training images used for the xyz normalisation statistics"""
-    fixed_fraction: float = 0.25
+    fixed_fraction: Annotated[float, FRACTION] = 0.25
     """for the validation grasp error: the share of the initial cloud's y extent at the fixed
     (-y) end that is not graspable (the data's `grasp_free_fraction`)"""
-    max_val_goals: int = 64
+    max_val_goals: Annotated[int, Range(ge=0, le=1_000_000_000)] = 64
     """validation (initial, goal) views on which the heuristic's grasp error is measured"""
-    correspondence_weight: float = 0.0
+    correspondence_weight: Annotated[float, Range(ge=0, le=1e6)] = 0.0
     """weight of the material-correspondence term (needs data generated with --material);
     0: the plain Transporter loss"""
     init: str | None = None
@@ -262,18 +229,13 @@ class KeypointTrainConfig:
             )
 
 
-@option_checks(
-    label_scale=POSITIVE,
-    max_val_examples=COUNT,
-    out=OUT_DIR,
-)
 @dataclass
 class MPRegressorTrainConfig:
     """Train the manipulation-point regressor on (initial cloud, goal cloud) -> point."""
 
     data: Path
     """dataset folder written by `deformernet generate`"""
-    out: Path
+    out: Annotated[Path, OUT_DIR]
     """run folder: best/, last/, metrics.csv, resolved_config.json"""
     goals: Literal["all", "final"] = "all"
     """goal clouds: every later checkpoint of the pair, or only trajectory-final shapes"""
@@ -283,10 +245,10 @@ class MPRegressorTrainConfig:
     `shipped:box_5kpa`), whose encoder already responds to deformation (the shipped regressor
     was fine-tuned from the box model); the architecture comes from it"""
     schedule: ScheduleArgs = field(default_factory=lambda: Schedule(epochs=60, lr_step_epochs=25))
-    label_scale: float = 1000.0
+    label_scale: Annotated[float, POSITIVE] = 1000.0
     """metres -> loss units (1000: millimetres)"""
     compute: ComputeArgs = field(default_factory=Compute)
-    max_val_examples: int | None = 512
+    max_val_examples: Annotated[int | None, COUNT] = 512
 
     def __post_init__(self) -> None:
         self.schedule.validate()
@@ -296,11 +258,6 @@ class MPRegressorTrainConfig:
             raise ValueError("model.out_dim: the regressor outputs a 3D point (out_dim 3)")
 
 
-@option_checks(
-    sigma=Range(gt=0, le=10),
-    max_val_examples=COUNT,
-    out=OUT_DIR,
-)
 @dataclass
 class MPPredictorTrainConfig:
     """Train the dense manipulation-point predictor: a score per initial point, given the goal."""
@@ -308,7 +265,7 @@ class MPPredictorTrainConfig:
     data: tuple[Path, ...]
     """dataset folder(s) written by `deformernet generate` (the regressor's examples); several
     are read as one, each split by pair with the same seed"""
-    out: Path
+    out: Annotated[Path, OUT_DIR]
     """run folder: best/, last/, metrics.csv, resolved_config.json"""
     goals: Literal["all", "final"] = "all"
     """goal clouds: every later checkpoint of the pair, or only trajectory-final shapes"""
@@ -317,14 +274,14 @@ class MPPredictorTrainConfig:
     """start from these weights (a run folder, its best/ or last/, or `shipped:<name>`): a
     DeformerNet gives the encoder (its architecture is adopted), a predictor the whole model
     (fine-tuning, its architecture is adopted)"""
-    sigma: float = 0.01
+    sigma: Annotated[float, Range(gt=0, le=10)] = 0.01
     """width (m) of the soft target: softmax over the points of -d^2 / (2 sigma^2), d the
     distance to the labelled manipulation point"""
     schedule: ScheduleArgs = field(
         default_factory=lambda: Schedule(epochs=60, batch_size=16, lr_step_epochs=25)
     )
     compute: ComputeArgs = field(default_factory=Compute)
-    max_val_examples: int | None = 512
+    max_val_examples: Annotated[int | None, COUNT] = 512
 
     def __post_init__(self) -> None:
         if isinstance(self.data, (str, Path)):
