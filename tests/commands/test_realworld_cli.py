@@ -20,6 +20,7 @@ from deformernet.control.servo import ServoConfig
 from deformernet.geometry.io import write_cloud
 from deformernet.robots.files import FileCamera, RecordingRobot
 from deformernet.sim.objects import ObjectChoice
+from tests.commands._helpers import two_arm_episode_options
 
 RNG = np.random.default_rng(3)
 BLOB = RNG.normal(0, 0.02, (300, 3)) + [0.0, 0.0, 0.05]
@@ -198,6 +199,25 @@ def test_servo_in_simulation_with_segmentation(tmp_path):
     # The grasp is chosen from the clouds (the dense predictor), not the goal's own point.
     mp = res["manipulation_point"]
     assert mp["mp_method"] == "predictor" and np.isfinite(mp["mp_error_mm"])
+
+
+def test_servo_a_two_arm_model_in_simulation_grasps_a_chosen_pair(tmp_path):
+    """A two-arm checkpoint turns the simulated episode into a two-arm one: a two-arm goal,
+    both grasps chosen from the clouds as a pair (never the goal's own), both tools moved."""
+    cfg = two_arm_episode_options(ServoCommandConfig, tmp_path / "two")
+    res = run_servo(cfg)
+    mp = res["manipulation_point"]
+    assert mp["mp_method"] == "pair-coverage"
+    pair = np.array(mp["grasp_pair"])
+    assert pair.shape == (2, 3) and np.linalg.norm(pair[0] - pair[1]) >= 0.05
+    assert np.shape(res["goal_tool_position"]) == (2, 3)
+    assert res["summary"]["steps"] >= 1
+    assert np.shape(res["actions_m"][0]) == (2, 3)
+    moves = json.loads((tmp_path / "two" / "moves.json").read_text())
+    assert moves["moves"] and np.shape(moves["moves"][0]["deltas_m"]) == (2, 3)
+    with pytest.raises(ValueError, match="--mp-method keypoint: chooses one point"):
+        cfg.grasp.mp_method = "keypoint"
+        run_servo(cfg)
 
 
 def test_user_class_errors_and_the_driver_template(tmp_path):

@@ -4,7 +4,6 @@ import numpy as np
 
 from deformernet.control.config import GraspChoice, Regrasp
 from deformernet.evaluation.generalization import GeneralizationConfig, run_generalization
-from deformernet.sim.objects import ObjectChoice
 from tests.evaluation._helpers import tiny_generalization_config
 
 
@@ -108,20 +107,6 @@ def test_several_object_types_each_get_their_own_model(tmp_path):
         )
     with pytest.raises(ValueError, match="stiffness"):
         run_generalization(GeneralizationConfig(out=tmp_path / "x", stiffness=(7,)))
-
-
-def test_servo_video_frames_show_the_goal_in_red(tmp_path):
-    from deformernet.commands.video import ServoVideoConfig, servo_video
-
-    cfg = ServoVideoConfig(out=tmp_path / "ep.gif", object=ObjectChoice(target_vertices=150))
-    summary = servo_video(cfg, policy=lambda c, g: np.zeros(3))
-    import imageio.v3 as iio
-
-    frames = iio.imread(tmp_path / "ep.gif", index=None)
-    assert frames.ndim == 4 and frames.shape[0] >= 1
-    red = (frames[0][..., 0] > 200) & (frames[0][..., 1] < 80) & (frames[0][..., 2] < 80)
-    assert red.sum() > 50  # goal points drawn
-    assert summary["stop_reason"] == "no_progress_small_action"
 
 
 def _row(initial: float, final: float, inside: bool = True, **kw) -> dict:

@@ -13,6 +13,7 @@ Inputs are any cloud `geometry.io.read_cloud` reads (PLY, PCD, NPZ, ROS 1/2 bags
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import importlib.util
 import json
@@ -20,24 +21,22 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 
 from deformernet.config import (
     OUT_DIR,
-    OUT_FILE,
     POSITIVE,
     SEED,
     Range,
     atomic_write_text,
     check_output_dir,
-    option_checks,
     parse_command,
     save_resolved_config,
 )
 from deformernet.control.config import GraspArgs, GraspChoice
-from deformernet.control.servo import EpisodeRecord, ServoConfig, ShapeServo
+from deformernet.control.servo import EpisodeRecord, ServoConfig, ShapeServo, policy_arms
 from deformernet.evaluation.episodes import grasp_nearest, graspable_points
 from deformernet.evaluation.view import ViewOptions, check_view_options, make_viewer
 from deformernet.geometry.io import CloudData, Intrinsics, read_cloud, write_cloud
@@ -59,22 +58,17 @@ CAMERA_METHODS = ("object_cloud",)
 
 
 # -- shared input handling ------------------------------------------------------------------------
-@option_checks(
-    index=Range(ge=-1_000_000_000, le=1_000_000_000),
-    intrinsics=POSITIVE,
-    depth_scale=Range(gt=0, le=1),
-)
 @dataclass
 class CloudInput:
     """How cloud files are read (bags, depth PNGs) and whether raw scenes are segmented."""
 
     topic: str | None = None
     """PointCloud2 topic in a ROS bag (needed only when the bag has several)."""
-    index: int = 0
+    index: Annotated[int, Range(ge=-1_000_000_000, le=1_000_000_000)] = 0
     """Which message of the topic (0 = first, -1 = last)."""
-    intrinsics: tuple[float, float, float, float] | None = None
+    intrinsics: Annotated[tuple[float, float, float, float] | None, POSITIVE] = None
     """fx fy cx cy (pixels) for depth PNG inputs."""
-    depth_scale: float = 0.001
+    depth_scale: Annotated[float, Range(gt=0, le=1)] = 0.001
     """Metres per depth PNG unit (0.001 = millimetres)."""
 
 
@@ -226,11 +220,6 @@ class SegmentingCamera:
 
 
 # -- servo ----------------------------------------------------------------------------------------
-@option_checks(
-    seed=SEED,
-    out=OUT_DIR,
-    view_out=OUT_FILE,
-)
 @dataclass
 class ServoCommandConfig(ViewOptions):
     """Run the shape-servo loop with a trained model on the simulator or on your robot."""
@@ -239,7 +228,9 @@ class ServoCommandConfig(ViewOptions):
     """Goal cloud file; required with a real robot. With --robot sim and no goal, a goal is made
     as in the env (the grasped point moved to a random target) and saved as OUT/goal.ply."""
     checkpoint: Path | None = None
-    """Model folder; default: the shipped model for --shape/--stiffness."""
+    """Model folder or `shipped:NAME`; default: the shipped model for --shape/--stiffness. A
+    two-arm model (`shipped:generalist_two_arm`) with --robot sim servoes a two-arm goal, both
+    grasps chosen together from the clouds; with --robot dvrk it needs --dvrk.arm2."""
     robot: str = "sim"
     """'sim', 'dvrk' (a dVRK PSM over rosbridge: --dvrk.*; two PSMs with --dvrk.arm2), or
     'module:Class' / 'path/to/file.py:Class' implementing the Robot protocol (constructed with
@@ -261,12 +252,12 @@ class ServoCommandConfig(ViewOptions):
     with --robot sim the simulator's raw RGB-D scene is segmented instead of its mask."""
     segmentation: SegmentationConfig = field(default_factory=SegmentationConfig)
     input: CloudInput = field(default_factory=CloudInput)
-    out: Path = Path("servo_out")
+    out: Annotated[Path, OUT_DIR] = Path("servo_out")
     """episode.json, goal.ply, clouds.npz (every observation, 1024 points) and moves.json."""
     object: ObjectChoiceArgs = field(default_factory=ObjectChoice)
     """The simulated object (--robot sim; `--object`: another family or a mesh file instead of
     the primitive) and the type of the shipped model when --checkpoint is not given."""
-    seed: int = 0
+    seed: Annotated[int, SEED] = 0
     """Simulated object, manipulation point and goal; the same seed gives the same episode."""
     grasp: GraspArgs = field(default_factory=GraspChoice)
     """--robot sim: where the tool grasps (`--mp-method`, default auto: never the oracle) and
@@ -325,6 +316,37 @@ def _sim_setup(cfg: ServoCommandConfig):
     return world, SimRobot(world), camera, goal_cloud, goal_tool, params, grasp_info
 
 
+def _sim_setup_two_arm(cfg: ServoCommandConfig):
+    """`_sim_setup` for a two-arm model: a two-arm world, a two-arm goal (two points grasped
+    and moved, `sim.goals.build_two_arm_goal`) and both grasps chosen together from the
+    initial and goal clouds (pair-coverage; the goal's own pair only with --mp-method oracle)."""
+    from deformernet.evaluation.episodes import PAIR_ORACLE, two_arm_episode
+    from deformernet.robots.sim import SimCamera, SimRobot
+    from deformernet.sim.world import SimWorld
+
+    if cfg.segment:
+        raise ValueError("--segment: not offered with a two-arm model in the simulator")
+    if cfg.grasp.mp_method not in ("auto", "oracle"):
+        raise ValueError(
+            f"--mp-method {cfg.grasp.mp_method}: chooses one point; a two-arm model's pair is "
+            "chosen from the clouds (auto: pair-coverage), or is the goal's own (oracle)"
+        )
+    rng = np.random.default_rng(np.random.SeedSequence(cfg.seed, spawn_key=(0x5E7,)))
+    world = SimWorld(dataclasses.replace(cfg.world, arms=2))
+    cfg.object.validate()
+    params = cfg.object.sample(rng)
+    pair = PAIR_ORACLE if cfg.grasp.mp_method == "oracle" else "pair-coverage"
+    ep, _ = two_arm_episode(world, params, rng, pair, world_seed=int(rng.integers(2**31)))
+    grasp_info = {
+        "mp_method": ep.pair_method,
+        "note": "two arms: both points chosen as a pair" if pair != PAIR_ORACLE else "oracle",
+        "grasp_pair": ep.grasp_points.tolist(),
+        "mp_errors_mm": ep.mp_errors_mm.tolist(),
+    }
+    goal_tool = ep.goal.tool_positions
+    return world, SimRobot(world), SimCamera(world), ep.goal_cloud, goal_tool, params, grasp_info
+
+
 def check_camera_options(cfg: ServoCommandConfig) -> None:
     """`--sensor.*` options act on the built-in cameras only: refuse them where they would be
     ignored (the simulator's camera, a replay, a camera class of your own)."""
@@ -381,7 +403,8 @@ def run_servo(cfg: ServoCommandConfig, policy: Any | None = None) -> dict[str, A
     info: dict[str, Any] = {"robot": cfg.robot, "checkpoint": source}
     goal_seg = None
     if cfg.robot == "sim":
-        world, robot, camera, goal_cloud, goal_tool, params, grasp_info = _sim_setup(cfg)
+        setup = _sim_setup_two_arm if policy_arms(policy) == 2 else _sim_setup
+        world, robot, camera, goal_cloud, goal_tool, params, grasp_info = setup(cfg)
         info["object"] = params.to_dict()
         info["manipulation_point"] = grasp_info
         info["goal_tool_position"] = goal_tool.tolist()

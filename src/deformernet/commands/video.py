@@ -3,8 +3,11 @@ camera view, like the paper's figures."""
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 
@@ -13,23 +16,23 @@ from deformernet.config import (
     SEED,
     Range,
     check_output_file,
-    option_checks,
     parse_command,
     save_json,
     save_resolved_config,
 )
-from deformernet.control.servo import EpisodeRecord, ServoConfig, ShapeServo
-from deformernet.evaluation.episodes import goal_episodes
+from deformernet.control.config import GraspArgs, GraspChoice
+from deformernet.control.servo import EpisodeRecord, ServoConfig, ShapeServo, policy_arms
+from deformernet.evaluation.episodes import (
+    PAIR_ORACLE,
+    goal_episodes,
+    resolve_pair_method,
+    two_arm_goal_episodes,
+)
 from deformernet.robots.sim import SimCamera, SimRobot
 from deformernet.sim.objects import ObjectChoice, ObjectChoiceArgs
 from deformernet.sim.world import SimWorld, WorldConfig
 
 
-@option_checks(
-    seed=SEED,
-    fps=Range(gt=0, le=1000),
-    out=OUT_FILE,
-)
 @dataclass
 class ServoVideoConfig:
     """Record one closed-loop episode on an unseen goal as an animation."""
@@ -38,11 +41,15 @@ class ServoVideoConfig:
     """The object type whose model servoes; `--object`: another family or a mesh file to servo
     with the `--shape` model."""
     checkpoint: Path | None = None
-    """Model folder; default: the shipped model for the object type."""
-    out: Path = Path("servo.gif")
+    """Model folder or `shipped:NAME`; default: the shipped model for the object type. A two-arm
+    model (`shipped:generalist_two_arm`) servoes a two-arm goal with both arms."""
+    grasp: GraspArgs = field(default_factory=GraspChoice)
+    """Where the tool grasps (`--mp-method`, default auto: chosen from the clouds, never the
+    oracle); with a two-arm model the pair is chosen together (auto) or is the goal's (oracle)."""
+    out: Annotated[Path, OUT_FILE] = Path("servo.gif")
     """.gif or .mp4"""
-    seed: int = 7
-    fps: float = 2.0
+    seed: Annotated[int, SEED] = 7
+    fps: Annotated[float, Range(gt=0, le=1000)] = 2.0
     servo: ServoConfig = field(default_factory=ServoConfig)
     world: WorldConfig = field(default_factory=WorldConfig)
 
@@ -127,6 +134,29 @@ def write_animation(frames: list[np.ndarray], path: Path, fps: float) -> Path:
     return path
 
 
+def _episodes(cfg: ServoVideoConfig, world: SimWorld, two: bool) -> tuple[Iterator, str]:
+    """The episode to record and what chose its grasp: `--mp-method` for one arm (auto: the
+    shipped models, from the clouds), for two arms the pair chosen together (pair-coverage) or
+    with `oracle` the goal's own pair."""
+    o = cfg.object
+    args = (world, o.shape, o.stiffness, o.inside, 1, 1, cfg.seed, o.target_vertices)
+    if two:
+        if cfg.grasp.mp_method not in ("auto", PAIR_ORACLE):
+            raise ValueError(
+                f"--mp-method {cfg.grasp.mp_method}: chooses one point; a two-arm model's pair "
+                "is chosen from the clouds (auto: pair-coverage), or is the goal's own (oracle)"
+            )
+        pair = PAIR_ORACLE if cfg.grasp.mp_method == PAIR_ORACLE else "pair-coverage"
+        selector = resolve_pair_method(pair)
+        return two_arm_goal_episodes(*args, pair_selector=selector, objects=o.obj), pair
+    from deformernet.control.manipulation_point import resolve_grasp  # torch: lazy
+
+    selector, method, _ = resolve_grasp(
+        cfg.grasp, o.shape, o.stiffness, cfg.seed, generic=o.obj.object is not None
+    )
+    return goal_episodes(*args, mp_selector=selector, objects=o.obj), method
+
+
 def servo_video(cfg: ServoVideoConfig, policy: object | None = None) -> dict:
     cfg.object.validate()
     check_animation_path(cfg.out)
@@ -137,25 +167,15 @@ def servo_video(cfg: ServoVideoConfig, policy: object | None = None) -> dict:
         policy = load_policy(
             resolve_checkpoint(cfg.checkpoint, cfg.object.shape, cfg.object.stiffness)
         )
-    world = SimWorld(cfg.world)
-    ep = next(
-        goal_episodes(
-            world,
-            cfg.object.shape,
-            cfg.object.stiffness,
-            cfg.object.inside,
-            1,
-            1,
-            cfg.seed,
-            cfg.object.target_vertices,
-            objects=cfg.object.obj,
-        )
-    )
+    two = policy_arms(policy) == 2
+    world = SimWorld(dataclasses.replace(cfg.world, arms=2) if two else cfg.world)
+    episodes, method = _episodes(cfg, world, two)
+    ep = next(episodes)
     servo = ShapeServo(policy, SimRobot(world), SimCamera(world), cfg.servo)
     rec, frames = record_episode(world, servo, ep.goal_cloud)
     world.close()
     write_animation(frames + frames[-1:] * 2, cfg.out, cfg.fps)
-    summary = rec.summary()
+    summary = {**rec.summary(), "arms": 2 if two else 1, "mp_method": method}
     save_json(cfg.out.with_suffix(".json"), summary)
     save_resolved_config(cfg.out.parent, cfg)
     return summary
