@@ -7,16 +7,18 @@ import dataclasses
 import types
 import typing
 from pathlib import Path
+from typing import Annotated
 
 import pytest
 
 from deformernet.cli import COMMANDS, command_config
 from deformernet.config import (
+    COUNT,
     OutputPath,
     Range,
     check_options,
     declared_check,
-    option_checks,
+    option_errors,
     parse_command,
     unbounded,
 )
@@ -94,13 +96,29 @@ def test_a_range_without_bounds_must_give_a_reason():
     assert not unbounded("a coordinate").accepts(float("nan"))
 
 
-def test_declaring_a_field_the_class_lacks_is_an_error():
+def test_a_fields_check_sits_in_its_type_and_subclasses_inherit_it():
+    @dataclasses.dataclass
+    class Base:
+        n: Annotated[int, COUNT] = 1
+        label: str = "x"
+
+    @dataclasses.dataclass
+    class Child(Base):
+        m: Annotated[float, Range(ge=0, le=1), "other metadata"] = 0.5
+
+    assert declared_check(Child, "n") is COUNT
+    assert declared_check(Child, "m") == Range(ge=0, le=1)
+    assert declared_check(Child, "label") is None
+    assert "--m: must be in [0, 1], got 2" in option_errors(Child(m=2.0))[0]
+
+
+def test_two_checks_on_one_field_are_an_error():
     @dataclasses.dataclass
     class Cfg:
-        n: int = 1
+        n: Annotated[int, COUNT, Range(ge=2)] = 2
 
-    with pytest.raises(TypeError, match="no field"):
-        option_checks(Cfg, m=Range(ge=1))
+    with pytest.raises(TypeError, match="more than one option check"):
+        declared_check(Cfg, "n")
 
 
 @pytest.mark.parametrize(

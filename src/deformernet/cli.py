@@ -266,7 +266,7 @@ def config_class(name: str) -> type:
 
 
 def command_config(name: str) -> type:
-    """The config dataclass of command `name`, its option checks declared (`option_checks`)."""
+    """The config dataclass of command `name` (its option checks are in its fields' types)."""
     cmd = COMMANDS[name]
     spec = cmd.config or cmd.parsed
     if spec is None:

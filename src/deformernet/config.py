@@ -448,38 +448,9 @@ OUT_FILE = OutputPath("file")
 
 OptionCheck = Range | OutputPath
 
-_CHECKS: dict[str, dict[str, OptionCheck]] = {}
-"""`module.Class` -> field -> its check, filled by `option_checks`."""
 
-
-def _class_key(cls: type | str) -> str:
-    return cls if isinstance(cls, str) else f"{cls.__module__}.{cls.__qualname__}"
-
-
-def option_checks(cls: type | str | None = None, /, **checks: OptionCheck) -> Any:
-    """Declare what fields of a config dataclass accept, away from their declarations.
-
-    A field's check normally sits in its type (`max_steps: Annotated[int, COUNT] = 20`). This
-    is for a field the class inherits and checks differently (`@option_checks(view_out=OUT_FILE)`
-    above `@dataclass`), or `option_checks(Cls, ...)` / `option_checks("module.Class", ...)`.
-    `check_options` applies both kinds.
-    """
-    for name, check in checks.items():
-        if not isinstance(check, Range | OutputPath):
-            raise TypeError(f"option_checks: {name}: expected a Range or OutputPath")
-
-    def register(target: type | str) -> Any:
-        if not isinstance(target, str) and dataclasses.is_dataclass(target):
-            names = {f.name for f in dataclasses.fields(target)}
-            unknown = sorted(set(checks) - names)
-            if unknown:
-                raise TypeError(f"option_checks: {target.__name__} has no field(s) {unknown}")
-        _CHECKS.setdefault(_class_key(target), {}).update(checks)
-        return target
-
-    if cls is None:
-        return register
-    return register(cls)
+def _class_key(cls: type) -> str:
+    return f"{cls.__module__}.{cls.__qualname__}"
 
 
 @functools.cache
@@ -506,14 +477,13 @@ def _annotated_checks(cls: type) -> dict[str, OptionCheck]:
 
 
 def declared_check(cls: type, name: str) -> OptionCheck | None:
-    """The check declared for field `name` of `cls` (or of the base class declaring it): in
-    the field's type, `count: Annotated[int, COUNT] = 1`, or through `option_checks`."""
+    """The check declared for field `name` of `cls` (or of the base class declaring it), in
+    the field's type: `max_steps: Annotated[int, COUNT] = 20`."""
     for klass in cls.__mro__:
-        check = _CHECKS.get(_class_key(klass), {}).get(name)
-        if check is None and dataclasses.is_dataclass(klass):
+        if dataclasses.is_dataclass(klass):
             check = _annotated_checks(klass).get(name)
-        if check is not None:
-            return check
+            if check is not None:
+                return check
     return None
 
 

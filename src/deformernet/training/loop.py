@@ -370,7 +370,7 @@ class Provenance:
 
 
 def previous_provenance(run_dir: Path) -> dict[str, Any] | None:
-    """The provenance a run folder recorded (what a resumed run keeps as an earlier session)."""
+    """The provenance a run folder recorded (what a resumed run keeps of its earlier runs)."""
     path = run_dir / "resolved_config.json"
     prov = load_json(path).get("provenance") if path.is_file() else None
     return prov if isinstance(prov, dict) else None
