@@ -174,6 +174,12 @@ COMMANDS: dict[str, Command] = {
         "surgical retraction on random planes: success, tissue beyond, kidney exposure",
         parsed="deformernet.evaluation.retraction:EvaluateRetractionConfig",
     ),
+    "evaluate wrapping": Command(
+        "deformernet.commands.evaluate_wrapping",
+        "main",
+        "two-arm tissue wrapping on random vessel placements: coverage, success, video",
+        parsed="deformernet.evaluation.wrapping:EvaluateWrappingConfig",
+    ),
     "servo-video": Command(
         "deformernet.commands.video",
         "main",

@@ -135,7 +135,8 @@ class RetractConfig(ViewOptions):
     world: WorldConfig = field(default_factory=retraction_world_config)
 
 
-def _caption(frame: np.ndarray, text: str, scale: int) -> np.ndarray:
+def caption_frame(frame: np.ndarray, text: str, scale: int) -> np.ndarray:
+    """`frame` scaled up `scale` times with `text` on a black band along its top."""
     from PIL import Image, ImageDraw
 
     img = Image.fromarray(np.repeat(np.repeat(frame, scale, 0), scale, 1))
@@ -159,7 +160,7 @@ class _FilmingCamera(SimCamera):
         frac = float(np.mean(self.plane.signed_distance(raw) > 0))
         text = f"obs {len(self.frames)}: {100 * frac:.1f}% beyond plane (blue); red: wrong side"
         self.frames.append(
-            _caption(plane_overlay(self.world, self.plane.n, self.plane.d), text, self.scale)
+            caption_frame(plane_overlay(self.world, self.plane.n, self.plane.d), text, self.scale)
         )
         return raw
 

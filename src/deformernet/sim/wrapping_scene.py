@@ -163,6 +163,44 @@ def build_wrapping_scene(
     )
 
 
+VESSEL_RADIUS_RANGE = (0.008, 0.012)
+"""Random vessel placements (`sample_vessel`): radius (m), uniform in this range."""
+VESSEL_YAW_DEG = 5.0
+"""... the axis turned about z by up to this many degrees either way (from along x)."""
+VESSEL_SHIFT = (0.003, 0.01)
+"""... the centre moved by up to this much (m) along x and along y, uniform; its height keeps
+the underside `WRAP_OFFSET` above the sheet's top."""
+
+
+def sample_vessel(rng: np.random.Generator, length: float = VESSEL.length) -> Vessel:
+    """A random vessel placement over the flat sheet: radius, yaw and position drawn uniformly
+    within `VESSEL_RADIUS_RANGE`, `VESSEL_YAW_DEG` and `VESSEL_SHIFT`."""
+    r = float(rng.uniform(*VESSEL_RADIUS_RANGE))
+    yaw = math.radians(float(rng.uniform(-VESSEL_YAW_DEG, VESSEL_YAW_DEG)))
+    x = float(rng.uniform(-VESSEL_SHIFT[0], VESSEL_SHIFT[0]))
+    y = float(rng.uniform(-VESSEL_SHIFT[1], VESSEL_SHIFT[1]))
+    z = SHEET_DIMS["thickness"] + WRAP_OFFSET + r
+    return Vessel(
+        center=(x, y, z), axis=(math.cos(yaw), math.sin(yaw), 0.0), radius=r, length=length
+    )
+
+
+def place_vessel(world, vessel: Vessel) -> None:  # world: SimWorld (not imported: no cycle)
+    """Move and resize the world's vessel to `vessel` (a static geom: its pose, size and
+    collision bounds are set in the model, then the kinematics are recomputed). The sheet must
+    be clear of it, as it is lying flat under any `sample_vessel` placement."""
+    m, d = world._require()
+    gid = vessel_geom_id(m)
+    c, a = vessel.frame()
+    half = vessel.length / 2
+    m.geom_pos[gid] = c
+    m.geom_quat[gid] = _capsule_quat(a)
+    m.geom_size[gid, :2] = [vessel.radius, half]
+    m.geom_rbound[gid] = vessel.radius + half
+    m.geom_aabb[gid] = [0.0, 0.0, 0.0, vessel.radius, vessel.radius, vessel.radius + half]
+    mujoco.mj_forward(m, d)
+
+
 CAMERA_TABLE_MARGIN = 0.001
 """The scene's camera keeps points more than 1 mm above the table (the default 5 mm would drop
 the whole 3 mm sheet while it lies flat)."""
@@ -242,7 +280,7 @@ def tissue_triangles(world) -> tuple[np.ndarray, np.ndarray]:
 # ----------------------------------------------------------------------------------------------
 
 
-def _cross_section(axis: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def cross_section(axis: np.ndarray, direction: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Unit u (towards the free part, perpendicular to the axis) and w (up, perpendicular to
     both) spanning the vessel's cross-section plane."""
     u = direction - (direction @ axis) * axis
@@ -280,10 +318,10 @@ def wrap_goal(
     c, a = vessel.frame()
     rel = pts - c
     if direction is None:
-        u0, _ = _cross_section(a, np.cross(a, [0.0, 0.0, 1.0]))
+        u0, _ = cross_section(a, np.cross(a, [0.0, 0.0, 1.0]))
         across = rel @ u0
         direction = u0 * np.sign(across[np.argmax(np.abs(across))])
-    u, w = _cross_section(a, np.asarray(direction, dtype=np.float64))
+    u, w = cross_section(a, np.asarray(direction, dtype=np.float64))
     x = rel @ a
     s = rel @ u
     depth = pts[:, 2].max() - pts[:, 2]
