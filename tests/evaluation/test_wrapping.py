@@ -1,5 +1,5 @@
 """`deformernet evaluate wrapping` at a tiny size: random vessel placements, the wrap from the
-cloud, coverage per placement, the video and the results."""
+cloud, coverage per placement, the video, the Rerun recording and the results."""
 
 import json
 
@@ -33,9 +33,17 @@ def test_a_placed_vessel_is_where_the_world_says_and_collides_there():
 
 
 def test_evaluate_wrapping_tiny_writes_results_a_plot_and_a_video(tmp_path):
+    pytest.importorskip("rerun")
+    from deformernet.evaluation.view import read_recording
+
     cfg = EvaluateWrappingConfig(placements=2, seed=5, out=tmp_path / "w", progress=False)
     cfg.video = tmp_path / "w" / "wrap.gif"
+    cfg.view, cfg.view_out = "rerun", tmp_path / "w" / "wrap.rrd"
     res = evaluate_wrapping(cfg)
+    got = read_recording(cfg.view_out)
+    n = len(cfg.wrap.fractions) + 1  # the flat sheet, then every waypoint, per placement
+    assert len(got["/coverage_percent"]["scalars"]) == 2 * n
+    assert set(got["/world/tool"]["sizes"]) == {2}  # both tools at every step
     assert res["placements"] == 2
     for e in res["episodes"]:
         trace = e["coverage_trace"]

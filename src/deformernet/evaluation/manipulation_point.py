@@ -43,6 +43,7 @@ from deformernet.control.manipulation_point import (
 )
 from deformernet.control.servo import ToolTargetOracle
 from deformernet.evaluation.config import SCALES, MPEvalConfig, SelectMPConfig
+from deformernet.evaluation.plots import box_plot, pyplot, save_figure
 from deformernet.geometry.validation import check_object_cloud
 from deformernet.models.grasp import candidates_from_cloud
 from deformernet.models.keypoints import PinholeView
@@ -61,15 +62,6 @@ EPISODE_FIELDS = (
     "stop_reason",
     "select_seconds",
 )
-
-
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
 
 
 # -- evaluate mp ---------------------------------------------------------------------------------
@@ -139,7 +131,6 @@ def run_mp_evaluation(
     """
     from deformernet.control.servo import ShapeServo
     from deformernet.evaluation.episodes import goal_episodes, grasp_from_rest
-    from deformernet.evaluation.plots import box_plot
     from deformernet.geometry import chamfer_mm, chamfer_paper, resample_cloud
     from deformernet.robots.sim import SimCamera, SimRobot
     from deformernet.sim.world import SimWorld
@@ -362,7 +353,7 @@ def plot_selection(path: Path, inputs: MPInputs, selection: MPSelection) -> Path
 
     Three panels: an oblique 3D view, the top view (x, y) and the side view (y, z).
     """
-    plt = _plt()
+    plt = pyplot()
     a = np.asarray(inputs.initial_cloud)
     b = np.asarray(inputs.goal_cloud)
     d = selection.details
@@ -423,11 +414,7 @@ def plot_selection(path: Path, inputs: MPInputs, selection: MPSelection) -> Path
         f"[{p[0] * 1000:.1f}, {p[1] * 1000:.1f}, {p[2] * 1000:.1f}] mm"
         + (f"; {len(ka)} keypoints, top {len(top)} (black) averaged" if has_kp else "")
     )
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=100)
 
 
 __all__ = [

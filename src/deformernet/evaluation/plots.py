@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 
 
-def _plt():
+def pyplot():
+    """matplotlib's pyplot on the file-only Agg backend (no display needed), imported on use."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -17,8 +18,17 @@ def _plt():
     return plt
 
 
+def save_figure(fig, path: Path, dpi: int = 120) -> Path:
+    """Lay out `fig`, write it to `path` (its folder made if missing) and close it."""
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi)
+    pyplot().close(fig)
+    return path
+
+
 def box_plot(groups: dict[str, Sequence[float]], ylabel: str, title: str, path: Path) -> Path:
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(max(4.0, 1.3 * len(groups) + 2), 4))
     names = list(groups)
     ax.boxplot([list(groups[n]) for n in names], tick_labels=names, showmeans=True)
@@ -29,10 +39,7 @@ def box_plot(groups: dict[str, Sequence[float]], ylabel: str, title: str, path: 
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(axis="y", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def success_curve(
@@ -52,7 +59,7 @@ def success_curve(
     start at or above t and success is final < t; `loop_tolerance` shades the tolerances below
     the one the loop stopped at; `marks` draws dotted lines at the reported tolerances.
     """
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(5.5, 4))
     for name, finals in curves.items():
         f = np.asarray(finals, dtype=float)
@@ -81,10 +88,7 @@ def success_curve(
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def learning_curve(
@@ -92,7 +96,7 @@ def learning_curve(
 ) -> Path:
     """An RL run's success rate and mean return against environment steps (one point per
     update; the line is the success over the last `window` real episodes at that point)."""
-    plt = _plt()
+    plt = pyplot()
     steps = np.array([u["env_steps"] for u in updates], dtype=float)
     ends = np.cumsum([int(u["episodes"]) for u in updates])
     ok = np.asarray(success, dtype=float)
@@ -109,7 +113,23 @@ def learning_curve(
     for ax in (top, bottom):
         ax.grid(alpha=0.3)
     top.set_title(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
+
+
+def coverage_bars(episodes: Sequence[dict], path: Path, success: float) -> Path:
+    """Tissue wrapping: each placement's final coverage (bars, green at or above `success`)
+    beside what its inferred goal covers (dots)."""
+    plt = pyplot()
+    idx = [e["index"] for e in episodes]
+    final = [100 * (e.get("final_coverage") or 0.0) for e in episodes]
+    goal = [100 * e["goal_coverage"] if "goal_coverage" in e else np.nan for e in episodes]
+    ok = ["tab:green" if e["success"] else "tab:red" for e in episodes]
+    fig, ax = plt.subplots(figsize=(max(4.0, 0.35 * len(idx) + 1.5), 3.2))
+    ax.bar(idx, final, color=ok, label="final coverage")
+    ax.plot(idx, goal, "k.", label="the inferred goal's coverage")
+    ax.axhline(100 * success, color="0.3", ls="--", lw=1, label=f"success ({100 * success:g} %)")
+    ax.set_xlabel("vessel placement")
+    ax.set_ylabel("vessel covered (%)")
+    ax.set_ylim(0, 102)
+    ax.legend(loc="lower right", fontsize=7)
+    return save_figure(fig, path)

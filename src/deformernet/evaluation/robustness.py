@@ -40,6 +40,7 @@ from deformernet.config import (
     write_csv,
 )
 from deformernet.control.servo import ServoConfig, ShapeServo, ToolTargetOracle
+from deformernet.evaluation.plots import pyplot, save_figure
 from deformernet.geometry import chamfer_mm, chamfer_paper
 from deformernet.robots.sim import SimCamera, SimRobot
 from deformernet.sim.goals import build_goal
@@ -342,11 +343,7 @@ def write_results(out: Path, results: dict) -> None:
 
 def plot_robustness(levels: list[dict], path: Path) -> Path:
     """Success rate and median final Chamfer against sigma0, one line per goal mode."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for mode, color in (("noisy", "tab:red"), ("clean", "tab:blue")):
         sel = sorted((lv for lv in levels if lv["goal_mode"] == mode), key=lambda v: v["level"])
@@ -374,7 +371,4 @@ def plot_robustness(levels: list[dict], path: Path) -> Path:
         "grow with sigma0)",
         fontsize=10,
     )
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)

@@ -45,11 +45,15 @@ class ViewOptions:
 class StepViewer:
     """Logs servo steps to one Rerun recording (an .rrd file, or a spawned live viewer)."""
 
-    def __init__(self, out: Path | None = None, name: str = "servo") -> None:
+    def __init__(
+        self, out: Path | None = None, name: str = "servo", scalar: str = "chamfer_mm"
+    ) -> None:
         from deformernet.robots.cameras import require_extra
 
         rr = require_extra("rerun", "view")
         self.rr = rr
+        self.scalar = scalar
+        """The entity each step's number is logged under (the servo loop's Chamfer in mm)."""
         self.out = None if out is None else Path(out)
         self.rec = rr.RecordingStream(application_id=f"deformernet_{name}")
         if self.out is not None:
@@ -104,7 +108,7 @@ class StepViewer:
             self.rec.log(
                 "world/action", rr.Arrows3D(origins=origin, vectors=a, colors=(30, 200, 90))
             )
-        self.rec.log("chamfer_mm", rr.Scalars(float(chamfer)))
+        self.rec.log(self.scalar, rr.Scalars(float(chamfer)))
         self.frame += 1
 
     def close(self) -> None:
@@ -126,12 +130,13 @@ def check_view_options(opts: Any) -> None:
         raise ValueError(f"view_out: {out} must end in .rrd")
 
 
-def make_viewer(opts: Any, name: str) -> StepViewer | None:
-    """The viewer a command's `ViewOptions` ask for (None for --view none)."""
+def make_viewer(opts: Any, name: str, scalar: str = "chamfer_mm") -> StepViewer | None:
+    """The viewer a command's `ViewOptions` ask for (None for --view none); `scalar` names the
+    number logged at each step."""
     check_view_options(opts)
     if opts.view == "none":
         return None
-    return StepViewer(opts.view_out, name)
+    return StepViewer(opts.view_out, name, scalar)
 
 
 def read_recording(path: Path) -> dict[str, dict[str, Any]]:

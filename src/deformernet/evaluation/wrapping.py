@@ -32,6 +32,7 @@ from deformernet.config import (
     save_resolved_config,
 )
 from deformernet.control.wrapping import WrapConfig, carry_round, plan_wrap
+from deformernet.evaluation.plots import coverage_bars
 from deformernet.evaluation.retraction import caption_frame, write_video
 from deformernet.evaluation.view import ViewOptions, check_view_options, make_viewer
 from deformernet.robots.sim import SimCamera, SimRobot
@@ -173,7 +174,7 @@ def evaluate_wrapping(cfg: EvaluateWrappingConfig) -> dict[str, Any]:
     try:
         world.reset(sheet_params(cfg.young, cfg.target_vertices), seed=cfg.seed)
         rest = world.get_state()
-        viewer = make_viewer(cfg, "wrapping")
+        viewer = make_viewer(cfg, "wrapping", scalar="coverage_percent")
         bar = tqdm(
             range(cfg.placements), desc="placements", unit="placement", disable=not cfg.progress
         )
@@ -213,7 +214,7 @@ def evaluate_wrapping(cfg: EvaluateWrappingConfig) -> dict[str, Any]:
     results["episodes"] = episodes
     cfg.out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(cfg.out / "results.json", json.dumps(results, indent=2) + "\n")
-    plot_coverage(episodes, cfg.out / "coverage.png")
+    coverage_bars(episodes, cfg.out / "coverage.png", COVERAGE_SUCCESS)
     save_resolved_config(cfg.out, cfg)
     return results
 
@@ -235,37 +236,9 @@ def summarise(episodes: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def plot_coverage(episodes: list[dict[str, Any]], path: Path) -> Path:
-    """Each placement's final coverage (bars, green at or above the 95 % line) beside what its
-    inferred goal covers (dots)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    idx = [e["index"] for e in episodes]
-    final = [100 * (e.get("final_coverage") or 0.0) for e in episodes]
-    goal = [100 * e["goal_coverage"] if "goal_coverage" in e else np.nan for e in episodes]
-    ok = ["tab:green" if e["success"] else "tab:red" for e in episodes]
-    fig, ax = plt.subplots(figsize=(max(4.0, 0.35 * len(idx) + 1.5), 3.2))
-    ax.bar(idx, final, color=ok, label="final coverage")
-    ax.plot(idx, goal, "k.", label="the inferred goal's coverage")
-    ax.axhline(100 * COVERAGE_SUCCESS, color="0.3", ls="--", lw=1, label="success (95 %)")
-    ax.set_xlabel("vessel placement")
-    ax.set_ylabel("vessel covered (%)")
-    ax.set_ylim(0, 102)
-    ax.legend(loc="lower right", fontsize=7)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
-
-
 __all__ = [
     "EvaluateWrappingConfig",
     "evaluate_wrapping",
-    "plot_coverage",
     "summarise",
     "wrap_episode",
 ]
