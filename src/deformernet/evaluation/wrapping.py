@@ -129,6 +129,8 @@ def wrap_episode(
     robot = SimRobot(world)
     trace = [wrap_coverage(world)]
     reached, blocked = [], []
+    if frames is not None:
+        frames.append(_frame(world, goal, f"grasped: coverage {100 * trace[0]:.1f}%"))
     if viewer is not None:
         viewer.start(goal)
         viewer.step(0, cloud, None, robot.tool_positions(), 100 * trace[0])
@@ -189,7 +191,7 @@ def evaluate_wrapping(cfg: EvaluateWrappingConfig) -> dict[str, Any]:
             ep.update(index=i, redrawn=redrawn, seconds=time.perf_counter() - t0)
             episodes.append(ep)
             if frames:
-                write_video(frames[:1] * 2 + frames + frames[-1:] * 2, cfg.video, 2.0)
+                write_video(frames + frames[-1:] * 2, cfg.video, 2.0)
             world.release(0)
             world.release(1)
     finally:
