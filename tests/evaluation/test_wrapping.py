@@ -57,8 +57,11 @@ def test_evaluate_wrapping_tiny_writes_results_a_plot_and_a_video(tmp_path):
     assert (tmp_path / "w" / "wrap.gif").stat().st_size > 1000
 
 
-def test_a_one_arm_world_is_refused_in_one_line(tmp_path):
+def test_a_one_arm_world_and_a_bad_video_name_are_refused_in_one_line(tmp_path):
     cfg = EvaluateWrappingConfig(out=tmp_path / "w")
     cfg.world.arms = 1
     with pytest.raises(ValueError, match="--world.arms: wrapping uses two arms"):
+        evaluate_wrapping(cfg)
+    cfg = EvaluateWrappingConfig(out=tmp_path / "w", video=tmp_path / "w.avi")
+    with pytest.raises(ValueError, match="--video: .*w.avi must end in .gif or .mp4"):
         evaluate_wrapping(cfg)

@@ -37,7 +37,13 @@ from deformernet.config import (
 )
 from deformernet.control.config import GraspArgs, GraspChoice
 from deformernet.control.servo import EpisodeRecord, ServoConfig, ShapeServo, policy_arms
-from deformernet.evaluation.episodes import grasp_nearest, graspable_points
+from deformernet.evaluation.episodes import (
+    PAIR_ORACLE,
+    grasp_nearest,
+    graspable_points,
+    pair_method_for,
+    two_arm_episode,
+)
 from deformernet.evaluation.view import ViewOptions, check_view_options, make_viewer
 from deformernet.geometry.io import CloudData, Intrinsics, read_cloud, write_cloud
 from deformernet.geometry.validation import check_object_cloud
@@ -320,22 +326,16 @@ def _sim_setup_two_arm(cfg: ServoCommandConfig):
     """`_sim_setup` for a two-arm model: a two-arm world, a two-arm goal (two points grasped
     and moved, `sim.goals.build_two_arm_goal`) and both grasps chosen together from the
     initial and goal clouds (pair-coverage; the goal's own pair only with --mp-method oracle)."""
-    from deformernet.evaluation.episodes import PAIR_ORACLE, two_arm_episode
     from deformernet.robots.sim import SimCamera, SimRobot
     from deformernet.sim.world import SimWorld
 
     if cfg.segment:
         raise ValueError("--segment: not offered with a two-arm model in the simulator")
-    if cfg.grasp.mp_method not in ("auto", "oracle"):
-        raise ValueError(
-            f"--mp-method {cfg.grasp.mp_method}: chooses one point; a two-arm model's pair is "
-            "chosen from the clouds (auto: pair-coverage), or is the goal's own (oracle)"
-        )
+    pair = pair_method_for(cfg.grasp.mp_method)
     rng = np.random.default_rng(np.random.SeedSequence(cfg.seed, spawn_key=(0x5E7,)))
     world = SimWorld(dataclasses.replace(cfg.world, arms=2))
     cfg.object.validate()
     params = cfg.object.sample(rng)
-    pair = PAIR_ORACLE if cfg.grasp.mp_method == "oracle" else "pair-coverage"
     ep, _ = two_arm_episode(world, params, rng, pair, world_seed=int(rng.integers(2**31)))
     grasp_info = {
         "mp_method": ep.pair_method,

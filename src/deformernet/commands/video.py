@@ -23,8 +23,8 @@ from deformernet.config import (
 from deformernet.control.config import GraspArgs, GraspChoice
 from deformernet.control.servo import EpisodeRecord, ServoConfig, ShapeServo, policy_arms
 from deformernet.evaluation.episodes import (
-    PAIR_ORACLE,
     goal_episodes,
+    pair_method_for,
     resolve_pair_method,
     two_arm_goal_episodes,
 )
@@ -141,12 +141,7 @@ def _episodes(cfg: ServoVideoConfig, world: SimWorld, two: bool) -> tuple[Iterat
     o = cfg.object
     args = (world, o.shape, o.stiffness, o.inside, 1, 1, cfg.seed, o.target_vertices)
     if two:
-        if cfg.grasp.mp_method not in ("auto", PAIR_ORACLE):
-            raise ValueError(
-                f"--mp-method {cfg.grasp.mp_method}: chooses one point; a two-arm model's pair "
-                "is chosen from the clouds (auto: pair-coverage), or is the goal's own (oracle)"
-            )
-        pair = PAIR_ORACLE if cfg.grasp.mp_method == PAIR_ORACLE else "pair-coverage"
+        pair = pair_method_for(cfg.grasp.mp_method)
         selector = resolve_pair_method(pair)
         return two_arm_goal_episodes(*args, pair_selector=selector, objects=o.obj), pair
     from deformernet.control.manipulation_point import resolve_grasp  # torch: lazy

@@ -26,7 +26,7 @@ from typing import Annotated
 import numpy as np
 
 from deformernet.config import Range
-from deformernet.robots.interface import Camera, TwoArmRobot
+from deformernet.robots.interface import TwoArmRobot
 from deformernet.sim.wrapping_scene import WRAP_DIRECTION, Vessel, cross_section, wrap_goal
 
 UNIT_RANGE = Range(gt=0, le=2)
@@ -158,11 +158,11 @@ def carry_round(
     return reached, blocked
 
 
-def plan_wrap(camera: Camera, vessel: Vessel, cfg: WrapConfig | None = None) -> WrapResult:
-    """From one camera cloud of the flat sheet: the grasps, their goal angles and the waypoints
-    (the moves are `carry_round`'s, after both tools hold their points)."""
+def plan_wrap(cloud: np.ndarray, vessel: Vessel, cfg: WrapConfig | None = None) -> WrapResult:
+    """From one camera cloud of the flat sheet (`Camera.object_cloud()`): the grasps, their goal
+    angles and the waypoints (the moves are `carry_round`'s, once both tools hold their points)."""
     cfg = cfg or WrapConfig()
-    cloud = np.asarray(camera.object_cloud(), dtype=np.float64)
+    cloud = np.asarray(cloud, dtype=np.float64)
     grasps = free_edge_grasps(cloud, vessel, cfg)
     angles = goal_angles(vessel, cloud, grasps)
     return WrapResult(

@@ -453,6 +453,18 @@ def grasp_pair(
     raise NoReachableCandidate(f"no pair near the selected points can be grasped ({last})")
 
 
+def pair_method_for(mp_method: str) -> str:
+    """The pair method a command's `--mp-method` asks for when the model has two arms: `auto`
+    is pair-coverage (both points chosen together from the clouds), `oracle` the goal's own
+    pair; a one-point method is refused in one line."""
+    if mp_method not in ("auto", PAIR_ORACLE):
+        raise ValueError(
+            f"--mp-method {mp_method}: chooses one point; a two-arm model's pair is chosen from "
+            "the clouds (auto: pair-coverage), or is the goal's own (oracle)"
+        )
+    return PAIR_ORACLE if mp_method == PAIR_ORACLE else "pair-coverage"
+
+
 def resolve_pair_method(
     pair: str | PairSelector, params: ObjectSpec | None = None
 ) -> PairSelector | None:

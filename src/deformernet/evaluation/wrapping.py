@@ -75,6 +75,8 @@ class EvaluateWrappingConfig(ViewOptions):
         self.wrap.validate()
         if self.world.arms != 2:
             raise ValueError(f"--world.arms: wrapping uses two arms, got {self.world.arms}")
+        if self.video is not None and self.video.suffix.lower() not in (".gif", ".mp4"):
+            raise ValueError(f"--video: {self.video} must end in .gif or .mp4")
 
 
 MAX_REDRAWS = 50
@@ -122,7 +124,7 @@ def wrap_episode(
     camera = SimCamera(world)
     cloud = camera.object_cloud()
     goal = wrap_goal(vessel, cloud)
-    plan = plan_wrap(camera, vessel, cfg.wrap)
+    plan = plan_wrap(cloud, vessel, cfg.wrap)
     goal_cov = _goal_coverage(world)
     world.grasp(plan.grasps[0], arm=0)
     world.grasp(plan.grasps[1], arm=1)
