@@ -273,18 +273,25 @@ class ServoCommandConfig(ViewOptions):
     """Simulator settings (--robot sim)."""
 
 
+def _sim_object(cfg: ServoCommandConfig, world_cfg: WorldConfig):
+    """The episode's random stream (from --seed), a world of `world_cfg` and the object drawn
+    from --object: what both simulated setups start from."""
+    from deformernet.sim.world import SimWorld
+
+    rng = np.random.default_rng(np.random.SeedSequence(cfg.seed, spawn_key=(0x5E7,)))
+    cfg.object.validate()
+    world = SimWorld(world_cfg)
+    return rng, world, cfg.object.sample(rng)
+
+
 def _sim_setup(cfg: ServoCommandConfig):
     """A grasped simulated object, its camera, and the env-style goal (cloud, tool position)."""
     from deformernet.perception.sim_scene import SimSceneCamera
     from deformernet.robots.sim import SimCamera, SimRobot
     from deformernet.sim.goals import build_goal
     from deformernet.sim.objects import target_offset_range
-    from deformernet.sim.world import SimWorld
 
-    rng = np.random.default_rng(np.random.SeedSequence(cfg.seed, spawn_key=(0x5E7,)))
-    world = SimWorld(cfg.world)
-    cfg.object.validate()
-    params = cfg.object.sample(rng)
+    rng, world, params = _sim_object(cfg, cfg.world)
     initial = world.reset(params, seed=int(rng.integers(2**31)))
     rest = world.get_state()
     candidates = graspable_points(world)
@@ -327,15 +334,11 @@ def _sim_setup_two_arm(cfg: ServoCommandConfig):
     and moved, `sim.goals.build_two_arm_goal`) and both grasps chosen together from the
     initial and goal clouds (pair-coverage; the goal's own pair only with --mp-method oracle)."""
     from deformernet.robots.sim import SimCamera, SimRobot
-    from deformernet.sim.world import SimWorld
 
     if cfg.segment:
         raise ValueError("--segment: not offered with a two-arm model in the simulator")
     pair = pair_method_for(cfg.grasp.mp_method)
-    rng = np.random.default_rng(np.random.SeedSequence(cfg.seed, spawn_key=(0x5E7,)))
-    world = SimWorld(dataclasses.replace(cfg.world, arms=2))
-    cfg.object.validate()
-    params = cfg.object.sample(rng)
+    rng, world, params = _sim_object(cfg, dataclasses.replace(cfg.world, arms=2))
     ep, _ = two_arm_episode(world, params, rng, pair, world_seed=int(rng.integers(2**31)))
     grasp_info = {
         "mp_method": ep.pair_method,

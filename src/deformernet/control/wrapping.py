@@ -29,14 +29,21 @@ from deformernet.config import Range
 from deformernet.robots.interface import TwoArmRobot
 from deformernet.sim.wrapping_scene import WRAP_DIRECTION, Vessel, cross_section, wrap_goal
 
-UNIT_RANGE = Range(gt=0, le=2)
-
 
 @dataclass
 class WrapConfig:
     """The wrap controller's waypoints and grasp choice (docs/retraction.md, "Tissue wrapping")."""
 
-    fractions: Annotated[tuple[float, ...], UNIT_RANGE] = (0.2, 0.4, 0.6, 0.8, 0.9, 1.0, 1.1, 1.2)
+    fractions: Annotated[tuple[float, ...], Range(gt=0, le=2)] = (
+        0.2,
+        0.4,
+        0.6,
+        0.8,
+        0.9,
+        1.0,
+        1.1,
+        1.2,
+    )
     """Each waypoint's angle round the vessel, as a fraction of the grasped point's goal angle;
     past 1 the sheet is pulled on beyond the goal, over the far side."""
     standoff_mm: Annotated[tuple[float, ...], Range(ge=0, le=100)] = (
@@ -132,15 +139,14 @@ def wrap_waypoints(
 
 
 @dataclass
-class WrapResult:
+class WrapPlan:
+    """What `plan_wrap` reads from the flat sheet's cloud."""
+
     grasps: np.ndarray
     """The two grasp points chosen from the cloud (2 x 3)."""
     goal_angles_deg: np.ndarray
     waypoints: np.ndarray
     """The tool targets (K x 2 x 3)."""
-    reached: list[list[bool]]
-    blocked: list[bool]
-    """Per waypoint: whether each tool reached it, and whether the arms' clearance stopped it."""
 
 
 def carry_round(
@@ -158,21 +164,19 @@ def carry_round(
     return reached, blocked
 
 
-def plan_wrap(cloud: np.ndarray, vessel: Vessel, cfg: WrapConfig | None = None) -> WrapResult:
+def plan_wrap(cloud: np.ndarray, vessel: Vessel, cfg: WrapConfig | None = None) -> WrapPlan:
     """From one camera cloud of the flat sheet (`Camera.object_cloud()`): the grasps, their goal
     angles and the waypoints (the moves are `carry_round`'s, once both tools hold their points)."""
     cfg = cfg or WrapConfig()
     cloud = np.asarray(cloud, dtype=np.float64)
     grasps = free_edge_grasps(cloud, vessel, cfg)
     angles = goal_angles(vessel, cloud, grasps)
-    return WrapResult(
-        grasps, np.degrees(angles), wrap_waypoints(vessel, grasps, angles, cfg), [], []
-    )
+    return WrapPlan(grasps, np.degrees(angles), wrap_waypoints(vessel, grasps, angles, cfg))
 
 
 __all__ = [
     "WrapConfig",
-    "WrapResult",
+    "WrapPlan",
     "carry_round",
     "free_edge_grasps",
     "goal_angles",
