@@ -13,7 +13,6 @@ descriptors, network; not the robot's motion or sensing), and for RRT its planni
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,13 +34,14 @@ from deformernet.config import (
     Scale,
     atomic_write_text,
     check_output_dir,
-    save_resolved_config,
     scale_preset,
     to_dict,
     write_csv,
 )
 from deformernet.control.servo import ServoConfig, ShapeServo
 from deformernet.evaluation.episodes import GoalEpisode
+from deformernet.evaluation.plots import success_curve
+from deformernet.evaluation.runner import EvaluationRun, write_results_json
 from deformernet.geometry import chamfer_mm
 from deformernet.models.checkpoint import resolve_pretrained
 from deformernet.models.policy import make_policy
@@ -269,69 +269,71 @@ def run_baselines(cfg: BaselinesConfig, policies: dict[str, object] | None = Non
     torch.set_num_threads(max(1, int(cfg.threads)))
     check_output_dir(cfg.out)
     loaded = load_policies(cfg, policies or {}, methods)
-    cfg.out.mkdir(parents=True, exist_ok=True)
-    save_resolved_config(cfg.out, cfg)
-    world = SimWorld(cfg.world)
-    t_all = time.perf_counter()
-    episodes = task_episodes(world, cfg.task, n_goals, cfg.seed)
-    rows: list[dict] = []
-    for m in methods:
-        for ep in episodes:
-            world.set_state(ep.start_state)
-            t0 = time.perf_counter()
-            if m == "rrt":
-                res = JointSpaceRRT(world, rrt_cfg).plan(ep.goal_cloud, ep.start_state)
-                row = {
-                    **res.summary(),
-                    "compute_s": res.planning_s,
-                    "final_chamfer_mm": chamfer_mm(ep.goal_cloud, res.final_cloud),
-                    "steps": len(res.path_q) - 1,
-                    "success": res.success,
-                }
-            else:
-                servo = ShapeServo(loaded[m][0], SimRobot(world), SimCamera(world), cfg.servo)
-                rec = servo.run(ep.goal_cloud)
-                row = {
-                    **rec.summary(),
-                    "compute_s": rec.timings["policy_s"],
-                    "timings_s": rec.timings,
-                }
-            row.update(method=m, goal_index=ep.goal_index, wall_s=time.perf_counter() - t0)
-            rows.append(row)
-            if cfg.progress:
-                print(
+    plan = [f"{m}-{g}" for m in methods for g in range(n_goals)]
+    with EvaluationRun(
+        "evaluate baselines", cfg, cfg.out, plan, progress=cfg.progress, ignored=("threads",)
+    ) as run:
+        world = run.closing(SimWorld(cfg.world))
+        episodes = task_episodes(world, cfg.task, n_goals, cfg.seed)
+        for m in methods:
+            for ep in episodes:
+                key = f"{m}-{ep.goal_index}"
+                if run.done(key):
+                    continue
+                world.set_state(ep.start_state)
+                t0 = time.perf_counter()
+                if m == "rrt":
+                    res = JointSpaceRRT(world, rrt_cfg).plan(ep.goal_cloud, ep.start_state)
+                    row = {
+                        **res.summary(),
+                        "compute_s": res.planning_s,
+                        "final_chamfer_mm": chamfer_mm(ep.goal_cloud, res.final_cloud),
+                        "steps": len(res.path_q) - 1,
+                        "success": res.success,
+                    }
+                else:
+                    servo = ShapeServo(loaded[m][0], SimRobot(world), SimCamera(world), cfg.servo)
+                    rec = servo.run(ep.goal_cloud)
+                    row = {
+                        **rec.summary(),
+                        "compute_s": rec.timings["policy_s"],
+                        "timings_s": rec.timings,
+                    }
+                row.update(method=m, goal_index=ep.goal_index, wall_s=time.perf_counter() - t0)
+                run.add(key, row, method=m, final=f"{row['final_chamfer_paper']:.3f}")
+                run.note(
                     f"{m:12s} goal {ep.goal_index:3d}  chamfer_paper "
                     f"{row['initial_chamfer_paper']:.3f} -> {row['final_chamfer_paper']:.3f}  "
-                    f"compute {row['compute_s']:.2f} s  ({row['stop_reason']})",
-                    flush=True,
+                    f"compute {row['compute_s']:.2f} s  ({row['stop_reason']})"
                 )
-    world.close()
-    results = {
-        "methods": summarize(rows, methods, tuple(cfg.tolerances)),
-        "tolerances": [float(t) for t in cfg.tolerances],
-        "metric": "chamfer_paper",
-        "metric_note": "final chamfer_paper(goal, final cloud): goal->current nearest-neighbour "
-        "norm on 1024 FPS points (m); success at a tolerance = final <= tolerance",
-        "compute_note": "learned methods: time in the policy (goal encoding + every step's "
-        "prediction); "
-        "rrt: planning time including its simulator calls",
-        "setting": {
-            "task": to_dict(cfg.task),
-            "manipulation_point": episodes[0].manipulation_point.tolist(),
-            "object": episodes[0].params.to_dict(),
-            "goal_seed": cfg.seed,
-            "goals": n_goals,
-            "scale": cfg.scale,
-            "rrt": to_dict(rrt_cfg),
-            "servo_success_chamfer_paper": cfg.servo.success_chamfer_paper,
-            "torch_threads": int(cfg.threads),
-        },
-        "methods_left_out": left_out,
-        "sources": {m: s for m, (_, s) in loaded.items()}
-        | ({"rrt": "planner"} if "rrt" in methods else {}),
-        "episodes": rows,
-        "wall_seconds": time.perf_counter() - t_all,
-    }
+    rows = run.rows
+    results = run.results(
+        {
+            "methods": summarize(rows, methods, tuple(cfg.tolerances)),
+            "tolerances": [float(t) for t in cfg.tolerances],
+            "metric": "chamfer_paper",
+            "metric_note": "final chamfer_paper(goal, final cloud): goal->current "
+            "nearest-neighbour norm on 1024 FPS points (m); success at a tolerance = final <= "
+            "tolerance",
+            "compute_note": "learned methods: time in the policy (goal encoding + every step's "
+            "prediction); "
+            "rrt: planning time including its simulator calls",
+            "setting": {
+                "task": to_dict(cfg.task),
+                "manipulation_point": episodes[0].manipulation_point.tolist(),
+                "object": episodes[0].params.to_dict(),
+                "goal_seed": cfg.seed,
+                "goals": n_goals,
+                "scale": cfg.scale,
+                "rrt": to_dict(rrt_cfg),
+                "servo_success_chamfer_paper": cfg.servo.success_chamfer_paper,
+                "torch_threads": int(cfg.threads),
+            },
+            "methods_left_out": left_out,
+            "sources": {m: s for m, (_, s) in loaded.items()}
+            | ({"rrt": "planner"} if "rrt" in methods else {}),
+        }
+    )
     write_outputs(cfg.out, results)
     return results
 
@@ -376,9 +378,7 @@ def compute_table(results: dict) -> str:
 
 
 def write_outputs(out: Path, results: dict) -> None:
-    from deformernet.evaluation.plots import success_curve
-
-    atomic_write_text(out / "results.json", json.dumps(to_dict(results), indent=2) + "\n")
+    write_results_json(out, results)
     atomic_write_text(out / "compute_time.md", compute_table(results))
     atomic_write_text(out / "success.md", success_table(results))
     fields = (

@@ -15,14 +15,11 @@ is flagged: the loop stopped as soon as it got below its own tolerance (docs/ser
 from __future__ import annotations
 
 import copy
-import json
-import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
-from tqdm import tqdm
 
 from deformernet.config import (
     COUNT,
@@ -32,10 +29,7 @@ from deformernet.config import (
     TARGET_VERTICES,
     Range,
     Scale,
-    atomic_write_text,
     check_output_dir,
-    command_line,
-    save_resolved_config,
     scale_preset,
     write_csv,
 )
@@ -54,6 +48,7 @@ from deformernet.evaluation.episodes import (
 )
 from deformernet.evaluation.error_sources import diagnose, summarize_error_sources
 from deformernet.evaluation.plots import box_plot, success_curve
+from deformernet.evaluation.runner import EvaluationRun, write_results_json
 from deformernet.evaluation.view import ViewOptions, check_view_options, make_viewer
 from deformernet.geometry.rotation import rotation_vector
 from deformernet.robots.sim import SimCamera, SimRobot
@@ -400,73 +395,73 @@ def run_generalization(
                     for s, k in types}  # fmt: skip
         sources = {t: "injected" for t in policies}
     compare = None if cfg.compare_one_arm is None else _load_policy(cfg.compare_one_arm, "one-arm")
-    check_resumable(cfg)
-    cfg.out.mkdir(parents=True, exist_ok=True)
-    save_resolved_config(cfg.out, cfg)
-    selectors, mp_notes = {}, {}
-    for s, k in types:
-        selectors[_type_name(s, k)], mp_notes[_type_name(s, k)] = _selector(cfg, s, k)
-    world = SimWorld(eval_world(cfg))  # a copy: the poses below change its camera settings
-    viewer = make_viewer(cfg, "generalization")
-    store = EpisodeStore(cfg.out / "episodes")
     poses = pose_plan(cfg)
-    total = len(types) * (n_in + n_out) * n_goals * len(poses)
-    bar = tqdm(total=total, desc="episodes", disable=not cfg.progress, unit="ep")
-    t_all = time.perf_counter()
-    for pose, goal_seed, view_seed in poses:
-        if pose is not None:
-            world.config.viewpoints = "beyond-envelope" if cfg.beyond_envelope else "envelope"
-            world.config.viewpoint_seed = view_seed
-        for shape, stiffness in types:
-            name = _type_name(shape, stiffness)
-            servo = ShapeServo(
-                policies[name], SimRobot(world), SimCamera(world), cfg.servo, observer=viewer
-            )
-            beside = None
-            if compare is not None:
-                beside = ShapeServo(compare, SimRobot(world), SimCamera(world), cfg.servo)
-            for inside, n_obj in ((True, n_in), (False, n_out)):
+    run = EvaluationRun(
+        "evaluate generalization",
+        cfg,
+        cfg.out,
+        _plan_keys(cfg, types, poses),
+        progress=cfg.progress,
+        defaults_left_out=MODE_DEFAULTS,
+    )
+    with run:
+        selectors, mp_notes = {}, {}
+        for s, k in types:
+            selectors[_type_name(s, k)], mp_notes[_type_name(s, k)] = _selector(cfg, s, k)
+        # a copy of the world config: the poses below change its camera settings
+        world = run.closing(SimWorld(eval_world(cfg)))
+        viewer = make_viewer(cfg, "generalization")
+        if viewer is not None:
+            run.closing(viewer)
+        for pose, goal_seed, view_seed in poses:
+            if pose is not None:
+                world.config.viewpoints = "beyond-envelope" if cfg.beyond_envelope else "envelope"
+                world.config.viewpoint_seed = view_seed
+            for shape, stiffness in types:
+                name = _type_name(shape, stiffness)
+                servo = ShapeServo(
+                    policies[name], SimRobot(world), SimCamera(world), cfg.servo, observer=viewer
+                )
+                beside = None
+                if compare is not None:
+                    beside = ShapeServo(compare, SimRobot(world), SimCamera(world), cfg.servo)
+                for inside, n_obj in ((True, n_in), (False, n_out)):
 
-                def done(i: int, g: int, at=(pose, name, inside)) -> bool:
-                    return store.has(episode_key(*at, i, g))
+                    def done(i: int, g: int, at=(pose, name, inside)) -> bool:
+                        return run.done(episode_key(*at, i, g))
 
-                bar.update(sum(done(i, g) for i in range(n_obj) for g in range(n_goals)))
-                episodes = two_arm_goal_episodes if cfg.arms == 2 else goal_episodes
-                for ep in episodes(
-                    world,
-                    shape,
-                    stiffness,
-                    inside,
-                    n_obj,
-                    n_goals,
-                    goal_seed,
-                    cfg.target_vertices,
-                    selectors[name],
-                    objects=cfg.obj,
-                    skip=done,
-                    turn_max_deg=float(cfg.goal_turn_deg),
-                ):
-                    row = {
-                        "object_type": name,
-                        "shape": shape,
-                        "stiffness_kpa": stiffness,
-                        "inside": inside,
-                        **_run_episode(cfg, world, servo, selectors[name], ep, loop_tol, beside),
-                        "camera_pose": pose,
-                    }
-                    if world.viewpoint is not None:
-                        row["viewpoint"] = world.viewpoint.to_dict()
-                        row["viewpoint_redraws"] = list(world.viewpoint_redraws)
-                    store.put(episode_key(pose, name, inside, ep.object_index, ep.goal_index), row)
-                    bar.update(1)
-                    bar.set_postfix(final_mm=f"{row['final_chamfer_mm']:.1f}")
-    episodes = [store.get(k) for k in store.keys_in_order(_plan_keys(cfg, types, poses))]
-    bar.close()
-    world.close()
-    if viewer is not None:
-        viewer.close()
-    results = {
-        "command": command_line("evaluate generalization", None),
+                    episodes = two_arm_goal_episodes if cfg.arms == 2 else goal_episodes
+                    for ep in episodes(
+                        world,
+                        shape,
+                        stiffness,
+                        inside,
+                        n_obj,
+                        n_goals,
+                        goal_seed,
+                        cfg.target_vertices,
+                        selectors[name],
+                        objects=cfg.obj,
+                        skip=done,
+                        turn_max_deg=float(cfg.goal_turn_deg),
+                    ):
+                        row = {
+                            "object_type": name,
+                            "shape": shape,
+                            "stiffness_kpa": stiffness,
+                            "inside": inside,
+                            **_run_episode(
+                                cfg, world, servo, selectors[name], ep, loop_tol, beside
+                            ),
+                            "camera_pose": pose,
+                        }
+                        if world.viewpoint is not None:
+                            row["viewpoint"] = world.viewpoint.to_dict()
+                            row["viewpoint_redraws"] = list(world.viewpoint_redraws)
+                        key = episode_key(pose, name, inside, ep.object_index, ep.goal_index)
+                        run.add(key, row, final_mm=f"{row['final_chamfer_mm']:.1f}")
+    episodes = run.rows
+    fields = {
         "metric_note": "chamfer_paper: goal->current norm on 1024 FPS points (m); chamfer_mm: "
         "symmetric mean, mm",
         "manipulation_point": "; ".join(
@@ -494,9 +489,8 @@ def run_generalization(
         "summary_by_pose": summarize_poses(episodes, loop_tol, tolerances),
         "oracle_beside": summarize_oracle(episodes, tolerances) if cfg.oracle_beside else None,
         "error_sources": summarize_error_sources(episodes, loop_tol) if cfg.error_sources else None,
-        "episodes": episodes,
-        "wall_seconds": time.perf_counter() - t_all,
     }
+    results = run.results(fields)
     if mode != "one-arm" or compare is not None:
         results.update(mode_results(cfg, mode, episodes, tolerances))
         results["episodes"] = results.pop("episodes")  # last, as in a one-arm run
@@ -764,59 +758,9 @@ def _plan_keys(cfg: GeneralizationConfig, types: list, poses: list) -> list[str]
     ]
 
 
-class EpisodeStore:
-    """Finished rows of one evaluation, one JSON file each, written atomically: a rerun of the
-    same command skips them (an interrupted run resumes where it stopped)."""
-
-    def __init__(self, folder: Path) -> None:
-        self.folder = Path(folder)
-        self.folder.mkdir(parents=True, exist_ok=True)
-
-    def _path(self, key: str) -> Path:
-        return self.folder / f"{key}.json"
-
-    def has(self, key: str) -> bool:
-        return self._path(key).is_file()
-
-    def put(self, key: str, row: dict) -> None:
-        atomic_write_text(self._path(key), json.dumps(row) + "\n")
-
-    def get(self, key: str) -> dict:
-        return json.loads(self._path(key).read_text())
-
-    def keys_in_order(self, planned: list[str]) -> list[str]:
-        return [k for k in planned if self.has(k)]
-
-
-RESUME_IGNORED = ("progress", "out", "view", "view_out")
-"""Options that may change between an interrupted run and its resumption."""
-
 MODE_DEFAULTS = {"arms": 1, "goal_turn_deg": 0.0, "compare_one_arm": None}
-"""Options left out of the resume mark at these values (a one-arm run's mark is unchanged)."""
-
-
-def check_resumable(cfg: GeneralizationConfig) -> None:
-    """Refuse an --out whose finished episodes came from another evaluation (any option other
-    than RESUME_IGNORED differs); record this run's options for the next resumption."""
-    from deformernet.config import to_dict
-
-    mine = {k: v for k, v in to_dict(cfg).items() if k not in RESUME_IGNORED}
-    for k, default in MODE_DEFAULTS.items():  # marks written before these options match
-        if mine.get(k) == default:
-            mine.pop(k, None)
-    mark = Path(cfg.out) / "episodes" / "evaluation.json"
-    finished = mark.is_file() and any(p != mark for p in mark.parent.glob("*.json"))
-    if finished:
-        theirs = json.loads(mark.read_text())
-        diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
-        if diff:
-            raise ValueError(
-                f"--out {cfg.out}: holds finished episodes of another evaluation (it differs in "
-                f"{', '.join(diff)}); choose another --out or delete {mark.parent}"
-            )
-        return
-    mark.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(mark, json.dumps(mine, indent=1) + "\n")
+"""Options left out of the resume record at these values (a one-arm run's record is the same
+as before these options existed)."""
 
 
 def summarize_poses(episodes: list[dict], loop_tol: float, tolerances: tuple[float, ...]) -> dict:
@@ -1019,7 +963,7 @@ def write_results(out: Path, results: dict) -> None:
     loop_tol = results.get("loop_tolerance_chamfer_paper", results.get("success_chamfer_paper"))
     if "success_vs_tolerance" not in results and episodes and loop_tol is not None:
         results["success_vs_tolerance"] = tolerance_table(episodes, float(loop_tol))
-    atomic_write_text(out / "results.json", json.dumps(results, indent=2) + "\n")
+    write_results_json(out, results)
     extra = tuple(f for f in MODE_FIELDS if any(f in e for e in episodes))
     write_csv(out / "results.csv", episodes, EPISODE_FIELDS + extra)
     groups = {}

@@ -14,7 +14,6 @@ median final chamfer_mm and the median distance of the grasped point to the orac
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 from typing import Any
@@ -22,10 +21,7 @@ from typing import Any
 import numpy as np
 
 from deformernet.config import (
-    atomic_write_text,
     check_output_dir,
-    command_line,
-    save_resolved_config,
     scale_preset,
     write_csv,
 )
@@ -41,12 +37,17 @@ from deformernet.control.manipulation_point import (
     shipped_predictor_checkpoint,
     shipped_regressor_checkpoint,
 )
-from deformernet.control.servo import ToolTargetOracle
+from deformernet.control.servo import ShapeServo, ToolTargetOracle
 from deformernet.evaluation.config import SCALES, MPEvalConfig, SelectMPConfig
+from deformernet.evaluation.episodes import GoalEpisode, goal_episodes, grasp_from_rest
 from deformernet.evaluation.plots import box_plot, pyplot, save_figure
+from deformernet.evaluation.runner import EvaluationRun, load_servo_policy, write_results_json
+from deformernet.geometry import chamfer_mm, chamfer_paper, resample_cloud
 from deformernet.geometry.validation import check_object_cloud
 from deformernet.models.grasp import candidates_from_cloud
 from deformernet.models.keypoints import PinholeView
+from deformernet.robots.sim import SimCamera, SimRobot
+from deformernet.sim.world import SimWorld
 
 EPISODE_FIELDS = (
     "method",
@@ -129,12 +130,6 @@ def run_mp_evaluation(
     `policy` overrides the checkpoint and `selectors` (method -> selector) the model options
     (tests use both).
     """
-    from deformernet.control.servo import ShapeServo
-    from deformernet.evaluation.episodes import goal_episodes, grasp_from_rest
-    from deformernet.geometry import chamfer_mm, chamfer_paper, resample_cloud
-    from deformernet.robots.sim import SimCamera, SimRobot
-    from deformernet.sim.world import SimWorld
-
     cfg.object.validate()
     check_output_dir(cfg.out)
     selectors = dict(selectors or {})
@@ -163,117 +158,64 @@ def run_mp_evaluation(
                 cfg.grasp, cfg.object.shape, cfg.object.stiffness, cfg.seed, m
             )
             selectors[m] = sel
-    world = SimWorld(cfg.world)
-    robot, camera = SimRobot(world), SimCamera(world)
-    oracle = None
     if policy is not None:
         source = "injected"
     elif cfg.oracle_policy:
-        policy = oracle = DisplacementOracle(robot, cfg.oracle_max_step)
         source = "oracle policy: the goal's tool displacement from the chosen grasp"
     else:
-        from deformernet.models.policy import load_policy
-        from deformernet.models.zoo import resolve_checkpoint
+        policy, source = load_servo_policy(cfg.checkpoint, cfg.object.shape, cfg.object.stiffness)
+    plan = [_key(i, g, m) for i in range(n_obj) for g in range(n_goals) for m in methods]
+    with EvaluationRun("evaluate mp", cfg, cfg.out, plan, progress=cfg.progress) as run:
+        world = run.closing(SimWorld(cfg.world))
+        robot, camera = SimRobot(world), SimCamera(world)
+        if policy is None:  # --oracle-policy
+            policy = DisplacementOracle(robot, cfg.oracle_max_step)
+        oracle = policy if isinstance(policy, DisplacementOracle) else None
+        if oracle is not None:
+            oracle.robot = robot
+        servo = ShapeServo(policy, robot, camera, cfg.servo)
 
-        path = resolve_checkpoint(cfg.checkpoint, cfg.object.shape, cfg.object.stiffness)
-        policy, source = load_policy(path), str(path)
-    if isinstance(policy, DisplacementOracle):
-        oracle, policy.robot = policy, robot
-    cfg.out.mkdir(parents=True, exist_ok=True)
-    save_resolved_config(cfg.out, cfg)
-    servo = ShapeServo(policy, robot, camera, cfg.servo)
-    from tqdm import tqdm
+        def done(i: int, g: int) -> bool:
+            return all(run.done(_key(i, g, m)) for m in methods)
 
-    rows: list[dict[str, Any]] = []
-    bar = tqdm(total=n_obj * n_goals * len(methods), disable=not cfg.progress, unit="ep")
-    t_all = time.perf_counter()
-    for ep in goal_episodes(
-        world,
-        cfg.object.shape,
-        cfg.object.stiffness,
-        cfg.object.inside,
-        n_obj,
-        n_goals,
-        cfg.seed,
-        cfg.object.target_vertices,
-        objects=cfg.object.obj,
-    ):
-        goal = resample_cloud(ep.goal_cloud, cfg.servo.cloud_points)
-        for m in methods:
-            t = time.perf_counter()
-            raw = ep.manipulation_point
-            row: dict[str, Any] = {"method": m, "object_index": ep.object_index}
-            row["goal_index"] = ep.goal_index
-            try:
-                if m == "oracle":
-                    grasp, start = ep.manipulation_point.copy(), ep.start_state
-                    select_s = 0.0
-                else:
-                    selection: MPSelection = selectors[m].select(ep.mp_inputs())
-                    select_s = time.perf_counter() - t
-                    raw = selection.raw_point
-                    grasp, start = grasp_from_rest(world, ep, selection.point)
-            except RuntimeError as exc:  # no reachable candidate near the chosen point
-                world.set_state(ep.rest_state)
-                rest = resample_cloud(ep.initial.cloud, cfg.servo.cloud_points)
-                cm = chamfer_mm(goal, rest)
-                row.update(
-                    mp_error_mm=float(np.linalg.norm(raw - ep.manipulation_point) * 1000),
-                    raw_mp_error_mm=float(np.linalg.norm(raw - ep.manipulation_point) * 1000),
-                    initial_chamfer_mm=cm,
-                    final_chamfer_mm=cm,
-                    final_chamfer_paper=chamfer_paper(goal, rest),
-                    success=False,
-                    steps=0,
-                    stop_reason="grasp_failed",
-                    error=str(exc),
-                    select_seconds=time.perf_counter() - t,
-                )
-                rows.append(row)
-                bar.update(1)
-                continue
-            world.set_state(start)
-            if oracle is not None:
-                oracle.target = grasp + (ep.goal_tool_position - ep.manipulation_point)
-            rec = servo.run(ep.goal_cloud)
-            summary = rec.summary()
-            row.update(
-                mp_error_mm=float(np.linalg.norm(grasp - ep.manipulation_point) * 1000),
-                raw_mp_error_mm=float(np.linalg.norm(raw - ep.manipulation_point) * 1000),
-                initial_chamfer_mm=summary["initial_chamfer_mm"],
-                final_chamfer_mm=summary["final_chamfer_mm"],
-                final_chamfer_paper=summary["final_chamfer_paper"],
-                success=bool(summary["success"]),
-                steps=summary["steps"],
-                stop_reason=summary["stop_reason"],
-                select_seconds=select_s,
-                oracle_point=ep.manipulation_point.tolist(),
-                grasp_point=grasp.tolist(),
-            )
-            rows.append(row)
-            bar.update(1)
-            bar.set_postfix(method=m, final_mm=f"{row['final_chamfer_mm']:.1f}")
-    bar.close()
-    world.close()
-    results = {
-        "command": command_line("evaluate mp", None),
-        "methods": summarize_methods(rows, methods),
-        "method_notes": notes,
-        "methods_left_out": left_out,
-        "policy": source,
-        "shape": cfg.object.shape,
-        "stiffness_kpa": cfg.object.stiffness,
-        "inside": cfg.object.inside,
-        "seed": cfg.seed,
-        "objects": n_obj,
-        "goals_per_object": n_goals,
-        "success": f"the servo loop's rule: chamfer_paper < {cfg.servo.success_chamfer_paper}",
-        "metric_note": "chamfer_mm: symmetric mean, mm, 1024 FPS points; mp_error_mm: distance "
-        "of the grasped point to the point that generated the goal",
-        "episodes": rows,
-        "wall_seconds": time.perf_counter() - t_all,
-    }
-    atomic_write_text(cfg.out / "results.json", json.dumps(results, indent=2) + "\n")
+        for ep in goal_episodes(
+            world,
+            cfg.object.shape,
+            cfg.object.stiffness,
+            cfg.object.inside,
+            n_obj,
+            n_goals,
+            cfg.seed,
+            cfg.object.target_vertices,
+            objects=cfg.object.obj,
+            skip=done,
+        ):
+            for m in methods:
+                key = _key(ep.object_index, ep.goal_index, m)
+                if not run.done(key):
+                    row = _method_row(
+                        world, servo, oracle, selectors, ep, m, cfg.servo.cloud_points
+                    )
+                    run.add(key, row, method=m, final_mm=f"{row['final_chamfer_mm']:.1f}")
+    rows = run.rows
+    results = run.results(
+        {
+            "methods": summarize_methods(rows, methods),
+            "method_notes": notes,
+            "methods_left_out": left_out,
+            "policy": source,
+            "shape": cfg.object.shape,
+            "stiffness_kpa": cfg.object.stiffness,
+            "inside": cfg.object.inside,
+            "seed": cfg.seed,
+            "objects": n_obj,
+            "goals_per_object": n_goals,
+            "success": f"the servo loop's rule: chamfer_paper < {cfg.servo.success_chamfer_paper}",
+            "metric_note": "chamfer_mm: symmetric mean, mm, 1024 FPS points; mp_error_mm: "
+            "distance of the grasped point to the point that generated the goal",
+        }
+    )
+    write_results_json(cfg.out, results)
     write_csv(cfg.out / "results.csv", rows, EPISODE_FIELDS)
     for key, label, name in (
         ("final_chamfer_mm", "final chamfer_mm (symmetric, 1024 pts)", "final_chamfer_by_method"),
@@ -284,6 +226,73 @@ def run_mp_evaluation(
             groups, label, f"{cfg.object.shape} {cfg.object.stiffness} kPa", cfg.out / f"{name}.png"
         )
     return results
+
+
+def _key(object_index: int, goal_index: int, method: str) -> str:
+    """The stored row's name: object, goal and grasp-choice method."""
+    return f"{object_index}-{goal_index}-{method}"
+
+
+def _method_row(
+    world: SimWorld,
+    servo: ShapeServo,
+    oracle: DisplacementOracle | None,
+    selectors: dict[str, Any],
+    ep: GoalEpisode,
+    m: str,
+    cloud_points: int,
+) -> dict[str, Any]:
+    """One goal servoed from the grasp method `m` chooses (the oracle: the goal's own point);
+    a choice with no reachable grasp near it is a failure without a servo run."""
+    goal = resample_cloud(ep.goal_cloud, cloud_points)
+    t = time.perf_counter()
+    raw = ep.manipulation_point
+    row: dict[str, Any] = {"method": m, "object_index": ep.object_index}
+    row["goal_index"] = ep.goal_index
+    try:
+        if m == "oracle":
+            grasp, start = ep.manipulation_point.copy(), ep.start_state
+            select_s = 0.0
+        else:
+            selection: MPSelection = selectors[m].select(ep.mp_inputs())
+            select_s = time.perf_counter() - t
+            raw = selection.raw_point
+            grasp, start = grasp_from_rest(world, ep, selection.point)
+    except RuntimeError as exc:  # no reachable candidate near the chosen point
+        world.set_state(ep.rest_state)
+        rest = resample_cloud(ep.initial.cloud, cloud_points)
+        cm = chamfer_mm(goal, rest)
+        row.update(
+            mp_error_mm=float(np.linalg.norm(raw - ep.manipulation_point) * 1000),
+            raw_mp_error_mm=float(np.linalg.norm(raw - ep.manipulation_point) * 1000),
+            initial_chamfer_mm=cm,
+            final_chamfer_mm=cm,
+            final_chamfer_paper=chamfer_paper(goal, rest),
+            success=False,
+            steps=0,
+            stop_reason="grasp_failed",
+            error=str(exc),
+            select_seconds=time.perf_counter() - t,
+        )
+        return row
+    world.set_state(start)
+    if oracle is not None:
+        oracle.target = grasp + (ep.goal_tool_position - ep.manipulation_point)
+    summary = servo.run(ep.goal_cloud).summary()
+    row.update(
+        mp_error_mm=float(np.linalg.norm(grasp - ep.manipulation_point) * 1000),
+        raw_mp_error_mm=float(np.linalg.norm(raw - ep.manipulation_point) * 1000),
+        initial_chamfer_mm=summary["initial_chamfer_mm"],
+        final_chamfer_mm=summary["final_chamfer_mm"],
+        final_chamfer_paper=summary["final_chamfer_paper"],
+        success=bool(summary["success"]),
+        steps=summary["steps"],
+        stop_reason=summary["stop_reason"],
+        select_seconds=select_s,
+        oracle_point=ep.manipulation_point.tolist(),
+        grasp_point=grasp.tolist(),
+    )
+    return row
 
 
 # -- select-mp -----------------------------------------------------------------------------------

@@ -26,7 +26,6 @@ from deformernet.config import (
     TARGET_VERTICES,
     Range,
     atomic_write_text,
-    command_line,
     save_resolved_config,
 )
 from deformernet.control.retraction import (
@@ -40,6 +39,7 @@ from deformernet.control.retraction import (
     check_plane,
     sample_plane,
 )
+from deformernet.evaluation.runner import EvaluationRun, write_results_json
 from deformernet.evaluation.view import ViewOptions, check_view_options, make_viewer
 from deformernet.robots.sim import SimCamera, SimRobot
 from deformernet.sim.objects import ASSETS
@@ -258,6 +258,8 @@ class EvaluateRetractionConfig:
     young: Annotated[float, Range(gt=0, le=1e9)] = 5000.0
     """Tissue Young's modulus (Pa)."""
     target_vertices: Annotated[int, TARGET_VERTICES] = 500
+    progress: bool = True
+    """A progress bar over the planes, with a line per plane."""
     retraction: RetractionConfig = field(default_factory=RetractionConfig)
     world: WorldConfig = field(default_factory=retraction_world_config)
 
@@ -275,15 +277,24 @@ def evaluate_retraction(cfg: EvaluateRetractionConfig, policy: Any | None = None
     """Run every plane from the same settled tissue; returns (and writes) the results."""
     cfg.validate()
     model = _load_model(cfg.checkpoint) if cfg.policy == "model" and policy is None else policy
-    world = _rest_world(cfg.world, cfg.young, cfg.target_vertices)
-    rest = world.get_state()
-    centre = tissue_center(world)
-    pinned = pinned_positions(world)
-    exposure0 = kidney_exposure(world)
-    episodes: list[dict[str, Any]] = []
-    t_all = time.perf_counter()
-    try:
+    plan = [str(i) for i in range(cfg.planes)]
+    with EvaluationRun(
+        "evaluate retraction",
+        cfg,
+        cfg.out,
+        plan,
+        progress=cfg.progress,
+        desc="planes",
+        unit="plane",
+    ) as run:
+        world = run.closing(_rest_world(cfg.world, cfg.young, cfg.target_vertices))
+        rest = world.get_state()
+        centre = tissue_center(world)
+        pinned = pinned_positions(world)
+        exposure0 = kidney_exposure(world)
         for i in range(cfg.planes):
+            if run.done(str(i)):
+                continue
             rng = np.random.default_rng(np.random.SeedSequence(cfg.seed, spawn_key=(i,)))
             family = cfg.families[i % len(cfg.families)]
             plane = check_plane(
@@ -314,37 +325,33 @@ def evaluate_retraction(cfg: EvaluateRetractionConfig, policy: Any | None = None
                 }
             ep.update(index=i, family=family)
             ep["seconds"] = time.perf_counter() - t0
-            episodes.append(ep)
+            run.add(str(i), ep)
             coeffs = np.round(plane.coefficients(), 4).tolist()
-            print(
+            run.note(
                 f"plane {i + 1}/{cfg.planes} [{family}] {coeffs}: "
                 f"{'success' if ep['success'] else 'failure'}, rounds {ep['rounds']}, "
-                f"beyond {ep['fraction_beyond']}, {ep['seconds']:.1f} s",
-                flush=True,
+                f"beyond {ep['fraction_beyond']}, {ep['seconds']:.1f} s"
             )
-    finally:
-        world.close()
-    results = summarise(episodes)
-    results.update(
-        command=command_line("evaluate retraction", None),
-        policy=cfg.policy,
-        checkpoint=None if cfg.policy != "model" else str(cfg.checkpoint or TISSUE_MODEL_DIR),
-        tissue_centre=centre.tolist(),
-        initial_kidney_exposure=exposure0,
-        wall_seconds=time.perf_counter() - t_all,
-        metric_notes={
-            "fraction_beyond": "share of the 1024-point FPS'd camera cloud on the goal side "
-            "(n.x + d > 0) of the un-offset plane at the end",
-            "kidney_exposure": "kidney pixels the camera sees with the tissue (tool hidden) / "
-            "kidney pixels it sees with the tissue hidden too",
-            "rounds": "goals inferred (offset 3 cm, +2 cm each); 0 = already past the plane",
-            "seconds": "wall-clock per plane, grasp to end, on this machine",
-        },
+    results = run.results(
+        {
+            **summarise(run.rows),
+            "policy": cfg.policy,
+            "checkpoint": None
+            if cfg.policy != "model"
+            else str(cfg.checkpoint or TISSUE_MODEL_DIR),
+            "tissue_centre": centre.tolist(),
+            "initial_kidney_exposure": exposure0,
+            "metric_notes": {
+                "fraction_beyond": "share of the 1024-point FPS'd camera cloud on the goal side "
+                "(n.x + d > 0) of the un-offset plane at the end",
+                "kidney_exposure": "kidney pixels the camera sees with the tissue (tool hidden) "
+                "/ kidney pixels it sees with the tissue hidden too",
+                "rounds": "goals inferred (offset 3 cm, +2 cm each); 0 = already past the plane",
+                "seconds": "wall-clock per plane, grasp to end, on this machine",
+            },
+        }
     )
-    results["episodes"] = episodes
-    cfg.out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(cfg.out / "results.json", json.dumps(results, indent=2) + "\n")
-    save_resolved_config(cfg.out, cfg)
+    write_results_json(cfg.out, results)
     return results
 
 

@@ -17,14 +17,11 @@ Episodes, objects and targets are shared by every level, so levels compare on id
 from __future__ import annotations
 
 import dataclasses
-import json
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, TypedDict
 
 import numpy as np
-from tqdm import tqdm
 
 from deformernet.config import (
     COUNT,
@@ -33,14 +30,13 @@ from deformernet.config import (
     SEED,
     Range,
     Scale,
-    atomic_write_text,
     check_output_dir,
-    save_resolved_config,
     scale_preset,
     write_csv,
 )
 from deformernet.control.servo import ServoConfig, ShapeServo, ToolTargetOracle
 from deformernet.evaluation.plots import pyplot, save_figure
+from deformernet.evaluation.runner import EvaluationRun, load_servo_policy, write_results_json
 from deformernet.geometry import chamfer_mm, chamfer_paper
 from deformernet.robots.sim import SimCamera, SimRobot
 from deformernet.sim.goals import build_goal
@@ -178,36 +174,30 @@ def run_robustness(cfg: RobustnessConfig, policy: Any | None = None) -> dict[str
         raise ValueError(f"episodes: need at least 1, got {n_episodes}")
     levels = noise_levels(cfg)
     check_output_dir(cfg.out)
-    world = SimWorld(cfg.world)
-    robot = SimRobot(world)
-    oracle = None
     if cfg.oracle:
-        oracle = policy = ToolTargetOracle(robot, cfg.oracle_max_step)
         source = "oracle"
     elif policy is None:
-        from deformernet.models.policy import load_policy
-        from deformernet.models.zoo import resolve_checkpoint
-
-        path = resolve_checkpoint(cfg.checkpoint, cfg.object.shape, cfg.object.stiffness)
-        policy, source = load_policy(path), str(path)
+        policy, source = load_servo_policy(cfg.checkpoint, cfg.object.shape, cfg.object.stiffness)
     else:
         source = "injected"
+    plan = [
+        episode_key(e, li, mode)
+        for e in range(n_episodes)
+        for li in range(len(levels))
+        for mode in cfg.goal_modes
+    ]
+    with EvaluationRun("evaluate robustness", cfg, cfg.out, plan, progress=cfg.progress) as run:
+        world = run.closing(SimWorld(cfg.world))
+        robot = SimRobot(world)
+        if cfg.oracle:
+            policy = ToolTargetOracle(robot, cfg.oracle_max_step)
         oracle = policy if isinstance(policy, ToolTargetOracle) else None
         if oracle is not None:
             oracle.robot = robot
-    cfg.out.mkdir(parents=True, exist_ok=True)
-    save_resolved_config(cfg.out, cfg)
-    servo = ShapeServo(policy, robot, SimCamera(world), cfg.servo)
-    rows: list[dict[str, Any]] = []
-    bar = tqdm(
-        total=n_episodes * len(levels) * len(cfg.goal_modes),
-        desc="episodes",
-        disable=not cfg.progress,
-        unit="ep",
-    )
-    t_all = time.perf_counter()
-    try:
+        servo = ShapeServo(policy, robot, SimCamera(world), cfg.servo)
         for e in range(n_episodes):
+            if all(run.done(k) for k in plan if k.startswith(f"{e}-")):
+                continue
             rng = np.random.default_rng(np.random.SeedSequence(cfg.seed, spawn_key=(e,)))
             params = cfg.object.sample(rng)
             world.reset(params, seed=int(rng.integers(2**31)))
@@ -221,6 +211,8 @@ def run_robustness(cfg: RobustnessConfig, policy: Any | None = None) -> dict[str
                 noise_seed = (cfg.seed * 1_000_003 + e * 1009 + li) % 2**31
                 noise = None if level.is_clean else DepthNoise(level, noise_seed)
                 for mode in cfg.goal_modes:
+                    if run.done(episode_key(e, li, mode)):
+                        continue
                     if mode == "noisy" and noise is not None:
                         world.set_state(goal_state)
                         noise.reset(noise_seed)
@@ -233,47 +225,52 @@ def run_robustness(cfg: RobustnessConfig, policy: Any | None = None) -> dict[str
                     world.camera.noise = noise
                     rec = servo.run(goal)
                     final_true = _observe(world, None)
-                    rows.append(
-                        {
-                            "episode": e,
-                            "level": li,
-                            "goal_mode": mode,
-                            "depth_sigma_mm": level.sigma0_mm,
-                            "dropout": level.dropout,
-                            **rec.summary(),
-                            "final_chamfer_true_mm": chamfer_mm(clean_goal, final_true),
-                            "final_chamfer_true_paper": chamfer_paper(clean_goal, final_true),
-                            "goal_noise_chamfer_mm": chamfer_mm(clean_goal, goal),
-                            "final_tool_error_mm": float(
-                                1000 * np.linalg.norm(world.tool_position() - goal_tool)
-                            ),
-                            "young_pa": params.young,
-                            "dims": params.dims,
-                        }
+                    row = {
+                        "episode": e,
+                        "level": li,
+                        "goal_mode": mode,
+                        "depth_sigma_mm": level.sigma0_mm,
+                        "dropout": level.dropout,
+                        **rec.summary(),
+                        "final_chamfer_true_mm": chamfer_mm(clean_goal, final_true),
+                        "final_chamfer_true_paper": chamfer_paper(clean_goal, final_true),
+                        "goal_noise_chamfer_mm": chamfer_mm(clean_goal, goal),
+                        "final_tool_error_mm": float(
+                            1000 * np.linalg.norm(world.tool_position() - goal_tool)
+                        ),
+                        "young_pa": params.young,
+                        "dims": params.dims,
+                    }
+                    run.add(
+                        episode_key(e, li, mode),
+                        row,
+                        level=li,
+                        final_mm=f"{row['final_chamfer_mm']:.1f}",
                     )
-                    bar.update(1)
-                    bar.set_postfix(level=li, final_mm=f"{rows[-1]['final_chamfer_mm']:.1f}")
-    finally:
-        bar.close()
-        world.close()
-    results = {
-        "metric_note": "chamfer_paper: goal->current norm on 1024 FPS points (m); chamfer_mm: "
-        "symmetric mean, mm. 'true' = clean render of the final shape vs clean render of the "
-        "goal; the others are what the loop measured with its noisy camera.",
-        "goal_modes_note": "noisy: goal recorded by the noisy camera (paper: real goals); "
-        "clean: goal rendered without noise (paper: simulated goals)",
-        "policy": source,
-        "shape": cfg.object.shape,
-        "stiffness_kpa": cfg.object.stiffness,
-        "episodes_per_level": n_episodes,
-        "seed": cfg.seed,
-        "success_chamfer_paper": cfg.servo.success_chamfer_paper,
-        "levels": summarize(rows, levels, cfg.goal_modes, cfg.servo.success_chamfer_paper),
-        "episodes": rows,
-        "wall_seconds": time.perf_counter() - t_all,
-    }
+    rows = run.rows
+    results = run.results(
+        {
+            "metric_note": "chamfer_paper: goal->current norm on 1024 FPS points (m); "
+            "chamfer_mm: symmetric mean, mm. 'true' = clean render of the final shape vs clean "
+            "render of the goal; the others are what the loop measured with its noisy camera.",
+            "goal_modes_note": "noisy: goal recorded by the noisy camera (paper: real goals); "
+            "clean: goal rendered without noise (paper: simulated goals)",
+            "policy": source,
+            "shape": cfg.object.shape,
+            "stiffness_kpa": cfg.object.stiffness,
+            "episodes_per_level": n_episodes,
+            "seed": cfg.seed,
+            "success_chamfer_paper": cfg.servo.success_chamfer_paper,
+            "levels": summarize(rows, levels, cfg.goal_modes, cfg.servo.success_chamfer_paper),
+        }
+    )
     write_results(cfg.out, results)
     return results
+
+
+def episode_key(episode: int, level: int, goal_mode: str) -> str:
+    """The stored row's name: episode, noise level and goal mode."""
+    return f"{episode}-{level}-{goal_mode}"
 
 
 def summarize(
@@ -336,7 +333,8 @@ CSV_FIELDS = (
 
 
 def write_results(out: Path, results: dict) -> None:
-    atomic_write_text(out / "results.json", json.dumps(results, indent=2) + "\n")
+    """results.json, results.csv and robustness.png."""
+    write_results_json(out, results)
     write_csv(out / "results.csv", results["episodes"], CSV_FIELDS)
     plot_robustness(results["levels"], out / "robustness.png")
 

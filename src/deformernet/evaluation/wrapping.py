@@ -11,14 +11,12 @@ placement's waypoints to Rerun.
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any
 
 import numpy as np
-from tqdm import tqdm
 
 from deformernet.config import (
     COUNT,
@@ -27,13 +25,11 @@ from deformernet.config import (
     SEED,
     TARGET_VERTICES,
     Range,
-    atomic_write_text,
-    command_line,
-    save_resolved_config,
 )
 from deformernet.control.wrapping import WrapConfig, carry_round, plan_wrap
 from deformernet.evaluation.plots import coverage_bars
 from deformernet.evaluation.retraction import caption_frame, write_video
+from deformernet.evaluation.runner import EvaluationRun, write_results_json
 from deformernet.evaluation.view import ViewOptions, check_view_options, make_viewer
 from deformernet.robots.sim import SimCamera, SimRobot
 from deformernet.sim.world import SimulationDiverged, SimWorld, WorldConfig
@@ -171,18 +167,26 @@ def evaluate_wrapping(cfg: EvaluateWrappingConfig) -> dict[str, Any]:
     """Every placement from the same settled flat sheet; writes results.json and coverage.png."""
     cfg.validate()
     check_view_options(cfg)
-    world = SimWorld(cfg.world)
-    viewer = None
-    episodes: list[dict[str, Any]] = []
-    t_all = time.perf_counter()
-    try:
+    plan = [str(i) for i in range(cfg.placements)]
+    with EvaluationRun(
+        "evaluate wrapping",
+        cfg,
+        cfg.out,
+        plan,
+        progress=cfg.progress,
+        desc="placements",
+        unit="placement",
+        ignored=("video",),
+    ) as run:
+        world = run.closing(SimWorld(cfg.world))
         world.reset(sheet_params(cfg.young, cfg.target_vertices), seed=cfg.seed)
         rest = world.get_state()
         viewer = make_viewer(cfg, "wrapping", scalar="coverage_percent")
-        bar = tqdm(
-            range(cfg.placements), desc="placements", unit="placement", disable=not cfg.progress
-        )
-        for i in bar:
+        if viewer is not None:
+            run.closing(viewer)
+        for i in range(cfg.placements):
+            if run.done(str(i)):
+                continue
             redrawn = _placement(world, rest, cfg.seed, i)
             t0 = time.perf_counter()
             frames = [] if (cfg.video is not None and i == 0) else None
@@ -191,35 +195,29 @@ def evaluate_wrapping(cfg: EvaluateWrappingConfig) -> dict[str, Any]:
             except SimulationDiverged as exc:
                 ep = {"success": False, "final_coverage": None, "stop_reason": f"diverged: {exc}"}
             ep.update(index=i, redrawn=redrawn, seconds=time.perf_counter() - t0)
-            episodes.append(ep)
+            run.add(str(i), ep, coverage=f"{ep['final_coverage'] or 0:.3f}")
             if frames:
                 write_video(frames + frames[-1:] * 2, cfg.video, 2.0)
             world.release(0)
             world.release(1)
-    finally:
-        if viewer is not None:
-            viewer.close()
-        world.close()
-    results = summarise(episodes)
-    results.update(
-        command=command_line("evaluate wrapping", None),
-        seed=cfg.seed,
-        wall_seconds=time.perf_counter() - t_all,
-        metric_notes={
-            "final_coverage": "share of rays cast outward from the vessel's upper half (over "
-            "the sheet's width less 5 mm at each end) that meet the tissue's surface mesh "
-            "within 1 cm, after the last waypoint; success at >= 0.95",
-            "goal_coverage": "the same for the goal inferred from the vessel (the rest mesh "
-            "wrapped by wrap_goal): what the goal itself covers; draws under 0.95 are redrawn "
-            "(redrawn: how many)",
-            "grasps": "chosen from the camera cloud of the flat sheet (control.wrapping)",
-        },
+    episodes = run.rows
+    results = run.results(
+        {
+            **summarise(episodes),
+            "seed": cfg.seed,
+            "metric_notes": {
+                "final_coverage": "share of rays cast outward from the vessel's upper half (over "
+                "the sheet's width less 5 mm at each end) that meet the tissue's surface mesh "
+                "within 1 cm, after the last waypoint; success at >= 0.95",
+                "goal_coverage": "the same for the goal inferred from the vessel (the rest mesh "
+                "wrapped by wrap_goal): what the goal itself covers; draws under 0.95 are "
+                "redrawn (redrawn: how many)",
+                "grasps": "chosen from the camera cloud of the flat sheet (control.wrapping)",
+            },
+        }
     )
-    results["episodes"] = episodes
-    cfg.out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(cfg.out / "results.json", json.dumps(results, indent=2) + "\n")
+    write_results_json(cfg.out, results)
     coverage_bars(episodes, cfg.out / "coverage.png", COVERAGE_SUCCESS)
-    save_resolved_config(cfg.out, cfg)
     return results
 
 
