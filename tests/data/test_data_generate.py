@@ -396,11 +396,16 @@ def test_dead_worker_has_its_work_redone(tmp_path: Path) -> None:
     killed: list[int] = []
 
     def killer() -> None:
+        # Kill a worker early in its life (starting up or simulating its first pair), never
+        # while it sends a result: a worker killed half-way through writing its result to the
+        # pool's pipe leaves Python's pool waiting for the rest (docs/data.md).
         deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and not list_chunks(out):
+        kids: list = []
+        while time.monotonic() < deadline and not kids:
+            kids = [p for p in multiprocessing.active_children() if p.pid]
             time.sleep(0.02)
-        kids = [p for p in multiprocessing.active_children() if p.pid]
-        if kids:
+        time.sleep(0.5)
+        if kids and not list_chunks(out):
             os.kill(kids[0].pid, signal.SIGKILL)
             killed.append(kids[0].pid)
 
@@ -408,7 +413,7 @@ def test_dead_worker_has_its_work_redone(tmp_path: Path) -> None:
     t.start()
     run_generate(tiny(out, pairs=4, targets=1, workers=2))
     t.join(timeout=5)
-    assert killed, "no worker process was found to kill"
+    assert killed, "no worker process was found to kill before the first result"
     meta = json.loads((out / "meta.json").read_text())
     assert meta["runs"][-1]["restarts"] >= 1
     assert meta["status"] == "complete" and meta["counts"]["trajectories"] == 4
