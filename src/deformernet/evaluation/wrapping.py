@@ -61,7 +61,8 @@ class EvaluateWrappingConfig(ViewOptions):
     out: Annotated[Path, OUT_DIR] = Path("eval_wrapping")
     """results.json, coverage.png and the resolved config."""
     video: Annotated[Path | None, OUT_FILE] = None
-    """Record the first placement to this .gif or .mp4."""
+    """Record the first placement to this .gif or .mp4 (when a rerun resumes after it, it is
+    not run again and no video is written)."""
     progress: bool = True
     """A progress bar over the placements (--no-progress: none, e.g. in logs)."""
     wrap: WrapConfig = field(default_factory=WrapConfig)
@@ -184,6 +185,8 @@ def evaluate_wrapping(cfg: EvaluateWrappingConfig) -> dict[str, Any]:
         viewer = make_viewer(cfg, "wrapping", scalar="coverage_percent")
         if viewer is not None:
             run.closing(viewer)
+        if cfg.video is not None and run.done("0"):
+            run.note(f"--video: placement 0 finished in an earlier run; {cfg.video} not written")
         for i in range(cfg.placements):
             if run.done(str(i)):
                 continue
