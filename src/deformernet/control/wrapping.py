@@ -109,9 +109,14 @@ def goal_angles(vessel: Vessel, cloud: np.ndarray, grasps: np.ndarray) -> np.nda
     """How far round the vessel (radians, from straight below its axis towards the free side,
     in [90, 450) degrees) each grasped point goes in the goal inferred from the vessel
     (`wrap_goal` of the cloud)."""
+    goal = wrap_goal(vessel, np.concatenate([np.asarray(cloud), grasps]))
+    return _angles_round(vessel, goal[-len(grasps) :])
+
+
+def _angles_round(vessel: Vessel, goal_points: np.ndarray) -> np.ndarray:
+    """`goal_angles` of points already in the goal."""
     c, a, u, w = _frame(vessel)
-    goal = wrap_goal(vessel, np.concatenate([np.asarray(cloud), grasps]))[-len(grasps) :]
-    rel = goal - c
+    rel = goal_points - c
     rel = rel - np.outer(rel @ a, a)
     angle = np.arctan2(rel @ u, -(rel @ w)) % (2 * math.pi)
     # The free edge goes over the top (past 90 degrees): a goal beyond a full turn (the sheet
@@ -144,6 +149,8 @@ class WrapPlan:
 
     grasps: np.ndarray
     """The two grasp points chosen from the cloud (2 x 3)."""
+    goal: np.ndarray
+    """The goal inferred from the vessel for the cloud's points (`wrap_goal`, N x 3)."""
     goal_angles_deg: np.ndarray
     waypoints: np.ndarray
     """The tool targets (K x 2 x 3)."""
@@ -165,13 +172,16 @@ def carry_round(
 
 
 def plan_wrap(cloud: np.ndarray, vessel: Vessel, cfg: WrapConfig | None = None) -> WrapPlan:
-    """From one camera cloud of the flat sheet (`Camera.object_cloud()`): the grasps, their goal
-    angles and the waypoints (the moves are `carry_round`'s, once both tools hold their points)."""
+    """From one camera cloud of the flat sheet (`Camera.object_cloud()`): the grasps, the goal,
+    the grasps' goal angles and the waypoints (the moves are `carry_round`'s, once both tools
+    hold their points). The goal is inferred once, for the cloud and the grasps together."""
     cfg = cfg or WrapConfig()
     cloud = np.asarray(cloud, dtype=np.float64)
     grasps = free_edge_grasps(cloud, vessel, cfg)
-    angles = goal_angles(vessel, cloud, grasps)
-    return WrapPlan(grasps, np.degrees(angles), wrap_waypoints(vessel, grasps, angles, cfg))
+    goal = wrap_goal(vessel, np.concatenate([cloud, grasps]))
+    angles = _angles_round(vessel, goal[len(cloud) :])
+    waypoints = wrap_waypoints(vessel, grasps, angles, cfg)
+    return WrapPlan(grasps, goal[: len(cloud)], np.degrees(angles), waypoints)
 
 
 __all__ = [

@@ -80,17 +80,18 @@ MAX_REDRAWS = 50
 """Draws of one placement at most before the evaluation gives up (`_placement`)."""
 
 
-def _placement(world: SimWorld, rest: dict, seed: int, i: int) -> int:
+def _placement(world: SimWorld, rest: dict, seed: int, i: int) -> tuple[int, float]:
     """Restore the flat sheet and move the vessel to placement i: the first draw (from
     SeedSequence(seed, spawn_key=(i, k)), k = 0, 1, ...) whose inferred goal covers the vessel
     (`_goal_coverage` >= 95 %), i.e. where the sheet is long enough to wrap it at all; returns
-    how many draws were refused first."""
+    how many draws were refused first and that goal's coverage."""
     world.set_state(rest)
     for k in range(MAX_REDRAWS):
         rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(i, k)))
         place_vessel(world, sample_vessel(rng))
-        if _goal_coverage(world) >= COVERAGE_SUCCESS:
-            return k
+        goal_cov = _goal_coverage(world)
+        if goal_cov >= COVERAGE_SUCCESS:
+            return k, goal_cov
     raise RuntimeError(f"placement {i}: no vessel draw in {MAX_REDRAWS} the sheet can wrap")
 
 
@@ -120,9 +121,8 @@ def wrap_episode(
     vessel = world_vessel(world)
     camera = SimCamera(world)
     cloud = camera.object_cloud()
-    goal = wrap_goal(vessel, cloud)
     plan = plan_wrap(cloud, vessel, cfg.wrap)
-    goal_cov = _goal_coverage(world)
+    goal = plan.goal
     world.grasp(plan.grasps[0], arm=0)
     world.grasp(plan.grasps[1], arm=1)
     robot = SimRobot(world)
@@ -156,7 +156,6 @@ def wrap_episode(
         "goal_angles_deg": plan.goal_angles_deg.tolist(),
         "coverage_trace": trace,
         "final_coverage": final,
-        "goal_coverage": goal_cov,
         "success": bool(final >= COVERAGE_SUCCESS),
         "reached": reached,
         "blocked_moves": int(sum(blocked)),
@@ -190,14 +189,15 @@ def evaluate_wrapping(cfg: EvaluateWrappingConfig) -> dict[str, Any]:
         for i in range(cfg.placements):
             if run.done(str(i)):
                 continue
-            redrawn = _placement(world, rest, cfg.seed, i)
+            redrawn, goal_cov = _placement(world, rest, cfg.seed, i)
             t0 = time.perf_counter()
             frames = [] if (cfg.video is not None and i == 0) else None
             try:
                 ep = wrap_episode(world, cfg, frames, viewer)
             except SimulationDiverged as exc:
                 ep = {"success": False, "final_coverage": None, "stop_reason": f"diverged: {exc}"}
-            ep.update(index=i, redrawn=redrawn, seconds=time.perf_counter() - t0)
+            ep.update(goal_coverage=goal_cov, index=i, redrawn=redrawn)
+            ep["seconds"] = time.perf_counter() - t0
             run.add(str(i), ep, coverage=f"{ep['final_coverage'] or 0:.3f}")
             if frames:
                 write_video(frames + frames[-1:] * 2, cfg.video, 2.0)
