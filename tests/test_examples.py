@@ -40,3 +40,15 @@ def test_own_mesh(tmp_path: Path) -> None:
     out = run_example("own_mesh.py", "--out", str(tmp_path / "mesh"), "--steps", "2", cwd=tmp_path)
     assert (tmp_path / "mesh" / "slab.stl").is_file()
     assert "vertices after tetrahedralization" in out and "chamfer " in out
+
+
+def test_turn_visibility(tmp_path: Path) -> None:
+    out = run_example(
+        "turn_visibility.py", "--objects", "1", "--degrees", "0", "60",
+        "--target-vertices", "200", cwd=tmp_path,
+    )  # fmt: skip
+    lines = dict(line.split(": median ", 1) for line in out.splitlines() if ": median " in line)
+    assert lines.keys() == {"turn 0 deg", "turn 60 deg"}
+    floor = float(lines["turn 0 deg"].split()[1].rstrip(","))
+    turned = float(lines["turn 60 deg"].split()[1].rstrip(","))
+    assert floor < 0.01 < turned  # the same moves without a turn give the same shape

@@ -259,6 +259,42 @@ def test_a_blocked_move_is_recorded_and_counts_as_not_improving():
     assert rec.blocked == [True, True] and rec.tool_path[-1].shape == (2, 3)
 
 
+class BlockedThenFree(BlockedRobot):
+    """Blocks the moves listed in `blocked` (0-based move numbers) and lets the others pass."""
+
+    def __init__(self, blocked: set[int]) -> None:
+        super().__init__()
+        self.blocked = blocked
+
+    def move_tools(self, deltas, time_limit):
+        from deformernet.robots.interface import ToolsMove
+
+        self.moves += 1
+        return ToolsMove((False, False), self.moves - 1 in self.blocked, 0.02)
+
+
+@pytest.mark.parametrize(
+    ("shrink", "blocked", "scales"),
+    [
+        (0.5, {0, 1}, [1.0, 0.5, 0.25, 1.0]),  # halves while blocked, back to 1 once not
+        (0.5, {1}, [1.0, 1.0, 0.5, 1.0]),
+        (1.0, {0, 1}, [1.0, 1.0, 1.0, 1.0]),  # 1: the blocked move is repeated
+    ],
+)
+def test_a_move_after_a_blocked_one_is_shrunk(shrink, blocked, scales):
+    goal = _goal_cloud()
+    robot, camera = BlockedThenFree(blocked), Approaching(goal)
+
+    def push(current, goal_cloud):
+        return np.full((2, 3), 0.02)
+
+    push.arms = 2
+    cfg = ServoConfig(patience=10, max_steps=4, blocked_shrink=shrink)
+    rec = ShapeServo(push, robot, camera, cfg).run(goal)
+    assert rec.steps == 4 and rec.blocked == [i in blocked for i in range(4)]
+    np.testing.assert_allclose([a[0, 0] / 0.02 for a in rec.actions], scales)
+
+
 def test_the_sim_robot_does_not_move_to_targets_the_clearance_forbids(two_arm_goal):
     world, goal = two_arm_goal
     world.set_state(goal.start_state)

@@ -123,6 +123,30 @@ def test_a_turned_goal_run_with_a_rotation_head_reports_the_turn_and_resumes(
     _resumes_without_servoing(argv, out, monkeypatch)
 
 
+def test_two_arm_turned_goals_put_a_one_arm_rotation_model_beside_the_translation_one(
+    tmp_path, models
+):
+    """--arms 2 --goal-turn-deg: both one-arm models servo the same goal from the same first
+    grasp; the rotation model turns arm 0's tool, the translation model does not."""
+    out = tmp_path / "two_rot"
+    argv = [
+        "--arms", "2", "--goal-turn-deg", "30", "--checkpoint", str(models["two"]),
+        "--compare-one-arm", str(models["one"]), "--compare-one-arm-rotation",
+        str(models["rot"]), "--servo.min-action", "0", "--out", str(out), *SIZE,
+    ]  # fmt: skip
+    main(argv)
+    res = _results(out)
+    (row,) = res["episodes"]
+    for prefix in ("one_arm_", "one_arm_rotation_"):
+        assert row[f"{prefix}steps"] >= 1 and isinstance(row[f"{prefix}success"], bool)
+        assert len(row[f"{prefix}final_rotation_error_deg"]) == 2  # per arm
+    assert res["compare_one_arm_rotation"]["checkpoint"] == str(models["rot"])
+    assert "one_arm_rotation" in res["compare_one_arm_rotation"]["inside"]["0.2"]
+    rot = res["rotation"]["box_5kpa/inside"]
+    assert rot["median_one_arm_rotation_final_rotation_error_deg"] is not None
+    assert "one_arm_rotation_success" in (out / "results.csv").read_text().splitlines()[0]
+
+
 @pytest.mark.parametrize(
     ("argv", "says"),
     [
@@ -137,6 +161,11 @@ def test_a_turned_goal_run_with_a_rotation_head_reports_the_turn_and_resumes(
         (["--arms", "2", "--checkpoint", "{two}", "--compare-one-arm", "{two}"],
          r"two: a two-arm head .*needs a one-arm translation head"),
         (["--compare-one-arm", "{one}"], r"--compare-one-arm: compares with --arms 2 or"),
+        (["--arms", "2", "--checkpoint", "{two}", "--compare-one-arm-rotation", "{rot}"],
+         r"--compare-one-arm-rotation: compares on two-arm goals that turn the tools only"),
+        (["--arms", "2", "--goal-turn-deg", "20", "--checkpoint", "{two}",
+          "--compare-one-arm-rotation", "{one}"],
+         r"one: a one-arm translation head.* needs a one-arm rotation head"),
         (["--arms", "2", "--checkpoint", "{two}", "--mp-method", "predictor"],
          r"--mp-method predictor: chooses one point; with --arms 2 the pair is chosen by "
          r"--pair-method"),

@@ -71,3 +71,25 @@ def test_head_and_data_must_match(rot_data: Path, tmp_path: Path) -> None:
         (str(rot_data), SMALL, r"holds tool rotation labels .* --model.rotation"),
     ]
     check_refused(cases, tmp_path / "refused")
+
+
+@pytest.mark.parametrize("weight", [0.0, 480.0])
+def test_rotation_weight_sets_the_objective(rot_data: Path, tmp_path: Path, weight: float) -> None:
+    """`--rotation-weight W`: val_pose_loss = val_mse_mm2 + W x the mean angle (rad), and the
+    checkpoint's labels record W."""
+    out = tmp_path / f"w{weight:g}"
+    main_train([*short_cli_run(rot_data, out, "--model.rotation"), "--rotation-weight",
+                f"{weight:g}"])  # fmt: skip
+    (row,) = metrics_rows(out)
+    want = float(row["val_mse_mm2"]) + weight * math.radians(float(row["val_angle_deg"]))
+    assert float(row["val_pose_loss"]) == pytest.approx(want, rel=1e-6)
+    config = json.loads((out / "best" / "config.json").read_text())
+    assert config["labels"]["rotation_weight"] == weight
+
+
+@pytest.mark.parametrize("weight", [-1.0, float("nan"), True])
+def test_a_bad_rotation_weight_is_refused(weight: object) -> None:
+    from deformernet.training.config import TrainConfig
+
+    with pytest.raises(ValueError, match="rotation_weight: a number in"):
+        TrainConfig(data="synthetic:8", out=Path("unused"), rotation_weight=weight)  # type: ignore[arg-type]

@@ -28,12 +28,15 @@ def main(argv: list[str] | None = None) -> None:
         print(format_beside(res["oracle_beside"], "oracle"))
     if res.get("compare_one_arm"):
         print(format_beside(res["compare_one_arm"], "one_arm"))
+    if res.get("compare_one_arm_rotation"):
+        print(format_beside(res["compare_one_arm_rotation"], "one_arm_rotation"))
     for group, rot in (res.get("rotation") or {}).items():
         deg = {k: "-" if v is None else f"{v:.1f}" for k, v in rot.items()}
         print(
             f"{group}: goal turn {deg['median_goal_turn_deg']} deg, tool rotation left "
             f"{deg['median_final_rotation_error_deg']} deg (one-arm model: "
-            f"{deg['median_one_arm_final_rotation_error_deg']}), medians"
+            f"{deg['median_one_arm_final_rotation_error_deg']}; one-arm rotation model: "
+            f"{deg['median_one_arm_rotation_final_rotation_error_deg']}), medians"
         )
     print(
         f"wrote {cfg.out}/results.json, results.csv, final_chamfer_boxplot.png, "

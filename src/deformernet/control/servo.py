@@ -49,6 +49,11 @@ class ServoConfig:
     max_action: Annotated[float, Range(gt=0, le=1)] = 0.1
     """Each predicted displacement is clipped per axis to this (m), a safety bound."""
     cloud_points: Annotated[int, Range(ge=64, le=1_000_000)] = 1024
+    blocked_shrink: Annotated[float, Range(gt=0, le=1)] = 0.5
+    """Two arms: after a move the arms' clearance blocked, the next move is scaled by this,
+    compounding while moves stay blocked (0.5: half, then a quarter, ...), so that the loop
+    tries a shorter move instead of repeating the blocked one from the same observation;
+    1 repeats it unchanged."""
     fine: FinePhaseConfig = field(default_factory=FinePhaseConfig)
     """The fine phase near the goal (`control.fine`; every option off by default)."""
 
@@ -298,8 +303,10 @@ class ShapeServo:
         A two-arm policy (`arms` 2) moves both tools together with `robot.move_tools`: the same
         stop rules over both arms' displacements, each clipped per axis to `max_action`, and
         both recorded (a leading arm axis). A move the arms' clearance blocks is recorded in
-        `blocked` and counts as a step that did not improve. A robot without `move_tools` is
-        refused (ValueError, one line) before any move; two arms move in translation only.
+        `blocked` and counts as a step that did not improve; the next move is shrunk by
+        `blocked_shrink` (compounding while blocked) rather than repeated. A robot without
+        `move_tools` is refused (ValueError, one line) before any move; two arms move in
+        translation only.
         """
         cfg, fine = self.config, self.config.fine
         tol = cfg.success_chamfer_paper
@@ -344,6 +351,7 @@ class ShapeServo:
 
         record(self._observe(timings))
         blocked = False  # the last move was stopped by the arms' clearance (two arms)
+        shrink = 1.0  # cfg.blocked_shrink ** (blocked moves in a row)
         while True:
             cp = rec.chamfer_paper[-1]
             if cp < tol * fine.aim:
@@ -388,7 +396,8 @@ class ShapeServo:
                 scale = fine.step_scale(cp, tol)
                 dx = dx * scale
                 turn = None if turn is None else turn * scale
-            dx = np.clip(dx, -cfg.max_action, cfg.max_action)
+            shrink = shrink * cfg.blocked_shrink if blocked else 1.0
+            dx = np.clip(dx, -cfg.max_action, cfg.max_action) * shrink
             turn = None if turn is None else clip_turn(turn)
             blocked = self._move(dx, "fine" if in_fine else "coarse", rec, timings, turn)
             record(self._observe(timings))

@@ -103,6 +103,8 @@ MODE_FIELDS = (
     "final_rotation_error_deg",
     "one_arm_final_chamfer_paper",
     "one_arm_success",
+    "one_arm_rotation_final_chamfer_paper",
+    "one_arm_rotation_success",
 )
 """results.csv columns of the two-arm, turned-goal and one-arm-comparison runs (only there)."""
 
@@ -188,6 +190,11 @@ class GeneralizationConfig(ViewOptions):
     """With --arms 2 or --goal-turn-deg: a one-arm translation model (run folder or
     `shipped:<name>`) that servoes the same goals from the same first grasp (moving arm 0 only),
     recorded beside (`one_arm_*` columns; results.json `compare_one_arm`)."""
+    compare_one_arm_rotation: Path | None = None
+    """With --arms 2 and --goal-turn-deg: a one-arm rotation model (run folder or
+    `shipped:<name>`) that servoes the same goals from the same first grasp, arm 0 moving and
+    turning, arm 1 holding still (`one_arm_rotation_*` columns; results.json
+    `compare_one_arm_rotation`)."""
     servo: ServoConfig = field(default_factory=ServoConfig)
     """`--servo.success-chamfer-paper` is the loop's own tolerance (it stops below it); run it
     at 0.1 for a meaningful success rate at 0.1."""
@@ -285,6 +292,11 @@ def check_mode(cfg: GeneralizationConfig) -> str:
         )
     if cfg.compare_one_arm is not None and mode == "one-arm":
         raise ValueError("--compare-one-arm: compares with --arms 2 or --goal-turn-deg > 0 only")
+    if cfg.compare_one_arm_rotation is not None and not (arms == 2 and turn > 0):
+        raise ValueError(
+            "--compare-one-arm-rotation: compares on two-arm goals that turn the tools only "
+            "(--arms 2 --goal-turn-deg A)"
+        )
     if cfg.error_sources and mode != "one-arm":
         raise ValueError(
             f"--error-sources: one-arm goals without a turn only, not {_mode_flag(cfg)}"
@@ -394,7 +406,14 @@ def run_generalization(
         policies = {_type_name(s, k): policies.get(_type_name(s, k), policies.get(s))
                     for s, k in types}  # fmt: skip
         sources = {t: "injected" for t in policies}
-    compare = None if cfg.compare_one_arm is None else _load_policy(cfg.compare_one_arm, "one-arm")
+    compare = {
+        prefix: _load_policy(path, kind)
+        for prefix, path, kind in (
+            ("one_arm_", cfg.compare_one_arm, "one-arm"),
+            ("one_arm_rotation_", cfg.compare_one_arm_rotation, "rotation"),
+        )
+        if path is not None
+    }
     poses = pose_plan(cfg)
     run = EvaluationRun(
         "evaluate generalization",
@@ -422,9 +441,10 @@ def run_generalization(
                 servo = ShapeServo(
                     policies[name], SimRobot(world), SimCamera(world), cfg.servo, observer=viewer
                 )
-                beside = None
-                if compare is not None:
-                    beside = ShapeServo(compare, SimRobot(world), SimCamera(world), cfg.servo)
+                beside = {
+                    prefix: ShapeServo(policy, SimRobot(world), SimCamera(world), cfg.servo)
+                    for prefix, policy in compare.items()
+                }
                 for inside, n_obj in ((True, n_in), (False, n_out)):
 
                     def done(i: int, g: int, at=(pose, name, inside)) -> bool:
@@ -491,7 +511,7 @@ def run_generalization(
         "error_sources": summarize_error_sources(episodes, loop_tol) if cfg.error_sources else None,
     }
     results = run.results(fields)
-    if mode != "one-arm" or compare is not None:
+    if mode != "one-arm" or compare:
         results.update(mode_results(cfg, mode, episodes, tolerances))
         results["episodes"] = results.pop("episodes")  # last, as in a one-arm run
         results["wall_seconds"] = results.pop("wall_seconds")
@@ -526,11 +546,11 @@ def _run_episode(
     selector: object,
     ep: object,
     loop_tol: float,
-    compare: ShapeServo | None = None,
+    compare: dict[str, ShapeServo] | None = None,
 ) -> dict:
     """Servo one goal from the chosen grasp (re-grasping after a miss when the method ranks
     points) and, with `oracle_beside`, from the grasp that made it, and with `compare` (the
-    one-arm model) from the first grasp; one results row."""
+    one-arm models, by column prefix) from the first grasp; one results row."""
     if isinstance(ep, TwoArmEpisode):
         return _run_two_arm_episode(cfg, world, servo, selector, ep, loop_tol, compare)
     first_error, first_start = ep.mp_error_mm, ep.start_state
@@ -617,25 +637,27 @@ def _oracle_columns(
 
 def _compare_columns(
     world: SimWorld,
-    compare: ShapeServo | None,
+    compare: dict[str, ShapeServo] | None,
     start: dict,
     goal_cloud: np.ndarray,
     below: bool,
     turns: list[tuple] | None,
 ) -> dict:
-    """With --compare-one-arm: the one-arm model servoed from `start` (the first grasp; with two
-    arms it moves arm 0, arm 1 holding still), as `one_arm_*` columns."""
-    if compare is None:
-        return {}
-    world.set_state(start)
-    rec = compare.run(goal_cloud)
-    return {
-        "one_arm_final_chamfer_paper": rec.chamfer_paper[-1],
-        "one_arm_final_chamfer_mm": rec.chamfer_mm[-1],
-        "one_arm_steps": rec.steps,
-        "one_arm_success": bool(rec.success and not below),
-        **_turn_columns(world, turns, "one_arm_"),
-    }
+    """With --compare-one-arm (and --compare-one-arm-rotation): each one-arm model servoed from
+    `start` (the first grasp; with two arms it moves arm 0, arm 1 holding still), as columns
+    under its prefix (`one_arm_*`, `one_arm_rotation_*`)."""
+    out: dict = {}
+    for prefix, servo in (compare or {}).items():
+        world.set_state(start)
+        rec = servo.run(goal_cloud)
+        out.update({
+            f"{prefix}final_chamfer_paper": rec.chamfer_paper[-1],
+            f"{prefix}final_chamfer_mm": rec.chamfer_mm[-1],
+            f"{prefix}steps": rec.steps,
+            f"{prefix}success": bool(rec.success and not below),
+            **_turn_columns(world, turns, prefix),
+        })  # fmt: skip
+    return out
 
 
 def _run_two_arm_episode(
@@ -645,7 +667,7 @@ def _run_two_arm_episode(
     selector: object,
     ep: TwoArmEpisode,
     loop_tol: float,
-    compare: ShapeServo | None,
+    compare: dict[str, ShapeServo] | None,
 ) -> dict:
     """`_run_episode` for a two-arm goal: the chosen pair (re-grasping the next pair after a
     miss), the oracle's pair beside, the one-arm model beside; one results row."""
@@ -706,6 +728,9 @@ def mode_results(
                 "median_one_arm_final_rotation_error_deg": _median_flat(
                     sel, "one_arm_final_rotation_error_deg"
                 ),
+                "median_one_arm_rotation_final_rotation_error_deg": _median_flat(
+                    sel, "one_arm_rotation_final_rotation_error_deg"
+                ),
             }
             for key, sel in _groups(episodes).items()
         }
@@ -715,6 +740,13 @@ def mode_results(
             "note": "the same goals servoed by the one-arm translation model from the first grasp"
             + (" (arm 0 moves, arm 1 holds still)" if cfg.arms == 2 else " (no turn)"),
             **summarize_beside(episodes, tolerances, "one_arm"),
+        }
+    if cfg.compare_one_arm_rotation is not None:
+        out["compare_one_arm_rotation"] = {
+            "checkpoint": str(cfg.compare_one_arm_rotation),
+            "note": "the same goals servoed by the one-arm rotation model from the first grasp "
+            "(arm 0 moves and turns, arm 1 holds still)",
+            **summarize_beside(episodes, tolerances, "one_arm_rotation"),
         }
     return out
 
@@ -758,7 +790,12 @@ def _plan_keys(cfg: GeneralizationConfig, types: list, poses: list) -> list[str]
     ]
 
 
-MODE_DEFAULTS = {"arms": 1, "goal_turn_deg": 0.0, "compare_one_arm": None}
+MODE_DEFAULTS = {
+    "arms": 1,
+    "goal_turn_deg": 0.0,
+    "compare_one_arm": None,
+    "compare_one_arm_rotation": None,
+}
 """Options left out of the resume record at these values (a one-arm run's record is the same
 as before these options existed)."""
 

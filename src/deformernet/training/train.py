@@ -29,7 +29,7 @@ from deformernet.config import to_dict
 from deformernet.data.dataset import open_pair_datasets
 from deformernet.models.deformernet import DEFORMERNET_ROLES, ArmMotion, DeformerNet
 from deformernet.models.rotation import geodesic_angle
-from deformernet.training.config import LoopOptions, TrainConfig
+from deformernet.training.config import ROTATION_WEIGHT, LoopOptions, TrainConfig
 from deformernet.training.loop import Dist as _Dist
 from deformernet.training.loop import (
     TrainTask,
@@ -191,7 +191,7 @@ def evaluate(
     if rotating:
         angle_mean = float(sums[6]) / count
         out["val_angle_deg"] = math.degrees(angle_mean)
-        out["val_pose_loss"] = out["val_mse_mm2"] + ROTATION_WEIGHT * angle_mean
+        out["val_pose_loss"] = out["val_mse_mm2"] + cfg.rotation_weight * angle_mean
         out["val_zero_angle_deg"] = math.degrees(float(sums[7]) / count)
     return out
 
@@ -207,12 +207,6 @@ def _train_label_mean(summary: dict[str, Any], train_set: Dataset) -> torch.Tens
     for i in range(len(train_set)):
         total += train_set[i]["dx"].double()
     return total / max(len(train_set), 1)
-
-
-ROTATION_WEIGHT = 48.0
-"""`pose_loss`'s default weight of each arm's geodesic angle (radians) against the translation
-MSE (mm^2): the bimanual DeformerNet's value, which makes a 1-degree error (0.017 rad) cost
-about as much as a 0.9 mm error on each coordinate."""
 
 
 def pose_loss(
@@ -380,7 +374,13 @@ class DisplacementTask(TrainTask):
         if self.rotating:
             assert self._split is not None, "build_model() first"
             motion = self._split(out.float())
-            return pose_loss(motion, target[:, None], batch["rotation"][:, None], n=n)
+            return pose_loss(
+                motion,
+                target[:, None],
+                batch["rotation"][:, None],
+                rotation_weight=self.cfg.rotation_weight,
+                n=n,
+            )
         if self.two_arm:
             assert self._split is not None, "build_model() first"
             return pose_loss(self._split(out.float()), target, n=n)
@@ -397,7 +397,7 @@ class DisplacementTask(TrainTask):
         return {
             "train_mse_mm2": mse,
             "train_angle_deg": math.degrees(angle),
-            "train_pose_loss": mse + ROTATION_WEIGHT * angle,
+            "train_pose_loss": mse + self.cfg.rotation_weight * angle,
         }
 
     def validate(self, model: torch.nn.Module, loader: DataLoader, ctx: _Dist) -> dict[str, float]:
@@ -415,7 +415,7 @@ class DisplacementTask(TrainTask):
                 head="translation (3) + 6-D rotation (6)",
                 rotation="R_goal @ R_current^T, world frame",
                 loss="pose_loss",
-                rotation_weight=ROTATION_WEIGHT,
+                rotation_weight=self.cfg.rotation_weight,
             )
         elif self.two_arm:
             labels.update(
