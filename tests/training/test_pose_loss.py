@@ -11,8 +11,8 @@ from scipy.spatial.transform import Rotation
 
 from deformernet.models.config import DeformerNetConfig
 from deformernet.models.deformernet import ArmMotion
-from deformernet.training.config import TrainConfig
-from deformernet.training.train import ROTATION_WEIGHT, DisplacementTask, pose_loss
+from deformernet.training.config import ROTATION_WEIGHT, TrainConfig
+from deformernet.training.train import DisplacementTask, pose_loss
 
 
 def about(axis: int, degrees: float, batch: int = 1) -> torch.Tensor:

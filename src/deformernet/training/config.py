@@ -313,6 +313,7 @@ __all__ = [
     "LoopOptions",
     "MPPredictorTrainConfig",
     "MPRegressorTrainConfig",
+    "ROTATION_WEIGHT",
     "Schedule",
     "ScheduleArgs",
     "TrainConfig",

@@ -486,7 +486,6 @@ def run_training(cfg: TrainConfig, command: str | None = None) -> Path:
 
 __all__ = [
     "POSE_CSV_FIELDS",
-    "ROTATION_WEIGHT",
     "TWO_ARM_CSV_FIELDS",
     "DisplacementTask",
     "evaluate",
