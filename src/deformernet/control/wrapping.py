@@ -109,19 +109,22 @@ def goal_angles(vessel: Vessel, cloud: np.ndarray, grasps: np.ndarray) -> np.nda
     """How far round the vessel (radians, from straight below its axis towards the free side,
     in [90, 450) degrees) each grasped point goes in the goal inferred from the vessel
     (`wrap_goal` of the cloud)."""
-    goal = wrap_goal(vessel, np.concatenate([np.asarray(cloud), grasps]))
-    return _angles_round(vessel, goal[-len(grasps) :])
+    return _goal_and_angles(vessel, np.asarray(cloud, dtype=np.float64), grasps)[1]
 
 
-def _angles_round(vessel: Vessel, goal_points: np.ndarray) -> np.ndarray:
-    """`goal_angles` of points already in the goal."""
+def _goal_and_angles(
+    vessel: Vessel, cloud: np.ndarray, grasps: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(the goal of the cloud's points, the grasps' `goal_angles`), from one `wrap_goal` of the
+    cloud and the grasps together."""
+    goal = wrap_goal(vessel, np.concatenate([cloud, grasps]))
     c, a, u, w = _frame(vessel)
-    rel = goal_points - c
+    rel = goal[len(cloud) :] - c
     rel = rel - np.outer(rel @ a, a)
     angle = np.arctan2(rel @ u, -(rel @ w)) % (2 * math.pi)
     # The free edge goes over the top (past 90 degrees): a goal beyond a full turn (the sheet
     # run on along the tangent) reads as a small angle; count it past 360 instead.
-    return np.where(angle < math.pi / 2, angle + 2 * math.pi, angle)
+    return goal[: len(cloud)], np.where(angle < math.pi / 2, angle + 2 * math.pi, angle)
 
 
 def wrap_waypoints(
@@ -178,10 +181,9 @@ def plan_wrap(cloud: np.ndarray, vessel: Vessel, cfg: WrapConfig | None = None) 
     cfg = cfg or WrapConfig()
     cloud = np.asarray(cloud, dtype=np.float64)
     grasps = free_edge_grasps(cloud, vessel, cfg)
-    goal = wrap_goal(vessel, np.concatenate([cloud, grasps]))
-    angles = _angles_round(vessel, goal[len(cloud) :])
+    goal, angles = _goal_and_angles(vessel, cloud, grasps)
     waypoints = wrap_waypoints(vessel, grasps, angles, cfg)
-    return WrapPlan(grasps, goal[: len(cloud)], np.degrees(angles), waypoints)
+    return WrapPlan(grasps, goal, np.degrees(angles), waypoints)
 
 
 __all__ = [

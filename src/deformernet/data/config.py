@@ -244,7 +244,7 @@ class GenerateConfig:
             targets=self.targets if self.targets is not None else g,
         )
         if cfg.rotation_max_deg > 0:
-            cfg = dataclasses.replace(cfg, world=_pose_world(cfg.world))
+            cfg = dataclasses.replace(cfg, world=pose_world(cfg.world))
         cfg.validate()
         return cfg
 
@@ -349,9 +349,10 @@ class GenerateConfig:
         return self.pairs * self.targets
 
 
-def _pose_world(world: WorldConfig) -> WorldConfig:
-    """`world` for data with tool rotations: the tool takes the PSM's full pose, and the default
-    grasp patch is widened to `ROTATION_GRASP_MIN_VERTICES` so that it turns with the tool."""
+def pose_world(world: WorldConfig) -> WorldConfig:
+    """`world` for tool rotations (data with turns, turned evaluation goals): the tool takes the
+    PSM's full pose, and the default grasp patch is widened to `ROTATION_GRASP_MIN_VERTICES` so
+    that it turns with the tool; a grasp patch set by the user is kept."""
     sim = world.scene.sim
     k = sim.grasp_min_vertices
     if k == _DEFAULT_GRASP_MIN_VERTICES:

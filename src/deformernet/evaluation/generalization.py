@@ -35,7 +35,7 @@ from deformernet.config import (
 )
 from deformernet.control.config import GraspArgs, GraspChoice, Regrasp, RegraspArgs
 from deformernet.control.servo import ServoConfig, ShapeServo
-from deformernet.data.config import ROTATION_GRASP_MIN_VERTICES
+from deformernet.data.config import ROTATION_GRASP_MIN_VERTICES, pose_world
 from deformernet.evaluation.episodes import (
     PAIR_ORACLE,
     GoalEpisode,
@@ -319,10 +319,7 @@ def eval_world(cfg: GeneralizationConfig) -> WorldConfig:
     if cfg.arms == 2:
         world = replace(world, arms=2)
     if cfg.goal_turn_deg > 0:
-        sim = world.scene.sim
-        if sim.grasp_min_vertices == SimConfig().grasp_min_vertices:
-            sim = replace(sim, grasp_min_vertices=ROTATION_GRASP_MIN_VERTICES)
-        world = replace(world, full_tool_pose=True, scene=replace(world.scene, sim=sim))
+        world = pose_world(world)
     return world
 
 
