@@ -130,7 +130,8 @@ def test_old_runs_without_provenance_say_not_recorded(run: Path, tmp_path: Path)
 
     old = tmp_path / "old"
     shutil.copytree(run, old)
-    for path in (old / "resolved_config.json", old / "best" / "config.json"):
+    for path in (old / "resolved_config.json", old / "best" / "config.json",
+                 old / "last" / "config.json"):  # fmt: skip
         config = json.loads(path.read_text())
         config.pop("provenance", None)
         path.write_text(json.dumps(config))
@@ -140,6 +141,34 @@ def test_old_runs_without_provenance_say_not_recorded(run: Path, tmp_path: Path)
     assert card["training"]["command"] == "not recorded"
     assert card["training"]["hardware"] == "not recorded"
     assert card["training_data"]["command"] == "not recorded"
+
+
+def test_a_run_stopped_before_it_finished_takes_its_hours_from_its_checkpoints(
+    run: Path, tmp_path: Path
+) -> None:
+    """Killed in a later epoch, a run's resolved_config.json still holds its start record; the
+    card's wall hours are then the latest checkpoint's, not that record's near-zero."""
+    import shutil
+
+    stopped = tmp_path / "stopped"
+    shutil.copytree(run, stopped)
+    resolved = json.loads((stopped / "resolved_config.json").read_text())
+    resolved["provenance"].update(finished_utc=None, wall_hours=3e-06)
+    (stopped / "resolved_config.json").write_text(json.dumps(resolved))
+    for sub, hours in (("best", 1.25), ("last", 1.5)):
+        path = stopped / sub / "config.json"
+        config = json.loads(path.read_text())
+        config["provenance"].update(finished_utc=None, wall_hours=hours)
+        path.write_text(json.dumps(config))
+    card = json.loads(
+        (export_model(ExportConfig(run=stopped, dest=tmp_path / "m")) / "config.json").read_text()
+    )["model_card"]
+    assert card["training"]["wall_hours"] == 1.5
+    assert card["training"]["finished_utc"] == "not recorded"
+    finished = json.loads(
+        (export_model(ExportConfig(run=run, dest=tmp_path / "f")) / "config.json").read_text()
+    )["model_card"]
+    assert finished["training"]["finished_utc"] != "not recorded"  # a finished run: its own
 
 
 def test_no_fixed_hardware_text_in_the_exporter() -> None:

@@ -74,7 +74,7 @@ def test_two_arm_goals_are_reproducible_and_honour_the_separation(world):
     assert far.separation >= 0.08
     np.testing.assert_array_equal(far.manipulation_point, a.manipulation_point)  # arm 0's first
     w.set_state(rest)
-    with pytest.raises(RuntimeError, match="no graspable point 1000 mm"):
+    with pytest.raises(RuntimeError, match="graspable point 1000 mm from it"):
         build_two_arm_goal(w, RANGE, np.random.default_rng(7), min_separation=1.0)
 
 
@@ -99,6 +99,73 @@ def test_the_arms_swap_points_when_arm_1_cannot_take_the_second():
         np.testing.assert_array_equal(w.grasp_point2, p1)
     finally:
         w.close()
+
+
+class _LineWorld:
+    """A stand-in two-arm world: four graspable vertices on a line 5 cm apart. Vertex 0 pairs
+    with nobody (every grasp beside it is refused, as the clearance refuses the real world's),
+    so a first point drawn there must be drawn again. Only what `grasp_two_points` calls."""
+
+    class config:  # noqa: N801 - the attribute the real world's config is read by
+        arms = 2
+        arm_clearance = 0.01
+
+    def __init__(self, first_draws: list[int]) -> None:
+        self.verts = np.array([[0.05 * i, 0.0, 0.0] for i in range(4)])
+        self.first_draws = list(first_draws)
+        self.held: dict[int, int] = {}
+        self.restores = 0
+
+    def vertex_positions(self) -> np.ndarray:
+        return self.verts.copy()
+
+    def graspable_vertices(self) -> np.ndarray:
+        return np.arange(4)
+
+    def get_state(self) -> dict:
+        return {"held": dict(self.held)}
+
+    def set_state(self, state: dict) -> None:
+        self.held = dict(state["held"])
+        self.restores += 1
+
+    def sample_manipulation_point(self, rng: np.random.Generator) -> np.ndarray:
+        rng.random()
+        return self.verts[self.first_draws.pop(0)].copy()
+
+    def grasp(self, point: np.ndarray, arm: int = 0) -> None:
+        i = int(np.argmin(np.linalg.norm(self.verts - point, axis=1)))
+        others = {v for a, v in self.held.items() if a != arm}
+        if others and (i == 0 or 0 in others):
+            self.held.pop(arm, None)
+            raise ValueError("the instruments would come closer than arm_clearance")
+        self.held[arm] = i
+
+
+def test_a_first_point_no_second_pairs_with_is_drawn_again():
+    w = _LineWorld(first_draws=[0, 2])
+    p0, p1 = grasp_two_points(w, np.random.default_rng(0), min_separation=0.04)
+    assert w.restores == 1  # the world went back once, for the second draw
+    assert set(w.held.values()) == {int(round(p0[0] / 0.05)), int(round(p1[0] / 0.05))}
+    np.testing.assert_array_equal(p0, w.verts[2])
+    assert 0 not in w.held.values() and np.linalg.norm(p0 - p1) >= 0.04
+
+
+def test_a_first_point_that_pairs_is_kept_without_going_back():
+    w = _LineWorld(first_draws=[1])
+    p0, _ = grasp_two_points(w, np.random.default_rng(0), min_separation=0.04)
+    np.testing.assert_array_equal(p0, w.verts[1])
+    assert w.restores == 0
+
+
+def test_no_pair_in_every_draw_says_so_and_leaves_the_world_as_it_was():
+    w = _LineWorld(first_draws=[0, 0, 0])
+    with pytest.raises(RuntimeError, match="in 3 draws of the first point"):
+        grasp_two_points(w, np.random.default_rng(0), min_separation=0.04, max_first_draws=3)
+    assert w.held == {}
+    for bad in (0, -1, 2.5, True):
+        with pytest.raises(ValueError, match="max_first_draws"):
+            grasp_two_points(_LineWorld([1]), np.random.default_rng(0), max_first_draws=bad)
 
 
 def test_a_start_state_keeps_both_grasps_and_one_arm_worlds_are_refused(world):

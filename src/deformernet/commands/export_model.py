@@ -67,14 +67,24 @@ NOT_RECORDED = "not recorded"
 
 def run_provenance(run: Path, best: dict[str, Any]) -> dict[str, Any]:
     """What the run recorded about itself: resolved_config.json's final provenance, else the
-    best checkpoint's; {} for runs older than provenance records."""
+    best checkpoint's; {} for runs older than provenance records.
+
+    A run stopped before it finished (killed, or still running) has in resolved_config.json
+    only the record written at its start (no end time, wall hours near 0); each checkpoint
+    saved since holds the record as of its epoch, so the one with the most wall hours among
+    best/ and last/ is taken instead: its hours are the run's up to that checkpoint."""
     resolved = run / "resolved_config.json"
-    if resolved.is_file():
-        prov = load_json(resolved).get("provenance")
-        if isinstance(prov, dict):
-            return prov
-    prov = best.get("provenance")
-    return prov if isinstance(prov, dict) else {}
+    prov = load_json(resolved).get("provenance") if resolved.is_file() else None
+    if isinstance(prov, dict) and prov.get("finished_utc"):
+        return prov
+    records = [prov, best.get("provenance")]
+    last = run / "last" / "config.json"
+    if last.is_file():
+        records.append(load_json(last).get("provenance"))
+    records = [r for r in records if isinstance(r, dict)]
+    if not records:
+        return {}
+    return max(records, key=lambda r: float(r.get("wall_hours") or 0.0))
 
 
 def _by_hand(given: str, recorded: str | None) -> str:

@@ -181,7 +181,10 @@ def _grasps(world: SimWorld, point: np.ndarray, arm: int) -> bool:
 
 
 def grasp_two_points(
-    world: SimWorld, rng: np.random.Generator, min_separation: float = GRASP_SEPARATION
+    world: SimWorld,
+    rng: np.random.Generator,
+    min_separation: float = GRASP_SEPARATION,
+    max_first_draws: int = 20,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Draw and grasp two manipulation points in a two-arm world; returns (arm 0's, arm 1's).
 
@@ -190,28 +193,39 @@ def grasp_two_points(
     it, in an order drawn from `rng` (one permutation). The first candidate that the world lets
     arm 1 grasp with arm 0 at the first point is kept; when there is none (arm 0's instrument
     would cross arm 1's, say, with the first point nearer arm 1's side), the candidates are
-    tried again with the arms swapped: the second point to arm 0, the first to arm 1.
+    tried again with the arms swapped: the second point to arm 0, the first to arm 1. A first
+    point that no candidate pairs with either way (one the other instrument cannot reach round,
+    on a large or oddly placed object) is drawn again, from the world as it was, up to
+    `max_first_draws` times; a first draw that pairs consumes `rng` exactly as before.
     """
     _require_two_arms(world)
     if not (np.isfinite(min_separation) and min_separation >= 0):
         raise ValueError(f"min_separation: metres >= 0, got {min_separation!r}")
-    first = world.sample_manipulation_point(rng)
+    if isinstance(max_first_draws, bool) or not (
+        isinstance(max_first_draws, int) and max_first_draws >= 1
+    ):
+        raise ValueError(f"max_first_draws: an integer >= 1, got {max_first_draws!r}")
+    before = world.get_state()
     verts = world.vertex_positions()
     candidates = world.graspable_vertices()
-    far = candidates[np.linalg.norm(verts[candidates] - first, axis=1) >= min_separation]
-    order = [verts[i].copy() for i in rng.permutation(far)]
-    world.grasp(first)
-    for second in order:
-        if _grasps(world, second, 1):
-            return first, second
-    for second in order:
-        if _grasps(world, second, 0) and _grasps(world, first, 1):
-            return second, first
-    world.release(0)
+    for draw in range(max_first_draws):
+        if draw:
+            world.set_state(before)
+        first = world.sample_manipulation_point(rng)
+        far = candidates[np.linalg.norm(verts[candidates] - first, axis=1) >= min_separation]
+        order = [verts[i].copy() for i in rng.permutation(far)]
+        world.grasp(first)
+        for second in order:
+            if _grasps(world, second, 1):
+                return first, second
+        for second in order:
+            if _grasps(world, second, 0) and _grasps(world, first, 1):
+                return second, first
+    world.set_state(before)
     raise RuntimeError(
-        f"two-arm goal: no graspable point {min_separation * 1000:.0f} mm from "
-        f"{np.round(first, 4).tolist()} that the other arm reaches with the instruments "
-        f"{world.config.arm_clearance * 1000:g} mm clear; lower min_separation"
+        f"two-arm goal: in {max_first_draws} draws of the first point, none had a graspable "
+        f"point {min_separation * 1000:.0f} mm from it that the other arm reaches with the "
+        f"instruments {world.config.arm_clearance * 1000:g} mm clear; lower min_separation"
     )
 
 
