@@ -20,7 +20,7 @@ from deformernet.models.policy import (
 )
 from deformernet.robots.dvrk_ros import DvrkConfig, DvrkPsm
 from deformernet.robots.files import RecordingRobot, TwoArmRecordingRobot, recording_robot
-from deformernet.robots.interface import arms_reversed, two_arm_refusal
+from deformernet.robots.interface import ToolsMove, arms_reversed, two_arm_refusal
 from deformernet.robots.sim import SimCamera, SimRobot
 from deformernet.sim.goals import build_two_arm_goal
 from deformernet.sim.objects import sample_object
@@ -228,8 +228,6 @@ class BlockedRobot:
         raise AssertionError("moved one arm")
 
     def move_tools(self, deltas, time_limit):
-        from deformernet.robots.interface import ToolsMove
-
         self.moves += 1
         return ToolsMove((False, False), True, 0.009)
 
@@ -267,8 +265,6 @@ class BlockedThenFree(BlockedRobot):
         self.blocked = blocked
 
     def move_tools(self, deltas, time_limit):
-        from deformernet.robots.interface import ToolsMove
-
         self.moves += 1
         return ToolsMove((False, False), self.moves - 1 in self.blocked, 0.02)
 
@@ -318,8 +314,6 @@ class PlacedTools(BlockedRobot):
         return self.places.copy()
 
     def move_tools(self, deltas, time_limit):
-        from deformernet.robots.interface import ToolsMove
-
         self.sent.append(np.asarray(deltas).copy())
         return ToolsMove((True, True), False, 0.05)
 

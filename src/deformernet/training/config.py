@@ -38,6 +38,8 @@ ROTATION_WEIGHT = 48.0
 """The default weight of a pose head's geodesic term (per radian, against the translation MSE
 in mm^2): the bimanual DeformerNet's. A 1-degree error then costs about as much as a 0.9 mm
 error on each translation coordinate."""
+ROTATION_WEIGHT_RANGE = Range(ge=0, le=1e6)
+"""What `--rotation-weight` accepts (the CLI check and the config's own)."""
 
 
 def check_at_least_one(**values: int | None) -> None:
@@ -183,14 +185,16 @@ class TrainConfig:
     """final: each checkpoint of a trajectory paired with its final one (the paper's); later:
     with every later checkpoint of its own trajectory (about twice the pairs from the same
     data; the split stays by trajectory)"""
-    rotation_weight: Annotated[float, Range(ge=0, le=1e6)] = ROTATION_WEIGHT
+    rotation_weight: Annotated[float, ROTATION_WEIGHT_RANGE] = ROTATION_WEIGHT
     """a rotation head's loss: the translation MSE (mm^2) plus this x each arm's mean geodesic
     angle (rad); also weighs `val_pose_loss`, which picks best/. No effect on other heads"""
 
     def __post_init__(self) -> None:
         w = self.rotation_weight
-        if isinstance(w, bool) or not (isinstance(w, (int, float)) and 0 <= w <= 1e6):
-            raise ValueError(f"rotation_weight: a number in [0, 1e6], got {w!r}")
+        if not ROTATION_WEIGHT_RANGE.accepts(w):
+            raise ValueError(
+                f"rotation_weight: a number {ROTATION_WEIGHT_RANGE.describe()}, got {w!r}"
+            )
         self.schedule.validate()
         self.loop.validate(self.schedule.batch_size)
         check_positive(label_scale=self.label_scale)
