@@ -207,7 +207,7 @@ def test_servo_a_two_arm_model_in_simulation_grasps_a_chosen_pair(tmp_path):
     cfg = two_arm_episode_options(ServoCommandConfig, tmp_path / "two")
     res = run_servo(cfg)
     mp = res["manipulation_point"]
-    assert mp["mp_method"] == "pair-coverage"
+    assert mp["mp_method"] == "pair-alternate"
     pair = np.array(mp["grasp_pair"])
     assert pair.shape == (2, 3) and np.linalg.norm(pair[0] - pair[1]) >= 0.05
     assert np.shape(res["goal_tool_position"]) == (2, 3)

@@ -27,7 +27,7 @@ def test_servo_video_frames_show_the_goal_in_red(tmp_path):
 def test_a_two_arm_model_is_recorded_with_both_arms(tmp_path):
     cfg = two_arm_episode_options(ServoVideoConfig, tmp_path / "two.gif")
     summary = servo_video(cfg)
-    assert summary["arms"] == 2 and summary["mp_method"] == "pair-coverage"
+    assert summary["arms"] == 2 and summary["mp_method"] == "pair-alternate"
     assert summary["steps"] >= 1
     frames = iio.imread(tmp_path / "two.gif", index=None)
     assert frames.shape[0] >= summary["steps"] + 1  # every observation

@@ -10,14 +10,21 @@ import pytest
 import torch
 
 from deformernet.control.config import REGRASP_RADIUS_MM
-from deformernet.control.manipulation_point import NoPointLeft, SelectorRequest
+from deformernet.control.manipulation_point import (
+    MPInputs,
+    NoPointLeft,
+    PredictorSelector,
+    SelectorRequest,
+)
 from deformernet.control.pair_selection import (
     MIN_SEPARATION_MM,
     PAIR_SELECTORS,
     NoPairLeft,
     PairCoverageSelector,
     PairInputs,
+    PairJointSelector,
     PairPredictorSelector,
+    best_joint_pair,
     best_pair,
     build_pair_selector,
     coverage_weights,
@@ -218,7 +225,12 @@ def test_many_candidates_are_thinned_and_indexed_in_the_callers_list(two_patches
 
 
 def test_the_registry_builds_both_with_the_shipped_predictor_on_a_box() -> None:
-    assert set(PAIR_SELECTORS) == {"pair-coverage", "pair-predictor"}
+    assert set(PAIR_SELECTORS) == {
+        "pair-coverage",
+        "pair-predictor",
+        "pair-joint",
+        "pair-alternate",
+    }
     req = SelectorRequest("box", 5)
     sel, note = build_pair_selector("pair-predictor", req)
     assert isinstance(sel, PairPredictorSelector) and "generalist" in note
@@ -232,3 +244,136 @@ def test_the_registry_builds_both_with_the_shipped_predictor_on_a_box() -> None:
     json.dumps(got.to_dict())
     coverage, note = build_pair_selector("pair-coverage", req)
     assert isinstance(coverage, PairCoverageSelector) and "no model" in note
+    joint, note = build_pair_selector("pair-joint", req)  # the shipped two-arm predictor
+    assert isinstance(joint, PairJointSelector) and "generalist_two_arm" in note
+    got = joint.select(PairInputs(initial, goal, cand))
+    assert got.separation >= MIN_SEPARATION_MM / 1e3
+    assert np.array_equal(got.points, cand[list(got.candidate_indices)])
+
+
+def _grid_candidates() -> np.ndarray:
+    """A 21 x 13 grid of candidates, 10 mm apart, over the sheet (z = 0)."""
+    x, y = np.meshgrid(np.linspace(-0.1, 0.1, 21), np.linspace(-0.06, 0.06, 13))
+    return np.column_stack([x.ravel(), y.ravel(), np.zeros(x.size)])
+
+
+def _peaks(cand: np.ndarray, a: np.ndarray, b: np.ndarray, std: float = 0.01) -> np.ndarray:
+    """(C, 2) log-probabilities: channel 0 a Gaussian bump at `a`, channel 1 at `b` (xy)."""
+    logits = np.column_stack([-((cand[:, :2] - c) ** 2).sum(axis=1) / (2 * std**2) for c in (a, b)])
+    return logits - np.log(np.exp(logits).sum(axis=0))
+
+
+def test_the_joint_pair_takes_each_channels_peak_in_either_order() -> None:
+    cand = _grid_candidates()
+    lp = _peaks(cand, BIG, SMALL)
+    got = best_joint_pair(cand, lp)
+    assert {tuple(np.round(p[:2], 3)) for p in cand[list(got.indices)]} == {
+        tuple(BIG),
+        tuple(SMALL),
+    }
+    swapped = best_joint_pair(cand, lp[:, ::-1])
+    assert set(swapped.indices) == set(got.indices)
+    assert got.score == pytest.approx(lp[got.indices[0]].max() + lp[got.indices[1]].max())
+
+
+def test_the_joint_pair_keeps_the_separation_when_both_channels_peak_close() -> None:
+    cand = _grid_candidates()
+    near = BIG + np.array([0.03, 0.0])  # 30 mm from BIG, under the 50 mm separation
+    got = best_joint_pair(cand, _peaks(cand, BIG, near), min_separation=0.05)
+    a, b = cand[list(got.indices)]
+    assert np.linalg.norm(a - b) >= 0.05 - 1e-9
+    # A brute-force search over every allowed pair finds the same best score.
+    lp = _peaks(cand, BIG, near)
+    d = np.linalg.norm(cand[:, None] - cand[None], axis=-1)
+    brute = np.maximum(lp[:, None, 0] + lp[None, :, 1], lp[:, None, 1] + lp[None, :, 0])
+    assert got.score == pytest.approx(np.where(d >= 0.05, brute, -np.inf).max())
+
+
+def test_the_joint_pair_honours_each_arms_exclusions_and_bad_input() -> None:
+    cand = _grid_candidates()
+    lp = _peaks(cand, BIG, SMALL)
+    at_big = np.linalg.norm(cand[:, :2] - BIG, axis=1) < 1e-6
+    got = best_joint_pair(cand, lp, allowed_first=~at_big)
+    assert not at_big[got.indices[0]] and at_big[got.indices[1]]  # the second arm takes BIG
+    with pytest.raises(NoPairLeft):
+        best_joint_pair(cand, lp, allowed_first=np.zeros(len(cand), bool))
+    with pytest.raises(ValueError, match=r"log_prob must be \(273, 2\)"):
+        best_joint_pair(cand, lp[:, :1])
+    with pytest.raises(ValueError, match="log_prob"):
+        best_joint_pair(cand, np.where(at_big[:, None], np.nan, lp))
+
+
+def _tiny_predictor(arms: int) -> PredictorSelector:
+    from deformernet.models.config import MPPredictorConfig
+    from deformernet.models.mp_predictor import MPPredictor
+    from tests.control._helpers import TINY_ENCODER
+
+    torch.manual_seed(0)
+    cfg = MPPredictorConfig(encoder=TINY_ENCODER, fp=((16,), (16,), (16,)), head=(16,), arms=arms)
+    return PredictorSelector(MPPredictor(cfg))
+
+
+def test_pair_joint_chooses_a_valid_pair_from_a_two_arm_predictor() -> None:
+    rng = np.random.default_rng(0)
+    initial, goal = box(rng)[::4], box(rng, lift=0.04)[::4]
+    cand = candidates_from_cloud(initial, "ymin:25%")
+    sel = PairJointSelector(_tiny_predictor(2))
+    got = sel.select(PairInputs(initial, goal, cand))
+    assert got.method == "pair-joint" and got.separation >= MIN_SEPARATION_MM / 1e3
+    assert np.array_equal(got.points, cand[list(got.candidate_indices)])
+    assert 0 < got.details["pair_probability"] <= 1
+    lp, _ = sel.log_probs(initial, goal, cand)
+    assert lp.shape == (len(cand), 2) and (lp <= 1e-12).all()
+    json.dumps(got.to_dict())
+    tried = got.points
+    again = sel.select(PairInputs(initial, goal, cand, exclude=tried))
+    far = np.linalg.norm(again.points[:, None] - tried[None], axis=-1).min()
+    assert far >= REGRASP_RADIUS_MM / 1e3 - 1e-9
+
+
+def test_each_pair_method_refuses_the_other_kind_of_predictor() -> None:
+    with pytest.raises(ValueError, match="pair-joint: needs a two-arm dense predictor"):
+        PairJointSelector(_tiny_predictor(1))
+    with pytest.raises(ValueError, match="pair-predictor: needs a one-arm dense predictor"):
+        PairPredictorSelector(_tiny_predictor(2))
+    rng = np.random.default_rng(0)
+    initial, goal = box(rng)[::4], box(rng, lift=0.04)[::4]
+    cand = candidates_from_cloud(initial, "ymin:25%")
+    with pytest.raises(ValueError, match="scores a two-arm pair"):
+        _tiny_predictor(2).select(MPInputs(initial, goal, cand))
+
+
+def test_pair_joint_without_a_two_arm_predictor_names_the_option(monkeypatch) -> None:
+    import deformernet.control.pair_selection as ps
+
+    monkeypatch.setattr(ps, "shipped_generalist", lambda kind, name: None)
+    with pytest.raises(FileNotFoundError, match="--mp-predictor"):
+        build_pair_selector("pair-joint", SelectorRequest("box", 5))
+
+
+def test_pair_alternate_takes_turns_over_the_re_grasps(two_patches) -> None:
+    from deformernet.control.pair_selection import PairAlternateSelector
+
+    initial, goal, cand = two_patches
+
+    class Named(PairCoverageSelector):
+        def __init__(self, name: str, width: float) -> None:
+            super().__init__(width=width)
+            self.method = name
+
+    sel = PairAlternateSelector(Named("a", 0.02), Named("b", 0.05))
+    tried: list[np.ndarray] = []
+    chosen = []
+    for _ in range(4):
+        exclude = np.concatenate(tried) if tried else None
+        got = sel.select(PairInputs(initial, goal, cand, exclude=exclude))
+        assert got.method == "pair-alternate"
+        chosen.append(got.details["chosen_by"])
+        if tried:  # each new pair keeps away from every point tried
+            far = np.linalg.norm(got.points[:, None] - np.concatenate(tried)[None], axis=-1)
+            assert far.min() >= REGRASP_RADIUS_MM / 1e3 - 1e-9
+        tried.append(got.points)
+    assert chosen == ["a", "b", "a", "b"]
+    built, note = build_pair_selector("pair-alternate", SelectorRequest("box", 5))
+    assert isinstance(built.first, PairCoverageSelector)
+    assert isinstance(built.second, PairJointSelector) and "pair-coverage first" in note

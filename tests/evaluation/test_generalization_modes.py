@@ -76,16 +76,16 @@ def test_a_two_arm_run_reports_the_pair_method_and_the_one_arm_model_and_resumes
     main(argv)
     res = _results(out)
     assert res["arms"] == 2 and res["mode"] == "two-arm"
-    assert res["pair_methods"] == ["pair-coverage"]
-    assert res["manipulation_point"].startswith("pair-coverage")
+    assert res["pair_methods"] == ["pair-alternate"]
+    assert res["manipulation_point"].startswith("pair-alternate")
     (row,) = res["episodes"]
-    assert row["pair_method"] == row["mp_method"] == "pair-coverage"  # default: never the oracle
+    assert row["pair_method"] == row["mp_method"] == "pair-alternate"  # default: never the oracle
     assert row["arms"] == 2 and len(row["grasp_pair"]) == 2 and row["separation_mm"] >= 50
     assert row["grasp_attempts"] == len(row["attempts"]) >= 2  # an untrained model misses
-    assert all(a["pair_method"] == "pair-coverage" for a in row["attempts"])
+    assert all(a["pair_method"] == "pair-alternate" for a in row["attempts"])
     group = res["summary"]["box_5kpa/inside"]
     assert list(group["success"]) == ["0.1", "0.15", "0.2"] and group["mp_methods"] == [
-        "pair-coverage"
+        "pair-alternate"
     ]
     assert group["mean_steps"] == row["steps"] > 0 and group["mean_seconds"] > 0
     table = res["success_vs_tolerance"]

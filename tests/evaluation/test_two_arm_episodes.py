@@ -124,3 +124,44 @@ def test_after_a_worse_re_grasp_the_episode_ends_at_the_best_pair(world, box):
     np.testing.assert_allclose(held_points(world), attempts.tried[0])
     rows = two_arm_rows(ep, attempts)
     assert rows[-1]["return_to_best"] and rows[-1]["final_chamfer_paper"] == 0.5
+
+
+def test_each_arm_takes_the_point_on_its_own_side_unless_asked_as_chosen(world, box):
+    from deformernet.evaluation.episodes import arm_order
+    from deformernet.sim.arms import instrument_gap
+
+    world.reset(box, seed=0)
+    (r0, _), (r1, _) = world.instrument_segments()
+    assert r0[1] > r1[1]  # arm 0's remote centre is on the +y side
+    near_1, near_0 = np.array([0.0, -0.04, 0.03]), np.array([0.0, 0.04, 0.03])
+    crossed = np.stack([near_1, near_0])
+    got = arm_order(world, crossed)
+    np.testing.assert_array_equal(got, crossed[::-1])
+    jaw = world.config.jaw_radius
+    assert instrument_gap((r0, r1), got, jaw) > instrument_gap((r0, r1), crossed, jaw)
+    np.testing.assert_array_equal(arm_order(world, got), got)  # already the wider order
+    np.testing.assert_array_equal(arm_order(world, crossed, "as-chosen"), crossed)
+    with pytest.raises(ValueError, match="pair order: 'sideways'"):
+        arm_order(world, crossed, "sideways")
+
+
+def test_the_chosen_pair_is_grasped_in_the_wider_gap_order(world, box):
+    from deformernet.evaluation.episodes import arm_order
+    from deformernet.sim.arms import instrument_gap
+
+    ep, _ = two_arm_episode(
+        world, box, np.random.default_rng(0), "pair-coverage", offset_range=OFFSETS
+    )
+    world.set_state(ep.rest_state)
+    (r0, _), (r1, _) = world.instrument_segments()
+    jaw = world.config.jaw_radius
+    held = ep.grasp_points
+    assert instrument_gap((r0, r1), held, jaw) >= instrument_gap((r0, r1), held[::-1], jaw)
+    np.testing.assert_array_equal(arm_order(world, held), held)
+    chosen, _ = two_arm_episode(
+        world, box, np.random.default_rng(0), "pair-coverage", offset_range=OFFSETS,
+        pair_order="as-chosen",
+    )  # fmt: skip
+    np.testing.assert_allclose(chosen.grasp_points[0], chosen.selection.points[0])
+    world.set_state(ep.rest_state)
+    np.testing.assert_allclose(held[0], arm_order(world, ep.selection.points)[0])

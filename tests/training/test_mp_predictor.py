@@ -36,6 +36,8 @@ from tests.control._helpers import (
 torch.set_num_threads(1)
 TINY = MPPredictorConfig(encoder=TINY_ENCODER, fp=((16,), (16,), (16,)), head=(16,))
 TINY_1024 = dataclasses.replace(TINY, encoder=dataclasses.replace(TINY_ENCODER, num_points=1024))
+ONE_STEP = {"epochs": 1, "lr": 1e-12, "max_steps_per_epoch": 1}
+"""A schedule that leaves every weight where --init put it (one step at lr 1e-12)."""
 
 
 @pytest.fixture(autouse=True)
@@ -261,8 +263,7 @@ def test_init_takes_the_encoder_of_a_displacement_model(
     enc = dataclasses.replace(TINY_ENCODER, num_points=1024, mlps=((16,), (24,), (40,)))
     source = DeformerNet(DeformerNetConfig(encoder=enc, head=(16,)))
     src = source.save_pretrained(tmp_path / "displacement_model")
-    one_step = {"epochs": 1, "lr": 1e-12, "max_steps_per_epoch": 1}
-    cfg = _train_cfg(tiny_box_data, tmp_path / "init", init=str(src), schedule=one_step)
+    cfg = _train_cfg(tiny_box_data, tmp_path / "init", init=str(src), schedule=ONE_STEP)
     run = train_mp_predictor(cfg)
     model = MPPredictor.from_pretrained(run / "last")
     config = model.info
@@ -271,17 +272,19 @@ def test_init_takes_the_encoder_of_a_displacement_model(
         torch.testing.assert_close(model.encoder.state_dict()[name], value, rtol=0, atol=1e-6)
 
 
+def _one_step_predictor(data: Path, tmp_path: Path) -> tuple[Path, MPPredictor]:
+    """(a one-arm predictor run trained one step on `data`, its last/ loaded)."""
+    first = train_mp_predictor(
+        _train_cfg(data, tmp_path / "first", schedule={"epochs": 1, "max_steps_per_epoch": 1})
+    )
+    return first, MPPredictor.from_pretrained(first / "last")
+
+
 def test_init_from_a_predictor_fine_tunes_the_whole_model(
     tiny_box_data: Path, tmp_path: Path
 ) -> None:
-    first = train_mp_predictor(
-        _train_cfg(
-            tiny_box_data, tmp_path / "first", schedule={"epochs": 1, "max_steps_per_epoch": 1}
-        )
-    )
-    source = MPPredictor.from_pretrained(first / "last")
-    one_step = {"epochs": 1, "lr": 1e-12, "max_steps_per_epoch": 1}
-    cfg = _train_cfg(tiny_box_data, tmp_path / "tuned", init=str(first), schedule=one_step)
+    first, source = _one_step_predictor(tiny_box_data, tmp_path)
+    cfg = _train_cfg(tiny_box_data, tmp_path / "tuned", init=str(first), schedule=ONE_STEP)
     run = train_mp_predictor(cfg)
     model = MPPredictor.from_pretrained(run / "last")
     assert model.cfg == source.cfg
@@ -355,3 +358,89 @@ def test_the_predictor_names_the_next_best_point_away_from_those_tried() -> None
     assert first.details["score"] == pytest.approx(float(logits[graspable].max()))
     with pytest.raises(NoPointLeft, match="within 1000 mm"):
         sel.select(dataclasses.replace(inputs, exclude=first.point[None], exclude_radius=1.0))
+
+
+TINY_TWO = dataclasses.replace(TINY_1024, arms=2)
+
+
+@pytest.fixture(scope="module")
+def two_arm_data(tmp_path_factory) -> Path:
+    """2 pairs x 2 targets of 150-vertex boxes, grasped and moved by two arms."""
+    from deformernet.sim.world import WorldConfig
+    from tests.training._helpers import tiny_dataset
+
+    world = WorldConfig(hold_time=0.2, settle_time=0.5, arms=2)
+    return tiny_dataset(tmp_path_factory, "two", world=world)
+
+
+def test_a_two_arm_predictor_gives_two_logits_per_point() -> None:
+    torch.manual_seed(0)
+    model = MPPredictor(dataclasses.replace(TINY, arms=2)).eval()
+    initial, goal = _clouds(128)
+    with torch.no_grad():
+        out = model(initial, goal)
+    assert out.shape == (2, 128, 2) and torch.isfinite(out).all()
+    with pytest.raises(ValueError, match="arms"):
+        dataclasses.replace(TINY, arms=3)
+
+
+def test_the_pair_loss_takes_the_better_assignment_of_channels_to_points() -> None:
+    from deformernet.training.mp_predictor import argmax_errors, predictor_loss
+
+    cloud = torch.linspace(0, 0.2, 21).view(1, 21, 1).expand(1, 21, 3).clone()  # 10 mm steps
+    points = cloud[:, [3, 15]]  # [1, 2, 3]
+    logits = torch.full((1, 21, 2), -20.0)
+    logits[0, 15, 0] = logits[0, 3, 1] = 20.0  # channel 0 on the second point, 1 on the first
+    ce, kl = predictor_loss(logits, cloud, points, 0.01)
+    ce_swapped, _ = predictor_loss(logits, cloud, points.flip(1), 0.01)
+    torch.testing.assert_close(ce, ce_swapped)
+    straight = [
+        soft_cross_entropy(logits[..., c], soft_target(cloud, points[:, 1 - c], 0.01))[0]
+        for c in range(2)
+    ]
+    torch.testing.assert_close(ce, (straight[0] + straight[1]) / 2)
+    assert float(kl) >= -1e-6
+    arg, rnd, near = argmax_errors(logits, cloud, points)
+    assert float(arg) == pytest.approx(0.0) and float(near) == pytest.approx(0.0)
+    logits[0, 15, 0], logits[0, 16, 0] = -20.0, 20.0  # one point off by one step
+    assert float(argmax_errors(logits, cloud, points)[0]) == pytest.approx(np.sqrt(3) * 0.01 / 2)
+    one, _ = predictor_loss(logits[..., 1], cloud, points[:, 0], 0.01)
+    torch.testing.assert_close(
+        one, soft_cross_entropy(logits[..., 1], soft_target(cloud, points[:, 0], 0.01))[0]
+    )
+
+
+def test_a_two_arm_predictor_trains_from_a_one_arm_one(
+    tiny_box_data: Path, two_arm_data: Path, tmp_path: Path
+) -> None:
+    first, source = _one_step_predictor(tiny_box_data, tmp_path)
+    cfg = _train_cfg(
+        two_arm_data, tmp_path / "two", init=str(first), schedule=ONE_STEP, model=TINY_TWO
+    )
+    run = train_mp_predictor(cfg)
+    model = MPPredictor.from_pretrained(run / "last").eval()
+    assert model.cfg.arms == 2 and model.cfg.encoder == source.cfg.encoder
+    config = json.loads((run / "last" / "config.json").read_text())
+    assert "two logits per initial point" in config["outputs"]
+    assert "manipulation_point2" in config["data"]["label"]
+    for key in ("train_ce", "val_argmax_error_mm", "val_random_baseline_mm"):
+        assert np.isfinite(config["metrics"][key]), key
+    initial, goal = _clouds(1024, batch=1)
+    with torch.no_grad():
+        one, two = source.eval()(initial, goal), model(initial, goal)
+    for c in range(2):  # lr 1e-12: both channels are still the one-arm scores
+        torch.testing.assert_close(two[..., c], one, rtol=0, atol=1e-4)
+    # a two-arm predictor given to --init fine-tunes as two-arm without --model.arms
+    again = train_mp_predictor(
+        _train_cfg(two_arm_data, tmp_path / "again", init=str(run), schedule=ONE_STEP)
+    )
+    tuned = MPPredictor.from_pretrained(again / "last")
+    assert tuned.cfg == model.cfg
+    for name, value in model.state_dict().items():
+        torch.testing.assert_close(tuned.state_dict()[name], value, rtol=0, atol=1e-6)
+
+
+def test_a_two_arm_predictor_refuses_one_arm_data(tiny_box_data: Path, tmp_path: Path) -> None:
+    cfg = _train_cfg(tiny_box_data, tmp_path / "two", model=TINY_TWO)
+    with pytest.raises(ValueError, match="manipulation_point2: one-arm data"):
+        train_mp_predictor(cfg)

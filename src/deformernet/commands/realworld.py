@@ -332,7 +332,8 @@ def _sim_setup(cfg: ServoCommandConfig):
 def _sim_setup_two_arm(cfg: ServoCommandConfig):
     """`_sim_setup` for a two-arm model: a two-arm world, a two-arm goal (two points grasped
     and moved, `sim.goals.build_two_arm_goal`) and both grasps chosen together from the
-    initial and goal clouds (pair-coverage; the goal's own pair only with --mp-method oracle)."""
+    initial and goal clouds (`DEFAULT_PAIR_METHOD`; the goal's own pair only with --mp-method
+    oracle)."""
     from deformernet.robots.sim import SimCamera, SimRobot
 
     if cfg.segment:

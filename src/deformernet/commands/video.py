@@ -136,8 +136,8 @@ def write_animation(frames: list[np.ndarray], path: Path, fps: float) -> Path:
 
 def _episodes(cfg: ServoVideoConfig, world: SimWorld, two: bool) -> tuple[Iterator, str]:
     """The episode to record and what chose its grasp: `--mp-method` for one arm (auto: the
-    shipped models, from the clouds), for two arms the pair chosen together (pair-coverage) or
-    with `oracle` the goal's own pair."""
+    shipped models, from the clouds), for two arms the pair chosen together
+    (`DEFAULT_PAIR_METHOD`) or with `oracle` the goal's own pair."""
     o = cfg.object
     args = (world, o.shape, o.stiffness, o.inside, 1, 1, cfg.seed, o.target_vertices)
     if two:

@@ -45,6 +45,10 @@ class GraspChoice(GraspModels):
     row records the method that chose its grasp."""
 
 
+DEFAULT_PAIR_METHOD = "pair-alternate"
+"""What `auto` means for a two-arm pair, in every command (a `control.pair_selection` name):
+`pair-coverage`'s first pair, then re-grasps alternating with `pair-joint`; chosen by its
+results on fresh goal seeds (docs/performance.md)."""
 REGRASP_RADIUS_MM = 12.0
 """How far (mm) a re-grasp keeps from every point tried before: a little over the predictor's
 training target width (sigma 10 mm), below the spacing of a large thin box's graspable vertices
@@ -92,6 +96,7 @@ RegraspArgs = tyro.conf.OmitArgPrefixes[Regrasp]
 `--return-to-best`)."""
 
 __all__ = [
+    "DEFAULT_PAIR_METHOD",
     "REGRASP_RADIUS_MM",
     "GraspArgs",
     "GraspChoice",

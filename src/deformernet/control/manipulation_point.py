@@ -333,7 +333,8 @@ class PredictorSelector:
     def scores(
         self, initial_cloud: np.ndarray, goal_cloud: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
-        """(scored points (P, 3): the initial cloud FPS-resampled, float64; their logits (P,))."""
+        """(scored points (P, 3): the initial cloud FPS-resampled, float64; their logits (P,),
+        or (P, 2) for a two-arm predictor)."""
         a, out = _pair_forward(self.model, self.num_points, initial_cloud, goal_cloud)
         if not np.isfinite(out).all():
             raise FloatingPointError("predictor output is not finite")
@@ -344,6 +345,11 @@ class PredictorSelector:
 
         cand = check_candidates(inputs.candidates)
         pts, logits = self.scores(inputs.initial_cloud, inputs.goal_cloud)
+        if logits.ndim != 1:
+            raise ValueError(
+                "predictor: this dense predictor scores a two-arm pair (arms 2); one grasp "
+                "point needs a one-arm predictor (or, for two arms, --pair-method pair-joint)"
+            )
         owner = cKDTree(pts).query(cand)[1]  # each candidate's nearest scored point
         graspable = np.zeros(len(pts), dtype=bool)
         graspable[owner] = True

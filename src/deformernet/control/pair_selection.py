@@ -19,7 +19,11 @@ Two selectors, registered by name in `PAIR_SELECTORS`:
   initial point to the goal cloud, less the goal cloud's point spacing, smoothed over a
   neighbourhood (`motion_need`);
 * `pair-predictor` (`PairPredictorSelector`): need_k is the shipped (or a given) dense
-  predictor's per-point probability, on the points some candidate belongs to.
+  predictor's per-point probability, on the points some candidate belongs to;
+* `pair-joint` (`PairJointSelector`): no coverage; a two-arm dense predictor (two channels,
+  trained on two-arm grasps) scores the pair by its joint log-probability (`best_joint_pair`).
+* `pair-alternate` (`PairAlternateSelector`): `pair-coverage` for the first pair, then the two
+  take turns over the re-grasps after a miss.
 
 The two-arm episodes that grasp the pair, servo and re-grasp after a miss are in
 `evaluation.episodes` (`two_arm_episode`, `servo_two_arm_with_regrasps`).
@@ -49,6 +53,7 @@ from deformernet.geometry.sampling import (
 )
 from deformernet.geometry.validation import check_object_cloud
 from deformernet.models.grasp import check_candidates
+from deformernet.models.zoo import TWO_ARM_GENERALIST, shipped_generalist
 from deformernet.sim.arms import GRASP_SEPARATION
 
 MIN_SEPARATION_MM = GRASP_SEPARATION * 1e3
@@ -188,6 +193,52 @@ def _thin(candidates: np.ndarray, pool: np.ndarray, max_candidates: int) -> np.n
     return pool[np.unique(keep)]
 
 
+def _pair_search_space(
+    cand: np.ndarray,
+    allowed_first: np.ndarray | None,
+    allowed_second: np.ndarray | None,
+    min_separation: float,
+    max_candidates: int,
+    method: str,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(pool: candidate rows searched, FPS-thinned to `max_candidates`; valid [P, P]: ordered
+    pairs (first, second) of pool rows `min_separation` apart and allowed for their arms).
+
+    One-line errors for fewer than two candidates, no two `min_separation` apart, a bad mask
+    (ValueError) and for exclusions that leave no pair (`NoPairLeft`)."""
+    if not (np.isfinite(min_separation) and min_separation > 0):
+        raise ValueError(
+            f"{method}: min_separation must be positive metres, got {min_separation!r}"
+        )
+    if int(max_candidates) < 2:
+        raise ValueError(f"{method}: max_candidates must be at least 2, got {max_candidates}")
+    if len(cand) < 2:
+        raise ValueError(f"{method}: needs at least 2 candidates (graspable points), got 1")
+    ok_a = np.ones(len(cand), bool) if allowed_first is None else np.asarray(allowed_first, bool)
+    ok_b = np.ones(len(cand), bool) if allowed_second is None else np.asarray(allowed_second, bool)
+    if ok_a.shape != (len(cand),) or ok_b.shape != (len(cand),):
+        raise ValueError(f"{method}: allowed masks must have one entry per candidate")
+
+    pool = _thin(cand, np.flatnonzero(ok_a | ok_b), int(max_candidates))
+    whole = len(pool) == len(cand)
+    everyone = pool if whole else _thin(cand, np.arange(len(cand)), int(max_candidates))
+    d_all = np.sqrt(((cand[everyone, None] - cand[None, everyone]) ** 2).sum(-1))
+    if d_all.max() < min_separation:
+        raise ValueError(
+            f"{method}: no two graspable points are {min_separation * 1e3:g} mm apart (the "
+            f"farthest two are {d_all.max() * 1e3:.1f} mm); lower min_separation"
+        )
+    pts = cand[pool]
+    dist = np.sqrt(((pts[:, None] - pts[None, :]) ** 2).sum(-1))
+    valid = (dist >= min_separation) & ok_a[pool][:, None] & ok_b[pool][None, :]
+    if not valid.any():
+        raise NoPairLeft(
+            f"{method}: every pair {min_separation * 1e3:g} mm apart has a point within "
+            "exclude_radius of a point already tried"
+        )
+    return pool, valid
+
+
 def best_pair(
     candidates: np.ndarray,
     support: np.ndarray,
@@ -217,35 +268,12 @@ def best_pair(
             f"{method}: need must be {len(sup)} finite non-negative numbers, one per support "
             f"point (got shape {need.shape})"
         )
-    for name, value in (("width", width), ("min_separation", min_separation)):
-        if not (np.isfinite(value) and value > 0):
-            raise ValueError(f"{method}: {name} must be positive metres, got {value!r}")
-    if int(max_candidates) < 2:
-        raise ValueError(f"{method}: max_candidates must be at least 2, got {max_candidates}")
-    if len(cand) < 2:
-        raise ValueError(f"{method}: needs at least 2 candidates (graspable points), got 1")
-    ok_a = np.ones(len(cand), bool) if allowed_first is None else np.asarray(allowed_first, bool)
-    ok_b = np.ones(len(cand), bool) if allowed_second is None else np.asarray(allowed_second, bool)
-    if ok_a.shape != (len(cand),) or ok_b.shape != (len(cand),):
-        raise ValueError(f"{method}: allowed masks must have one entry per candidate")
-
-    pool = _thin(cand, np.flatnonzero(ok_a | ok_b), int(max_candidates))
-    whole = len(pool) == len(cand)
-    everyone = pool if whole else _thin(cand, np.arange(len(cand)), int(max_candidates))
-    d_all = np.sqrt(((cand[everyone, None] - cand[None, everyone]) ** 2).sum(-1))
-    if d_all.max() < min_separation:
-        raise ValueError(
-            f"{method}: no two graspable points are {min_separation * 1e3:g} mm apart (the "
-            f"farthest two are {d_all.max() * 1e3:.1f} mm); lower min_separation"
-        )
+    if not (np.isfinite(width) and width > 0):
+        raise ValueError(f"{method}: width must be positive metres, got {width!r}")
+    pool, valid = _pair_search_space(
+        cand, allowed_first, allowed_second, min_separation, max_candidates, method
+    )
     pts = cand[pool]
-    dist = np.sqrt(((pts[:, None] - pts[None, :]) ** 2).sum(-1))
-    valid = (dist >= min_separation) & ok_a[pool][:, None] & ok_b[pool][None, :]
-    if not valid.any():
-        raise NoPairLeft(
-            f"{method}: every pair {min_separation * 1e3:g} mm apart has a point within "
-            "exclude_radius of a point already tried"
-        )
     top = need.max() if len(need) else 0.0
     keep = need > 1e-9 * top if top > 0 else np.zeros(len(need), bool)
     w = coverage_weights(pts, sup[keep], width).astype(np.float32)
@@ -269,6 +297,52 @@ def best_pair(
         float(score[a, b]),
         (float(alone[a]), float(alone[b])),
         float(need.sum()),
+        int(valid.sum()),
+        int(len(pool)),
+    )
+
+
+def best_joint_pair(
+    candidates: np.ndarray,
+    log_prob: np.ndarray,
+    *,
+    min_separation: float = MIN_SEPARATION_MM / 1e3,
+    allowed_first: np.ndarray | None = None,
+    allowed_second: np.ndarray | None = None,
+    max_candidates: int = MAX_CANDIDATES,
+    method: str = "pair",
+) -> PairChoice:
+    """The pair (i, j) of candidate rows maximising the joint log-probability
+    S(i, j) = max(a_i + b_j, b_i + a_j) of a two-channel score (`log_prob` (C, 2): a, b per
+    candidate; the channels name the pair's two points in no order), with the constraints of
+    `best_pair` (separation, each arm's allowed mask, the same thinning and errors).
+
+    `single_scores` are each chosen point's best channel; `total_need` is 1 (the scores are
+    log-probabilities). Ties go to the lowest rows; with both orders allowed, the first arm
+    takes the point with the higher best channel.
+    """
+    cand = check_candidates(candidates)
+    lp = np.asarray(log_prob, dtype=np.float64)
+    if lp.shape != (len(cand), 2) or not np.isfinite(lp).all():
+        raise ValueError(
+            f"{method}: log_prob must be ({len(cand)}, 2) finite numbers, two per candidate "
+            f"(got shape {lp.shape})"
+        )
+    pool, valid = _pair_search_space(
+        cand, allowed_first, allowed_second, min_separation, max_candidates, method
+    )
+    a, b = lp[pool, 0], lp[pool, 1]
+    joint = np.maximum(a[:, None] + b[None, :], b[:, None] + a[None, :])
+    score = np.where(valid, joint, -np.inf)
+    i, j = np.unravel_index(int(np.argmax(score)), score.shape)
+    alone = lp[pool].max(axis=1)
+    if valid[j, i] and alone[j] > alone[i]:
+        i, j = j, i  # same score (S is symmetric): the first arm takes the stronger point
+    return PairChoice(
+        (int(pool[i]), int(pool[j])),
+        float(score[i, j]),
+        (float(alone[i]), float(alone[j])),
+        1.0,
         int(valid.sum()),
         int(len(pool)),
     )
@@ -358,21 +432,31 @@ class _CoveragePair:
             max_candidates=self.max_candidates,
             method=self.method,
         )
-        i, j = c.indices
-        pts = cand[[i, j]].copy()
-        sep = float(np.linalg.norm(pts[0] - pts[1]))
         details = {
             **details,
             "coverage": c.score / c.total_need if c.total_need > 0 else 0.0,
-            "single_scores": list(c.single_scores),
             "coverage_width_mm": self.width * 1e3,
-            "min_separation_mm": inputs.min_separation * 1e3,
-            "candidates_searched": c.candidates_searched,
-            "pairs_searched": c.pairs_searched,
         }
-        if inputs.excludes:
-            details["exclude_radius_mm"] = inputs.exclude_radius * 1e3
-        return PairSelection(pts, (i, j), c.score, sep, self.method, details)
+        return _selection(cand, c, self.method, inputs, details)
+
+
+def _selection(
+    cand: np.ndarray, c: PairChoice, method: str, inputs: PairInputs, details: dict[str, Any]
+) -> PairSelection:
+    """The `PairSelection` of a search's choice `c` over `cand`, with the search's numbers."""
+    i, j = c.indices
+    pts = cand[[i, j]].copy()
+    sep = float(np.linalg.norm(pts[0] - pts[1]))
+    details = {
+        **details,
+        "single_scores": list(c.single_scores),
+        "min_separation_mm": inputs.min_separation * 1e3,
+        "candidates_searched": c.candidates_searched,
+        "pairs_searched": c.pairs_searched,
+    }
+    if inputs.excludes:
+        details["exclude_radius_mm"] = inputs.exclude_radius * 1e3
+    return PairSelection(pts, (i, j), c.score, sep, method, details)
 
 
 class PairCoverageSelector(_CoveragePair):
@@ -426,6 +510,12 @@ class PairPredictorSelector(_CoveragePair):
         max_candidates: int = MAX_CANDIDATES,
     ) -> None:
         super().__init__(width, max_candidates)
+        arms = int(getattr(predictor.model.cfg, "arms", 1))
+        if arms != 1:
+            raise ValueError(
+                f"{self.method}: needs a one-arm dense predictor; this one scores {arms} points "
+                "per cloud point (use --pair-method pair-joint)"
+            )
         self.predictor = predictor
 
     def need(
@@ -455,9 +545,108 @@ class PairPredictorSelector(_CoveragePair):
         return cls(load_predictor_selector(path)), note
 
 
+class PairJointSelector:
+    """The two-arm dense predictor (`MPPredictor` with `arms=2`, trained on two-arm grasps by
+    `train-mp-predictor --model.arms 2`): each channel's log-softmax over the scored points
+    that some candidate belongs to (the one-arm `predictor` rule), read at each candidate's
+    nearest scored point (nearer candidates first on a tie), and the pair of highest joint
+    log-probability `best_joint_pair`, at least `min_separation` apart."""
+
+    method = "pair-joint"
+
+    def __init__(self, predictor: PredictorSelector, max_candidates: int = MAX_CANDIDATES) -> None:
+        arms = int(getattr(predictor.model.cfg, "arms", 1))
+        if arms != 2:
+            raise ValueError(
+                f"{self.method}: needs a two-arm dense predictor (arms 2, `train-mp-predictor "
+                f"--model.arms 2`); this one scores {arms} point per cloud point"
+            )
+        self.predictor = predictor
+        self.max_candidates = int(max_candidates)
+
+    def log_probs(
+        self, initial_cloud: np.ndarray, goal_cloud: np.ndarray, candidates: np.ndarray
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """((C, 2) each candidate's log-probability under the two channels, details)."""
+        from scipy.spatial import cKDTree
+
+        pts, logits = self.predictor.scores(initial_cloud, goal_cloud)
+        dist, owner = cKDTree(pts).query(candidates)
+        owned = np.zeros(len(pts), dtype=bool)
+        owned[owner] = True
+        top = logits[owned].max(axis=0)
+        log_z = top + np.log(np.exp(logits[owned] - top).sum(axis=0))
+        lp = logits[owner] - log_z - 1e-3 * dist[:, None]  # the tie-break: far less than 1e-4
+        return lp, {"scored_points": len(pts), "graspable_points": int(owned.sum())}
+
+    def select(self, inputs: PairInputs) -> PairSelection:
+        cand = check_candidates(inputs.candidates)
+        if len(cand) < 2:
+            raise ValueError(
+                f"{self.method}: needs at least 2 candidates (graspable points), got 1"
+            )
+        lp, details = self.log_probs(inputs.initial_cloud, inputs.goal_cloud, cand)
+        ok_a, ok_b = inputs.allowed(cand)
+        c = best_joint_pair(
+            cand,
+            lp,
+            min_separation=inputs.min_separation,
+            allowed_first=ok_a,
+            allowed_second=ok_b,
+            max_candidates=self.max_candidates,
+            method=self.method,
+        )
+        details["pair_probability"] = float(np.exp(c.score))
+        return _selection(cand, c, self.method, inputs, details)
+
+    @classmethod
+    def from_request(cls, req: SelectorRequest) -> tuple[PairJointSelector, str]:
+        """The given two-arm predictor (`--mp-predictor`), else the shipped two-arm one."""
+        path = req.predictor_checkpoint or shipped_generalist("mp_predictor", TWO_ARM_GENERALIST)
+        if path is None:
+            raise FileNotFoundError(
+                f"{cls.method}: no two-arm dense predictor ships in this install; give one "
+                "with --mp-predictor (made by `deformernet train-mp-predictor --model.arms 2`)"
+            )
+        note = (
+            "pair-joint: the two grasp points of highest joint probability under the two-arm "
+            f"dense predictor (model {path})"
+        )
+        return cls(load_predictor_selector(path)), note
+
+
+class PairAlternateSelector:
+    """Two pair methods taking turns over the re-grasps: the first pair and every second
+    re-grasp from `first` (`pair-coverage`), the re-grasps between from `second`
+    (`pair-joint`), each away from every point tried (`PairInputs.exclude`, two points per
+    pair tried). The two methods succeed on partly different goals, so a miss by one is
+    retried with the other's choice rather than with its own next best."""
+
+    method = "pair-alternate"
+
+    def __init__(self, first: PairSelector, second: PairSelector) -> None:
+        self.first, self.second = first, second
+
+    def select(self, inputs: PairInputs) -> PairSelection:
+        tried = 0 if inputs.exclude is None else len(np.asarray(inputs.exclude).reshape(-1, 3))
+        turn = self.second if (tried // 2) % 2 else self.first
+        got = turn.select(inputs)
+        got.details["chosen_by"] = got.method
+        got.method = self.method
+        return got
+
+    @classmethod
+    def from_request(cls, req: SelectorRequest) -> tuple[PairAlternateSelector, str]:
+        joint, joint_note = PairJointSelector.from_request(req)
+        note = f"pair-alternate: pair-coverage first, then turns with {joint_note}"
+        return cls(PairCoverageSelector(), joint), note
+
+
 PAIR_SELECTORS: dict[str, type[Any]] = {
     "pair-coverage": PairCoverageSelector,
     "pair-predictor": PairPredictorSelector,
+    "pair-joint": PairJointSelector,
+    "pair-alternate": PairAlternateSelector,
 }
 """Pair method name -> selector class; each builds itself with `from_request(request)`."""
 PAIR_METHODS = tuple(PAIR_SELECTORS)
@@ -485,12 +674,15 @@ __all__ = [
     "PAIR_METHODS",
     "PAIR_SELECTORS",
     "NoPairLeft",
+    "PairAlternateSelector",
     "PairChoice",
     "PairCoverageSelector",
     "PairInputs",
+    "PairJointSelector",
     "PairPredictorSelector",
     "PairSelection",
     "PairSelector",
+    "best_joint_pair",
     "best_pair",
     "build_pair_selector",
     "check_pair_method",

@@ -20,8 +20,9 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
-from deformernet.control.config import REGRASP_RADIUS_MM, Regrasp
+from deformernet.control.config import DEFAULT_PAIR_METHOD, REGRASP_RADIUS_MM, Regrasp
 from deformernet.data.trajectories import sample_turn
+from deformernet.sim.arms import instrument_gap
 from deformernet.sim.goals import TwoArmGoal, build_goal, build_two_arm_goal
 from deformernet.sim.objects import ObjectOptions, ObjectSpec, target_offset_range
 from deformernet.sim.world import Observation, SimWorld
@@ -388,6 +389,8 @@ class TwoArmEpisode:
     """What the selector chose and why (None: the oracle's pair)."""
     min_separation: float = 0.05
     """Metres between the two grasp points, at least (the selector's and any fallback's)."""
+    pair_order: str = "wider-gap"
+    """Which arm takes which chosen point (`arm_order`)."""
     object_index: int = 0
     goal_index: int = 0
     params: ObjectSpec | None = None
@@ -422,6 +425,31 @@ class TwoArmEpisode:
         )
 
 
+PAIR_ORDERS = ("wider-gap", "as-chosen")
+"""How a chosen pair is given to the arms (`arm_order`)."""
+
+
+def arm_order(world: SimWorld, points: np.ndarray, order: str = "wider-gap") -> np.ndarray:
+    """`points` (2, 3) in the order arm 0, arm 1 first try them: `as-chosen` keeps the
+    selector's order; `wider-gap` (default) takes the order whose instruments, straight from
+    each arm's remote centre to its point, pass farther apart (`sim.arms.instrument_gap`).
+
+    The pair selectors know nothing of the arms, and the two-arm model sees only the clouds,
+    so it learned the assignment its data had: the instruments not crossed. A crossed
+    assignment is still accepted at the grasp when the instruments clear, but its moves are
+    then blocked far more often (measured in docs/performance.md)."""
+    if order not in PAIR_ORDERS:
+        raise ValueError(f"pair order: {order!r}; choose one of {PAIR_ORDERS}")
+    pts = np.asarray(points, dtype=np.float64)
+    if order == "as-chosen":
+        return pts
+    (r0, _), (r1, _) = world.instrument_segments()
+    jaw = world.config.jaw_radius
+    straight = instrument_gap((r0, r1), (pts[0], pts[1]), jaw)
+    swapped = instrument_gap((r0, r1), (pts[1], pts[0]), jaw)
+    return pts[::-1].copy() if swapped > straight else pts
+
+
 def grasp_pair(
     world: SimWorld,
     rest_state: dict,
@@ -429,15 +457,18 @@ def grasp_pair(
     points: np.ndarray,
     min_separation: float,
     keep: np.ndarray | None = None,
+    order: str = "wider-gap",
 ) -> tuple[np.ndarray, dict]:
-    """Restore `rest_state` and grasp `points[0]` with arm 0 and `points[1]` with arm 1, each
-    or else the nearest candidate (where `keep` is True) the world accepts, the second at least
-    `min_separation` from the first; when no such pair is accepted, the same with the points
-    swapped between the arms (the world refuses a point out of an arm's reach, or one that
-    would bring the instruments too close). Returns ((2, 3) points held, arm 0's first; the
-    start state). NoReachableCandidate when neither order works."""
+    """Restore `rest_state` and grasp the pair `points` in the `arm_order` given by `order`
+    (arm 0 the first point, arm 1 the second), each point or else the nearest candidate (where
+    `keep` is True) the world accepts, the second at least `min_separation` from the first;
+    when no such pair is accepted, the same with the points swapped between the arms (the
+    world refuses a point out of an arm's reach, or one that would bring the instruments too
+    close). Returns ((2, 3) points held, arm 0's first; the start state). NoReachableCandidate
+    when neither order works."""
     cand = candidates if keep is None else candidates[keep]
-    pts = np.asarray(points, dtype=np.float64)
+    world.set_state(rest_state)
+    pts = arm_order(world, points, order)
     last = ""
     for first, second in ((pts[0], pts[1]), (pts[1], pts[0])):
         world.set_state(rest_state)
@@ -455,14 +486,14 @@ def grasp_pair(
 
 def pair_method_for(mp_method: str) -> str:
     """The pair method a command's `--mp-method` asks for when the model has two arms: `auto`
-    is pair-coverage (both points chosen together from the clouds), `oracle` the goal's own
+    is `DEFAULT_PAIR_METHOD` (both points chosen together from the clouds), `oracle` the goal's own
     pair; a one-point method is refused in one line."""
     if mp_method not in ("auto", PAIR_ORACLE):
         raise ValueError(
             f"--mp-method {mp_method}: chooses one point; a two-arm model's pair is chosen from "
-            "the clouds (auto: pair-coverage), or is the goal's own (oracle)"
+            f"the clouds (auto: {DEFAULT_PAIR_METHOD}), or is the goal's own (oracle)"
         )
-    return PAIR_ORACLE if mp_method == PAIR_ORACLE else "pair-coverage"
+    return PAIR_ORACLE if mp_method == PAIR_ORACLE else DEFAULT_PAIR_METHOD
 
 
 def resolve_pair_method(
@@ -486,11 +517,12 @@ def two_arm_episode(
     world: SimWorld,
     params: ObjectSpec,
     rng: np.random.Generator,
-    pair: str | PairSelector = "pair-coverage",
+    pair: str | PairSelector = DEFAULT_PAIR_METHOD,
     *,
     world_seed: int = 0,
     offset_range: np.ndarray | float | None = None,
     min_separation: float | None = None,
+    pair_order: str = "wider-gap",
 ) -> tuple[TwoArmEpisode, PairSelector | None]:
     """Reset `world` (two arms) to `params`, make a two-arm goal (`build_two_arm_goal`: two
     points grasped and moved, drawn from `rng`), then grasp the pair that `pair` chooses from
@@ -498,8 +530,9 @@ def two_arm_episode(
 
     `offset_range` (m): the goal's offsets (default `target_offset_range(params)`);
     `min_separation` (m): between the chosen points (default the pair selectors',
-    `MIN_SEPARATION_MM`). Returns the episode, left grasped at its start, and the selector
-    (None for the oracle) for the re-grasps of `servo_two_arm_with_regrasps`.
+    `MIN_SEPARATION_MM`); `pair_order`: which arm takes which chosen point (`arm_order`).
+    Returns the episode, left grasped at its start, and the selector (None for the oracle)
+    for the re-grasps of `servo_two_arm_with_regrasps`.
     """
     initial = world.reset(params, seed=world_seed)
     rest = world.get_state()
@@ -507,7 +540,9 @@ def two_arm_episode(
     m = target_offset_range(params) if offset_range is None else offset_range
     goal = build_two_arm_goal(world, m, rng)
     selector = resolve_pair_method(pair, params)
-    ep = _grasp_two_arm(world, goal, rest, initial, candidates, selector, min_separation)
+    ep = _grasp_two_arm(
+        world, goal, rest, initial, candidates, selector, min_separation, pair_order
+    )
     return ep, selector
 
 
@@ -519,8 +554,10 @@ def _grasp_two_arm(
     candidates: np.ndarray,
     selector: PairSelector | None,
     min_separation: float | None,
+    pair_order: str = "wider-gap",
 ) -> TwoArmEpisode:
-    """The episode of `goal`, grasped by the pair `selector` chooses (None: the goal's own)."""
+    """The episode of `goal`, grasped by the pair `selector` chooses (None: the goal's own)
+    in the `arm_order` `pair_order`."""
     from deformernet.control.pair_selection import MIN_SEPARATION_MM
 
     sep = MIN_SEPARATION_MM / 1e3 if min_separation is None else float(min_separation)
@@ -532,13 +569,16 @@ def _grasp_two_arm(
         goal.manipulation_points.copy(),
         goal.start_state,
         min_separation=sep,
+        pair_order=pair_order,
     )
     if selector is None:
         world.set_state(goal.start_state)
         return ep
     ep.selection = selector.select(ep.pair_inputs())
     ep.pair_method = ep.selection.method
-    ep.grasp_points, ep.start_state = grasp_pair(world, rest, candidates, ep.selection.points, sep)
+    ep.grasp_points, ep.start_state = grasp_pair(
+        world, rest, candidates, ep.selection.points, sep, order=pair_order
+    )
     return ep
 
 
@@ -555,18 +595,19 @@ def two_arm_goal_episodes(
     objects: ObjectOptions | None = None,
     skip: Callable[[int, int], bool] | None = None,
     turn_max_deg: float = 0.0,
+    pair_order: str = "wider-gap",
 ) -> Iterator[TwoArmEpisode]:
     """`goal_episodes` for a two-arm world: the same objects and seeds, each goal made by
     `build_two_arm_goal` (with `turn_max_deg` > 0 each arm also turned by its own
     `sample_turn`), then grasped by the pair `pair_selector` chooses (None: the goal's own,
-    the oracle)."""
+    the oracle), in the `arm_order` `pair_order`."""
     for i, g, params, initial, rest, candidates, m, grng in _object_goals(
         world, shape, stiffness_kpa, inside, n_objects, goals_per_object, seed,
         target_vertices, objects, skip,
     ):  # fmt: skip
         turns = None if not turn_max_deg > 0 else (_turn(turn_max_deg, grng),) * 2
         goal = build_two_arm_goal(world, m, grng, turns=turns)
-        ep = _grasp_two_arm(world, goal, rest, initial, candidates, pair_selector, None)
+        ep = _grasp_two_arm(world, goal, rest, initial, candidates, pair_selector, None, pair_order)
         ep.object_index, ep.goal_index, ep.params = i, g, params
         yield ep
 
@@ -591,7 +632,13 @@ def regrasp_pair_elsewhere(
     far = inputs.allowed(inputs.candidates)[0]  # the fallbacks keep away from the tried too
     try:
         ep.grasp_points, ep.start_state = grasp_pair(
-            world, ep.rest_state, ep.candidates, ep.selection.points, ep.min_separation, far
+            world,
+            ep.rest_state,
+            ep.candidates,
+            ep.selection.points,
+            ep.min_separation,
+            far,
+            ep.pair_order,
         )
     except NoReachableCandidate:
         return False
@@ -618,7 +665,7 @@ def servo_two_arm_with_regrasps(
 
     def again(points: np.ndarray) -> None:
         ep.grasp_points, ep.start_state = grasp_pair(
-            world, ep.rest_state, ep.candidates, points, 0.0
+            world, ep.rest_state, ep.candidates, points, 0.0, order="as-chosen"
         )
 
     grasped = lambda: ep.grasp_points.copy()  # noqa: E731

@@ -33,7 +33,13 @@ from deformernet.config import (
     scale_preset,
     write_csv,
 )
-from deformernet.control.config import GraspArgs, GraspChoice, Regrasp, RegraspArgs
+from deformernet.control.config import (
+    DEFAULT_PAIR_METHOD,
+    GraspArgs,
+    GraspChoice,
+    Regrasp,
+    RegraspArgs,
+)
 from deformernet.control.servo import ServoConfig, ShapeServo
 from deformernet.data.config import ROTATION_GRASP_MIN_VERTICES, pose_world
 from deformernet.evaluation.episodes import (
@@ -154,11 +160,19 @@ class GeneralizationConfig(ViewOptions):
     """`--object ellipsoid` (or a mesh file ...) servoes that object with the `--shape` model."""
     grasp: GraspArgs = field(default_factory=GraspChoice)
     """Where the tool grasps (`--mp-method`, default auto: never the oracle) and its models."""
-    pair_method: Literal["auto", "pair-coverage", "pair-predictor"] = "auto"
+    pair_method: Literal[
+        "auto", "pair-coverage", "pair-predictor", "pair-joint", "pair-alternate"
+    ] = "auto"
     """With --arms 2, how both grasp points are chosen, as a pair, from the initial and goal
-    clouds: auto (default) is pair-coverage (no model), pair-predictor the dense predictor's
-    scores (--mp-predictor or the shipped one); never the oracle, which `--mp-method oracle`
-    names (the goal's own two points)."""
+    clouds: auto (default) is pair-alternate; pair-coverage (no model), pair-predictor the
+    one-arm dense predictor's scores as the need to cover (--mp-predictor or the shipped one),
+    pair-joint the two-arm dense predictor's joint probability (--mp-predictor or the shipped
+    two-arm one), pair-alternate the two taking turns over the re-grasps (pair-coverage first);
+    never the oracle, which `--mp-method oracle` names (the goal's own two points)."""
+    pair_order: Literal["wider-gap", "as-chosen"] = "wider-gap"
+    """With --arms 2, which arm takes which chosen point: wider-gap (default) the assignment
+    whose instruments pass farther apart, as-chosen the selector's order (arm 0 the point that
+    scores more alone)."""
     regrasp: RegraspArgs = field(default_factory=Regrasp)
     """After a miss: `--regrasps`, `--regrasp-radius-mm`, `--regrasp-above`,
     `--return-to-best`."""
@@ -285,10 +299,12 @@ def check_mode(cfg: GeneralizationConfig) -> str:
     method = cfg.grasp.mp_method
     if arms == 1 and cfg.pair_method != "auto":
         raise ValueError(f"--pair-method {cfg.pair_method}: chooses two points, for --arms 2")
+    if arms == 1 and cfg.pair_order != "wider-gap":
+        raise ValueError(f"--pair-order {cfg.pair_order}: orders two points, for --arms 2")
     if arms == 2 and method not in ("auto", PAIR_ORACLE):
         raise ValueError(
             f"--mp-method {method}: chooses one point; with --arms 2 the pair is chosen by "
-            "--pair-method (auto: pair-coverage), or the goal's own by --mp-method oracle"
+            f"--pair-method (auto: {DEFAULT_PAIR_METHOD}), or the goal's own by --mp-method oracle"
         )
     if cfg.compare_one_arm is not None and mode == "one-arm":
         raise ValueError("--compare-one-arm: compares with --arms 2 or --goal-turn-deg > 0 only")
@@ -368,7 +384,7 @@ def _selector(cfg: GeneralizationConfig, shape: str, kpa: int) -> tuple[object |
         shape, int(kpa), predictor_checkpoint=cfg.grasp.mp_predictor, seed=cfg.seed,
         generic=generic,
     )  # fmt: skip
-    method = "pair-coverage" if cfg.pair_method == "auto" else cfg.pair_method
+    method = DEFAULT_PAIR_METHOD if cfg.pair_method == "auto" else cfg.pair_method
     return build_pair_selector(method, req)
 
 
@@ -461,6 +477,7 @@ def run_generalization(
                         objects=cfg.obj,
                         skip=done,
                         turn_max_deg=float(cfg.goal_turn_deg),
+                        **({"pair_order": cfg.pair_order} if cfg.arms == 2 else {}),
                     ):
                         row = {
                             "object_type": name,
@@ -717,6 +734,7 @@ def mode_results(
     out: dict = {"arms": cfg.arms, "goal_turn_deg": float(cfg.goal_turn_deg), "mode": mode}
     if cfg.arms == 2:
         out["pair_methods"] = sorted({str(e.get("pair_method")) for e in episodes})
+        out["pair_order"] = cfg.pair_order
     if cfg.goal_turn_deg > 0:
         out["rotation"] = {
             key: {

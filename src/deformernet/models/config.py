@@ -191,8 +191,13 @@ class MPPredictorConfig:
     """hidden widths of the per-point scoring MLP (each Linear + GroupNorm(1, C) + ReLU)"""
     interpolation_k: Annotated[int, Range(ge=1, le=64)] = 3
     """coarser-layer centres each point interpolates from"""
+    arms: Annotated[int, Range(ge=1, le=2)] = 1
+    """logits per point: 1 (the one-arm grasp point), or 2 (the two points of a two-arm grasp,
+    one channel each, trained without an order between them)"""
 
     def __post_init__(self) -> None:
+        if self.arms not in (1, 2):
+            raise ValueError(f"arms: 1 or 2 logits per point, got {self.arms}")
         levels = len(self.encoder.npoints) + 1
         if len(self.fp) != levels:
             raise ValueError(

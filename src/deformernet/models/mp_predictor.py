@@ -13,6 +13,7 @@ best-scoring graspable one. Here:
   level: its xyz) and runs a per-point MLP;
 * each point's feature is joined with the global goal-minus-initial feature and a per-point MLP
   gives one logit per point ([B, N]); a softmax over the points is the predicted distribution.
+  With `arms=2` it gives two ([B, N, 2]): one distribution per grasp point of a two-arm grasp.
 
 `MPPredictor.from_pretrained` rebuilds one from a `train-mp-predictor` folder (the DeformerNet
 checkpoint format with `role: mp_predictor`).
@@ -80,7 +81,8 @@ def interpolate_features(
 
 @register_pretrained
 class MPPredictor(PretrainedModel):
-    """(initial cloud, goal cloud) [B, N, 3] in metres -> a logit per initial point [B, N]."""
+    """(initial cloud, goal cloud) [B, N, 3] in metres -> a logit per initial point [B, N]
+    (`arms=2`: two per point, [B, N, 2])."""
 
     config_class = MPPredictorConfig
     role = "mp_predictor"
@@ -104,7 +106,7 @@ class MPPredictor(PretrainedModel):
             coarse = widths[-1]
         self.fp = nn.ModuleList(fp)
         self.head = _PointwiseMLP((coarse + enc.out_dim, *self.cfg.head))
-        self.out = nn.Linear((self.cfg.head or (coarse + enc.out_dim,))[-1], 1)
+        self.out = nn.Linear((self.cfg.head or (coarse + enc.out_dim,))[-1], self.cfg.arms)
         xavier_init_(self)
 
     def compute_geometry(self, cloud: Tensor) -> CloudGeometry:
@@ -132,7 +134,8 @@ class MPPredictor(PretrainedModel):
         initial_geometry: CloudGeometry | None = None,
         goal_geometry: CloudGeometry | None = None,
     ) -> Tensor:
-        """Logits [B, N] over the initial cloud's points (softmax over dim 1: the grasp)."""
+        """Logits [B, N] over the initial cloud's points (softmax over dim 1: the grasp); with
+        `arms=2`, [B, N, 2] (a softmax over dim 1 per grasp point)."""
         if initial.dim() != 3 or initial.shape[-1] != 3:
             raise ValueError(f"initial: expected [B, N, 3], got {tuple(initial.shape)}")
         if goal.shape[0] != initial.shape[0] and goal.shape[0] != 1:
@@ -143,7 +146,8 @@ class MPPredictor(PretrainedModel):
         goal_global = self.encoder(goal, goal_geometry)
         diff = (goal_global - initial_global).unsqueeze(1).expand(-1, per_point.shape[1], -1)
         h = self.head(torch.cat([per_point, diff], dim=-1))
-        return self.out(h).squeeze(-1)
+        out = self.out(h)
+        return out.squeeze(-1) if self.cfg.arms == 1 else out
 
 
 __all__ = ["MPPredictor", "interpolate_features"]

@@ -15,6 +15,14 @@ softmax over the points. Its floor is the target's entropy, so the log also repo
 distance (mm) of the arg-max point to the label, against a uniformly random point of the same
 cloud (its expected distance) and the nearest cloud point (the floor).
 
+Two arms (`--model.arms 2`, on data from `generate --arms 2`): two logits per point, one
+distribution for each of the pair's grasp points. The arms' order in the data follows which
+instrument reached which point, so the loss does not impose it: it is the better of the two
+assignments of the channels to the two labelled points (the mean cross-entropy per point),
+and validation scores the two arg-max points under the better assignment too. `--init` with a
+one-arm predictor copies its scoring layer into both channels; a two-arm predictor given to
+`--init` fine-tunes as a two-arm one, `--model.arms` or not.
+
 Output: `best/`, `last/` (checkpoint folders with `role: mp_predictor` in config.json),
 `metrics.csv`, `resolved_config.json`.
 """
@@ -72,8 +80,47 @@ def soft_cross_entropy(logits: Tensor, target: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def _label_points(batch: dict[str, Any]) -> Tensor:
-    """The labelled manipulation points [B, 3]: the items carry point - centroid(initial)."""
-    return batch["cloud"].double().mean(dim=1) + batch["dx"].double()
+    """The labelled manipulation points [B, 3] (two-arm items: [B, 2, 3]): the items carry
+    point - centroid(initial)."""
+    centroid = batch["cloud"].double().mean(dim=1)
+    dx = batch["dx"].double()
+    return centroid + dx if dx.dim() == 2 else centroid.unsqueeze(1) + dx
+
+
+def predictor_loss(
+    logits: Tensor, cloud: Tensor, points: Tensor, sigma: float
+) -> tuple[Tensor, Tensor]:
+    """Per-example (cross-entropy, KL), both [B]: one point (`logits` [B, N], `points` [B, 3]),
+    or a two-arm pair (`logits` [B, N, 2], `points` [B, 2, 3]) under the better assignment of
+    the two channels to the two points, averaged over the two."""
+    if logits.dim() == 2:
+        return soft_cross_entropy(logits, soft_target(cloud, points, sigma))
+    targets = [soft_target(cloud, points[:, k], sigma) for k in range(2)]
+    ce = [[soft_cross_entropy(logits[..., c], targets[k]) for k in range(2)] for c in range(2)]
+    straight_ce, straight_kl = (ce[0][0][i] + ce[1][1][i] for i in range(2))
+    swapped_ce, swapped_kl = (ce[0][1][i] + ce[1][0][i] for i in range(2))
+    swap = swapped_ce < straight_ce
+    return (
+        torch.where(swap, swapped_ce, straight_ce) / 2,
+        torch.where(swap, swapped_kl, straight_kl) / 2,
+    )
+
+
+def argmax_errors(logits: Tensor, cloud: Tensor, points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Per-example distances (m, [B]) to the label of the arg-max point, of a uniformly random
+    point (its expectation) and of the nearest point; for a two-arm pair each is the mean
+    over the two points, the arg-max points under their better assignment."""
+    pts = points if points.dim() == 3 else points.unsqueeze(1)
+    out = logits if logits.dim() == 3 else logits.unsqueeze(-1)
+    dist = (cloud.double().unsqueeze(1) - pts.unsqueeze(2)).norm(dim=-1)  # [B, K, N]
+    best = out.argmax(dim=1)  # [B, C]
+    picked = torch.gather(dist, 2, best.unsqueeze(1).expand(-1, dist.shape[1], -1))  # [B, K, C]
+    if pts.shape[1] == 1:
+        arg = picked[:, 0, 0]
+    else:
+        arg = torch.minimum(picked[:, 0, 0] + picked[:, 1, 1], picked[:, 0, 1] + picked[:, 1, 0])
+        arg = arg / 2
+    return arg, dist.mean(dim=2).mean(dim=1), dist.min(dim=2).values.mean(dim=1)
 
 
 @torch.no_grad()
@@ -81,22 +128,21 @@ def _validate(
     model: MPPredictor, loader: DataLoader, sigma: float, device: torch.device
 ) -> dict[str, float]:
     """Loss, and the mean distance (mm) to the label of the arg-max / a random / the nearest
-    point of each initial cloud."""
+    point of each initial cloud (`argmax_errors`)."""
     model.eval()
     ce_sum, kl_sum, arg, rnd, near, n = 0.0, 0.0, 0.0, 0.0, 0.0, 0
     for batch in loader:
         b = {k: (v.to(device) if hasattr(v, "to") else v) for k, v in batch.items()}
         logits = model(b["cloud"], b["goal"], b.get("cloud_geometry"), b.get("goal_geometry"))
         truth = _label_points(b)
-        ce, kl = soft_cross_entropy(logits, soft_target(b["cloud"], truth, sigma))
-        dist = (b["cloud"].double() - truth.unsqueeze(1)).norm(dim=-1)  # [B, N]
-        best = logits.argmax(dim=1)
-        arg += float(dist[torch.arange(len(best)), best].sum())
-        rnd += float(dist.mean(dim=1).sum())
-        near += float(dist.min(dim=1).values.sum())
+        ce, kl = predictor_loss(logits, b["cloud"], truth, sigma)
+        a, r, m = argmax_errors(logits, b["cloud"], truth)
+        arg += float(a.sum())
+        rnd += float(r.sum())
+        near += float(m.sum())
         ce_sum += float(ce.sum())
         kl_sum += float(kl.sum())
-        n += len(best)
+        n += len(ce)
     model.train()
     if n == 0:
         return {}
@@ -122,6 +168,17 @@ def _init_encoder(
     return dataclasses.replace(model_cfg, encoder=enc), init.encoder.state_dict()
 
 
+def _with_arms(state: dict, have: int, want: int) -> dict:
+    """A predictor's weights for `want` channels (`want` >= `have`): as they are, or a
+    one-arm scoring layer copied into both channels of a two-arm one."""
+    if have == want:
+        return state
+    state = dict(state)
+    state["out.weight"] = state["out.weight"].repeat(want, 1)
+    state["out.bias"] = state["out.bias"].repeat(want)
+    return state
+
+
 class PredictorTask(TrainTask):
     """The dense predictor's label for the shared loop: a soft target over the initial points,
     cross-entropy (KL reported beside it)."""
@@ -144,7 +201,9 @@ class PredictorTask(TrainTask):
             roles = (MPPredictor.role, *DEFORMERNET_ROLES)  # shipped: mp_predictor/ first
             init = PretrainedModel.from_pretrained(cfg.init, roles=roles)
             if isinstance(init, MPPredictor):
-                cfg.model, full_state = init.cfg, init.state_dict()
+                arms = max(init.cfg.arms, cfg.model.arms)  # a two-arm one stays two-arm
+                cfg.model = dataclasses.replace(init.cfg, arms=arms)
+                full_state = _with_arms(init.state_dict(), init.cfg.arms, arms)
             else:
                 cfg.model, encoder_state = _init_encoder(cfg.model, init, cfg.init)
         model = MPPredictor(cfg.model)
@@ -156,7 +215,9 @@ class PredictorTask(TrainTask):
 
     def open_data(self) -> tuple[Dataset, Dataset, dict[str, Any]]:
         cfg = self.cfg
-        return open_mp_datasets(cfg.data, cfg.schedule.val_fraction, cfg.schedule.seed, cfg.goals)
+        return open_mp_datasets(
+            cfg.data, cfg.schedule.val_fraction, cfg.schedule.seed, cfg.goals, cfg.model.arms
+        )
 
     def check_data(self, train_set: Dataset) -> None:
         n_points = train_set[0]["cloud"].shape[0]
@@ -167,8 +228,7 @@ class PredictorTask(TrainTask):
             )
 
     def loss(self, out: Tensor, batch: dict[str, Any], n: int) -> tuple[Tensor, dict[str, Tensor]]:
-        target = soft_target(batch["cloud"], _label_points(batch), self.cfg.sigma)
-        ce, kl = soft_cross_entropy(out, target)
+        ce, kl = predictor_loss(out, batch["cloud"], _label_points(batch), self.cfg.sigma)
         objective = ce.mean() if len(ce) == n else ce.sum() / n
         return objective, {"ce": ce.detach().sum(), "kl": kl.detach().sum()}
 
@@ -190,7 +250,10 @@ class PredictorTask(TrainTask):
                 "num_points": self.cfg.model.encoder.num_points,
                 "order": "(initial, goal)",
             },
-            "outputs": "one logit per initial point; softmax over the points",
+            "outputs": "one logit per initial point; softmax over the points"
+            if self.cfg.model.arms == 1
+            else "two logits per initial point, one per grasp point of a two-arm pair (no order "
+            "between them); softmax over the points per channel",
             "data": summary,
             "train_config": to_dict(self.cfg),
         }
@@ -216,6 +279,8 @@ def train_mp_predictor(cfg: MPPredictorTrainConfig, command: str | None = None) 
 
 __all__ = [
     "PredictorTask",
+    "argmax_errors",
+    "predictor_loss",
     "soft_cross_entropy",
     "soft_target",
     "train_mp_predictor",

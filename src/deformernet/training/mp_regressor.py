@@ -48,27 +48,39 @@ CSV_FIELDS = (
 )
 
 
-def read_manipulation_point(path: str | os.PathLike[str]) -> np.ndarray:
-    """A chunk's stored `grasp/manipulation_point` (3,), checked; errors name the file."""
+def read_manipulation_point(path: str | os.PathLike[str], arms: int = 1) -> np.ndarray:
+    """A chunk's stored `grasp/manipulation_point` (3,), checked; errors name the file. With
+    `arms=2`, (2, 3): arm 0's and arm 1's (`grasp/manipulation_point2`, two-arm data)."""
+    keys = ("grasp/manipulation_point", "grasp/manipulation_point2")[:arms]
+    points = []
     try:
         with h5py.File(path, "r") as f:
-            mp = np.asarray(f["grasp/manipulation_point"][()], dtype=np.float64).reshape(-1)
+            for key in keys:
+                if key not in f:
+                    raise KeyError(f"no {key}" + (": one-arm data" if key.endswith("2") else ""))
+                points.append(np.asarray(f[key][()], dtype=np.float64).reshape(-1))
     except (OSError, KeyError) as exc:
-        raise ValueError(f"{path}: no readable grasp/manipulation_point ({exc})") from exc
-    if mp.shape != (3,) or not np.isfinite(mp).all():
-        raise ValueError(f"{path}: grasp/manipulation_point is {mp.tolist()}, not a 3D point")
-    return mp
+        raise ValueError(f"{path}: no readable {' and '.join(keys)} ({exc})") from exc
+    for key, mp in zip(keys, points, strict=True):
+        if mp.shape != (3,) or not np.isfinite(mp).all():
+            raise ValueError(f"{path}: {key} is {mp.tolist()}, not a 3D point")
+    return points[0] if arms == 1 else np.stack(points)
 
 
 class ManipulationPointPairs(Dataset):
-    """Items {"cloud": initial (P, 3), "goal": (P, 3), "dx": point - centroid(initial) (3,)}.
+    """Items {"cloud": initial (P, 3), "goal": (P, 3), "dx": point - centroid(initial) (3,)}
+    (`arms=2`: "dx" (2, 3), arm 0's point then arm 1's, from two-arm data).
 
     The `dx` key lets the trainer's geometry cache and collate function serve it unchanged.
     """
 
-    def __init__(self, store: Any, pairs: Sequence[int] | None = None, goals: str = "all") -> None:
+    def __init__(
+        self, store: Any, pairs: Sequence[int] | None = None, goals: str = "all", arms: int = 1
+    ) -> None:
         if goals not in ("all", "final"):
             raise ValueError(f"goals: 'all' or 'final', got {goals!r}")
+        if arms not in (1, 2):
+            raise ValueError(f"arms: 1 or 2, got {arms!r}")
         self.store = store
         wanted = None if pairs is None else {int(p) for p in pairs}
         self.examples: list[tuple[int, int, int]] = []  # (chunk, initial row, goal row)
@@ -80,7 +92,7 @@ class ManipulationPointPairs(Dataset):
             initial = int(c.traj_start[first])
             ends = set((c.traj_start + c.traj_count - 1).tolist())
             rows = sorted(ends) if goals == "final" else range(c.n_checkpoints)
-            self.points[ci] = read_manipulation_point(c.path)
+            self.points[ci] = read_manipulation_point(c.path, arms)
             self.examples += [(ci, initial, int(r)) for r in rows if int(r) != initial]
         self._centroid: dict[int, np.ndarray] = {}
 
@@ -121,8 +133,10 @@ def open_mp_datasets(
     val_fraction: float,
     seed: int,
     goals: str = "all",
+    arms: int = 1,
 ) -> tuple[Dataset, Dataset, dict[str, Any]]:
-    """(train, val, summary), split by pair with the dataset layer's seeded shuffle.
+    """(train, val, summary), split by pair with the dataset layer's seeded shuffle; `arms=2`
+    labels both grasp points of two-arm data (`ManipulationPointPairs`).
 
     Several folders are read as one: each is split with the same seed and the splits are
     concatenated, so a folder's examples are the same whichever others it is read with.
@@ -136,8 +150,8 @@ def open_mp_datasets(
         store = TrajectoryStore(p)
         pairs = np.array(sorted(c.pair_index for c in store.chunks), dtype=np.int64)
         train_p, val_p = split_trajectories(pairs, val_fraction, seed)
-        train = ManipulationPointPairs(store, train_p.tolist(), goals)
-        val = ManipulationPointPairs(store, val_p.tolist(), goals)
+        train = ManipulationPointPairs(store, train_p.tolist(), goals, arms)
+        val = ManipulationPointPairs(store, val_p.tolist(), goals, arms)
         trains.append(train)
         vals.append(val)
         summaries.append(
@@ -146,7 +160,12 @@ def open_mp_datasets(
                 "goals": goals,
                 "initial": "first checkpoint of each pair's first trajectory "
                 "(un-deformed, grasped)",
-                "label": "grasp/manipulation_point - centroid(initial cloud), metres",
+                "label": (
+                    "grasp/manipulation_point - centroid(initial cloud), metres"
+                    if arms == 1
+                    else "grasp/manipulation_point and grasp/manipulation_point2 - "
+                    "centroid(initial cloud), metres"
+                ),
                 "pairs": {"train": len(train_p), "val": len(val_p)},
                 "examples": {"train": len(train), "val": len(val)},
                 "val_pairs": val_p.tolist(),
