@@ -170,6 +170,7 @@ def test_two_arm_turned_goals_put_a_one_arm_rotation_model_beside_the_translatio
          r"--mp-method predictor: chooses one point; with --arms 2 the pair is chosen by "
          r"--pair-method"),
         (["--pair-method", "pair-predictor"], r"--pair-method pair-predictor: chooses two points"),
+        (["--pair-order", "as-chosen"], r"--pair-order as-chosen: orders two points"),
         (["--world.arms", "2"], r"--world.arms: the evaluation sets it; give --arms 2"),
         (["--arms", "2", "--mp-method", "oracle", "--error-sources"],
          r"--error-sources: one-arm goals without a turn only"),
