@@ -49,6 +49,9 @@ DEFAULT_PAIR_METHOD = "pair-alternate"
 """What `auto` means for a two-arm pair, in every command (a `control.pair_selection` name):
 `pair-coverage`'s first pair, then re-grasps alternating with `pair-joint`; chosen by its
 results on fresh goal seeds (docs/performance.md)."""
+DEFAULT_PAIR_ORDER = "wider-gap"
+"""Which arm takes which point of a two-arm pair by default (`evaluation.episodes.arm_order`):
+the assignment that keeps the instruments farther apart."""
 REGRASP_RADIUS_MM = 12.0
 """How far (mm) a re-grasp keeps from every point tried before: a little over the predictor's
 training target width (sigma 10 mm), below the spacing of a large thin box's graspable vertices
@@ -97,6 +100,7 @@ RegraspArgs = tyro.conf.OmitArgPrefixes[Regrasp]
 
 __all__ = [
     "DEFAULT_PAIR_METHOD",
+    "DEFAULT_PAIR_ORDER",
     "REGRASP_RADIUS_MM",
     "GraspArgs",
     "GraspChoice",

@@ -20,7 +20,12 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
-from deformernet.control.config import DEFAULT_PAIR_METHOD, REGRASP_RADIUS_MM, Regrasp
+from deformernet.control.config import (
+    DEFAULT_PAIR_METHOD,
+    DEFAULT_PAIR_ORDER,
+    REGRASP_RADIUS_MM,
+    Regrasp,
+)
 from deformernet.data.trajectories import sample_turn
 from deformernet.sim.arms import instrument_gap
 from deformernet.sim.goals import TwoArmGoal, build_goal, build_two_arm_goal
@@ -389,7 +394,7 @@ class TwoArmEpisode:
     """What the selector chose and why (None: the oracle's pair)."""
     min_separation: float = 0.05
     """Metres between the two grasp points, at least (the selector's and any fallback's)."""
-    pair_order: str = "wider-gap"
+    pair_order: str = DEFAULT_PAIR_ORDER
     """Which arm takes which chosen point (`arm_order`)."""
     object_index: int = 0
     goal_index: int = 0
@@ -429,13 +434,13 @@ PAIR_ORDERS = ("wider-gap", "as-chosen")
 """How a chosen pair is given to the arms (`arm_order`)."""
 
 
-def arm_order(world: SimWorld, points: np.ndarray, order: str = "wider-gap") -> np.ndarray:
+def arm_order(world: SimWorld, points: np.ndarray, order: str = DEFAULT_PAIR_ORDER) -> np.ndarray:
     """`points` (2, 3) in the order arm 0, arm 1 first try them: `as-chosen` keeps the
     selector's order; `wider-gap` (default) takes the order whose instruments, straight from
     each arm's remote centre to its point, pass farther apart (`sim.arms.instrument_gap`).
 
     The pair selectors know nothing of the arms, and the two-arm model sees only the clouds,
-    so it learned the assignment its data had: the instruments not crossed. A crossed
+    so it learned the assignment its data mostly had: the instruments not crossed. A crossed
     assignment is still accepted at the grasp when the instruments clear, but its moves are
     then blocked far more often (measured in docs/performance.md)."""
     if order not in PAIR_ORDERS:
@@ -457,7 +462,7 @@ def grasp_pair(
     points: np.ndarray,
     min_separation: float,
     keep: np.ndarray | None = None,
-    order: str = "wider-gap",
+    order: str = DEFAULT_PAIR_ORDER,
 ) -> tuple[np.ndarray, dict]:
     """Restore `rest_state` and grasp the pair `points` in the `arm_order` given by `order`
     (arm 0 the first point, arm 1 the second), each point or else the nearest candidate (where
@@ -467,8 +472,7 @@ def grasp_pair(
     close). Returns ((2, 3) points held, arm 0's first; the start state). NoReachableCandidate
     when neither order works."""
     cand = candidates if keep is None else candidates[keep]
-    world.set_state(rest_state)
-    pts = arm_order(world, points, order)
+    pts = arm_order(world, points, order)  # the remote centres only: any state will do
     last = ""
     for first, second in ((pts[0], pts[1]), (pts[1], pts[0])):
         world.set_state(rest_state)
@@ -522,7 +526,7 @@ def two_arm_episode(
     world_seed: int = 0,
     offset_range: np.ndarray | float | None = None,
     min_separation: float | None = None,
-    pair_order: str = "wider-gap",
+    pair_order: str = DEFAULT_PAIR_ORDER,
 ) -> tuple[TwoArmEpisode, PairSelector | None]:
     """Reset `world` (two arms) to `params`, make a two-arm goal (`build_two_arm_goal`: two
     points grasped and moved, drawn from `rng`), then grasp the pair that `pair` chooses from
@@ -554,7 +558,7 @@ def _grasp_two_arm(
     candidates: np.ndarray,
     selector: PairSelector | None,
     min_separation: float | None,
-    pair_order: str = "wider-gap",
+    pair_order: str = DEFAULT_PAIR_ORDER,
 ) -> TwoArmEpisode:
     """The episode of `goal`, grasped by the pair `selector` chooses (None: the goal's own)
     in the `arm_order` `pair_order`."""
@@ -595,7 +599,7 @@ def two_arm_goal_episodes(
     objects: ObjectOptions | None = None,
     skip: Callable[[int, int], bool] | None = None,
     turn_max_deg: float = 0.0,
-    pair_order: str = "wider-gap",
+    pair_order: str = DEFAULT_PAIR_ORDER,
 ) -> Iterator[TwoArmEpisode]:
     """`goal_episodes` for a two-arm world: the same objects and seeds, each goal made by
     `build_two_arm_goal` (with `turn_max_deg` > 0 each arm also turned by its own

@@ -35,6 +35,7 @@ from deformernet.config import (
 )
 from deformernet.control.config import (
     DEFAULT_PAIR_METHOD,
+    DEFAULT_PAIR_ORDER,
     GraspArgs,
     GraspChoice,
     Regrasp,
@@ -169,7 +170,7 @@ class GeneralizationConfig(ViewOptions):
     pair-joint the two-arm dense predictor's joint probability (--mp-predictor or the shipped
     two-arm one), pair-alternate the two taking turns over the re-grasps (pair-coverage first);
     never the oracle, which `--mp-method oracle` names (the goal's own two points)."""
-    pair_order: Literal["wider-gap", "as-chosen"] = "wider-gap"
+    pair_order: Literal["wider-gap", "as-chosen"] = DEFAULT_PAIR_ORDER
     """With --arms 2, which arm takes which chosen point: wider-gap (default) the assignment
     whose instruments pass farther apart, as-chosen the selector's order (arm 0 the point that
     scores more alone)."""
@@ -299,7 +300,7 @@ def check_mode(cfg: GeneralizationConfig) -> str:
     method = cfg.grasp.mp_method
     if arms == 1 and cfg.pair_method != "auto":
         raise ValueError(f"--pair-method {cfg.pair_method}: chooses two points, for --arms 2")
-    if arms == 1 and cfg.pair_order != "wider-gap":
+    if arms == 1 and cfg.pair_order != DEFAULT_PAIR_ORDER:
         raise ValueError(f"--pair-order {cfg.pair_order}: orders two points, for --arms 2")
     if arms == 2 and method not in ("auto", PAIR_ORACLE):
         raise ValueError(
